@@ -1,0 +1,399 @@
+"""Validated, immutable configuration: vehicle, controller and NMPC solver.
+
+Each configuration is a versioned YAML file (``schema`` and ``version`` header) loaded
+with ``yaml.safe_load`` into frozen dataclasses. Every problem is reported as one
+:class:`ConfigError` naming the file and the dotted key, e.g.::
+
+    ConfigError: clover42.yaml: key 'inertia_kgm2.zz': must be > 0, got -0.0069
+
+The packaged defaults describe the paper's vehicle (Coex Clover 4.2, Table I), the
+controller weights (Table II) and the C/GMRES settings (Table III). A user flies another
+vehicle by passing the path of their own YAML file to :func:`load_vehicle`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import types
+import typing
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import yaml
+
+__all__ = [
+    "ConfigError",
+    "Rotor",
+    "Vehicle",
+    "CostWeights",
+    "RatePenalty",
+    "Diagnosis",
+    "Controller",
+    "Solver",
+    "load_vehicle",
+    "load_controller",
+    "load_solver",
+    "default_path",
+    "config_hash",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration file is missing a key, has an unknown key or an invalid value."""
+
+
+# --------------------------------------------------------------------------- schemas
+
+
+@dataclass(frozen=True)
+class Rotor:
+    """One rotor: hub position in the body frame (x forward, y left), metres, and spin."""
+
+    position_m: tuple[float, float]
+    spin: str  # "ccw" or "cw", seen from above
+
+    def _check(self, err):
+        if self.spin not in ("ccw", "cw"):
+            raise err("spin", f"must be 'ccw' or 'cw', got {self.spin!r}")
+
+    @property
+    def yaw_sign(self) -> float:
+        """Sign of the reaction torque about body z (up): a CCW rotor twists the body CW."""
+        return -1.0 if self.spin == "ccw" else 1.0
+
+
+@dataclass(frozen=True)
+class Inertia:
+    """Principal moments of inertia about body x, y, z, kg m^2."""
+
+    xx: float
+    yy: float
+    zz: float
+
+    def _check(self, err):
+        for key in ("xx", "yy", "zz"):
+            _positive(err, key, getattr(self, key))
+        if not (self.xx + self.yy >= self.zz and self.yy + self.zz >= self.xx and self.xx + self.zz >= self.yy):
+            raise err("zz", "principal moments violate the triangle inequality of a rigid body")
+
+
+@dataclass(frozen=True)
+class RotationalDrag:
+    """Rotational drag coefficients d1, d2, d3 of D = diag(d): torque = -D omega, N m s."""
+
+    x: float
+    y: float
+    z: float
+
+    def _check(self, err):
+        for key in ("x", "y", "z"):
+            if getattr(self, key) < 0:
+                raise err(key, f"must be >= 0, got {getattr(self, key)}")
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """Physical parameters of a quadcopter (SI units, paper frames)."""
+
+    name: str
+    source: str
+    mass_kg: float
+    gravity_mps2: float
+    inertia_kgm2: Inertia
+    rotational_drag_nms: RotationalDrag
+    torque_coefficient_m: float
+    thrust_min_n: float
+    thrust_max_n: float
+    thrust_model_factor: float
+    gyro_limit_radps: float
+    rotors: tuple[Rotor, ...]
+
+    def _check(self, err):
+        _positive(err, "mass_kg", self.mass_kg)
+        _positive(err, "gravity_mps2", self.gravity_mps2)
+        _positive(err, "torque_coefficient_m", self.torque_coefficient_m)
+        _positive(err, "gyro_limit_radps", self.gyro_limit_radps)
+        if self.thrust_min_n < 0:
+            raise err("thrust_min_n", f"must be >= 0 (rotors cannot reverse), got {self.thrust_min_n}")
+        if self.thrust_min_n >= self.thrust_max_n:
+            raise err("thrust_max_n", f"must exceed thrust_min_n ({self.thrust_min_n}), got {self.thrust_max_n}")
+        if not 0.0 <= self.thrust_model_factor <= 1.0:
+            raise err("thrust_model_factor", f"must be in [0, 1] (PX4 THR_MDL_FAC), got {self.thrust_model_factor}")
+        if len(self.rotors) != 4:
+            raise err("rotors", f"must list exactly 4 rotors (PX4 quad-X motors 1..4), got {len(self.rotors)}")
+        if 4 * self.thrust_max_n <= self.mass_kg * self.gravity_mps2:
+            raise err("thrust_max_n", "four rotors at full thrust cannot lift the vehicle")
+        if abs(float(_det4(self.allocation_matrix()))) < 1e-12:
+            raise err("rotors", "rotor layout gives a singular thrust/torque allocation")
+
+    @property
+    def inertia_diag(self) -> tuple[float, float, float]:
+        """(Jxx, Jyy, Jzz), kg m^2."""
+        return (self.inertia_kgm2.xx, self.inertia_kgm2.yy, self.inertia_kgm2.zz)
+
+    @property
+    def drag_diag(self) -> tuple[float, float, float]:
+        """(d1, d2, d3), N m s."""
+        return (self.rotational_drag_nms.x, self.rotational_drag_nms.y, self.rotational_drag_nms.z)
+
+    @property
+    def hover_thrust_n(self) -> float:
+        """Per-rotor thrust of a healthy level hover, m g / 4, N."""
+        return self.mass_kg * self.gravity_mps2 / 4.0
+
+    def torque_map(self) -> tuple[tuple[float, ...], ...]:
+        """The paper's T of eq. (3): rows roll, pitch, yaw torque (N m) per newton of rotor thrust."""
+        return (
+            tuple(r.position_m[1] for r in self.rotors),
+            tuple(-r.position_m[0] for r in self.rotors),
+            tuple(r.yaw_sign * self.torque_coefficient_m for r in self.rotors),
+        )
+
+    def allocation_matrix(self) -> tuple[tuple[float, ...], ...]:
+        """Rows (total thrust, roll, pitch, yaw torque) per rotor thrust: [1 ... 1; T]."""
+        return ((1.0, 1.0, 1.0, 1.0),) + self.torque_map()
+
+
+@dataclass(frozen=True)
+class CostWeights:
+    """Weights of the NMPC cost, eqs. (12)-(13), Table II."""
+
+    position: tuple[float, float, float]  # s1, s2, s3, 1/m^2
+    velocity: tuple[float, float, float]  # s4, s5, s6, s^2/m^2
+    angular_rate: tuple[float, float, float]  # s7, s8, s9, s^2/rad^2
+    tilt: float  # s10, on (q1^2 + q2^2) - (q1^2 + q2^2)_de
+    thrust: tuple[float, float, float, float]  # r1..r4, 1/N^2
+    dummy: tuple[float, float, float, float]  # r'1..r'4, 1/N
+
+    def _check(self, err):
+        for key in ("position", "velocity", "angular_rate", "thrust"):
+            for i, v in enumerate(getattr(self, key)):
+                if v < 0:
+                    raise err(f"{key}[{i}]", f"must be >= 0, got {v}")
+        if self.tilt < 0:
+            raise err("tilt", f"must be >= 0, got {self.tilt}")
+        for i, v in enumerate(self.dummy):
+            _positive(err, f"dummy[{i}]", v)
+
+
+@dataclass(frozen=True)
+class RatePenalty:
+    """Angular-rate penalty of eq. (11): gain gamma and slope k_p (1/(rad/s))."""
+
+    enabled: bool
+    gain: float
+    slope_s_per_rad: float
+
+    def _check(self, err):
+        _positive(err, "gain", self.gain)
+        _positive(err, "slope_s_per_rad", self.slope_s_per_rad)
+
+
+@dataclass(frozen=True)
+class Diagnosis:
+    """Thrust estimation and fault-event settings (Sec. III-B)."""
+
+    filter_cutoff_hz: float  # low-pass on specific force and angular acceleration (Fig. 2 LPF)
+    effectiveness_cutoff_hz: float  # low-pass on m_hat
+    fault_threshold: float  # |m_hat - 1| above which a rotor is suspected
+    fault_confirm_s: float  # time the departure must persist before a fault event
+
+    def _check(self, err):
+        _positive(err, "filter_cutoff_hz", self.filter_cutoff_hz)
+        _positive(err, "effectiveness_cutoff_hz", self.effectiveness_cutoff_hz)
+        _positive(err, "fault_threshold", self.fault_threshold)
+        if self.fault_confirm_s < 0:
+            raise err("fault_confirm_s", f"must be >= 0, got {self.fault_confirm_s}")
+
+
+@dataclass(frozen=True)
+class Controller:
+    """The fault-tolerant controller: sampling period, cost weights, penalty, diagnosis."""
+
+    sampling_period_s: float
+    weights: CostWeights
+    rate_penalty: RatePenalty
+    diagnosis: Diagnosis
+
+    def _check(self, err):
+        _positive(err, "sampling_period_s", self.sampling_period_s)
+
+
+@dataclass(frozen=True)
+class Solver:
+    """C/GMRES settings (Table III) and the numerical safeguards of this implementation."""
+
+    horizon_final_s: float  # T_f
+    horizon_growth_per_s: float  # alpha: T(t) = T_f (1 - exp(-alpha t))
+    gmres_max_iterations: int  # k_max
+    grid_points: int  # N
+    stabilization_per_s: float  # zeta
+    finite_difference_step: float  # h of the forward-difference GMRES products
+    steps_per_period: int  # continuation steps per control period
+    initial_newton_iterations: int  # Newton iterations on the initial horizon at reset
+    initial_newton_tolerance: float  # stop Newton when ||F|| is below this
+    shooting: str  # "multiple" (condensed) or "single"
+
+    def _check(self, err):
+        _positive(err, "horizon_final_s", self.horizon_final_s)
+        _positive(err, "horizon_growth_per_s", self.horizon_growth_per_s)
+        _positive(err, "stabilization_per_s", self.stabilization_per_s)
+        _positive(err, "finite_difference_step", self.finite_difference_step)
+        _positive(err, "initial_newton_tolerance", self.initial_newton_tolerance)
+        for key in ("gmres_max_iterations", "grid_points", "steps_per_period"):
+            if getattr(self, key) < 1:
+                raise err(key, f"must be >= 1, got {getattr(self, key)}")
+        if self.initial_newton_iterations < 0:
+            raise err("initial_newton_iterations", "must be >= 0")
+        if self.shooting not in ("multiple", "single"):
+            raise err("shooting", f"must be 'multiple' or 'single', got {self.shooting!r}")
+
+
+# --------------------------------------------------------------------------- loading
+
+_SCHEMAS = {"vehicle": (Vehicle, 1), "controller": (Controller, 1), "nmpc_solver": (Solver, 1)}
+_DEFAULT_FILES = {"vehicle": "clover42.yaml", "controller": "controller.yaml", "nmpc_solver": "solver.yaml"}
+
+
+def default_path(schema: str) -> Path:
+    """Path of the packaged default file for ``schema`` ('vehicle', 'controller', 'nmpc_solver')."""
+    return Path(str(resources.files("companion") / "config" / _DEFAULT_FILES[schema]))
+
+
+def load_vehicle(path: str | Path | None = None) -> Vehicle:
+    """Load and validate a vehicle file; the packaged Clover 4.2 when ``path`` is None."""
+    return _load(path, "vehicle")
+
+
+def load_controller(path: str | Path | None = None) -> Controller:
+    """Load and validate a controller file; the paper's Table II weights when ``path`` is None."""
+    return _load(path, "controller")
+
+
+def load_solver(path: str | Path | None = None) -> Solver:
+    """Load and validate an NMPC solver file; the paper's Table III when ``path`` is None."""
+    return _load(path, "nmpc_solver")
+
+
+def config_hash(*configs) -> str:
+    """Stable SHA-256 (hex) of one or more loaded configurations, for cache keys."""
+    blob = json.dumps([[type(c).__name__, dataclasses.asdict(c)] for c in configs], sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _load(path, schema):
+    path = Path(path) if path is not None else default_path(schema)
+    name = path.name
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{name}: not valid YAML: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{name}: top level must be a mapping, got {type(data).__name__}")
+    cls, version = _SCHEMAS[schema]
+    got_schema = data.pop("schema", None)
+    got_version = data.pop("version", None)
+    if got_schema != schema:
+        raise ConfigError(f"{name}: key 'schema': expected {schema!r}, got {got_schema!r}")
+    if got_version != version:
+        raise ConfigError(f"{name}: key 'version': expected {version}, got {got_version!r}")
+    return build(cls, data, name)
+
+
+def build(cls, data, file: str, prefix: str = ""):
+    """Build the frozen dataclass ``cls`` from a mapping, validating types and values.
+
+    Raises ConfigError naming ``file`` and the dotted key path of the first problem.
+    Public so that other packages (e.g. ``sim`` scenarios) validate their YAML the same way.
+    """
+
+    def err_for(p):
+        return lambda key, msg: ConfigError(f"{file}: key '{_join(p, key)}': {msg}")
+
+    if not isinstance(data, dict):
+        raise ConfigError(f"{file}: key '{prefix or '<top>'}': must be a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ConfigError(f"{file}: key '{_join(prefix, unknown[0])}': unknown key (expected one of: {', '.join(names)})")
+    values = {}
+    for f in dataclasses.fields(cls):
+        key = _join(prefix, f.name)
+        if f.name not in data:
+            if f.default is not dataclasses.MISSING:
+                values[f.name] = f.default
+                continue
+            if f.default_factory is not dataclasses.MISSING:
+                values[f.name] = f.default_factory()
+                continue
+            raise ConfigError(f"{file}: key '{key}': missing")
+        values[f.name] = _coerce(hints[f.name], data[f.name], file, key)
+    obj = cls(**values)
+    check = getattr(obj, "_check", None)
+    if check is not None:
+        check(err_for(prefix))
+    return obj
+
+
+def _coerce(tp, value, file, key):
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return build(tp, value, file, key)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _coerce(inner, value, file, key)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{file}: key '{key}': must be a list, got {type(value).__name__}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(args[0], v, file, f"{key}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{file}: key '{key}': must have {len(args)} elements, got {len(value)}")
+        return tuple(_coerce(a, v, file, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{file}: key '{key}': must be a number, got {type(value).__name__} {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{file}: key '{key}': must be finite, got {value}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{file}: key '{key}': must be an integer, got {type(value).__name__} {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{file}: key '{key}': must be true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{file}: key '{key}': must be a string, got {type(value).__name__} {value!r}")
+        return value
+    raise TypeError(f"unsupported config field type {tp!r} at {key}")
+
+
+def _join(prefix, key):
+    return f"{prefix}.{key}" if prefix else key
+
+
+def _positive(err, key, value):
+    if not value > 0:
+        raise err(key, f"must be > 0, got {value}")
+
+
+def _det4(m):
+    import numpy as np
+
+    return np.linalg.det(np.array(m, dtype=float))

@@ -1,0 +1,23 @@
+# Coex Clover 4.2 quadcopter, the vehicle of the paper.
+# Source of every number unless noted: ../shared/paper.txt, Table I (system identification).
+schema: vehicle
+version: 1
+name: Coex Clover 4.2
+source: "Paper Table I; rotor layout PX4 quad-X (airframe geometry from arm length l = 0.117 m)"
+mass_kg: 0.817                  # m
+gravity_mps2: 9.81              # g (standard value used throughout the paper: mg/(4 u_max) = 0.199)
+inertia_kgm2: {xx: 0.0043, yy: 0.0045, zz: 0.0069}     # J_xx, J_yy, J_zz
+rotational_drag_nms: {x: 0.005, y: 0.005, z: 0.010}    # d_1, d_2, d_3
+torque_coefficient_m: 0.0088    # k: reaction torque about z per newton of thrust
+thrust_min_n: 0.141             # u_min
+thrust_max_n: 10.1              # u_max
+thrust_model_factor: 0.0        # PX4 THR_MDL_FAC (MAVLink contract; PX4 default 0 = linear)
+gyro_limit_radps: 4.36          # omega_max, gyro measurement range used by the paper
+# Rotor i of the paper = PX4 quad-X motor i. Positions: body x forward, y left, metres,
+# at 45 degrees on arms of l = 0.117 m (l / sqrt(2) = 0.0827315).
+# Spin seen from above; ccw rotors give yaw torque row -k, cw rotors +k (eq. 3).
+rotors:
+  - {position_m: [0.0827315, -0.0827315], spin: ccw}   # 1 front-right
+  - {position_m: [-0.0827315, 0.0827315], spin: ccw}   # 2 rear-left
+  - {position_m: [0.0827315, 0.0827315], spin: cw}     # 3 front-left
+  - {position_m: [-0.0827315, -0.0827315], spin: cw}   # 4 rear-right

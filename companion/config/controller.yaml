@@ -1,0 +1,21 @@
+# Fault-tolerant NMPC cost and diagnosis settings.
+# Source: ../shared/paper.txt, Table II (weights), Sec. IV-B (gamma, k_p, 5 ms period).
+schema: controller
+version: 1
+sampling_period_s: 0.005               # control period (Sec. IV-B)
+weights:
+  position: [8.35e+4, 8.35e+4, 7.51e+4]   # s1, s2, s3
+  velocity: [3.87e+3, 3.87e+3, 1.06e+4]   # s4, s5, s6
+  angular_rate: [2.52e+2, 2.52e+2, 2.50] # s7, s8, s9
+  tilt: 1.93                           # s10, on (q1^2 + q2^2)
+  thrust: [2.34, 2.34, 2.34, 2.34]     # r1..r4
+  dummy: [0.100, 0.100, 0.100, 0.100]  # r'1..r'4
+rate_penalty:                          # eq. (11); omega_max comes from the vehicle
+  enabled: true
+  gain: 1000.0                         # gamma
+  slope_s_per_rad: 50.0                # k_p
+diagnosis:                             # Sec. III-B; values chosen here, not in the paper
+  filter_cutoff_hz: 30.0               # LPF of Fig. 2 on specific force and angular acceleration
+  effectiveness_cutoff_hz: 10.0        # LPF on m_hat
+  fault_threshold: 0.1                 # |m_hat - 1| that counts as a departure
+  fault_confirm_s: 0.05                # how long it must persist to report a fault

@@ -1,0 +1,57 @@
+"""What the controller is told each cycle, in the paper's frames.
+
+These are the only inputs of the companion's controller. The firmware bridge decodes
+MAVLink into them (converting NED/FRD), the simulator produces them from its plant, and
+replay reads them from logs.
+
+Frames: inertial x north, y west, z up (NED rotated by 180 degrees about north);
+body x forward, y left, z up (FRD rotated by 180 degrees about forward). Quaternions are
+scalar first and rotate body vectors into the inertial frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["ImuSample", "AttitudeSample", "PositionSample", "MeasurementError", "check_finite"]
+
+
+class MeasurementError(ValueError):
+    """A measurement is non-finite or malformed; the message names the field."""
+
+
+def check_finite(name: str, value) -> np.ndarray:
+    """``value`` as a float array; raises MeasurementError naming ``name`` if it is not finite."""
+    arr = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise MeasurementError(f"{name} is not finite: {arr.tolist()}")
+    return arr
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    """One IMU reading: specific force (m/s^2, body; +g on z at rest) and body rates (rad/s)."""
+
+    time_s: float
+    specific_force_mps2: np.ndarray
+    rate_radps: np.ndarray
+
+
+@dataclass(frozen=True)
+class AttitudeSample:
+    """Attitude estimate: unit quaternion body to inertial, and body rates (rad/s)."""
+
+    time_s: float
+    quaternion: np.ndarray
+    rate_radps: np.ndarray
+
+
+@dataclass(frozen=True)
+class PositionSample:
+    """Position (m) and velocity (m/s) estimate, inertial frame, z up."""
+
+    time_s: float
+    position_m: np.ndarray
+    velocity_mps: np.ndarray

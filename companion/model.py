@@ -1,0 +1,159 @@
+"""The fault-aware quadcopter dynamics of eq. (10), written once.
+
+Frames (the paper's): inertial z up; body x forward, y left, z up. The quaternion is
+scalar first and rotates body vectors into the inertial frame.
+
+State x (13): position xi (m, inertial), velocity (m/s, inertial), body rates omega
+(rad/s), quaternion q. Input u (4): commanded rotor thrusts (N), PX4 quad-X motor order.
+Parameter m (4): rotor effectiveness; rotor i produces m_i u_i.
+
+The same functions evaluate numerically (numpy arrays or floats in, numpy array out) and
+symbolically (casadi SX/MX in, casadi column out): they only use scalar arithmetic on the
+elements, so the plant, the NMPC and the equilibrium analysis share one expression.
+
+Rotational dynamics follow Euler's equation,
+    J omega_dot = T (m * u) - D omega - omega x (J omega),
+which is what eq. (8) of the paper requires; eq. (2) prints the gyroscopic term with a
+plus sign, a typo that would make a free tumble gain energy.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from .config import Vehicle
+
+__all__ = [
+    "STATE_SIZE",
+    "INPUT_SIZE",
+    "POSITION",
+    "VELOCITY",
+    "RATE",
+    "QUATERNION",
+    "state_derivative",
+    "specific_force_body",
+    "angular_acceleration",
+    "body_torque",
+    "tilt_measure",
+    "rk4_step",
+    "casadi_functions",
+    "hover_state",
+]
+
+STATE_SIZE = 13
+INPUT_SIZE = 4
+POSITION = slice(0, 3)
+VELOCITY = slice(3, 6)
+RATE = slice(6, 9)
+QUATERNION = slice(9, 13)
+
+
+def _is_symbolic(*args) -> bool:
+    return any(isinstance(a, (ca.SX, ca.MX, ca.DM)) for a in args)
+
+
+def _stack(items, symbolic):
+    return ca.vertcat(*items) if symbolic else np.array(items, dtype=float)
+
+
+def _effective_thrusts(thrust_n, effectiveness):
+    return [effectiveness[i] * thrust_n[i] for i in range(4)]
+
+
+def body_torque(thrust_n, effectiveness, vehicle: Vehicle):
+    """Rotor torque T (m * u) about body x, y, z (N m), as a list of three scalars."""
+    f = _effective_thrusts(thrust_n, effectiveness)
+    return [sum(row[i] * f[i] for i in range(4)) for row in vehicle.torque_map()]
+
+
+def _rate_derivative(omega, torque, vehicle: Vehicle):
+    jx, jy, jz = vehicle.inertia_diag
+    d1, d2, d3 = vehicle.drag_diag
+    w1, w2, w3 = omega
+    # omega x (J omega) for diagonal J
+    gyro = ((jz - jy) * w2 * w3, (jx - jz) * w3 * w1, (jy - jx) * w1 * w2)
+    return [
+        (torque[0] - d1 * w1 - gyro[0]) / jx,
+        (torque[1] - d2 * w2 - gyro[1]) / jy,
+        (torque[2] - d3 * w3 - gyro[2]) / jz,
+    ]
+
+
+def state_derivative(x, thrust_n, effectiveness, vehicle: Vehicle):
+    """dx/dt of eq. (10) with the Euler-equation sign; see the module docstring for units."""
+    symbolic = _is_symbolic(x, thrust_n, effectiveness)
+    vx, vy, vz = x[3], x[4], x[5]
+    w = (x[6], x[7], x[8])
+    q0, q1, q2, q3 = x[9], x[10], x[11], x[12]
+    total = sum(_effective_thrusts(thrust_n, effectiveness))
+    a = total / vehicle.mass_kg
+    # third column of the body-to-inertial rotation Q(q)
+    acc = (
+        2.0 * (q1 * q3 + q0 * q2) * a,
+        2.0 * (q2 * q3 - q0 * q1) * a,
+        (1.0 - 2.0 * (q1 * q1 + q2 * q2)) * a - vehicle.gravity_mps2,
+    )
+    wdot = _rate_derivative(w, body_torque(thrust_n, effectiveness, vehicle), vehicle)
+    w1, w2, w3 = w
+    qdot = (
+        0.5 * (-q1 * w1 - q2 * w2 - q3 * w3),
+        0.5 * (q0 * w1 + q2 * w3 - q3 * w2),
+        0.5 * (q0 * w2 - q1 * w3 + q3 * w1),
+        0.5 * (q0 * w3 + q1 * w2 - q2 * w1),
+    )
+    return _stack([vx, vy, vz, *acc, *wdot, *qdot], symbolic)
+
+
+def specific_force_body(thrust_n, effectiveness, vehicle: Vehicle):
+    """What an ideal accelerometer at the centre of gravity reads, body frame, m/s^2.
+
+    Only rotor thrust acts besides gravity in this model, so it is (0, 0, sum(m u) / mass):
+    +g on the z (up) axis at hover. (MAVLink FRD reports the same force as zacc = -g.)
+    """
+    symbolic = _is_symbolic(thrust_n, effectiveness)
+    total = sum(_effective_thrusts(thrust_n, effectiveness))
+    return _stack([0.0 * total, 0.0 * total, total / vehicle.mass_kg], symbolic)
+
+
+def angular_acceleration(omega, thrust_n, effectiveness, vehicle: Vehicle):
+    """Body angular acceleration (rad/s^2) from Euler's equation with drag."""
+    symbolic = _is_symbolic(omega, thrust_n, effectiveness)
+    return _stack(_rate_derivative((omega[0], omega[1], omega[2]), body_torque(thrust_n, effectiveness, vehicle), vehicle), symbolic)
+
+
+def tilt_measure(q):
+    """q1^2 + q2^2 = (1 - cos(tilt)) / 2, the attitude term of the NMPC cost (eq. 12)."""
+    return q[1] * q[1] + q[2] * q[2]
+
+
+def rk4_step(x, thrust_n, effectiveness, dt_s: float, vehicle: Vehicle):
+    """One classical Runge-Kutta step of length dt_s with the input held (zero-order hold)."""
+    k1 = state_derivative(x, thrust_n, effectiveness, vehicle)
+    k2 = state_derivative(x + 0.5 * dt_s * k1, thrust_n, effectiveness, vehicle)
+    k3 = state_derivative(x + 0.5 * dt_s * k2, thrust_n, effectiveness, vehicle)
+    k4 = state_derivative(x + dt_s * k3, thrust_n, effectiveness, vehicle)
+    return x + (dt_s / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def casadi_functions(vehicle: Vehicle) -> dict[str, ca.Function]:
+    """casadi Functions of the model: 'f'(x, u, m) -> xdot and 'rk4'(x, u, m, dt) -> x_next.
+
+    Built from :func:`state_derivative` itself, so they are the same expression.
+    """
+    x = ca.SX.sym("x", STATE_SIZE)
+    u = ca.SX.sym("u", INPUT_SIZE)
+    m = ca.SX.sym("m", INPUT_SIZE)
+    dt = ca.SX.sym("dt")
+    f = ca.Function("f", [x, u, m], [state_derivative(x, u, m, vehicle)], ["x", "u", "m"], ["xdot"])
+    step = rk4_step(x, u, m, dt, vehicle)
+    rk4 = ca.Function("rk4", [x, u, m, dt], [step], ["x", "u", "m", "dt"], ["x_next"])
+    return {"f": f, "rk4": rk4}
+
+
+def hover_state(position_m=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Level, motionless state at ``position_m`` (inertial, z up), yaw 0."""
+    x = np.zeros(STATE_SIZE)
+    x[POSITION] = position_m
+    x[9] = 1.0
+    return x

@@ -1,0 +1,1 @@
+"""The one place that knows MAVLink and PX4: links, typed messages, frame conversions."""
