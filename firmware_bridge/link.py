@@ -1,0 +1,402 @@
+"""A MAVLink 2 link chosen by its URL, with heartbeats, stream requests, peer state and a tlog.
+
+URLs (pymavlink's device strings; ``scheme://`` is accepted as well as ``scheme:``):
+
+    udpin:HOST:PORT       listen (the companion's default: udpin:0.0.0.0:14540)
+    udpout:HOST:PORT      send to (the mock autopilot's default: udpout:127.0.0.1:14540)
+    tcp:HOST:PORT         connect to a TCP server (e.g. PX4 SITL's 4560-style servers)
+    tcpin:HOST:PORT       accept one TCP client
+    serial:DEVICE[:BAUD]  a serial port, default 921600 baud (e.g. serial:/dev/ttyAMA0:921600)
+
+Constructing a :class:`MavlinkLink` does no I/O; :meth:`MavlinkLink.connect` opens the
+port and the tlog. Everything is single-threaded: the owner calls :meth:`MavlinkLink.recv`
+in its loop, which also sends the 1 Hz heartbeat, (re)sends pending
+MAV_CMD_SET_MESSAGE_INTERVAL requests until acknowledged and tracks the peer's state
+(armed, offboard) from its HEARTBEATs.
+
+Recording: every frame sent or received is appended to the .tlog as an 8-byte
+big-endian microsecond UNIX timestamp followed by the raw MAVLink frame, the format of
+MAVProxy and QGroundControl telemetry logs that pymavlink's ``mavlogdump.py`` reads.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+__all__ = [
+    "LinkError",
+    "Endpoint",
+    "parse_url",
+    "PeerState",
+    "px4_custom_mode",
+    "PX4_MAIN_MODE_OFFBOARD",
+    "MavlinkLink",
+    "companion_heartbeat",
+    "DEFAULT_COMPANION_URL",
+    "DEFAULT_AUTOPILOT_URL",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_COMPANION_URL = "udpin:0.0.0.0:14540"
+DEFAULT_AUTOPILOT_URL = "udpout:127.0.0.1:14540"
+DEFAULT_SERIAL_BAUD = 921600
+PX4_MAIN_MODE_OFFBOARD = 6
+PEER_TIMEOUT_S = 3.0  # no heartbeat for this long: the peer is considered lost
+_REQUEST_RETRY_S = 1.0
+_TLOG_FLUSH_S = 1.0
+
+
+class LinkError(RuntimeError):
+    """The link cannot be opened or used; the message names the URL."""
+
+
+# ----------------------------------------------------------------------------- URLs
+@dataclass(frozen=True)
+class Endpoint:
+    """A parsed link URL: ``kind`` (udpin, udpout, tcp, tcpin, serial), pymavlink ``device``, ``baud``."""
+
+    kind: str
+    device: str
+    baud: int = DEFAULT_SERIAL_BAUD
+
+
+_NETWORK_KINDS = ("udpin", "udpout", "tcp", "tcpin")
+
+
+def parse_url(url: str) -> Endpoint:
+    """Parse a link URL (see the module docstring); raises LinkError naming what is wrong."""
+    if not isinstance(url, str) or not url:
+        raise LinkError(f"link URL must be a non-empty string, got {url!r}")
+    scheme, sep, rest = url.partition(":")
+    if not sep:
+        raise LinkError(f"link URL {url!r}: expected SCHEME:..., scheme one of {', '.join(_NETWORK_KINDS + ('serial',))}")
+    rest = rest[2:] if rest.startswith("//") else rest
+    scheme = scheme.lower()
+    if scheme in _NETWORK_KINDS:
+        host, sep, port = rest.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise LinkError(f"link URL {url!r}: expected {scheme}:HOST:PORT with PORT in 1..65535")
+        return Endpoint(scheme, f"{scheme}:{host}:{int(port)}")
+    if scheme == "serial":
+        device, sep, baud = rest.rpartition(":")
+        if not sep or not baud.isdigit():
+            device, baud = rest, str(DEFAULT_SERIAL_BAUD)
+        if not device:
+            raise LinkError(f"link URL {url!r}: expected serial:DEVICE[:BAUD]")
+        return Endpoint("serial", device, int(baud))
+    raise LinkError(f"link URL {url!r}: unknown scheme {scheme!r} (expected one of {', '.join(_NETWORK_KINDS + ('serial',))})")
+
+
+# ----------------------------------------------------------------------------- peer state
+def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
+    """PX4's HEARTBEAT.custom_mode: main mode in bits 16-23, sub mode in bits 24-31."""
+    return ((sub_mode & 0xFF) << 24) | ((main_mode & 0xFF) << 16)
+
+
+@dataclass
+class PeerState:
+    """What the peer's HEARTBEATs say. ``last_heartbeat_s`` is on ``time.monotonic()``."""
+
+    heartbeats: int = 0
+    last_heartbeat_s: float | None = None
+    base_mode: int = 0
+    custom_mode: int = 0
+    system_status: int = 0
+    mav_type: int = 0
+    autopilot: int = 0
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def main_mode(self) -> int:
+        """PX4 main mode, or -1 when the custom mode is not enabled."""
+        if not self.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return -1
+        return (self.custom_mode >> 16) & 0xFF
+
+    @property
+    def offboard(self) -> bool:
+        return self.main_mode == PX4_MAIN_MODE_OFFBOARD
+
+    def connected(self, now_s: float | None = None) -> bool:
+        """A heartbeat arrived within the last PEER_TIMEOUT_S seconds."""
+        if self.last_heartbeat_s is None:
+            return False
+        now_s = time.monotonic() if now_s is None else now_s
+        return now_s - self.last_heartbeat_s <= PEER_TIMEOUT_S
+
+    def describe(self) -> str:
+        if self.last_heartbeat_s is None:
+            return "no heartbeat"
+        state = "connected" if self.connected() else "LOST"
+        mode = "offboard" if self.offboard else f"mode {self.main_mode}"
+        return f"{state}, {'armed' if self.armed else 'disarmed'}, {mode}"
+
+    def update(self, msg, now_s: float) -> None:
+        self.heartbeats += 1
+        self.last_heartbeat_s = now_s
+        self.base_mode = msg.base_mode
+        self.custom_mode = msg.custom_mode
+        self.system_status = msg.system_status
+        self.mav_type = msg.type
+        self.autopilot = msg.autopilot
+
+
+def companion_heartbeat():
+    """The companion's HEARTBEAT: MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID."""
+    return mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3
+    )
+
+
+@dataclass
+class LinkStats:
+    """Counters of the link since connect()."""
+
+    sent: int = 0
+    received: int = 0
+    bad_data: int = 0
+    heartbeats_sent: int = 0
+
+
+@dataclass
+class _PendingRequest:
+    message_id: int
+    interval_us: int
+    last_sent_s: float = field(default=-1e9)
+    attempts: int = 0
+
+
+# ----------------------------------------------------------------------------- the link
+class MavlinkLink:
+    """One MAVLink 2 endpoint.
+
+    Args:
+        url: where to connect (module docstring).
+        system_id, component_id: this end's MAVLink identity (companion: 1, 191).
+        peer_system, peer_component: whose HEARTBEATs define :attr:`peer` and where
+            commands go (the autopilot: 1, 1).
+        heartbeat: callable returning this end's HEARTBEAT message, sent every
+            ``heartbeat_period_s``; the companion's by default.
+        tlog_path: if given, all traffic both ways is recorded there.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        system_id: int = 1,
+        component_id: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
+        peer_system: int = 1,
+        peer_component: int = mavlink.MAV_COMP_ID_AUTOPILOT1,
+        heartbeat: Callable[[], object] | None = companion_heartbeat,
+        heartbeat_period_s: float = 1.0,
+        tlog_path: str | Path | None = None,
+    ):
+        self.endpoint = parse_url(url)
+        self.url = url
+        self.system_id = int(system_id)
+        self.component_id = int(component_id)
+        self.peer_system = int(peer_system)
+        self.peer_component = int(peer_component)
+        self._heartbeat = heartbeat
+        self.heartbeat_period_s = float(heartbeat_period_s)
+        self.tlog_path = Path(tlog_path) if tlog_path is not None else None
+        self.peer = PeerState()
+        self.stats = LinkStats()
+        self.acks: dict[int, int] = {}  # command id -> last MAV_RESULT from the peer
+        self.stream_results: dict[int, int] = {}  # message id -> MAV_RESULT of its interval request
+        self._conn = None
+        self._mav = None
+        self._tlog = None
+        self._last_heartbeat_sent_s = -1e9
+        self._last_flush_s = 0.0
+        self._pending: dict[int, _PendingRequest] = {}
+
+    # ------------------------------------------------------------------ life cycle
+    @property
+    def is_open(self) -> bool:
+        return self._conn is not None
+
+    def connect(self) -> "MavlinkLink":
+        """Open the port (and the tlog). Raises LinkError naming the URL on failure."""
+        if self._conn is not None:
+            return self
+        ep = self.endpoint
+        try:
+            conn = mavutil.mavlink_connection(
+                ep.device, baud=ep.baud, source_system=self.system_id, source_component=self.component_id
+            )
+        except (OSError, ValueError) as exc:
+            raise LinkError(f"cannot open link {self.url!r}: {exc}") from exc
+        # A MAVLink 2 codec of the common dialect for this connection only (pymavlink's
+        # module-level dialect is global state chosen by environment variables).
+        mav = mavlink.MAVLink(conn, srcSystem=self.system_id, srcComponent=self.component_id)
+        mav.robust_parsing = True
+        conn.mav = mav
+        conn.WIRE_PROTOCOL_VERSION = "2.0"
+        conn.first_byte = False
+        self._conn, self._mav = conn, mav
+        if self.tlog_path is not None:
+            try:
+                self.tlog_path.parent.mkdir(parents=True, exist_ok=True)
+                self._tlog = open(self.tlog_path, "wb")
+            except OSError as exc:
+                self.close()
+                raise LinkError(f"cannot open tlog {self.tlog_path}: {exc}") from exc
+        log.info("link %s open (sys %d comp %d)", self.url, self.system_id, self.component_id)
+        return self
+
+    def close(self) -> None:
+        if self._tlog is not None:
+            self._tlog.close()
+            self._tlog = None
+        if self._conn is not None:
+            try:
+                self._conn.close()
+            except OSError as exc:
+                log.warning("closing %s: %s", self.url, exc)
+            self._conn = None
+            self._mav = None
+
+    def __enter__(self):
+        return self.connect()
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _require_open(self):
+        if self._conn is None:
+            raise LinkError(f"link {self.url!r} is not connected: call connect() first")
+
+    # ------------------------------------------------------------------ traffic
+    def send(self, msg) -> None:
+        """Pack ``msg`` (a pymavlink message object) with this end's identity, send, record."""
+        self._require_open()
+        self._mav.send(msg)
+        self.stats.sent += 1
+        self._record(msg.get_msgbuf())
+
+    def recv(self, timeout_s: float = 0.0):
+        """The next message (pymavlink object), or None after ``timeout_s`` without one.
+
+        Also sends the heartbeat and pending stream requests when due. Corrupt frames
+        (bad CRC, truncated) are counted in ``stats.bad_data`` and skipped.
+        """
+        self._require_open()
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        while True:
+            self.service()
+            msg = self._conn.recv_msg()
+            if msg is not None:
+                if msg.get_type() == "BAD_DATA":
+                    self.stats.bad_data += 1
+                    continue
+                self._on_message(msg)
+                return msg
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            wait = min(remaining, max(0.0, self._next_service_s() - time.monotonic()))
+            self._conn.select(wait)
+
+    def service(self, now_s: float | None = None) -> None:
+        """Send the heartbeat and retry unacknowledged stream requests when due."""
+        now_s = time.monotonic() if now_s is None else now_s
+        if self._heartbeat is not None and now_s - self._last_heartbeat_sent_s >= self.heartbeat_period_s:
+            self._last_heartbeat_sent_s = now_s
+            self.send(self._heartbeat())
+            self.stats.heartbeats_sent += 1
+        req = self._head_request()
+        if req is not None and now_s - req.last_sent_s >= _REQUEST_RETRY_S:
+            req.last_sent_s = now_s
+            req.attempts += 1
+            self.send(self._interval_command(req.message_id, req.interval_us, req.attempts - 1))
+        if self._tlog is not None and now_s - self._last_flush_s >= _TLOG_FLUSH_S:
+            self._last_flush_s = now_s
+            self._tlog.flush()
+
+    def _head_request(self):
+        return next(iter(self._pending.values()), None)
+
+    def _next_service_s(self) -> float:
+        nxt = self._last_heartbeat_sent_s + self.heartbeat_period_s if self._heartbeat is not None else float("inf")
+        req = self._head_request()
+        if req is not None:
+            nxt = min(nxt, req.last_sent_s + _REQUEST_RETRY_S)
+        return min(nxt, time.monotonic() + 0.5)
+
+    def _on_message(self, msg) -> None:
+        self.stats.received += 1
+        self._record(msg.get_msgbuf())
+        mtype = msg.get_type()
+        from_peer = msg.get_srcSystem() == self.peer_system and msg.get_srcComponent() == self.peer_component
+        if mtype == "HEARTBEAT" and from_peer:
+            self.peer.update(msg, time.monotonic())
+        elif mtype == "COMMAND_ACK" and from_peer:
+            self.acks[msg.command] = msg.result
+            req = self._head_request()
+            if msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and req is not None and msg.result != mavlink.MAV_RESULT_IN_PROGRESS:
+                # The ACK does not say which message it answers, so only one request is in
+                # flight at a time: this ACK is the head's; the next one goes out at once.
+                del self._pending[req.message_id]
+                self.stream_results[req.message_id] = msg.result
+                if msg.result != mavlink.MAV_RESULT_ACCEPTED:
+                    log.warning("%s refused MAV_CMD_SET_MESSAGE_INTERVAL for message %d: result %d",
+                                self.url, req.message_id, msg.result)
+                nxt = self._head_request()
+                if nxt is not None:
+                    nxt.last_sent_s = -1e9
+
+    def _record(self, buf) -> None:
+        if self._tlog is not None:
+            usec = int(time.time() * 1e6) & ~3  # low two bits: link number 0 (MAVProxy convention)
+            self._tlog.write(struct.pack(">Q", usec) + bytes(buf))
+
+    # ------------------------------------------------------------------ commands
+    def command_long(self, command: int, params=(0, 0, 0, 0, 0, 0, 0), confirmation: int = 0) -> None:
+        """Send a COMMAND_LONG to the peer (target_system / target_component = peer)."""
+        p = list(params) + [0.0] * (7 - len(params))
+        self.send(
+            mavlink.MAVLink_command_long_message(self.peer_system, self.peer_component, command, confirmation, *p[:7])
+        )
+
+    def _interval_command(self, message_id: int, interval_us: int, confirmation: int):
+        return mavlink.MAVLink_command_long_message(
+            self.peer_system, self.peer_component, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, min(confirmation, 255),
+            float(message_id), float(interval_us), 0, 0, 0, 0, 0,
+        )
+
+    def request_message_interval(self, message_id: int, rate_hz: float) -> None:
+        """Ask the peer for ``message_id`` at ``rate_hz``; queued, one in flight at a time.
+
+        The head of the queue is (re)sent once a second until the peer acknowledges it
+        (for a udpin link nothing leaves before the peer has been heard); the result is
+        then in ``stream_results``. ``rate_hz`` <= 0 asks to stop the stream.
+        """
+        interval_us = -1 if rate_hz <= 0 else int(round(1e6 / rate_hz))
+        self._pending[int(message_id)] = _PendingRequest(int(message_id), interval_us)
+
+    def request_streams(self, rates_hz: Mapping[str, float]) -> None:
+        """request_message_interval for each ``{"HIGHRES_IMU": 200.0, ...}`` entry."""
+        for name, rate in rates_hz.items():
+            msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None)
+            if msg_id is None:
+                raise LinkError(f"unknown MAVLink message {name!r} in stream request")
+            self.request_message_interval(msg_id, rate)
+
+    @property
+    def pending_requests(self) -> tuple[int, ...]:
+        """Message ids whose interval request has not been acknowledged yet."""
+        return tuple(self._pending)

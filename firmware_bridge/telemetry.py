@@ -1,0 +1,177 @@
+"""Typed telemetry: MAVLink HIGHRES_IMU / ATTITUDE_QUATERNION / LOCAL_POSITION_NED
+<-> :mod:`companion.measurements` samples in the paper's frames.
+
+Decoding converts PX4's NED/FRD into the paper's frames (:mod:`firmware_bridge.frames`)
+and checks every field: a NaN, an infinity, a quaternion that is not a rotation or a
+HIGHRES_IMU whose accelerometer/gyro bits are missing raises :class:`TelemetryError`
+naming the message and the field. The error concerns one message only; callers drop it
+and go on reading the stream.
+
+Encoding is the autopilot's side (the mock autopilot and tests): samples in the paper's
+frames into MAVLink message objects, which a link packs and sends.
+
+Times: HIGHRES_IMU carries ``time_usec``, the two others ``time_boot_ms``; samples carry
+seconds on the autopilot's clock.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from companion.measurements import AttitudeSample, ImuSample, MeasurementError, PositionSample
+
+from . import frames
+
+__all__ = [
+    "TelemetryError",
+    "HIGHRES_IMU_ACCEL_GYRO_BITS",
+    "TELEMETRY_TYPES",
+    "decode_highres_imu",
+    "decode_attitude_quaternion",
+    "decode_local_position_ned",
+    "decode",
+    "encode_highres_imu",
+    "encode_attitude_quaternion",
+    "encode_local_position_ned",
+]
+
+HIGHRES_IMU_ACCEL_GYRO_BITS = 0b111111
+"""fields_updated bits 0-5: xacc, yacc, zacc, xgyro, ygyro, zgyro."""
+
+_QUATERNION_NORM_TOLERANCE = 0.05  # |q| outside 1 +/- this is corrupt, not float round-off
+
+TELEMETRY_TYPES = ("HIGHRES_IMU", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED")
+
+
+class TelemetryError(MeasurementError):
+    """A telemetry message has a corrupt field; the message names message and field."""
+
+
+def _fields(msg, names) -> np.ndarray:
+    out = np.empty(len(names))
+    for i, name in enumerate(names):
+        value = getattr(msg, name)
+        try:
+            value = float(value)
+        except (TypeError, ValueError):
+            raise TelemetryError(f"{msg.get_type()}.{name} is not a number: {value!r}") from None
+        if not math.isfinite(value):
+            raise TelemetryError(f"{msg.get_type()}.{name} is not finite: {value}")
+        out[i] = value
+    return out
+
+
+def _check_type(msg, expected):
+    if msg.get_type() != expected:
+        raise TelemetryError(f"expected {expected}, got {msg.get_type()}")
+
+
+# ----------------------------------------------------------------------------- decode
+def decode_highres_imu(msg) -> ImuSample:
+    """HIGHRES_IMU -> ImuSample (specific force and body rates, paper body frame)."""
+    _check_type(msg, "HIGHRES_IMU")
+    if (msg.fields_updated & HIGHRES_IMU_ACCEL_GYRO_BITS) != HIGHRES_IMU_ACCEL_GYRO_BITS:
+        raise TelemetryError(
+            f"HIGHRES_IMU.fields_updated = {msg.fields_updated:#06x}: accelerometer/gyro bits 0-5 not all set (stale sample)"
+        )
+    acc = _fields(msg, ("xacc", "yacc", "zacc"))
+    gyro = _fields(msg, ("xgyro", "ygyro", "zgyro"))
+    return ImuSample(
+        time_s=msg.time_usec * 1e-6,
+        specific_force_mps2=frames.frd_to_body(acc),
+        rate_radps=frames.frd_to_body(gyro),
+    )
+
+
+def decode_attitude_quaternion(msg) -> AttitudeSample:
+    """ATTITUDE_QUATERNION -> AttitudeSample (unit quaternion body->inertial, paper frames)."""
+    _check_type(msg, "ATTITUDE_QUATERNION")
+    q = _fields(msg, ("q1", "q2", "q3", "q4"))
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > _QUATERNION_NORM_TOLERANCE:
+        raise TelemetryError(f"ATTITUDE_QUATERNION.q1..q4 has norm {norm:.6g}, not a rotation (expected 1)")
+    rates = _fields(msg, ("rollspeed", "pitchspeed", "yawspeed"))
+    return AttitudeSample(
+        time_s=msg.time_boot_ms * 1e-3,
+        quaternion=frames.quaternion_ned_to_paper(q / norm),
+        rate_radps=frames.frd_to_body(rates),
+    )
+
+
+def decode_local_position_ned(msg) -> PositionSample:
+    """LOCAL_POSITION_NED -> PositionSample (paper inertial frame, z up)."""
+    _check_type(msg, "LOCAL_POSITION_NED")
+    pos = _fields(msg, ("x", "y", "z"))
+    vel = _fields(msg, ("vx", "vy", "vz"))
+    return PositionSample(
+        time_s=msg.time_boot_ms * 1e-3,
+        position_m=frames.ned_to_paper(pos),
+        velocity_mps=frames.ned_to_paper(vel),
+    )
+
+
+_DECODERS = {
+    "HIGHRES_IMU": decode_highres_imu,
+    "ATTITUDE_QUATERNION": decode_attitude_quaternion,
+    "LOCAL_POSITION_NED": decode_local_position_ned,
+}
+
+
+def decode(msg):
+    """The typed sample of a telemetry message, or None for any other message type.
+
+    Raises TelemetryError for a corrupt telemetry message.
+    """
+    decoder = _DECODERS.get(msg.get_type())
+    return None if decoder is None else decoder(msg)
+
+
+# ----------------------------------------------------------------------------- encode
+def _finite(name, value) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise TelemetryError(f"cannot encode {name}: not finite: {arr.tolist()}")
+    return arr
+
+
+def encode_highres_imu(sample: ImuSample):
+    """ImuSample -> HIGHRES_IMU (FRD), accelerometer and gyro marked updated."""
+    acc = frames.body_to_frd(_finite("ImuSample.specific_force_mps2", sample.specific_force_mps2))
+    gyro = frames.body_to_frd(_finite("ImuSample.rate_radps", sample.rate_radps))
+    return mavlink.MAVLink_highres_imu_message(
+        int(round(sample.time_s * 1e6)),
+        *(float(v) for v in acc),
+        *(float(v) for v in gyro),
+        0.0, 0.0, 0.0,  # magnetometer: not simulated
+        0.0, 0.0, 0.0, 0.0,  # abs/diff pressure, pressure altitude, temperature
+        HIGHRES_IMU_ACCEL_GYRO_BITS,
+        0,
+    )
+
+
+def encode_attitude_quaternion(sample: AttitudeSample):
+    """AttitudeSample -> ATTITUDE_QUATERNION (FRD->NED quaternion, FRD rates)."""
+    q = frames.quaternion_paper_to_ned(_finite("AttitudeSample.quaternion", sample.quaternion))
+    rates = frames.body_to_frd(_finite("AttitudeSample.rate_radps", sample.rate_radps))
+    return mavlink.MAVLink_attitude_quaternion_message(
+        _time_boot_ms(sample.time_s),
+        *(float(v) for v in q),
+        *(float(v) for v in rates),
+        [0.0, 0.0, 0.0, 0.0],
+    )
+
+
+def encode_local_position_ned(sample: PositionSample):
+    """PositionSample -> LOCAL_POSITION_NED."""
+    pos = frames.paper_to_ned(_finite("PositionSample.position_m", sample.position_m))
+    vel = frames.paper_to_ned(_finite("PositionSample.velocity_mps", sample.velocity_mps))
+    return mavlink.MAVLink_local_position_ned_message(
+        _time_boot_ms(sample.time_s), *(float(v) for v in pos), *(float(v) for v in vel)
+    )
+
+
+def _time_boot_ms(time_s: float) -> int:
+    return int(round(time_s * 1e3)) & 0xFFFFFFFF
