@@ -1,0 +1,370 @@
+"""The companion process: the MAVLink link on one side, a controller on the other.
+
+One control cycle per HIGHRES_IMU received, using the most recent ATTITUDE_QUATERNION
+and LOCAL_POSITION_NED, answered by one SET_ACTUATOR_CONTROL_TARGET whose ``time_usec``
+echoes the IMU sample's (so the autopilot and a replay can match them). Commands are
+streamed from the first complete set of telemetry on, because PX4 accepts offboard
+mode only once a setpoint stream is running.
+
+Engagement: the controller is engaged when the autopilot's HEARTBEAT says armed and
+offboard (or at once with ``engage_immediately``, for bench tests), with the hover
+reference = the position at engagement; it is disengaged when the autopilot leaves
+armed + offboard, and re-engaged with a fresh reference when it returns. Until it is
+engaged the companion streams the level-hover thrust m g / 4 on every motor: it is what
+the autopilot applies in the short time (at most one heartbeat period) between
+switching to offboard and the companion seeing it, and the least harmful thing to apply
+in a hover.
+
+The companion never assumes a sample rate: PX4 streams HIGHRES_IMU at 50 Hz unless asked
+for more, and a 921600-baud serial link carries at most about 160-180 Hz of the three
+streams; the controller gets time-stamped samples and the status line reports the
+measured IMU interval.
+
+Plug a controller in through :class:`Controller` (``engage``, ``update``, ``status``).
+``status()`` keys shown when present: ``solver_time_us``, ``residual_norm`` (the NMPC
+optimality residual ||F||), ``effectiveness`` (m_hat, 4), ``equilibrium`` (the class of
+the equilibrium flown); any other keys are printed as ``key=value``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Protocol, TextIO, runtime_checkable
+
+import numpy as np
+
+from firmware_bridge import telemetry
+from firmware_bridge.link import DEFAULT_COMPANION_URL, MavlinkLink
+from firmware_bridge.motors import MotorCommandError, ThrustModel, actuator_message
+
+from .config import Vehicle, load_vehicle
+from .measurements import AttitudeSample, ImuSample, PositionSample
+
+__all__ = [
+    "Controller",
+    "ControllerFactory",
+    "AppSettings",
+    "AppSummary",
+    "CompanionApp",
+    "DEFAULT_STREAM_RATES_HZ",
+    "load_factory",
+    "add_run_arguments",
+    "run_from_args",
+    "main",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_STREAM_RATES_HZ = {"HIGHRES_IMU": 200.0, "ATTITUDE_QUATERNION": 100.0, "LOCAL_POSITION_NED": 50.0}
+CONTROL_PERIOD_S = 0.005
+DEFAULT_CONTROLLER_FACTORY: str | None = None  # "module:callable" of the fault-tolerant controller (set by the lead)
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """What the companion needs from a controller (paper frames, SI units)."""
+
+    def engage(self, position_m: np.ndarray) -> None:
+        """Start controlling; hover at ``position_m`` (inertial, z up, m)."""
+
+    def update(self, imu: ImuSample, attitude: AttitudeSample, position: PositionSample) -> np.ndarray:
+        """One control cycle; returns the four motor thrusts (N, PX4 motor order)."""
+
+    def status(self) -> dict:
+        """Figures for the status line (see the module docstring for the known keys)."""
+
+
+ControllerFactory = Callable[[Vehicle], Controller]
+
+
+@dataclass(frozen=True)
+class AppSettings:
+    """How the companion runs."""
+
+    vehicle: Vehicle
+    connect_url: str = DEFAULT_COMPANION_URL
+    tlog_path: Path | None = None
+    engage_immediately: bool = False
+    stream_rates_hz: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_STREAM_RATES_HZ))
+    status_period_s: float = 1.0  # <= 0: no status lines
+    max_duration_s: float | None = None  # stop after this wall time (tests, benchmarks)
+    exit_when_peer_lost: bool = False  # stop once a heard autopilot falls silent (tests)
+
+
+@dataclass
+class AppSummary:
+    """Counters of a companion run."""
+
+    cycles: int = 0
+    engagements: int = 0
+    telemetry_rejected: int = 0
+    commands_held: int = 0  # cycles where the controller's output was unusable and the last command was re-sent
+    latency_median_ms: float | None = None
+    latency_p99_ms: float | None = None
+    cycles_over_period: int = 0  # engaged cycles whose latency exceeded the 5 ms control period
+    imu_interval_median_ms: float | None = None
+    wall_time_s: float = 0.0
+
+    def table(self) -> str:
+        rows = asdict(self)
+        width = max(map(len, rows))
+        return "\n".join(f"{k:<{width}}  {v:.4g}" if isinstance(v, float) else f"{k:<{width}}  {v}" for k, v in rows.items())
+
+
+class CompanionApp:
+    """The companion loop (single-threaded). Construct, then :meth:`run`; :meth:`stop` from a signal."""
+
+    def __init__(self, settings: AppSettings, controller: Controller, out: TextIO | None = None):
+        self.settings = settings
+        self.controller = controller
+        self.out = out if out is not None else sys.stdout
+        self.thrust_model = ThrustModel.from_vehicle(settings.vehicle)
+        self.link = MavlinkLink(settings.connect_url, tlog_path=settings.tlog_path)
+        self.engaged = False
+        self.latencies_s: deque[float] = deque(maxlen=200_000)  # engaged cycles: HIGHRES_IMU received -> command sent
+        self.imu_intervals_s: deque[float] = deque(maxlen=200_000)
+        self.summary = AppSummary()
+        self._stop = False
+        self._attitude: AttitudeSample | None = None
+        self._position: PositionSample | None = None
+        self._last_imu_time_s: float | None = None
+        self._standby = self.thrust_model.command(np.full(4, settings.vehicle.hover_thrust_n))
+        self._last_command = self._standby.copy()
+        self._rejects_logged = 0
+        self._window_cycles = 0
+        self._window_start = time.monotonic()
+        self._heard_peer = False
+
+    def stop(self, *_args) -> None:
+        """Ask the loop to finish after the current message (signal-handler safe)."""
+        self._stop = True
+
+    # ------------------------------------------------------------------ loop
+    def run(self) -> AppSummary:
+        """Connect, request the streams, run until stopped; closes the link (and tlog)."""
+        handlers = {}
+        if threading.current_thread() is threading.main_thread():
+            handlers = {s: signal.signal(s, self.stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        start = time.monotonic()
+        self.link.connect()
+        try:
+            self.link.request_streams(self.settings.stream_rates_hz)
+            next_status = start + self.settings.status_period_s
+            while not self._stop:
+                now = time.monotonic()
+                if self.settings.max_duration_s is not None and now - start >= self.settings.max_duration_s:
+                    break
+                if self.settings.exit_when_peer_lost and self._heard_peer and not self.link.peer.connected(now):
+                    log.info("autopilot silent for more than its heartbeat timeout: stopping")
+                    break
+                if self.settings.status_period_s > 0 and now >= next_status:
+                    self._print_status()
+                    next_status = now + self.settings.status_period_s
+                msg = self.link.recv(0.1)
+                if msg is not None:
+                    self._on_message(msg)
+        finally:
+            self.link.close()
+            for s, h in handlers.items():
+                signal.signal(s, h)
+        self.summary.wall_time_s = time.monotonic() - start
+        self._finish_summary()
+        return self.summary
+
+    def _on_message(self, msg) -> None:
+        received = time.perf_counter()
+        mtype = msg.get_type()
+        if mtype == "HEARTBEAT":
+            self._heard_peer = self._heard_peer or self.link.peer.heartbeats > 0
+            self._update_engagement()
+            return
+        if mtype not in telemetry.TELEMETRY_TYPES:
+            return
+        try:
+            sample = telemetry.decode(msg)
+        except telemetry.TelemetryError as exc:
+            self.summary.telemetry_rejected += 1
+            self._rejects_logged += 1
+            if self._rejects_logged <= 10 or self._rejects_logged % 1000 == 0:
+                log.warning("dropped telemetry (%d so far): %s", self._rejects_logged, exc)
+            return
+        if isinstance(sample, AttitudeSample):
+            self._attitude = sample
+        elif isinstance(sample, PositionSample):
+            self._position = sample
+        else:
+            self._cycle(sample, msg.time_usec, received)
+
+    def _update_engagement(self) -> None:
+        peer = self.link.peer
+        wanted = self.settings.engage_immediately or (peer.armed and peer.offboard)
+        if self.engaged and not wanted:
+            self.engaged = False
+            log.info("autopilot left armed + offboard: controller disengaged")
+            print(f"disengaged ({peer.describe()})", file=self.out, flush=True)
+
+    def _cycle(self, imu: ImuSample, time_usec: int, received: float) -> None:
+        if self._last_imu_time_s is not None:
+            self.imu_intervals_s.append(imu.time_s - self._last_imu_time_s)
+        self._last_imu_time_s = imu.time_s
+        if self._attitude is None or self._position is None:
+            return  # no complete telemetry yet: nothing to stream
+        peer = self.link.peer
+        if not self.engaged and (self.settings.engage_immediately or (peer.armed and peer.offboard)):
+            self.controller.engage(np.array(self._position.position_m))
+            self.engaged = True
+            self.summary.engagements += 1
+            print(f"engaged at {np.round(self._position.position_m, 3).tolist()} m ({peer.describe()})", file=self.out, flush=True)
+        command = self._standby
+        if self.engaged:
+            command = self._controller_command(imu)
+        self.link.send(actuator_message(command, time_usec))
+        self._last_command = command
+        if self.engaged:
+            latency = time.perf_counter() - received
+            self.latencies_s.append(latency)
+            if latency > CONTROL_PERIOD_S:
+                self.summary.cycles_over_period += 1
+        self.summary.cycles += 1
+        self._window_cycles += 1
+
+    def _controller_command(self, imu) -> np.ndarray:
+        try:
+            thrust = self.controller.update(imu, self._attitude, self._position)
+            return self.thrust_model.command(thrust)
+        except MotorCommandError as exc:
+            reason = f"unusable controller output: {exc}"
+        except Exception as exc:  # noqa: BLE001 - a flying vehicle must get a command whatever the controller does
+            reason = f"controller raised {type(exc).__name__}: {exc}"
+            log.exception("controller update failed")
+        self.summary.commands_held += 1
+        if self.summary.commands_held <= 10 or self.summary.commands_held % 1000 == 0:
+            log.error("%s; re-sending the last command (%d times so far)", reason, self.summary.commands_held)
+        return self._last_command
+
+    # ------------------------------------------------------------------ reporting
+    def _print_status(self) -> None:
+        now = time.monotonic()
+        rate = self._window_cycles / max(now - self._window_start, 1e-9)
+        self._window_cycles, self._window_start = 0, now
+        parts = [f"cycles {rate:6.1f} Hz", f"link {self.link.peer.describe()}", "ENGAGED" if self.engaged else "standby"]
+        if self.imu_intervals_s:
+            recent = list(self.imu_intervals_s)[-200:]
+            parts.append(f"imu dt {1e3 * float(np.median(recent)):.2f} ms")
+        if self.latencies_s:
+            recent = np.array(list(self.latencies_s)[-200:]) * 1e3
+            parts.append(f"latency {np.median(recent):.2f}/{recent.max():.2f} ms")
+        if self.engaged:
+            parts.extend(format_status(self.controller.status()))
+        if self.summary.telemetry_rejected:
+            parts.append(f"rejected {self.summary.telemetry_rejected}")
+        print(" | ".join(parts), file=self.out, flush=True)
+
+    def _finish_summary(self) -> None:
+        if self.latencies_s:
+            lat = np.array(self.latencies_s) * 1e3
+            self.summary.latency_median_ms = float(np.median(lat))
+            self.summary.latency_p99_ms = float(np.percentile(lat, 99))
+        if self.imu_intervals_s:
+            self.summary.imu_interval_median_ms = float(np.median(self.imu_intervals_s)) * 1e3
+
+
+def format_status(status: Mapping) -> list[str]:
+    """Status-line fragments for a controller's status() dict."""
+    parts = []
+    known = {
+        "solver_time_us": lambda v: f"solver {float(v):.0f} us",
+        "residual_norm": lambda v: f"|F| {float(v):.2e}",
+        "effectiveness": lambda v: "m_hat [" + " ".join(f"{float(x):.2f}" for x in v) + "]",
+        "equilibrium": lambda v: f"eq {v}",
+    }
+    for key, fmt in known.items():
+        if key in status:
+            parts.append(fmt(status[key]))
+    for key, value in status.items():
+        if key in known:
+            continue
+        if isinstance(value, float) and math.isfinite(value):
+            parts.append(f"{key}={value:.4g}")
+        elif isinstance(value, (list, tuple, np.ndarray)):
+            parts.append(f"{key}=[" + " ".join(f"{float(x):.3g}" for x in np.ravel(value)) + "]")
+        else:
+            parts.append(f"{key}={value}")
+    return parts
+
+
+# ----------------------------------------------------------------------------- CLI
+def load_factory(spec: str) -> ControllerFactory:
+    """``'package.module:callable'`` -> the callable (a :data:`ControllerFactory`)."""
+    module_name, sep, attr = spec.partition(":")
+    if not sep or not module_name or not attr:
+        raise ValueError(f"controller factory must be 'module:callable', got {spec!r}")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ValueError(f"controller factory {spec!r}: cannot import {module_name!r}: {exc}") from exc
+    try:
+        factory = getattr(module, attr)
+    except AttributeError:
+        raise ValueError(f"controller factory {spec!r}: {module_name!r} has no attribute {attr!r}") from None
+    if not callable(factory):
+        raise ValueError(f"controller factory {spec!r} is not callable")
+    return factory
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``python -m companion run`` (added by companion/__main__.py)."""
+    parser.add_argument("--connect", default=DEFAULT_COMPANION_URL, help=f"link URL (default {DEFAULT_COMPANION_URL}); udpin:/udpout:/tcp:/tcpin:HOST:PORT or serial:DEVICE[:BAUD]")
+    parser.add_argument("--config", type=Path, default=None, help="vehicle YAML (default: the packaged Clover 4.2)")
+    parser.add_argument("--controller", default=DEFAULT_CONTROLLER_FACTORY, help="controller factory 'module:callable' taking the Vehicle")
+    parser.add_argument("--tlog", type=Path, default=None, help="record all MAVLink traffic to this .tlog")
+    parser.add_argument("--engage", action="store_true", help="engage at once, without waiting for armed + offboard (bench tests)")
+    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    parser.add_argument("--exit-when-autopilot-lost", action="store_true", help="stop when the autopilot stops sending heartbeats")
+    parser.add_argument("--status-period", type=float, default=1.0, help="seconds between status lines (0: none)")
+
+
+def run_from_args(args: argparse.Namespace, factory: ControllerFactory | None = None) -> int:
+    """Run the companion from parsed :func:`add_run_arguments` options; returns the exit code."""
+    vehicle = load_vehicle(args.config)
+    if factory is None:
+        if not args.controller:
+            raise SystemExit("no controller: pass --controller module:callable")
+        factory = load_factory(args.controller)
+    controller = factory(vehicle)
+    settings = AppSettings(
+        vehicle=vehicle,
+        connect_url=args.connect,
+        tlog_path=args.tlog,
+        engage_immediately=args.engage,
+        status_period_s=args.status_period,
+        max_duration_s=args.duration,
+        exit_when_peer_lost=args.exit_when_autopilot_lost,
+    )
+    summary = CompanionApp(settings, controller).run()
+    print(summary.table())
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m companion.app", description="Run the companion loop")
+    add_run_arguments(parser)
+    parser.add_argument("-v", "--verbose", action="store_true")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    return run_from_args(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,631 @@
+"""The mock autopilot: the autopilot side of the MAVLink contract around the simulated plant.
+
+It stands where PX4 stands: it streams HEARTBEAT, LOCAL_POSITION_NED,
+ATTITUDE_QUATERNION and HIGHRES_IMU (NED/FRD, :mod:`firmware_bridge.telemetry`),
+receives SET_ACTUATOR_CONTROL_TARGET and applies it to the plant as motor thrusts
+through the contract's thrust model (:mod:`firmware_bridge.motors`). It answers the
+commands a companion or a ground station sends (SET_MESSAGE_INTERVAL, ARM_DISARM,
+DO_SET_MODE offboard, REQUEST_MESSAGE / AUTOPILOT_VERSION, a minimal parameter set), so
+MAVSDK discovers it and reads its telemetry.
+
+Two clocks:
+- lockstep: for time t it sends LOCAL_POSITION_NED, ATTITUDE_QUATERNION, then
+  HIGHRES_IMU, waits for the SET_ACTUATOR_CONTROL_TARGET that answers it, applies it and
+  advances the plant one control period. A companion that stops answering does not hang
+  the run: after ``lockstep_timeout_s`` without an answer the plant advances at wall-clock
+  pace, holding the last command, until answers come back.
+- real time: the plant advances with the wall clock, telemetry goes out at the requested
+  rates and the latest command is held.
+
+Like PX4 it applies commands only while armed and in offboard mode, and it accepts
+offboard only once a setpoint stream is running. ``auto_engage`` plays the pilot who
+arms and switches to offboard once the stream has run ``auto_engage_after_s``.
+Offboard loss (PX4's COM_OF_LOSS_T): with no command for ``loss_timeout_s`` the last
+command is held, then the autopilot leaves offboard and applies the failsafe action
+("hover": level-hover thrust m g / 4 on every motor, this mock's stand-in for PX4's
+own position hold; "cut": motors off).
+
+The mock has no ground: until the first engagement the plant is held at its initial
+state (the vehicle on a launch stand) while the scenario clock and its fault schedule
+run; from then on it flies free. This file uses only the public pieces of ``sim``
+(plant, sensors, scenario) and ``firmware_bridge``, never companion internals.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import signal
+import sys
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from companion import model
+from firmware_bridge import telemetry
+from firmware_bridge.link import DEFAULT_AUTOPILOT_URL, MavlinkLink, PX4_MAIN_MODE_OFFBOARD, px4_custom_mode
+from firmware_bridge.motors import MotorCommandError, ThrustModel, decode_actuator_message
+
+from .plant import Plant
+from .scenario import Scenario, load_scenario
+from .sensors import SensorModel
+
+__all__ = [
+    "FailsafeSettings",
+    "AutopilotSettings",
+    "AutopilotCore",
+    "AutopilotSummary",
+    "MockAutopilot",
+    "add_run_arguments",
+    "run_from_args",
+    "main",
+]
+
+log = logging.getLogger(__name__)
+
+PX4_MAIN_MODE_POSCTL = 3
+PX4_MAIN_MODE_AUTO = 4
+PX4_AUTO_SUB_MODE_LOITER = 3
+TELEMETRY_ORDER = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "HIGHRES_IMU")
+CONTRACT_RATES_HZ = {"HIGHRES_IMU": 200.0, "ATTITUDE_QUATERNION": 50.0, "LOCAL_POSITION_NED": 50.0}
+_STREAMABLE = {getattr(mavlink, f"MAVLINK_MSG_ID_{n}"): n for n in TELEMETRY_ORDER + ("HEARTBEAT",)}
+_CUSTOM_MODE_BASE = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+
+
+@dataclass(frozen=True)
+class FailsafeSettings:
+    """Offboard-loss failsafe: hold the last command ``loss_timeout_s`` (PX4 COM_OF_LOSS_T), then ``action``."""
+
+    loss_timeout_s: float = 1.0
+    action: str = "hover"  # "hover" (level-hover thrust m g / 4 per motor) or "cut" (motors off, disarm)
+
+    def __post_init__(self):
+        if not self.loss_timeout_s > 0:
+            raise ValueError(f"failsafe loss_timeout_s must be > 0, got {self.loss_timeout_s}")
+        if self.action not in ("hover", "cut"):
+            raise ValueError(f"failsafe action must be 'hover' or 'cut', got {self.action!r}")
+
+
+@dataclass(frozen=True)
+class AutopilotSettings:
+    """How the mock autopilot runs (see the module docstring)."""
+
+    url: str = DEFAULT_AUTOPILOT_URL
+    lockstep: bool = True
+    auto_engage: bool = True
+    auto_engage_after_s: float = 0.1  # setpoint stream duration (scenario time) before arm + offboard
+    failsafe: FailsafeSettings = field(default_factory=FailsafeSettings)
+    lockstep_timeout_s: float = 0.5  # wall time to wait for an answer before advancing without
+    wait_for_companion_s: float = 30.0  # give up when no command at all arrives in this wall time
+    tlog_path: Path | None = None
+    rates_hz: dict = field(default_factory=lambda: dict(CONTRACT_RATES_HZ))  # real-time start-up rates
+
+
+# ----------------------------------------------------------------------------- core
+class AutopilotCore:
+    """The autopilot's state machine around the plant, without any I/O.
+
+    ``handle(msg)`` returns the replies to a message; ``telemetry()`` the three
+    messages for the current time; ``step()`` advances the plant one period.
+    """
+
+    def __init__(self, scenario: Scenario, settings: AutopilotSettings):
+        self.scenario = scenario
+        self.settings = settings
+        self.vehicle = scenario.vehicle
+        self.period_s = scenario.control_period_s
+        self.thrust_model = ThrustModel.from_vehicle(self.vehicle)
+        self.plant = Plant(
+            self.vehicle, rate_hz=scenario.plant.rate_hz,
+            motor_time_constant_s=scenario.plant.motor_time_constant_s, faults=scenario.faults,
+        )
+        self.plant.reset(scenario.initial_state, 0.0)
+        self.sensors = SensorModel(scenario.sensors, seed=scenario.seed)
+        self.armed = False
+        self.main_mode = PX4_MAIN_MODE_POSCTL
+        self.sub_mode = 0
+        self.last_command: np.ndarray | None = None
+        self.last_command_time_s: float | None = None
+        self.stream_started_s: float | None = None
+        self.engaged_at_s: float | None = None
+        self.failsafe_at_s: float | None = None
+        self.rates_hz = dict(settings.rates_hz)
+        self.counts = {"commands": 0, "commands_rejected": 0, "commands_stale": 0}
+        self.state_changed = False  # set when armed/mode changed; the runner sends a heartbeat at once
+        self.max_position_error_m = 0.0
+        self.min_altitude_m = float(scenario.initial_state[2])
+        self._reference_m = np.array(scenario.initial_state[model.POSITION])
+        self._hover = np.full(4, self.vehicle.hover_thrust_n)
+        self._params = {
+            "COM_OF_LOSS_T": settings.failsafe.loss_timeout_s,
+            "THR_MDL_FAC": self.vehicle.thrust_model_factor,
+            "MAV_SYS_ID": 1.0,
+            "MAV_TYPE": float(mavlink.MAV_TYPE_QUADROTOR),
+            "SYS_AUTOSTART": 4001.0,
+        }
+
+    # ------------------------------------------------------------------ state
+    @property
+    def time_s(self) -> float:
+        return self.plant.time_s
+
+    @property
+    def offboard(self) -> bool:
+        return self.main_mode == PX4_MAIN_MODE_OFFBOARD
+
+    @property
+    def finished(self) -> bool:
+        return self.time_s >= self.scenario.duration_s - 1e-9
+
+    def heartbeat(self):
+        """HEARTBEAT: quadrotor, PX4, custom mode enabled (+ armed flag), PX4 main mode << 16."""
+        base = _CUSTOM_MODE_BASE | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+        status = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
+        return mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base,
+            px4_custom_mode(self.main_mode, self.sub_mode), status, 3,
+        )
+
+    def _set_state(self, armed=None, main_mode=None, sub_mode=0):
+        if armed is not None and armed != self.armed:
+            self.armed = armed
+            self.state_changed = True
+            log.info("t=%.3f s: %s", self.time_s, "armed" if armed else "disarmed")
+        if main_mode is not None and (main_mode, sub_mode) != (self.main_mode, self.sub_mode):
+            self.main_mode, self.sub_mode = main_mode, sub_mode
+            self.state_changed = True
+            log.info("t=%.3f s: main mode %d", self.time_s, main_mode)
+        if self.armed and self.offboard and self.engaged_at_s is None:
+            self.engaged_at_s = self.time_s
+
+    def _stream_running(self) -> bool:
+        return self.last_command_time_s is not None and self.time_s - self.last_command_time_s < self.settings.failsafe.loss_timeout_s
+
+    # ------------------------------------------------------------------ telemetry
+    def telemetry(self):
+        """LOCAL_POSITION_NED, ATTITUDE_QUATERNION, HIGHRES_IMU for the current time (in that order)."""
+        t, x = self.time_s, self.plant.state
+        imu = self.sensors.imu(t, x, self.plant.specific_force_mps2)
+        att = self.sensors.attitude(t, x)
+        pos = self.sensors.position(t, x)
+        return {
+            "LOCAL_POSITION_NED": telemetry.encode_local_position_ned(pos),
+            "ATTITUDE_QUATERNION": telemetry.encode_attitude_quaternion(att),
+            "HIGHRES_IMU": telemetry.encode_highres_imu(imu),
+        }
+
+    # ------------------------------------------------------------------ messages
+    def handle(self, msg) -> list:
+        """Process one received message; returns the reply messages (possibly none)."""
+        mtype = msg.get_type()
+        if mtype == "SET_ACTUATOR_CONTROL_TARGET":
+            self.accept_command(msg)
+            return []
+        if mtype == "COMMAND_LONG":
+            if msg.target_system not in (0, 1) or msg.target_component not in (0, 1):
+                return []
+            return self._command(msg)
+        if mtype == "PARAM_REQUEST_LIST":
+            names = sorted(self._params)
+            return [self._param_value(n, i, len(names)) for i, n in enumerate(names)]
+        if mtype == "PARAM_REQUEST_READ":
+            names = sorted(self._params)
+            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
+            name = name.rstrip("\x00")
+            if msg.param_index >= 0 and msg.param_index < len(names):
+                name = names[msg.param_index]
+            if name in self._params:
+                return [self._param_value(name, names.index(name), len(names))]
+            return []
+        if mtype == "PARAM_SET":
+            names = sorted(self._params)
+            name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id.decode().rstrip("\x00")
+            if name in self._params and math.isfinite(msg.param_value):
+                self._params[name] = float(msg.param_value)
+                return [self._param_value(name, names.index(name), len(names))]
+            return []
+        return []
+
+    def accept_command(self, msg) -> bool:
+        """Store a SET_ACTUATOR_CONTROL_TARGET as the latest command; False if rejected."""
+        if msg.target_system not in (0, 1) or msg.target_component not in (0, 1):
+            return False
+        try:
+            command = decode_actuator_message(msg)
+        except MotorCommandError as exc:
+            self.counts["commands_rejected"] += 1
+            log.warning("rejected command at t=%.3f s: %s", self.time_s, exc)
+            return False
+        self.counts["commands"] += 1
+        self.last_command = command
+        self.last_command_time_s = self.time_s
+        if self.stream_started_s is None:
+            self.stream_started_s = self.time_s
+        return True
+
+    def _ack(self, command, result):
+        return mavlink.MAVLink_command_ack_message(command, result, 0, 0, 0, 0)
+
+    def _param_value(self, name, index, count):
+        return mavlink.MAVLink_param_value_message(
+            name.encode(), float(self._params[name]), mavlink.MAV_PARAM_TYPE_REAL32, count, index
+        )
+
+    def _command(self, msg) -> list:
+        cmd = msg.command
+        if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id, interval_us = int(msg.param1), msg.param2
+            name = _STREAMABLE.get(msg_id)
+            if name is None:
+                return [self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED)]
+            if name != "HEARTBEAT":
+                if interval_us < 0:
+                    self.rates_hz[name] = 0.0
+                elif interval_us == 0:
+                    self.rates_hz[name] = CONTRACT_RATES_HZ[name]
+                else:
+                    self.rates_hz[name] = 1e6 / interval_us
+            return [self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED)]
+        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            arm = msg.param1 >= 0.5
+            if arm and not self._stream_running() and not self.armed:
+                # PX4 arms without a stream too, but this mock only flies under offboard control
+                log.info("arming accepted without a setpoint stream (motors apply hover thrust until offboard)")
+            self._set_state(armed=arm)
+            return [self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED)]
+        if cmd == mavlink.MAV_CMD_DO_SET_MODE:
+            base, main = int(msg.param1), int(msg.param2)
+            if not base & _CUSTOM_MODE_BASE:
+                return [self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED)]
+            if main == PX4_MAIN_MODE_OFFBOARD and not self._stream_running():
+                return [self._ack(cmd, mavlink.MAV_RESULT_DENIED)]  # as PX4: no setpoint stream, no offboard
+            self._set_state(main_mode=main, sub_mode=int(msg.param3))
+            return [self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED)]
+        if cmd in (mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            wanted = int(msg.param1) if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE else mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+            reply = self._requested_message(wanted)
+            if reply is None:
+                return [self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED)]
+            return [self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED), reply]
+        return [self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED)]
+
+    def _requested_message(self, msg_id):
+        if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            caps = (
+                mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ACTUATOR_TARGET
+                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+            )
+            version = (1 << 24) | (13 << 16) | (0 << 8) | 255  # reports itself as a PX4 v1.13.0 release
+            return mavlink.MAVLink_autopilot_version_message(
+                caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x4D4F434B, [0] * 18
+            )
+        if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            return self.heartbeat()
+        return None
+
+    # ------------------------------------------------------------------ plant
+    def applied_thrust_n(self) -> np.ndarray:
+        """Motor thrusts (N) the autopilot applies now; runs the offboard-loss failsafe."""
+        fs = self.settings.failsafe
+        if self.offboard and self.armed:
+            if self.last_command is not None and self.time_s - self.last_command_time_s <= fs.loss_timeout_s + 1e-9:
+                return self.thrust_model.thrust_n(self.last_command)
+            self.failsafe_at_s = self.time_s
+            log.warning("t=%.3f s: offboard setpoints lost for > %.3f s: failsafe '%s'", self.time_s, fs.loss_timeout_s, fs.action)
+            if fs.action == "cut":
+                self._set_state(armed=False, main_mode=PX4_MAIN_MODE_AUTO, sub_mode=PX4_AUTO_SUB_MODE_LOITER)
+            else:
+                self._set_state(main_mode=PX4_MAIN_MODE_AUTO, sub_mode=PX4_AUTO_SUB_MODE_LOITER)
+        if not self.armed:
+            return np.zeros(4)
+        if self.failsafe_at_s is not None and fs.action == "cut":
+            return np.zeros(4)
+        return self._hover.copy()  # armed, not offboard: this mock's stand-in for PX4's own hold
+
+    def maybe_auto_engage(self) -> None:
+        """Play the pilot: arm and switch to offboard once the setpoint stream has run long enough."""
+        if (
+            self.settings.auto_engage and self.engaged_at_s is None and self.stream_started_s is not None
+            and self._stream_running() and self.time_s - self.stream_started_s >= self.settings.auto_engage_after_s - 1e-9
+        ):
+            self._set_state(armed=True, main_mode=PX4_MAIN_MODE_OFFBOARD)
+
+    def step(self) -> None:
+        """Advance the plant one control period with the applied thrust."""
+        self.maybe_auto_engage()
+        thrust = self.applied_thrust_n()
+        if self.engaged_at_s is None:
+            # on the launch stand: the scenario clock runs, the vehicle does not move
+            self.plant.reset(self.scenario.initial_state, self.time_s + self.period_s)
+            return
+        self.plant.step(thrust, self.period_s)
+        x = self.plant.state
+        self.max_position_error_m = max(self.max_position_error_m, float(np.linalg.norm(x[model.POSITION] - self._reference_m)))
+        self.min_altitude_m = min(self.min_altitude_m, float(x[2]))
+
+
+# ----------------------------------------------------------------------------- summary
+@dataclass
+class AutopilotSummary:
+    """What happened in a run; printed at the end and available as JSON."""
+
+    scenario: str
+    mode: str
+    sim_time_s: float
+    wall_time_s: float
+    cycles: int
+    commands: int
+    commands_rejected: int
+    commands_stale: int
+    lockstep_timeouts: int
+    missed_cycles: int
+    engaged_at_s: float | None
+    failsafe_at_s: float | None
+    max_position_error_m: float
+    min_altitude_m: float
+    final_position_m: list
+    final_tilt_deg: float
+    final_effectiveness: list
+    command_round_trip_median_ms: float | None
+    command_round_trip_p99_ms: float | None
+
+    def table(self) -> str:
+        rows = [(k, v) for k, v in asdict(self).items()]
+        width = max(len(k) for k, _ in rows)
+        return "\n".join(f"{k:<{width}}  {_fmt(v)}" for k, v in rows)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, list):
+        return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+    return str(v)
+
+
+# ----------------------------------------------------------------------------- runner
+class MockAutopilot:
+    """Runs an :class:`AutopilotCore` on a MAVLink link in lockstep or real time."""
+
+    def __init__(self, scenario: Scenario, settings: AutopilotSettings):
+        self.core = AutopilotCore(scenario, settings)
+        self.settings = settings
+        self.link = MavlinkLink(
+            settings.url, system_id=1, component_id=mavlink.MAV_COMP_ID_AUTOPILOT1,
+            peer_system=1, peer_component=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
+            heartbeat=self.core.heartbeat, tlog_path=settings.tlog_path,
+        )
+        self._stop = False
+        self._cycles = 0
+        self._lockstep_timeouts = 0
+        self._round_trips_s = deque(maxlen=100_000)
+        self._imu_sent: dict[int, float] = {}  # time_usec -> perf_counter when sent (real time)
+        self._first_usec: int | None = None  # time_usec of the first HIGHRES_IMU sent
+        self._last_answered_usec = -1
+        self._unanswered_usec: list[int] = []  # real time: samples still unanswered when the next went out
+
+    def stop(self, *_args) -> None:
+        """Ask the run loop to finish (signal-handler safe)."""
+        self._stop = True
+
+    # ------------------------------------------------------------------ I/O helpers
+    def _dispatch(self, msg, expected_usec=None) -> bool:
+        """Handle one message; True if it is the command answering ``expected_usec``."""
+        core = self.core
+        answered = False
+        if msg.get_type() == "SET_ACTUATOR_CONTROL_TARGET":
+            sent = self._imu_sent.pop(msg.time_usec, None)
+            if sent is not None:
+                self._round_trips_s.append(time.perf_counter() - sent)
+                self._last_answered_usec = max(self._last_answered_usec, msg.time_usec)
+            if expected_usec is not None and self._first_usec is not None and self._first_usec <= msg.time_usec < expected_usec:
+                core.counts["commands_stale"] += 1  # answers an earlier cycle: arrived too late
+                return False
+            answered = core.accept_command(msg)
+        else:
+            for reply in core.handle(msg):
+                self.link.send(reply)
+        self._flush_state_change()
+        return answered
+
+    def _flush_state_change(self):
+        if self.core.state_changed:
+            self.core.state_changed = False
+            self.link.send(self.core.heartbeat())
+
+    def _send_telemetry(self, names=TELEMETRY_ORDER):
+        msgs = self.core.telemetry()
+        for name in TELEMETRY_ORDER:
+            if name in names:
+                self.link.send(msgs[name])
+        usec = msgs["HIGHRES_IMU"].time_usec
+        if "HIGHRES_IMU" in names:
+            if len(self._imu_sent) > 64:  # unanswered samples: forget the oldest
+                for k in sorted(self._imu_sent)[:-32]:
+                    del self._imu_sent[k]
+            self._imu_sent[usec] = time.perf_counter()
+            if self._first_usec is None:
+                self._first_usec = usec
+        return usec
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> AutopilotSummary:
+        """Connect, fly the scenario, close; returns the summary."""
+        wall0 = time.monotonic()
+        self.link.connect()
+        try:
+            if self.settings.lockstep:
+                self._run_lockstep()
+            else:
+                self._run_realtime()
+        finally:
+            self.link.close()
+        return self._summary(time.monotonic() - wall0)
+
+    def _run_lockstep(self):
+        core, period = self.core, self.core.period_s
+        waiting_since = time.monotonic()
+        # until the companion's first command: re-send the t = 0 telemetry (it may not be listening yet)
+        while not self._stop and core.last_command is None:
+            if time.monotonic() - waiting_since > self.settings.wait_for_companion_s:
+                log.error("no SET_ACTUATOR_CONTROL_TARGET within %.1f s: giving up", self.settings.wait_for_companion_s)
+                return
+            usec = self._send_telemetry()
+            self._wait_for_answer(usec, 0.2)
+        lost = False
+        while not self._stop and not core.finished:
+            usec = self._send_telemetry()
+            self._cycles += 1
+            answered = self._wait_for_answer(usec, period if lost else self.settings.lockstep_timeout_s)
+            if not answered:
+                self._lockstep_timeouts += 1
+                if not lost:
+                    log.warning("t=%.3f s: no answer within %.3f s: advancing at wall-clock pace", core.time_s, self.settings.lockstep_timeout_s)
+            lost = not answered
+            core.step()
+            self._flush_state_change()
+
+    def _wait_for_answer(self, usec, timeout_s) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not self._stop:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            msg = self.link.recv(remaining)
+            if msg is None:
+                return False
+            if self._dispatch(msg, usec):
+                return True
+        return False
+
+    def _run_realtime(self):
+        core, period = self.core, self.core.period_s
+        next_due = {name: 0.0 for name in TELEMETRY_ORDER}
+        t_wall0 = time.perf_counter()
+        tick = 0
+        last_imu_usec = None
+        while not self._stop and not core.finished:
+            due = [n for n in TELEMETRY_ORDER if core.rates_hz.get(n, 0) > 0 and core.time_s >= next_due[n] - 1e-9]
+            for n in due:
+                next_due[n] = max(next_due[n] + 1.0 / core.rates_hz[n], core.time_s)
+            if "HIGHRES_IMU" in due:
+                if last_imu_usec is not None and last_imu_usec in self._imu_sent:
+                    self._imu_sent.pop(last_imu_usec)
+                    self._unanswered_usec.append(last_imu_usec)  # not answered before the next sample
+            if due:
+                usec = self._send_telemetry(due)
+                if "HIGHRES_IMU" in due:
+                    last_imu_usec = usec
+            self._cycles += 1
+            tick += 1
+            deadline = t_wall0 + tick * period
+            while not self._stop:
+                remaining = deadline - time.perf_counter()
+                if remaining <= 0:
+                    break
+                msg = self.link.recv(remaining)
+                if msg is not None:
+                    self._dispatch(msg)
+            behind = int((time.perf_counter() - deadline) / period)
+            core.step()
+            for _ in range(behind):  # the wall clock ran ahead: the plant follows it
+                if core.finished:
+                    break
+                core.step()
+                tick += 1
+            self._flush_state_change()
+
+    def _summary(self, wall_s) -> AutopilotSummary:
+        core = self.core
+        x = core.plant.state
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * model.tilt_measure(x[model.QUATERNION])))))
+        rt = np.array(self._round_trips_s) * 1e3
+        return AutopilotSummary(
+            scenario=core.scenario.name,
+            mode="lockstep" if self.settings.lockstep else "realtime",
+            sim_time_s=core.time_s,
+            wall_time_s=wall_s,
+            cycles=self._cycles,
+            commands=core.counts["commands"],
+            commands_rejected=core.counts["commands_rejected"],
+            commands_stale=core.counts["commands_stale"],
+            lockstep_timeouts=self._lockstep_timeouts,
+            # a cycle is missed if its answer came late or never while the companion was
+            # streaming (unanswered samples after its last answer are a stopped stream, not misses)
+            missed_cycles=sum(1 for u in self._unanswered_usec if u < self._last_answered_usec),
+            engaged_at_s=core.engaged_at_s,
+            failsafe_at_s=core.failsafe_at_s,
+            max_position_error_m=core.max_position_error_m,
+            min_altitude_m=core.min_altitude_m,
+            final_position_m=[float(v) for v in x[model.POSITION]],
+            final_tilt_deg=tilt,
+            final_effectiveness=[float(v) for v in core.plant.effectiveness],
+            command_round_trip_median_ms=float(np.median(rt)) if rt.size else None,
+            command_round_trip_p99_ms=float(np.percentile(rt, 99)) if rt.size else None,
+        )
+
+
+# ----------------------------------------------------------------------------- CLI
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``python -m sim run`` (the lead's sim/__main__.py adds them to its sub-parser)."""
+    parser.add_argument("--scenario", required=True, help="scenario YAML file or packaged name (e.g. fig4)")
+    clock = parser.add_mutually_exclusive_group()
+    clock.add_argument("--lockstep", dest="lockstep", action="store_true", default=True, help="wait for each command (default)")
+    clock.add_argument("--realtime", dest="lockstep", action="store_false", help="advance with the wall clock")
+    parser.add_argument("--connect", default=DEFAULT_AUTOPILOT_URL, help=f"link URL (default {DEFAULT_AUTOPILOT_URL})")
+    parser.add_argument("--tlog", type=Path, default=None, help="record all traffic to this .tlog")
+    parser.add_argument("--no-auto-engage", dest="auto_engage", action="store_false", help="wait for ARM and DO_SET_MODE commands")
+    parser.add_argument("--loss-timeout", type=float, default=1.0, help="offboard loss timeout, s (PX4 COM_OF_LOSS_T)")
+    parser.add_argument("--failsafe", choices=("hover", "cut"), default="hover", help="action after offboard loss")
+    parser.add_argument("--lockstep-timeout", type=float, default=0.5, help="wall time to wait for a command, s")
+    parser.add_argument("--wait-for-companion", type=float, default=30.0, help="give up after this long without any command, s")
+    parser.add_argument("--summary-json", type=Path, default=None, help="also write the summary here as JSON")
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """Run the mock autopilot from parsed :func:`add_run_arguments` options; prints the summary."""
+    scenario = load_scenario(args.scenario)
+    settings = AutopilotSettings(
+        url=args.connect,
+        lockstep=args.lockstep,
+        auto_engage=args.auto_engage,
+        failsafe=FailsafeSettings(loss_timeout_s=args.loss_timeout, action=args.failsafe),
+        lockstep_timeout_s=args.lockstep_timeout,
+        wait_for_companion_s=args.wait_for_companion,
+        tlog_path=args.tlog,
+    )
+    autopilot = MockAutopilot(scenario, settings)
+    previous = {s: signal.signal(s, autopilot.stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        summary = autopilot.run()
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    print(summary.table())
+    if args.summary_json is not None:
+        args.summary_json.write_text(summary.to_json())
+    return 0 if summary.commands > 0 else 1
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim.autopilot", description="Mock PX4-like autopilot around the simulated plant")
+    add_run_arguments(parser)
+    parser.add_argument("-v", "--verbose", action="store_true")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    return run_from_args(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
