@@ -1,0 +1,282 @@
+"""C kernels of the equilibrium search and the reference-table query, compiled on demand.
+
+The arithmetic is tiny and branchy (roots of 8 quadratics per attitude sample, a
+4-D multilinear interpolation per control cycle), which numpy executes at ~100x the cost
+of plain C. The sources below are compiled with the system C compiler into
+``cache_dir('equilibrium')/<name>-<hash>/`` where the hash covers the source, compiler and
+flags; a manifest.json beside the library records them. Loading an existing library never
+compiles. Build with ``subprocess.run([...])``; a missing compiler raises
+:class:`CompilerNotFound` with what to install.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+from .cache import cache_dir, content_hash
+
+__all__ = ["CompilerNotFound", "load_library", "SEARCH_SOURCE", "QUERY_SOURCE", "PROBLEM_LAYOUT"]
+
+FLAGS = ("-O2", "-fPIC", "-shared", "-fno-math-errno", "-std=c99")
+
+
+class CompilerNotFound(RuntimeError):
+    """No C compiler on PATH (or $CC): install gcc (e.g. ``apt install gcc``)."""
+
+
+def _compiler() -> str:
+    for name in filter(None, (os.environ.get("CC"), "gcc", "cc", "clang")):
+        path = shutil.which(name)
+        if path:
+            return path
+    raise CompilerNotFound(
+        "no C compiler found (tried $CC, gcc, cc, clang): install gcc (e.g. 'apt install gcc') or set CC; "
+        "the equilibrium search and the reference-table query are compiled C"
+    )
+
+
+def load_library(name: str, source: str) -> ctypes.CDLL:
+    """Compile ``source`` (or reuse the cached build) and load it."""
+    cc = _compiler()
+    manifest = {"name": name, "compiler": cc, "flags": list(FLAGS), "source_sha256": content_hash(source)}
+    folder = cache_dir("equilibrium") / f"{name}-{content_hash(manifest)[:16]}"
+    lib = folder / f"lib{name}.so"
+    if not lib.exists():
+        folder.mkdir(parents=True, exist_ok=True)
+        src = folder / f"{name}.c"
+        src.write_text(source)
+        tmp = folder / f".lib{name}.so.{os.getpid()}"
+        cmd = [cc, *FLAGS, "-o", str(tmp), str(src), "-lm"]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"compiling {name} failed ({' '.join(cmd)}):\n{proc.stderr[-4000:]}")
+        os.replace(tmp, lib)  # atomic: a concurrent process never loads a half-written file
+        (folder / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    return ctypes.CDLL(str(Path(lib)))
+
+
+#: Layout of the double array ``prm`` describing one problem (vehicle + fault) to the search.
+PROBLEM_LAYOUT = {"weight_n": 0, "ainv": 1, "inertia": 17, "drag": 20, "beta": 23, "tol": 24, "lo": 25, "hi": 29}
+PROBLEM_SIZE = 33
+
+SEARCH_SOURCE = r"""
+#include <math.h>
+#include <stdlib.h>
+
+/* prm: [m g, A^-1 (16, row-major), Jx Jy Jz, d1 d2 d3, beta, tol, lo(4), hi(4)] */
+
+static void coeffs(const double *p, double ph, double th, double *c, double f0[4], double f1[4], double f2[4])
+{
+    double sp = sin(ph), cp = cos(ph), st = sin(th), ct = cos(th);
+    double n1 = -st, n2 = sp * ct, n3 = cp * ct;
+    double jx = p[17], jy = p[18], jz = p[19];
+    double g[3] = {(jz - jy) * n2 * n3, (jx - jz) * n3 * n1, (jy - jx) * n1 * n2};
+    double dn[3] = {p[20] * n1, p[21] * n2, p[22] * n3};
+    const double *a = p + 1;
+    *c = n3;
+    for (int i = 0; i < 4; i++) {
+        f0[i] = a[4 * i] * p[0] / n3;
+        f1[i] = a[4 * i + 1] * dn[0] + a[4 * i + 2] * dn[1] + a[4 * i + 3] * dn[2];
+        f2[i] = a[4 * i + 1] * g[0] + a[4 * i + 2] * g[1] + a[4 * i + 3] * g[2];
+    }
+}
+
+static void score(const double *p, double c, const double *f0, const double *f1, const double *f2,
+                  double s, double *J, double *V)
+{
+    double v = -INFINITY, sum = 0.0;
+    for (int i = 0; i < 4; i++) {
+        double f = f0[i] + (f1[i] + f2[i] * s) * s;
+        double lo = p[25 + i] - f, hi = f - p[29 + i];
+        if (lo > v) v = lo;
+        if (hi > v) v = hi;
+        sum += f * f;
+    }
+    *J = (s * c) * (s * c) + p[23] * sum;
+    *V = v;
+}
+
+/* One attitude: the feasible yaw rate of least cost (J = inf if none) and the least-violation one. */
+static void scan_point(const double *p, double ph, double th, double *s_best, double *j_best, double *s_lv, double *v_lv)
+{
+    double c, f0[4], f1[4], f2[4], cand[17];
+    int m = 0;
+    coeffs(p, ph, th, &c, f0, f1, f2);
+    cand[m++] = 0.0;
+    for (int i = 0; i < 4; i++) {
+        for (int side = 0; side < 2; side++) {
+            double b = side ? p[29 + i] : p[25 + i];
+            if (side && p[29 + i] == p[25 + i]) break;
+            double qa = f2[i], qb = f1[i], qc = f0[i] - b;
+            double disc = qb * qb - 4.0 * qa * qc;
+            if (disc < 0.0) continue;
+            double sq = sqrt(disc);
+            double q = -0.5 * (qb + (qb >= 0.0 ? sq : -sq));
+            if (fabs(qa) > 1e-300) cand[m++] = q / qa;
+            if (fabs(q) > 1e-300) cand[m++] = qc / q;
+        }
+    }
+    double bs = 0.0, bj = INFINITY, vs = 0.0, bv = INFINITY;
+    for (int r = 0; r < m; r++) {
+        double J, V;
+        score(p, c, f0, f1, f2, cand[r], &J, &V);
+        if (V <= p[24] && J < bj) { bj = J; bs = cand[r]; }
+        if (V < bv) { bv = V; vs = cand[r]; }
+    }
+    *s_best = bs; *j_best = bj; *s_lv = vs; *v_lv = bv;
+}
+
+/* out (n x 4): s_best, J_best (inf if none feasible), s_leastviol, V_least (N). */
+void des_scan(int n, const double *phi, const double *theta, const double *p, double *out)
+{
+    for (int k = 0; k < n; k++)
+        scan_point(p, phi[k], theta[k], out + 4 * k, out + 4 * k + 1, out + 4 * k + 2, out + 4 * k + 3);
+}
+
+static double resultant_at(const double *p, double ph, double th, int i, double bi, int j, double bj,
+                           double *s_out, double *c_out, double f0[4], double f1[4], double f2[4])
+{
+    double c;
+    coeffs(p, ph, th, &c, f0, f1, f2);
+    double a1 = f2[i], b1 = f1[i], c1 = f0[i] - bi, a2 = f2[j], b2 = f1[j], c2 = f0[j] - bj;
+    double x = a1 * c2 - a2 * c1, y = a1 * b2 - a2 * b1, z = b1 * c2 - b2 * c1;
+    double den = a2 * b1 - a1 * b2;
+    *s_out = fabs(den) > 1e-300 ? x / den : NAN;
+    *c_out = c;
+    return x * x - y * z;
+}
+
+static double resultant_coef(const double *f0, const double *f1, const double *f2, int i, double bi, int j, double bj)
+{
+    double a1 = f2[i], b1 = f1[i], c1 = f0[i] - bi, a2 = f2[j], b2 = f1[j], c2 = f0[j] - bj;
+    double x = a1 * c2 - a2 * c1, y = a1 * b2 - a2 * b1, z = b1 * c2 - b2 * c1;
+    return x * x - y * z;
+}
+
+/* Where rotor i's thrust sits on bound bi and rotor j's on bj along one segment with end
+   resultants ra, rb of opposite signs: a zero of the resultant of the two quadratics in s.
+   o = (phi, theta, s, J, V); returns 0 if none. */
+static int tube_segment(const double *p, double ph0, double th0, double ph1, double th1,
+                        int i, double bi, int j, double bj, double ra, double rb, double *o)
+{
+    double f0[4], f1[4], f2[4], s, c;
+    double dp = ph1 - ph0, dt = th1 - th0;
+    if (!(ra * rb < 0.0)) return 0;
+    double ta = 0.0, tb = 1.0, t;
+    for (int it = 0; it < 80 && tb - ta > 1e-15; it++) {   /* Illinois regula falsi */
+        t = (ta * rb - tb * ra) / (rb - ra);
+        if (!(t > ta && t < tb)) t = 0.5 * (ta + tb);
+        double rt = resultant_at(p, ph0 + t * dp, th0 + t * dt, i, bi, j, bj, &s, &c, f0, f1, f2);
+        if (rt == 0.0) { ta = tb = t; break; }
+        if ((rt > 0.0) == (ra > 0.0)) { ta = t; ra = rt; rb *= 0.5; }
+        else { tb = t; rb = rt; ra *= 0.5; }
+    }
+    t = 0.5 * (ta + tb);
+    double ph = ph0 + t * dp, th = th0 + t * dt, J, V;
+    resultant_at(p, ph, th, i, bi, j, bj, &s, &c, f0, f1, f2);
+    if (isnan(s)) return 0;
+    score(p, c, f0, f1, f2, s, &J, &V);
+    o[0] = ph; o[1] = th; o[2] = s; o[3] = V <= p[24] ? J : INFINITY; o[4] = V;
+    return 1;
+}
+
+/* Tube points on the edges of an na x nb attitude grid (row-major nodes phi, theta) for npair
+   bound pairs (pi[2k], pb[2k]; pi[2k+1], pb[2k+1]). Writes up to cap rows (phi, theta, s, J, V)
+   and returns their number. */
+int des_tube_grid(const double *p, int na, int nb, const double *phi, const double *theta,
+                  int npair, const int *pi, const double *pb, double *rows, int cap)
+{
+    int nn = na * nb, count = 0;
+    double *coef = malloc(sizeof(double) * 12 * nn);
+    double *res = malloc(sizeof(double) * nn);
+    if (!coef || !res) { free(coef); free(res); return -1; }
+    for (int k = 0; k < nn; k++) {
+        double c;
+        coeffs(p, phi[k], theta[k], &c, coef + 12 * k, coef + 12 * k + 4, coef + 12 * k + 8);
+    }
+    for (int q = 0; q < npair; q++) {
+        int i = pi[2 * q], j = pi[2 * q + 1];
+        double bi = pb[2 * q], bj = pb[2 * q + 1];
+        for (int k = 0; k < nn; k++)
+            res[k] = resultant_coef(coef + 12 * k, coef + 12 * k + 4, coef + 12 * k + 8, i, bi, j, bj);
+        for (int a = 0; a < na; a++) {
+            for (int b = 0; b < nb; b++) {
+                int k = a * nb + b;
+                for (int dir = 0; dir < 2; dir++) {
+                    int k1 = dir ? k + 1 : k + nb;
+                    if ((dir && b + 1 >= nb) || (!dir && a + 1 >= na)) continue;
+                    if (!(res[k] * res[k1] < 0.0)) continue;
+                    if (count >= cap) goto done;
+                    if (tube_segment(p, phi[k], theta[k], phi[k1], theta[k1], i, bi, j, bj, res[k], res[k1], rows + 5 * count))
+                        count++;
+                }
+            }
+        }
+    }
+done:
+    free(coef); free(res);
+    return count;
+}
+
+static double clampd(double x, double lim) { return x < -lim ? -lim : (x > lim ? lim : x); }
+
+static void take(double *lvl, const double *o, int *feasible_seen)
+{
+    if (isfinite(o[3]) && (!*feasible_seen || o[3] < lvl[3])) {
+        *feasible_seen = 1;
+        for (int q = 0; q < 5; q++) lvl[q] = o[q];
+    } else if (!*feasible_seen && o[4] < lvl[4]) {
+        for (int q = 0; q < 5; q++) lvl[q] = o[q];
+    }
+}
+
+/* Nested-grid refinement of best = (phi, theta, s, J, V) in place: a points x points attitude
+   grid of half-width h around the current best (plus the tube points on its edges for the
+   npair bound pairs), h shrinking by 2/(points-1) per level until h < hmin.
+   by_cost = 0 minimises V until a feasible point appears, then J. */
+void des_zoom(const double *p, double tau, double h, double hmin, int points, int npair,
+              const int *pi, const double *pb, int by_cost, double *best)
+{
+    enum { MAXP = 15, CAP = 2 * MAXP * MAXP * 32 };
+    double off[MAXP], phi[MAXP * MAXP], theta[MAXP * MAXP];
+    static double rows[5 * CAP];
+    if (points > MAXP) points = MAXP;
+    if (npair > 32) npair = 32;
+    for (int a = 0; a < points; a++) off[a] = -1.0 + 2.0 * a / (points - 1);
+    while (h > hmin) {
+        double lvl[5];
+        for (int q = 0; q < 5; q++) lvl[q] = best[q];
+        int feasible_seen = by_cost;
+        for (int a = 0; a < points; a++) {
+            for (int b = 0; b < points; b++) {
+                double o[5];
+                int k = a * points + b;
+                phi[k] = clampd(best[0] + h * off[a], tau);
+                theta[k] = clampd(best[1] + h * off[b], tau);
+                double sb, jb, sv, vv;
+                scan_point(p, phi[k], theta[k], &sb, &jb, &sv, &vv);
+                o[0] = phi[k]; o[1] = theta[k];
+                if (isfinite(jb)) { o[2] = sb; o[3] = jb; o[4] = 0.0; }
+                else { o[2] = sv; o[3] = INFINITY; o[4] = vv; }
+                take(lvl, o, &feasible_seen);
+            }
+        }
+        if (npair > 0) {
+            int n = des_tube_grid(p, points, points, phi, theta, npair, pi, pb, rows, CAP);
+            for (int r = 0; r < n; r++) take(lvl, rows + 5 * r, &feasible_seen);
+        }
+        by_cost = feasible_seen;
+        for (int q = 0; q < 5; q++) best[q] = lvl[q];
+        h *= 2.0 / (points - 1);
+    }
+}
+"""
+
+QUERY_SOURCE = r"""
+/* filled in by companion.reference_table */
+"""

@@ -1,0 +1,240 @@
+"""Feasibility maps of fault-tolerant flight (Fig. 3): solve many fault patterns, write CSV/PNG.
+
+A *fault pattern* is an effectiveness vector m_hat (4,), rotor order PX4 quad-X
+(1 front-right, 2 rear-left, 3 front-left, 4 rear-right). The two-rotor maps of the paper
+vary a pair on a square grid from 0 to 1 with the other rotors healthy:
+
+* ``diagonal``: rotors 1 and 2 (opposite corners, both CCW);
+* ``adjacent``: rotors 1 and 3 (the two front rotors, CCW and CW).
+
+``single`` varies each rotor alone. Any other list of patterns (three or four faulty
+rotors included) can be solved with :func:`solve_patterns` and written with
+:func:`write_csv`. Solving uses a process pool (each worker builds its own
+:class:`~companion.equilibrium.EquilibriumSolver`) with a tqdm progress bar.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import multiprocessing
+import os
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from .config import Vehicle
+from .equilibrium import CLASSES, CSV_FIELDS, Equilibrium, EquilibriumSolver
+
+__all__ = [
+    "PAIRS",
+    "pair_patterns",
+    "single_patterns",
+    "read_patterns",
+    "solve_patterns",
+    "write_csv",
+    "read_csv",
+    "plot_pair_map",
+    "plot_single_map",
+    "CLASS_COLOURS",
+]
+
+#: Faulty rotor indices (0-based) of the paper's two-rotor maps.
+PAIRS = {"diagonal": (0, 1), "adjacent": (0, 2)}
+#: Fig. 3-like colours: a green, b yellow, c orange, d grey.
+CLASS_COLOURS = {"a": "#4daf4a", "b": "#ffd92f", "c": "#ff7f00", "d": "#999999"}
+
+_worker_solver: EquilibriumSolver | None = None
+
+
+def pair_patterns(pair: str, points: int = 101) -> np.ndarray:
+    """(points^2, 4) patterns of a two-rotor map; rows ordered with the first rotor outer."""
+    if pair not in PAIRS:
+        raise ValueError(f"pair must be one of {sorted(PAIRS)}, got {pair!r}")
+    if points < 2:
+        raise ValueError(f"grid points must be >= 2, got {points}")
+    i, j = PAIRS[pair]
+    axis = np.linspace(0.0, 1.0, points)
+    a, b = np.meshgrid(axis, axis, indexing="ij")
+    m = np.ones((points * points, 4))
+    m[:, i] = a.ravel()
+    m[:, j] = b.ravel()
+    return m
+
+
+def single_patterns(points: int = 101) -> np.ndarray:
+    """(4 * points, 4) patterns: each rotor alone from 0 to 1, the others healthy."""
+    if points < 2:
+        raise ValueError(f"grid points must be >= 2, got {points}")
+    axis = np.linspace(0.0, 1.0, points)
+    m = np.ones((4 * points, 4))
+    for r in range(4):
+        m[r * points:(r + 1) * points, r] = axis
+    return m
+
+
+def read_patterns(path: str | Path) -> np.ndarray:
+    """Fault patterns from a text file: four effectiveness values per line (spaces or
+    commas), ``#`` starts a comment, blank lines ignored. Raises ValueError naming the line."""
+    rows = []
+    for lineno, line in enumerate(Path(path).read_text().splitlines(), start=1):
+        text = line.split("#", 1)[0].replace(",", " ").split()
+        if not text:
+            continue
+        try:
+            values = [float(v) for v in text]
+        except ValueError as exc:
+            raise ValueError(f"{path}:{lineno}: not a number in {line.strip()!r}") from exc
+        if len(values) != 4 or not all(math.isfinite(v) and v >= 0 for v in values):
+            raise ValueError(f"{path}:{lineno}: need four finite effectiveness values >= 0, got {line.strip()!r}")
+        rows.append(values)
+    if not rows:
+        raise ValueError(f"{path}: no fault patterns found")
+    return np.array(rows)
+
+
+def _init_worker(vehicle: Vehicle, options: dict) -> None:
+    global _worker_solver
+    _worker_solver = EquilibriumSolver(vehicle, **options)
+
+
+def _solve_chunk(patterns: np.ndarray) -> list[Equilibrium]:
+    return [_worker_solver.solve(m) for m in patterns]
+
+
+def solve_patterns(
+    patterns,
+    vehicle: Vehicle,
+    *,
+    workers: int | None = 2,
+    progress: bool = True,
+    description: str = "equilibria",
+    chunk: int = 32,
+    **solver_options,
+) -> list[Equilibrium]:
+    """Optimal DES of every pattern (N, 4), in order. ``workers`` processes (1: in-process)."""
+    patterns = np.asarray(patterns, dtype=float)
+    if patterns.ndim != 2 or patterns.shape[1] != 4:
+        raise ValueError(f"patterns must have shape (N, 4), got {patterns.shape}")
+    workers = max(1, min(workers or os.cpu_count() or 1, len(patterns)))
+    chunks = [patterns[k:k + chunk] for k in range(0, len(patterns), chunk)]
+    bar = _progress(len(patterns), description, progress)
+    results: list[Equilibrium] = []
+    try:
+        if workers == 1:
+            solver = EquilibriumSolver(vehicle, **solver_options)
+            for c in chunks:
+                results.extend(solver.solve(m) for m in c)
+                bar.update(len(c))
+        else:
+            ctx = multiprocessing.get_context("fork") if "fork" in multiprocessing.get_all_start_methods() else None
+            pool_cls = ctx.Pool if ctx is not None else multiprocessing.Pool
+            with pool_cls(workers, initializer=_init_worker, initargs=(vehicle, solver_options)) as pool:
+                for part in pool.imap(_solve_chunk, chunks):
+                    results.extend(part)
+                    bar.update(len(part))
+    finally:
+        bar.close()
+    return results
+
+
+def _progress(total, description, enabled):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=description, unit="cell", disable=not enabled, leave=False)
+
+
+def write_csv(results: Iterable[Equilibrium], path: str | Path) -> Path:
+    """One row per pattern with :data:`~companion.equilibrium.CSV_FIELDS`; NaN where no equilibrium."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(CSV_FIELDS)
+        for r in results:
+            w.writerow([v if isinstance(v, str) else repr(float(v)) for v in r.as_row()])
+    return path
+
+
+def read_csv(path: str | Path) -> dict[str, np.ndarray]:
+    """A map CSV back as columns: 'class' as a str array, the rest float arrays."""
+    with Path(path).open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return {k: np.array([r[k] for r in rows]) if k == "class" else np.array([float(r[k]) for r in rows])
+            for k in CSV_FIELDS}
+
+
+def _class_index(results: Sequence[Equilibrium]) -> np.ndarray:
+    return np.array(["abcd".index(r.feasibility) for r in results])
+
+
+def plot_pair_map(results: Sequence[Equilibrium], pair: str, path: str | Path, vehicle: Vehicle) -> Path:
+    """PNG like Fig. 3: class of every cell (left) and |omega_3| (right), boundaries drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import BoundaryNorm, ListedColormap
+    from matplotlib.patches import Patch
+
+    i, j = PAIRS[pair]
+    n = int(round(math.sqrt(len(results))))
+    if n * n != len(results):
+        raise ValueError(f"a pair map needs a square grid of results, got {len(results)}")
+    m = np.array([r.effectiveness for r in results])
+    a = m[:, i].reshape(n, n)
+    b = m[:, j].reshape(n, n)
+    cls = _class_index(results).reshape(n, n)
+    w3 = np.abs(np.array([r.rate_radps[2] for r in results])).reshape(n, n)
+    extent = (b.min(), b.max(), a.min(), a.max())
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.8), constrained_layout=True)
+    cmap = ListedColormap([CLASS_COLOURS[k] for k in "abcd"])
+    ax = axes[0]
+    ax.imshow(cls, origin="lower", extent=extent, cmap=cmap, norm=BoundaryNorm([-0.5, 0.5, 1.5, 2.5, 3.5], 4),
+              interpolation="nearest", aspect="equal")
+    feasible = (cls < 3).astype(float)
+    ax.contour(b, a, cls, levels=[0.5, 1.5, 2.5], colors="k", linewidths=0.6)
+    if 0 < feasible.sum() < feasible.size:
+        ax.contour(b, a, feasible, levels=[0.5], colors="k", linewidths=1.6, linestyles="--")
+    ax.legend(handles=[Patch(color=CLASS_COLOURS[k], label=f"({k}) {CLASSES[k]}") for k in "abcd"],
+              loc="upper center", bbox_to_anchor=(0.5, -0.14), fontsize=7, ncol=1, frameon=False)
+    ax.set_title(f"{pair} pair: rotors {i + 1} and {j + 1} faulty")
+    ax = axes[1]
+    im = ax.imshow(np.where(cls < 3, w3, np.nan), origin="lower", extent=extent, cmap="viridis",
+                   interpolation="nearest", aspect="equal")
+    ax.contour(b, a, cls, levels=[0.5, 1.5, 2.5], colors="w", linewidths=0.8)
+    fig.colorbar(im, ax=ax, label="|omega_3,de| (rad/s)")
+    ax.set_title(f"optimal yaw rate; omega_max = {vehicle.gyro_limit_radps} rad/s, (d) blank")
+    for ax in axes:
+        ax.set_xlabel(f"effectiveness m_hat_{j + 1}")
+        ax.set_ylabel(f"effectiveness m_hat_{i + 1}")
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_single_map(results: Sequence[Equilibrium], path: str | Path, vehicle: Vehicle) -> Path:
+    """PNG for single-rotor faults: |omega_3| against m_hat_i per rotor, cells coloured by class."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    per = len(results) // 4
+    fig, axes = plt.subplots(4, 1, figsize=(7, 8), sharex=True, constrained_layout=True)
+    for r, ax in enumerate(axes):
+        part = results[r * per:(r + 1) * per]
+        mm = np.array([p.effectiveness[r] for p in part])
+        w3 = np.abs([p.rate_radps[2] for p in part])
+        step = mm[1] - mm[0] if len(mm) > 1 else 1.0
+        for x, p in zip(mm, part):
+            ax.axvspan(x - step / 2, x + step / 2, color=CLASS_COLOURS[p.feasibility], lw=0)
+        ax.plot(mm, w3, "k.-", ms=2, lw=0.8)
+        ax.axhline(vehicle.gyro_limit_radps, color="r", ls="--", lw=0.8)
+        ax.set_ylabel(f"|omega_3| rotor {r + 1}\n(rad/s)")
+    axes[-1].set_xlabel("effectiveness of the faulty rotor")
+    axes[0].set_title("single-rotor faults (colours: class a green, b yellow, c orange, d grey)")
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return Path(path)
