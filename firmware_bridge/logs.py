@@ -1,0 +1,312 @@
+"""Flight logs for replay: MAVLink .tlog and PX4 .ulg into time-ordered typed samples.
+
+Both readers return a :class:`FlightLog` in the paper's frames (inertial x north, y west,
+z up; body x forward, y left, z up): IMU, attitude and position samples as the
+companion's controller receives them, plus the motor commands that were flown
+(normalised c in [0, 1], PX4 motor order).
+
+.tlog (8-byte big-endian microsecond timestamp + raw MAVLink frame, as
+:class:`firmware_bridge.link.MavlinkLink` and MAVProxy write): HIGHRES_IMU,
+ATTITUDE_QUATERNION, LOCAL_POSITION_NED and SET_ACTUATOR_CONTROL_TARGET, decoded by
+:mod:`firmware_bridge.telemetry` with pymavlink's MAVLink 2 codec. Sample times come
+from the messages' own fields (the autopilot's clock; the companion echoes the IMU
+``time_usec`` in its commands), not from the tlog's wall-clock stamps.
+
+.ulg (PX4's own log, read with pyulog), topic by topic, first available wins:
+- IMU: ``sensor_combined`` (gyro_rad, accelerometer_m_s2; FRD) or ``vehicle_imu``
+  (delta_angle / delta_angle_dt, delta_velocity / delta_velocity_dt);
+- attitude: ``vehicle_attitude`` (q, FRD->NED) with body rates from
+  ``vehicle_angular_velocity`` when logged, else the latest IMU gyro sample;
+- position: ``vehicle_local_position`` (x, y, z, vx, vy, vz; NED);
+- motors: ``actuator_motors`` (control[0..3], already normalised) or
+  ``actuator_outputs`` (output[0..3] PWM, normalised with PWM_MAIN_MIN/MAX parameters,
+  1000/2000 us when the log has none).
+ulog times are the log's own microsecond timestamps in seconds (boot time on hardware;
+PX4 SITL logs may carry UNIX time).
+
+A log lacking a required message or topic raises :class:`LogError` naming it. Corrupt
+samples (NaN, a non-unit quaternion, ...) are dropped and counted in
+``FlightLog.dropped``; the rest of the log is kept.
+"""
+
+from __future__ import annotations
+
+import heapq
+import struct
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from companion.measurements import AttitudeSample, ImuSample, PositionSample
+
+from . import frames, telemetry
+from .motors import MotorCommandError, decode_actuator_message
+
+__all__ = ["LogError", "MotorCommandSample", "FlightLog", "read_log", "read_tlog", "read_ulog"]
+
+IMU_TOPICS = ("sensor_combined", "vehicle_imu")
+ATTITUDE_TOPICS = ("vehicle_attitude",)
+POSITION_TOPICS = ("vehicle_local_position",)
+MOTOR_TOPICS = ("actuator_motors", "actuator_outputs")
+PWM_DEFAULT_US = (1000.0, 2000.0)
+
+
+class LogError(ValueError):
+    """A log cannot be read or lacks a required message/topic; the message names it."""
+
+
+@dataclass(frozen=True)
+class MotorCommandSample:
+    """Normalised motor commands c in [0, 1] (PX4 motors 1..4) in force from ``time_s``."""
+
+    time_s: float
+    command: np.ndarray
+
+
+@dataclass(frozen=True)
+class FlightLog:
+    """Typed, time-ordered samples of one flight; ``sources`` names the message/topic of each kind."""
+
+    path: Path
+    imu: tuple[ImuSample, ...]
+    attitude: tuple[AttitudeSample, ...]
+    position: tuple[PositionSample, ...]
+    motors: tuple[MotorCommandSample, ...]
+    sources: dict = field(default_factory=dict)
+    dropped: dict = field(default_factory=dict)  # reason -> count of samples left out
+
+    @property
+    def duration_s(self) -> float:
+        return self.imu[-1].time_s - self.imu[0].time_s if self.imu else 0.0
+
+    def events(self) -> Iterator:
+        """All samples merged by time; at equal times: position, attitude, IMU, then motors.
+
+        That is the order a companion sees them in (the contract sends position and
+        attitude before the IMU sample that triggers a cycle, whose command follows).
+        """
+        streams = (self.position, self.attitude, self.imu, self.motors)
+        tagged = [[(s.time_s, rank, s) for s in stream] for rank, stream in enumerate(streams)]
+        return (item[2] for item in heapq.merge(*tagged, key=lambda item: (item[0], item[1])))
+
+
+def read_log(path) -> FlightLog:
+    """Read a .tlog or .ulg by its suffix."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".tlog":
+        return read_tlog(path)
+    if suffix == ".ulg":
+        return read_ulog(path)
+    raise LogError(f"{path}: unknown log type {suffix!r} (expected .tlog or .ulg)")
+
+
+# ----------------------------------------------------------------------------- tlog
+def _tlog_frames(data: bytes, dropped: dict) -> Iterator[bytes]:
+    """Raw MAVLink frames of a tlog (timestamp + frame records)."""
+    i, n = 0, len(data)
+    while i + 8 < n:
+        start = i + 8
+        magic = data[start]
+        if magic == mavlink.PROTOCOL_MARKER_V2 and start + 10 <= n:
+            length = 12 + data[start + 1] + (13 if data[start + 2] & mavlink.MAVLINK_IFLAG_SIGNED else 0)
+        elif magic == mavlink.PROTOCOL_MARKER_V1 and start + 6 <= n:
+            length = 8 + data[start + 1]
+        else:
+            dropped["unframed bytes"] = dropped.get("unframed bytes", 0) + 1
+            i += 1  # resynchronise byte by byte
+            continue
+        if start + length > n:
+            dropped["truncated frame at end"] = dropped.get("truncated frame at end", 0) + 1
+            return
+        yield data[start:start + length]
+        i = start + length
+
+
+def read_tlog(path) -> FlightLog:
+    """Read a MAVLink telemetry log (see the module docstring)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise LogError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    dropped: dict[str, int] = {}
+    imu, att, pos, motors = [], [], [], []
+    for frame in _tlog_frames(data, dropped):
+        try:
+            msg = parser.parse_char(frame)
+        except mavlink.MAVError as exc:
+            dropped[f"undecodable frame ({exc})"] = dropped.get(f"undecodable frame ({exc})", 0) + 1
+            continue
+        if msg is None or msg.get_type() == "BAD_DATA":
+            dropped["bad frame"] = dropped.get("bad frame", 0) + 1
+            continue
+        mtype = msg.get_type()
+        try:
+            if mtype == "HIGHRES_IMU":
+                imu.append(telemetry.decode_highres_imu(msg))
+            elif mtype == "ATTITUDE_QUATERNION":
+                att.append(telemetry.decode_attitude_quaternion(msg))
+            elif mtype == "LOCAL_POSITION_NED":
+                pos.append(telemetry.decode_local_position_ned(msg))
+            elif mtype == "SET_ACTUATOR_CONTROL_TARGET":
+                motors.append(MotorCommandSample(msg.time_usec * 1e-6, decode_actuator_message(msg)))
+        except (telemetry.TelemetryError, MotorCommandError) as exc:
+            dropped[str(exc)] = dropped.get(str(exc), 0) + 1
+    for name, samples in (
+        ("HIGHRES_IMU", imu), ("ATTITUDE_QUATERNION", att), ("LOCAL_POSITION_NED", pos), ("SET_ACTUATOR_CONTROL_TARGET", motors)
+    ):
+        if not samples:
+            raise LogError(f"{path.name}: no {name} message: replay needs it")
+    return FlightLog(
+        path=path, imu=_by_time(imu), attitude=_by_time(att), position=_by_time(pos), motors=_by_time(motors),
+        sources={"imu": "HIGHRES_IMU", "attitude": "ATTITUDE_QUATERNION", "position": "LOCAL_POSITION_NED",
+                 "motors": "SET_ACTUATOR_CONTROL_TARGET"},
+        dropped=dropped,
+    )
+
+
+def _by_time(samples):
+    return tuple(sorted(samples, key=lambda s: s.time_s))
+
+
+# ----------------------------------------------------------------------------- ulog
+def _columns(dataset, prefix: str, count: int) -> np.ndarray:
+    names = [f"{prefix}[{i}]" for i in range(count)]
+    missing = [n for n in names if n not in dataset.data]
+    if missing:
+        raise LogError(f"topic '{dataset.name}' lacks field '{missing[0]}'")
+    return np.column_stack([np.asarray(dataset.data[n], dtype=float) for n in names])
+
+
+def _fields(dataset, names: Sequence[str]) -> np.ndarray:
+    missing = [n for n in names if n not in dataset.data]
+    if missing:
+        raise LogError(f"topic '{dataset.name}' lacks field '{missing[0]}'")
+    return np.column_stack([np.asarray(dataset.data[n], dtype=float) for n in names])
+
+
+def _first_topic(ulog, path, kind, topics):
+    by_name = {}
+    for d in ulog.data_list:
+        if d.name in topics and (d.name not in by_name or d.multi_id < by_name[d.name].multi_id):
+            by_name[d.name] = d
+    for name in topics:
+        if name in by_name and len(by_name[name].data["timestamp"]):
+            return by_name[name]
+    raise LogError(f"{path.name}: no {kind} topic: needs one of {', '.join(repr(t) for t in topics)}")
+
+
+def _finite_rows(*arrays) -> np.ndarray:
+    ok = np.ones(len(arrays[0]), dtype=bool)
+    for a in arrays:
+        ok &= np.all(np.isfinite(a.reshape(len(a), -1)), axis=1)
+    return ok
+
+
+def _count(dropped, reason, n):
+    if n:
+        dropped[reason] = dropped.get(reason, 0) + int(n)
+
+
+def read_ulog(
+    path,
+    imu_topics: Sequence[str] = IMU_TOPICS,
+    attitude_topics: Sequence[str] = ATTITUDE_TOPICS,
+    position_topics: Sequence[str] = POSITION_TOPICS,
+    motor_topics: Sequence[str] = MOTOR_TOPICS,
+) -> FlightLog:
+    """Read a PX4 ulog (see the module docstring); the topic lists give the preference order."""
+    from pyulog import ULog
+
+    path = Path(path)
+    wanted = list(imu_topics) + list(attitude_topics) + list(position_topics) + list(motor_topics) + ["vehicle_angular_velocity"]
+    try:
+        ulog = ULog(str(path), wanted)
+    except (OSError, ValueError, IndexError, struct.error) as exc:
+        raise LogError(f"{path}: cannot read as a PX4 ulog: {exc}") from exc
+    dropped: dict[str, int] = {}
+    sources = {}
+
+    # IMU (FRD)
+    d = _first_topic(ulog, path, "IMU", imu_topics)
+    sources["imu"] = d.name
+    t_imu = np.asarray(d.data["timestamp"], dtype=float) * 1e-6
+    if d.name == "vehicle_imu":
+        dt_a = _fields(d, ["delta_angle_dt"])[:, 0] * 1e-6
+        dt_v = _fields(d, ["delta_velocity_dt"])[:, 0] * 1e-6
+        with np.errstate(divide="ignore", invalid="ignore"):
+            gyro = _columns(d, "delta_angle", 3) / dt_a[:, None]
+            acc = _columns(d, "delta_velocity", 3) / dt_v[:, None]
+    else:
+        gyro = _columns(d, "gyro_rad", 3)
+        acc = _columns(d, "accelerometer_m_s2", 3)
+    ok = _finite_rows(gyro, acc)
+    _count(dropped, f"{d.name}: non-finite sample", (~ok).sum())
+    t_imu, gyro, acc = t_imu[ok], gyro[ok], acc[ok]
+    imu = tuple(ImuSample(float(t), frames.frd_to_body(a), frames.frd_to_body(g)) for t, a, g in zip(t_imu, acc, gyro))
+
+    # attitude (FRD -> NED), rates from vehicle_angular_velocity or the IMU
+    d = _first_topic(ulog, path, "attitude", attitude_topics)
+    sources["attitude"] = d.name
+    t_att = np.asarray(d.data["timestamp"], dtype=float) * 1e-6
+    q = _columns(d, "q", 4)
+    norm = np.linalg.norm(q, axis=1)
+    ok = _finite_rows(q) & (np.abs(norm - 1.0) <= 0.05)
+    _count(dropped, f"{d.name}: non-finite or non-unit quaternion", (~ok).sum())
+    t_att, q, norm = t_att[ok], q[ok], norm[ok]
+    rate_t, rate_v = t_imu, gyro
+    av = next((x for x in ulog.data_list if x.name == "vehicle_angular_velocity" and x.multi_id == 0), None)
+    if av is not None and len(av.data["timestamp"]):
+        xyz = _columns(av, "xyz", 3)
+        good = _finite_rows(xyz)
+        rate_t, rate_v = np.asarray(av.data["timestamp"], dtype=float)[good] * 1e-6, xyz[good]
+        sources["attitude_rates"] = "vehicle_angular_velocity"
+    else:
+        sources["attitude_rates"] = sources["imu"]
+    idx = np.clip(np.searchsorted(rate_t, t_att, side="right") - 1, 0, len(rate_t) - 1)
+    attitude = tuple(
+        AttitudeSample(float(t), frames.quaternion_ned_to_paper(qq / n), frames.frd_to_body(rate_v[i]))
+        for t, qq, n, i in zip(t_att, q, norm, idx)
+    )
+
+    # position (NED)
+    d = _first_topic(ulog, path, "position", position_topics)
+    sources["position"] = d.name
+    t_pos = np.asarray(d.data["timestamp"], dtype=float) * 1e-6
+    p = _fields(d, ["x", "y", "z"])
+    v = _fields(d, ["vx", "vy", "vz"])
+    ok = _finite_rows(p, v)
+    _count(dropped, f"{d.name}: non-finite sample", (~ok).sum())
+    position = tuple(
+        PositionSample(float(t), frames.ned_to_paper(pp), frames.ned_to_paper(vv)) for t, pp, vv in zip(t_pos[ok], p[ok], v[ok])
+    )
+
+    # motor commands
+    d = _first_topic(ulog, path, "motor command", motor_topics)
+    sources["motors"] = d.name
+    t_mot = np.asarray(d.data["timestamp"], dtype=float) * 1e-6
+    if d.name == "actuator_outputs":
+        pwm = _columns(d, "output", 4)
+        params = ulog.initial_parameters
+        lo = np.array([params.get(f"PWM_MAIN_MIN{i + 1}", params.get("PWM_MAIN_MIN", PWM_DEFAULT_US[0])) for i in range(4)], dtype=float)
+        hi = np.array([params.get(f"PWM_MAIN_MAX{i + 1}", params.get("PWM_MAIN_MAX", PWM_DEFAULT_US[1])) for i in range(4)], dtype=float)
+        sources["motors_pwm_range_us"] = (lo.tolist(), hi.tolist())
+        cmd = np.clip((pwm - lo) / (hi - lo), 0.0, 1.0)  # below PWM min (disarmed, e.g. 900 us): 0
+    else:
+        cmd = _columns(d, "control", 4)
+    ok = _finite_rows(cmd)
+    _count(dropped, f"{d.name}: non-finite command", (~ok).sum())
+    motors = tuple(MotorCommandSample(float(t), np.clip(c, 0.0, 1.0)) for t, c in zip(t_mot[ok], cmd[ok]))
+
+    for kind, key, samples in (("IMU", "imu", imu), ("attitude", "attitude", attitude),
+                               ("position", "position", position), ("motor command", "motors", motors)):
+        if not samples:
+            raise LogError(f"{path.name}: topic '{sources[key]}' has no usable {kind} sample")
+    return FlightLog(path=path, imu=imu, attitude=attitude, position=position, motors=motors, sources=sources, dropped=dropped)
+
