@@ -237,9 +237,24 @@ class Solver:
     initial_newton_iterations: int  # Newton iterations on the initial horizon at reset
     initial_newton_tolerance: float  # stop Newton when ||F|| is below this
     shooting: str  # "multiple" (condensed) or "single"
+    horizon_initial_s: float = 0.0  # T at reset: T(t) = T0 + (T_f - T0)(1 - exp(-alpha (t - t0)))
+    gmres_tolerance: float = 0.0  # relative residual that stops GMRES before k_max (0: never)
+    max_update_gap_s: float = 0.1  # an update later than this after the previous one re-initialises
+    reference_bandwidth_radps: float = 0.0  # position reference filter from the state at reset (0: off)
+    parameter_time_constant_s: float = 0.0  # low-pass on m_hat and equilibrium references (0: off)
+    corrector_threshold: float = 0.0  # ||F|| above which an update adds Newton corrector steps (0: never)
+    corrector_iterations: int = 0  # Newton-GMRES iterations of that corrector
 
     def _check(self, err):
         _positive(err, "horizon_final_s", self.horizon_final_s)
+        if not 0.0 <= self.horizon_initial_s < self.horizon_final_s:
+            raise err("horizon_initial_s", f"must be in [0, horizon_final_s), got {self.horizon_initial_s}")
+        if not 0.0 <= self.gmres_tolerance < 1.0:
+            raise err("gmres_tolerance", f"must be in [0, 1), got {self.gmres_tolerance}")
+        _positive(err, "max_update_gap_s", self.max_update_gap_s)
+        for key in ("reference_bandwidth_radps", "parameter_time_constant_s", "corrector_threshold", "corrector_iterations"):
+            if getattr(self, key) < 0:
+                raise err(key, f"must be >= 0, got {getattr(self, key)}")
         _positive(err, "horizon_growth_per_s", self.horizon_growth_per_s)
         _positive(err, "stabilization_per_s", self.stabilization_per_s)
         _positive(err, "finite_difference_step", self.finite_difference_step)

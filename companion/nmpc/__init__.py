@@ -1,0 +1,344 @@
+"""Compiled C/GMRES NMPC of the fault-aware quadcopter model (Sec. III-A, III-D).
+
+Usage::
+
+    ctrl = NmpcController.build()                 # generate + compile once (cached)
+    params = NmpcParameters.hover(ctrl.vehicle, ctrl.controller)
+    ctrl.reset(x0, t0=0.0, params=params)
+    u = ctrl.update(t, x, params)                 # every control period; u in [u_min, u_max]
+    ctrl.last.residual                            # ||F|| after the update
+
+Modules: :mod:`.problem` (the optimal control problem, casadi SX), :mod:`.codegen`
+(C generation and cached compilation), :mod:`.solver` (the loaded C solver).
+
+What an update does: the solver advances its solution from the previous update time to
+``t`` in ``steps_per_period`` continuation steps (1 ms each at the 5 ms period). The
+state is interpolated linearly between the previous and the current measurement and the
+parameters are ramped linearly from the previous update's to the new ones, so a jump in
+m_hat or a reference is seen by the dF/dt term of the continuation over one period rather
+than as a step. The first-stage thrust is returned, clipped to [u_min, u_max].
+
+Failure handling: a non-finite solution (or state) never reaches the motors. The update
+then returns the thrust reference clipped to the bounds, sets ``last.fallback``, logs a
+warning and re-initialises the solver at the measured state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion import model
+from companion.config import Controller, Solver, Vehicle, load_controller, load_solver, load_vehicle
+
+from .codegen import Build, BuildError, CompilerNotFoundError, build_solver_library
+from .problem import PARAMETER_LAYOUT, PARAMETER_SIZE, STAGE_SIZE
+from .reference import ReferenceShaper
+from .solver import INFO_FIELDS, STATUS_TEXT, CgmresSolver, solver_settings
+
+__all__ = [
+    "NmpcController",
+    "NmpcParameters",
+    "UpdateInfo",
+    "CompilerNotFoundError",
+    "BuildError",
+]
+
+log = logging.getLogger(__name__)
+
+
+def _vec(name, value, size, nonneg=False):
+    arr = np.asarray(value, dtype=float).reshape(-1)
+    if arr.shape != (size,):
+        raise ValueError(f"NmpcParameters.{name}: expected {size} numbers, got {np.shape(value)}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"NmpcParameters.{name}: must be finite, got {arr.tolist()}")
+    if nonneg and np.any(arr < 0):
+        raise ValueError(f"NmpcParameters.{name}: must be >= 0, got {arr.tolist()}")
+    return tuple(float(v) for v in arr)
+
+
+@dataclass(frozen=True)
+class NmpcParameters:
+    """Runtime parameters of the NMPC: fault estimate and references (no recompilation).
+
+    Attributes:
+        effectiveness: estimated rotor effectiveness m_hat (4), 1 = healthy.
+        position_ref_m: position reference, inertial z-up (3).
+        velocity_ref_mps: velocity reference, inertial z-up (3).
+        rate_ref_radps: body-rate reference omega_de (3).
+        thrust_ref_n: thrust reference u_de (4), PX4 motor order.
+        tilt_ref: (q1^2 + q2^2)_de = (1 - cos phi cos theta) / 2.
+        rate_penalty_gain: gamma of eq. (11); 0 disables the penalty at runtime.
+    """
+
+    effectiveness: tuple[float, float, float, float]
+    position_ref_m: tuple[float, float, float]
+    velocity_ref_mps: tuple[float, float, float]
+    rate_ref_radps: tuple[float, float, float]
+    thrust_ref_n: tuple[float, float, float, float]
+    tilt_ref: float
+    rate_penalty_gain: float
+
+    def __post_init__(self):
+        for name, size, nonneg in (
+            ("effectiveness", 4, True),
+            ("position_ref_m", 3, False),
+            ("velocity_ref_mps", 3, False),
+            ("rate_ref_radps", 3, False),
+            ("thrust_ref_n", 4, True),
+        ):
+            object.__setattr__(self, name, _vec(name, getattr(self, name), size, nonneg))
+        for name in ("tilt_ref", "rate_penalty_gain"):
+            value = float(getattr(self, name))
+            if not math.isfinite(value) or value < 0:
+                raise ValueError(f"NmpcParameters.{name}: must be finite and >= 0, got {value}")
+            object.__setattr__(self, name, value)
+        if self.tilt_ref > 1.0:
+            raise ValueError(f"NmpcParameters.tilt_ref: q1^2 + q2^2 is at most 1, got {self.tilt_ref}")
+        object.__setattr__(self, "_vector", self._pack())
+
+    @classmethod
+    def hover(cls, vehicle: Vehicle, controller: Controller, position_m=(0.0, 0.0, 0.0)) -> "NmpcParameters":
+        """Healthy rotors, level hover at ``position_m``: the paper's "W/O DES" references."""
+        return cls(
+            effectiveness=(1.0, 1.0, 1.0, 1.0),
+            position_ref_m=tuple(position_m),
+            velocity_ref_mps=(0.0, 0.0, 0.0),
+            rate_ref_radps=(0.0, 0.0, 0.0),
+            thrust_ref_n=(vehicle.hover_thrust_n,) * 4,
+            tilt_ref=0.0,
+            rate_penalty_gain=controller.rate_penalty.gain if controller.rate_penalty.enabled else 0.0,
+        )
+
+    def replace(self, **changes) -> "NmpcParameters":
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def _pack(self) -> np.ndarray:
+        p = np.zeros(PARAMETER_SIZE)
+        for name, sl in PARAMETER_LAYOUT.items():
+            p[sl] = getattr(self, name)
+        p.setflags(write=False)
+        return p
+
+    @property
+    def vector(self) -> np.ndarray:
+        """The 19-vector of :data:`problem.PARAMETER_LAYOUT` (read-only)."""
+        return self._vector
+
+
+@dataclass(frozen=True)
+class UpdateInfo:
+    """What the last reset/update did. Residual norms are of the KKT system at (t, x)."""
+
+    time_s: float
+    residual: float  # ||F||: H_v, state continuity and costate recursion together
+    residual_u: float  # ||H_v||
+    residual_x: float
+    residual_lambda: float
+    constraint: float  # ||C|| of the dummy-input equalities
+    gmres_iterations: int  # total over the update's continuation steps
+    gmres_relative_residual: float
+    horizon_s: float
+    steps: int
+    corrector_iterations: int  # Newton corrector iterations this update (0: continuation sufficed)
+    status: str
+    fallback: bool  # True: the thrust reference was sent, the solver re-initialised
+
+
+class NmpcController:
+    """C/GMRES NMPC with the estimated effectiveness and references as runtime inputs.
+
+    Construct with :meth:`build` (generates and compiles the solver, cached), then call
+    :meth:`reset` once and :meth:`update` every control period.
+
+    Args:
+        build: the compiled library (:func:`codegen.build_solver_library`).
+        vehicle, controller, solver: the configurations it was built for.
+    """
+
+    def __init__(self, build: Build, vehicle: Vehicle, controller: Controller, solver: Solver):
+        self.vehicle = vehicle
+        self.controller = controller
+        self.solver = solver
+        self.build_info = build
+        self._settings = solver_settings(solver, vehicle, controller.sampling_period_s)
+        self._c = CgmresSolver(build.library, self._settings)
+        self._n = solver.grid_points
+        self._shaper = ReferenceShaper(self._n, solver.reference_bandwidth_radps, solver.parameter_time_constant_s)
+        self._t0 = 0.0
+        self._lo, self._hi = vehicle.thrust_min_n, vehicle.thrust_max_n
+        self._params: NmpcParameters | None = None
+        self._traj: np.ndarray | None = None
+        self._x = np.zeros(model.STATE_SIZE)
+        self.last: UpdateInfo | None = None
+
+    @classmethod
+    def build(
+        cls, vehicle: Vehicle | None = None, controller: Controller | None = None, solver: Solver | None = None
+    ) -> "NmpcController":
+        """Generate and compile (or load from the cache) the solver for these configurations.
+
+        Defaults are the packaged configurations (Tables I-III). Raises
+        :class:`CompilerNotFoundError` when there is no C compiler.
+        """
+        vehicle = vehicle or load_vehicle()
+        controller = controller or load_controller()
+        solver = solver or load_solver()
+        return cls(build_solver_library(vehicle, controller), vehicle, controller, solver)
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def grid_points(self) -> int:
+        return self._n
+
+    @property
+    def parameters(self) -> NmpcParameters | None:
+        """The parameters of the last reset/update."""
+        return self._params
+
+    def _horizon(self, t: float) -> float:
+        s = self.solver
+        el = max(0.0, t - self._t0)
+        return s.horizon_initial_s + (s.horizon_final_s - s.horizon_initial_s) * (1.0 - math.exp(-s.horizon_growth_per_s * el))
+
+    def _check(self, params, trajectory):
+        if not isinstance(params, NmpcParameters):
+            raise TypeError(f"params must be NmpcParameters, got {type(params).__name__}")
+        if trajectory is not None:
+            traj = np.asarray(trajectory, dtype=float)
+            if traj.shape != (self._n + 1, 6) or not np.all(np.isfinite(traj)):
+                raise ValueError(
+                    f"reference_trajectory: expected ({self._n + 1}, 6) finite position/velocity rows "
+                    f"for the stages t + i T/N, got shape {traj.shape}"
+                )
+            return traj
+        return None
+
+    def _rows(self, t, params, trajectory):
+        rows = self._shaper.stage_rows(self._horizon(t), params.vector)
+        if trajectory is not None:
+            rows[:, 4:10] = trajectory
+        return rows
+
+    def _state(self, x):
+        x = np.asarray(x, dtype=float)
+        if x.shape != (model.STATE_SIZE,):
+            raise ValueError(f"state must have {model.STATE_SIZE} elements, got shape {x.shape}")
+        self._x[:] = x
+        qn = math.sqrt(float(self._x[9:13] @ self._x[9:13]))
+        if qn > 0.0 and math.isfinite(qn):
+            self._x[9:13] /= qn
+            return True
+        return False
+
+    def _finish(self, t, rc, finite_state) -> np.ndarray:
+        info = self._c.info
+        fallback = rc not in (0, -4) or not finite_state
+        if fallback:
+            reason = "state not finite" if not finite_state else STATUS_TEXT.get(rc, f"status {rc}")
+            log.warning("NMPC at t=%.4f s: %s; sending the thrust reference and re-initialising", t, reason)
+            u = np.clip(np.asarray(self._params.thrust_ref_n), self._lo, self._hi)
+            if finite_state and rc != -2:
+                self._t0 = float(t)
+                self._shaper.reset(t, self._x[0:3], self._x[3:6], self._params.vector)
+                self._c.reset(t, self._x, self._rows(t, self._params, self._traj))
+        else:
+            u = self._c.thrust_n.copy()
+            if not np.all(np.isfinite(u)):  # defensive: the C side already checks
+                u = np.clip(np.asarray(self._params.thrust_ref_n), self._lo, self._hi)
+                fallback = True
+        self.last = UpdateInfo(
+            time_s=float(t),
+            residual=float(info[0]),
+            residual_u=float(info[1]),
+            residual_x=float(info[2]),
+            residual_lambda=float(info[3]),
+            constraint=float(info[4]),
+            gmres_iterations=int(info[5]),
+            gmres_relative_residual=float(info[6]),
+            horizon_s=float(info[7]),
+            steps=int(info[8]),
+            corrector_iterations=int(info[9]),
+            status=STATUS_TEXT.get(rc, f"status {rc}") if finite_state else "state not finite",
+            fallback=fallback,
+        )
+        return np.clip(u, self._lo, self._hi)
+
+    # ------------------------------------------------------------------ API
+    def reset(self, x0, t0: float = 0.0, params: NmpcParameters | None = None, reference_trajectory=None) -> np.ndarray:
+        """Initialise at the measured state ``x0`` (13) and time ``t0`` (s).
+
+        The horizon starts at T(t0) = ``solver.horizon_initial_s`` (0 by default) and grows
+        as T(t) = T0 + (T_f - T0)(1 - exp(-alpha (t - t0))). The initial solution solves the
+        zero-horizon optimality condition by Newton's method (Ohtsuka 2004) and, if
+        T0 > 0, the whole initial horizon by Newton-GMRES. Returns the first thrusts (N).
+        """
+        params = params or self._params or NmpcParameters.hover(self.vehicle, self.controller)
+        traj = self._check(params, reference_trajectory)
+        finite = self._state(x0)
+        if not finite:
+            raise ValueError(f"reset: initial state must be finite with a non-zero quaternion, got {x0}")
+        self._params, self._traj, self._t0 = params, traj, float(t0)
+        self._shaper.reset(t0, self._x[0:3], self._x[3:6], params.vector)
+        rc = self._c.reset(float(t0), self._x, self._rows(t0, params, traj))
+        return self._finish(t0, rc, True)
+
+    def update(self, t: float, x, params: NmpcParameters | None = None, reference_trajectory=None) -> np.ndarray:
+        """One control update at time ``t`` (s) with the measured state ``x`` (13).
+
+        ``params`` (default: unchanged) may change every call; ``reference_trajectory`` is an
+        optional (N+1, 6) array of position (m) and velocity (m/s) references at the stages
+        t + i T/N, overriding the constant references of ``params``. Returns four rotor
+        thrusts (N) within [u_min, u_max], always finite; see :attr:`last` for ||F||.
+        """
+        if self._params is None:
+            raise RuntimeError("NmpcController.update called before reset")
+        if params is not None:
+            self._check(params, None)
+            self._params = params
+        if reference_trajectory is not None:
+            self._traj = self._check(self._params, reference_trajectory)
+        params = self._params
+        finite = self._state(x)
+        if not finite:
+            return self._finish(t, -1, False)
+        self._shaper.advance(t, params.vector)
+        rc = self._c.update(float(t), self._x, self._rows(t, params, self._traj))
+        if rc == -4:  # long gap: the C side re-initialised at (t, x); restart the horizon too
+            self._t0 = float(t)
+        return self._finish(t, rc, finite)
+
+    def converge(self, t: float, x, iterations: int = 20, tolerance: float = 1e-8) -> UpdateInfo:
+        """Newton-GMRES on the whole horizon at (t, x) with the last parameters (no continuation).
+
+        For tests and for re-solving at a state after a long pause; not a per-cycle call.
+        """
+        if self._params is None:
+            raise RuntimeError("NmpcController.converge called before reset")
+        self._state(x)
+        rc = self._c.newton(float(t), self._x, iterations, tolerance)
+        self._finish(t, rc, True)
+        return self.last
+
+    def solution(self):
+        """Copies of the horizon: (U (N, 12) = (u, u', mu) per stage, X (N, 13), Lambda (N, 13))."""
+        return self._c.solution()
+
+    def residual(self, t: float, x) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """KKT residual (F_u, F_x, F_lambda) of the current solution at (t, x) and the last parameters."""
+        self._state(x)
+        return self._c.residual(float(t), self._x, self._shaper.rows)
+
+    @property
+    def info_fields(self) -> tuple[str, ...]:
+        return INFO_FIELDS
+
+    @property
+    def stage_size(self) -> int:
+        return STAGE_SIZE

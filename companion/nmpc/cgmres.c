@@ -1,0 +1,637 @@
+/* C/GMRES (Ohtsuka 2004) with condensed multiple shooting; see cgmres.h.
+ *
+ * Continuation: the KKT residual F(t) of the discretised problem is made to obey
+ * dF/dt = -zeta F. With a forward-difference step h the solution rate Udot solves
+ *
+ *   [F_u(t+h, x+h xdot, U+h Udot) - F_u(t+h, x+h xdot, U)] / h
+ *       = [(1 - h zeta) F_u(t, x, U) - F_u(t+h, x+h xdot, U)] / h,
+ *
+ * a linear system solved by matrix-free GMRES (k_max iterations at most).
+ *
+ * Multiple shooting (condensed): the predicted states X and costates L are continuation
+ * variables too. Their residuals F_x (state continuity) and F_l (costate recursion)
+ * are not driven to zero at once; the recursions that evaluate F_u at t+h are solved for
+ * X, L such that F_x(t+h) = (1 - h zeta) F_x(t), F_l(t+h) = (1 - h zeta) F_l(t), i.e.
+ * they also decay at rate zeta. GMRES still runs over U only. A measured state that
+ * departs from the prediction therefore enters as a residual F_x of the first stage and
+ * is absorbed over ~1/zeta instead of being propagated through the whole horizon at once.
+ *
+ * Single shooting: X and L are recomputed from U by the recursions with zero residual.
+ */
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "cgmres.h"
+#include "ftc_nmpc_dims.h"
+
+#define NX FTC_NX
+#define NV FTC_NV
+#define NP FTC_NP
+#define NU 4
+
+/* initial-horizon homotopy at reset: first horizon and number of geometric stages */
+#define FTC_HOMOTOPY_FIRST_S 0.005
+#define FTC_HOMOTOPY_STAGES 8
+
+enum { FN_F, FN_HXU, FN_PHIX, FN_HV0, FN_HV0JAC, FN_COUNT };
+
+struct ftc_nmpc {
+    ftc_nmpc_settings s;
+    int n;          /* grid points */
+    int dim;        /* n * NV, size of the GMRES unknown */
+    double t0;      /* time of the reset: horizon origin */
+    double t_prev;  /* time of the previous update */
+    double x_prev[NX];
+    int initialised;
+
+    double *U, *X, *L, *Udot;       /* solution and last solution rate */
+    double *P0, *P1, *Pa, *Pb;      /* parameters: previous/new update, at tau, at tau + h */
+    double *Fu, *Fx, *Fl;           /* residuals at (tau, x) */
+    double *Fu1;                    /* F_u of the rollout at (tau+h, x+h xdot, U) */
+    double *Fut, *Ut, *Xr, *Lr;     /* scratch for matrix-vector products */
+    double *V, *Hm, *cs, *sn, *g, *y, *b, *r;  /* GMRES */
+
+    /* casadi work */
+    const double* arg[16];
+    double* res[16];
+    long long int* iw;
+    double* w;
+    long long int sz_arg, sz_res;
+};
+
+/* ------------------------------------------------------------------ casadi glue */
+
+static void fn_work(int k, long long int* sa, long long int* sr, long long int* si, long long int* sw) {
+    switch (k) {
+        case FN_F: ftc_nmpc_f_work(sa, sr, si, sw); break;
+        case FN_HXU: ftc_nmpc_hxu_work(sa, sr, si, sw); break;
+        case FN_PHIX: ftc_nmpc_phix_work(sa, sr, si, sw); break;
+        case FN_HV0: ftc_nmpc_hv0_work(sa, sr, si, sw); break;
+        default: ftc_nmpc_hv0_jac_work(sa, sr, si, sw); break;
+    }
+}
+
+static void eval_f(ftc_nmpc* s, const double* x, const double* v, const double* p, double* xdot) {
+    s->arg[0] = x; s->arg[1] = v; s->arg[2] = p;
+    s->res[0] = xdot;
+    ftc_nmpc_f(s->arg, s->res, s->iw, s->w, 0);
+}
+
+static void eval_hxu(ftc_nmpc* s, const double* x, const double* v, const double* lmd, const double* p, double* hx,
+                     double* hv) {
+    s->arg[0] = x; s->arg[1] = v; s->arg[2] = lmd; s->arg[3] = p;
+    s->res[0] = hx; s->res[1] = hv;
+    ftc_nmpc_hxu(s->arg, s->res, s->iw, s->w, 0);
+}
+
+static void eval_phix(ftc_nmpc* s, const double* x, const double* p, double* phix) {
+    s->arg[0] = x; s->arg[1] = p;
+    s->res[0] = phix;
+    ftc_nmpc_phix(s->arg, s->res, s->iw, s->w, 0);
+}
+
+static void eval_hv0(ftc_nmpc* s, const double* x, const double* v, const double* p, double* hv, double* jac) {
+    s->arg[0] = x; s->arg[1] = v; s->arg[2] = p;
+    s->res[0] = hv;
+    ftc_nmpc_hv0(s->arg, s->res, s->iw, s->w, 0);
+    if (jac) {
+        s->res[0] = jac;
+        ftc_nmpc_hv0_jac(s->arg, s->res, s->iw, s->w, 0);
+    }
+}
+
+/* ------------------------------------------------------------------ small helpers */
+
+static double dot(const double* a, const double* b, int n) {
+    /* four independent partial sums: without -ffast-math the compiler may not reorder one
+     * sum, which would serialise every add on its latency */
+    double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+    int i = 0;
+    for (; i + 4 <= n; i += 4) {
+        s0 += a[i] * b[i];
+        s1 += a[i + 1] * b[i + 1];
+        s2 += a[i + 2] * b[i + 2];
+        s3 += a[i + 3] * b[i + 3];
+    }
+    for (; i < n; ++i) s0 += a[i] * b[i];
+    return (s0 + s1) + (s2 + s3);
+}
+
+static double norm(const double* a, int n) { return sqrt(dot(a, a, n)); }
+
+static int all_finite(const double* a, int n) {
+    for (int i = 0; i < n; ++i)
+        if (!isfinite(a[i])) return 0;
+    return 1;
+}
+
+static double horizon(const ftc_nmpc* s, double t) {
+    double el = t - s->t0;
+    if (el < 0.0) el = 0.0;
+    return s->s.horizon_initial_s + (s->s.horizon_final_s - s->s.horizon_initial_s) * (1.0 - exp(-s->s.horizon_growth_per_s * el));
+}
+
+static void fill_params(double* dst, const double* src, int rows) {
+    memcpy(dst, src, sizeof(double) * (size_t)rows * NP);
+}
+
+/* Initial guess of one stage: thrust u, dummy from the equality, mu from dH/du' = 0. */
+static void stage_guess(const ftc_nmpc* s, const double* u, double* v) {
+    double ubar = 0.5 * (s->s.thrust_max_n + s->s.thrust_min_n);
+    double half = 0.5 * (s->s.thrust_max_n - s->s.thrust_min_n);
+    for (int j = 0; j < NU; ++j) {
+        double uj = u[j];
+        double lo = s->s.thrust_min_n + 0.02 * half, hi = s->s.thrust_max_n - 0.02 * half;
+        if (!(uj > lo)) uj = lo;  /* also catches NaN */
+        if (uj > hi) uj = hi;
+        double d = half * half - (uj - ubar) * (uj - ubar);
+        v[j] = uj;
+        v[NU + j] = sqrt(d);
+        v[2 * NU + j] = 0.0;  /* set by the Newton solve; the weight r' is in the problem */
+    }
+}
+
+/* ------------------------------------------------------------------ recursions */
+
+/* Residuals of the current (U, X, L) at horizon T, state x0, parameters P. */
+static void residual(ftc_nmpc* s, double T, const double* x0, const double* P, const double* U, const double* X,
+                     const double* L, double* Fu, double* Fx, double* Fl) {
+    const int n = s->n;
+    const double dtau = T / n;
+    double xdot[NX], hx[NX];
+    for (int i = 0; i < n; ++i) {
+        const double* xi = i == 0 ? x0 : X + (i - 1) * NX;
+        eval_f(s, xi, U + i * NV, P + i * NP, xdot);
+        for (int j = 0; j < NX; ++j) Fx[i * NX + j] = xi[j] + dtau * xdot[j] - X[i * NX + j];
+        eval_hxu(s, xi, U + i * NV, L + i * NX, P + i * NP, hx, Fu + i * NV);
+        if (i > 0)
+            for (int j = 0; j < NX; ++j) Fl[(i - 1) * NX + j] = L[i * NX + j] + dtau * hx[j] - L[(i - 1) * NX + j];
+    }
+    eval_phix(s, X + (n - 1) * NX, P + n * NP, hx);
+    for (int j = 0; j < NX; ++j) Fl[(n - 1) * NX + j] = hx[j] - L[(n - 1) * NX + j];
+}
+
+/* States and costates that give residuals rx, rl (NULL: zero) for inputs U, and F_u there. */
+static void rollout(ftc_nmpc* s, double T, const double* x0, const double* P, const double* U, const double* rx,
+                    const double* rl, double* X, double* L, double* Fu) {
+    const int n = s->n;
+    const double dtau = T / n;
+    double xdot[NX], hx[NX];
+    for (int i = 0; i < n; ++i) {
+        const double* xi = i == 0 ? x0 : X + (i - 1) * NX;
+        eval_f(s, xi, U + i * NV, P + i * NP, xdot);
+        double* xn = X + i * NX;
+        for (int j = 0; j < NX; ++j) xn[j] = xi[j] + dtau * xdot[j];
+        if (rx)
+            for (int j = 0; j < NX; ++j) xn[j] -= rx[i * NX + j];
+    }
+    double* ln = L + (n - 1) * NX;
+    eval_phix(s, X + (n - 1) * NX, P + n * NP, ln);
+    if (rl)
+        for (int j = 0; j < NX; ++j) ln[j] -= rl[(n - 1) * NX + j];
+    for (int i = n - 1; i >= 0; --i) {
+        const double* xi = i == 0 ? x0 : X + (i - 1) * NX;
+        eval_hxu(s, xi, U + i * NV, L + i * NX, P + i * NP, hx, Fu + i * NV);
+        if (i > 0) {
+            double* lp = L + (i - 1) * NX;
+            for (int j = 0; j < NX; ++j) lp[j] = L[i * NX + j] + dtau * hx[j];
+            if (rl)
+                for (int j = 0; j < NX; ++j) lp[j] -= rl[(i - 1) * NX + j];
+        }
+    }
+}
+
+/* ------------------------------------------------------------------ GMRES */
+
+/* Context of the operator A v = [F_u(rollout at U + h v) - Fu1] / h. */
+typedef struct {
+    double T;
+    const double* x0;
+    const double* P;
+    const double* rx;
+    const double* rl;
+} op_ctx;
+
+static void apply_op(ftc_nmpc* s, const op_ctx* c, const double* v, double* out) {
+    const int dim = s->dim;
+    const double h = s->s.fd_step;
+    for (int i = 0; i < dim; ++i) s->Ut[i] = s->U[i] + h * v[i];
+    rollout(s, c->T, c->x0, c->P, s->Ut, c->rx, c->rl, s->Xr, s->Lr, s->Fut);
+    for (int i = 0; i < dim; ++i) out[i] = (s->Fut[i] - s->Fu1[i]) / h;
+}
+
+/* Solve A x = b (b in s->b) from the initial guess in x; returns iterations, sets *rel_res. */
+static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double* rel_res) {
+    const int dim = s->dim, kmax = s->s.gmres_max_iterations;
+    double* V = s->V;
+    double* H = s->Hm; /* (kmax+1) x kmax, column k at H + k*(kmax+1) */
+    apply_op(s, c, x, s->r);
+    for (int i = 0; i < dim; ++i) s->r[i] = s->b[i] - s->r[i];
+    double bnorm = norm(s->b, dim);
+    double beta = norm(s->r, dim);
+    *rel_res = bnorm > 0.0 ? beta / bnorm : 0.0;
+    if (!(beta > 0.0) || !isfinite(beta)) return 0;
+    for (int i = 0; i < dim; ++i) V[i] = s->r[i] / beta;
+    memset(s->g, 0, sizeof(double) * (size_t)(kmax + 1));
+    s->g[0] = beta;
+    int k = 0;
+    for (; k < kmax; ++k) {
+        double* vk1 = V + (k + 1) * dim;
+        double* hk = H + k * (kmax + 1);
+        apply_op(s, c, V + k * dim, vk1);
+        for (int j = 0; j <= k; ++j) { /* modified Gram-Schmidt */
+            double hjk = dot(vk1, V + j * dim, dim);
+            hk[j] = hjk;
+            const double* vj = V + j * dim;
+            for (int i = 0; i < dim; ++i) vk1[i] -= hjk * vj[i];
+        }
+        double hn = norm(vk1, dim);
+        hk[k + 1] = hn;
+        if (hn > 0.0)
+            for (int i = 0; i < dim; ++i) vk1[i] /= hn;
+        for (int j = 0; j < k; ++j) { /* previous Givens rotations */
+            double a = hk[j], bb = hk[j + 1];
+            hk[j] = s->cs[j] * a + s->sn[j] * bb;
+            hk[j + 1] = -s->sn[j] * a + s->cs[j] * bb;
+        }
+        double den = hypot(hk[k], hk[k + 1]);
+        if (den > 0.0) {
+            s->cs[k] = hk[k] / den;
+            s->sn[k] = hk[k + 1] / den;
+        } else {
+            s->cs[k] = 1.0;
+            s->sn[k] = 0.0;
+        }
+        hk[k] = den;
+        hk[k + 1] = 0.0;
+        s->g[k + 1] = -s->sn[k] * s->g[k];
+        s->g[k] = s->cs[k] * s->g[k];
+        *rel_res = bnorm > 0.0 ? fabs(s->g[k + 1]) / bnorm : 0.0;
+        if (hn == 0.0 || *rel_res <= s->s.gmres_tolerance) {
+            ++k;
+            break;
+        }
+    }
+    /* back substitution H y = g on the k x k triangle */
+    for (int i = k - 1; i >= 0; --i) {
+        double acc = s->g[i];
+        for (int j = i + 1; j < k; ++j) acc -= H[j * (kmax + 1) + i] * s->y[j];
+        double d = H[i * (kmax + 1) + i];
+        s->y[i] = d != 0.0 ? acc / d : 0.0;
+    }
+    for (int j = 0; j < k; ++j) {
+        const double* vj = V + j * dim;
+        for (int i = 0; i < dim; ++i) x[i] += s->y[j] * vj[i];
+    }
+    return k;
+}
+
+/* ------------------------------------------------------------------ continuation */
+
+/* One continuation step from tau to tau + dt at state xs moving at xsdot, parameters
+ * Pa at tau and Pb at tau + h. Returns the GMRES iterations. */
+static int continuation_step(ftc_nmpc* s, double tau, const double* xs, const double* xsdot, double dt, double* rel_res) {
+    const int dim = s->dim, nxa = s->n * NX;
+    const double h = s->s.fd_step, zeta = s->s.stabilization_per_s;
+    const double T = horizon(s, tau), Th = horizon(s, tau + h);
+    double x1[NX];
+    for (int j = 0; j < NX; ++j) x1[j] = xs[j] + h * xsdot[j];
+    op_ctx c = {Th, x1, s->Pb, NULL, NULL};
+
+    if (s->s.multiple_shooting) {
+        residual(s, T, xs, s->Pa, s->U, s->X, s->L, s->Fu, s->Fx, s->Fl);
+        for (int i = 0; i < nxa; ++i) {
+            s->Fx[i] *= 1.0 - h * zeta;
+            s->Fl[i] *= 1.0 - h * zeta;
+        }
+        c.rx = s->Fx;
+        c.rl = s->Fl;
+    } else {
+        rollout(s, T, xs, s->Pa, s->U, NULL, NULL, s->X, s->L, s->Fu);
+    }
+    rollout(s, Th, x1, s->Pb, s->U, c.rx, c.rl, s->Xr, s->Lr, s->Fu1);
+    for (int i = 0; i < dim; ++i) s->b[i] = ((1.0 - h * zeta) * s->Fu[i] - s->Fu1[i]) / h;
+
+    int it = gmres(s, &c, s->Udot, rel_res);
+
+    if (s->s.multiple_shooting) {
+        /* X, L at tau + h that keep their residuals decaying, with U + h Udot */
+        for (int i = 0; i < dim; ++i) s->Ut[i] = s->U[i] + h * s->Udot[i];
+        rollout(s, Th, x1, s->Pb, s->Ut, c.rx, c.rl, s->Xr, s->Lr, s->Fut);
+        for (int i = 0; i < nxa; ++i) {
+            s->X[i] += dt * (s->Xr[i] - s->X[i]) / h;
+            s->L[i] += dt * (s->Lr[i] - s->L[i]) / h;
+        }
+    }
+    for (int i = 0; i < dim; ++i) s->U[i] += dt * s->Udot[i];
+    return it;
+}
+
+/* ------------------------------------------------------------------ dense Newton (12 x 12) */
+
+static int lu_solve(double* A, double* b, int n) {
+    /* Gaussian elimination with partial pivoting, A row-major n x n, b overwritten by x. */
+    for (int k = 0; k < n; ++k) {
+        int piv = k;
+        for (int i = k + 1; i < n; ++i)
+            if (fabs(A[i * n + k]) > fabs(A[piv * n + k])) piv = i;
+        if (A[piv * n + k] == 0.0) return -1;
+        if (piv != k) {
+            for (int j = 0; j < n; ++j) {
+                double t = A[k * n + j]; A[k * n + j] = A[piv * n + j]; A[piv * n + j] = t;
+            }
+            double t = b[k]; b[k] = b[piv]; b[piv] = t;
+        }
+        for (int i = k + 1; i < n; ++i) {
+            double f = A[i * n + k] / A[k * n + k];
+            for (int j = k; j < n; ++j) A[i * n + j] -= f * A[k * n + j];
+            b[i] -= f * b[k];
+        }
+    }
+    for (int i = n - 1; i >= 0; --i) {
+        double acc = b[i];
+        for (int j = i + 1; j < n; ++j) acc -= A[i * n + j] * b[j];
+        b[i] = acc / A[i * n + i];
+    }
+    return 0;
+}
+
+/* Zero-horizon optimality H_v(x0, v, phi_x(x0)) = 0 by damped Newton; v in/out. */
+static double stage_newton(ftc_nmpc* s, const double* x0, const double* p, double* v) {
+    double hv[NV], jac[NV * NV], a[NV * NV], step[NV], trial[NV], hv_t[NV];
+    eval_hv0(s, x0, v, p, hv, NULL);
+    double fn = norm(hv, NV);
+    for (int it = 0; it < s->s.newton_iterations && fn > s->s.newton_tolerance; ++it) {
+        eval_hv0(s, x0, v, p, hv, jac);
+        /* casadi stores dense matrices column-major: transpose into row-major */
+        for (int i = 0; i < NV; ++i)
+            for (int j = 0; j < NV; ++j) a[i * NV + j] = jac[j * NV + i];
+        for (int i = 0; i < NV; ++i) step[i] = -hv[i];
+        if (lu_solve(a, step, NV) != 0) break;
+        double alpha = 1.0, fn_t = fn;
+        for (int ls = 0; ls < 30; ++ls, alpha *= 0.5) {
+            for (int i = 0; i < NV; ++i) trial[i] = v[i] + alpha * step[i];
+            eval_hv0(s, x0, trial, p, hv_t, NULL);
+            fn_t = norm(hv_t, NV);
+            if (isfinite(fn_t) && fn_t < (1.0 - 1e-4 * alpha) * fn) break;
+        }
+        if (!(fn_t < fn)) break;
+        memcpy(v, trial, sizeof trial);
+        fn = fn_t;
+    }
+    return fn;
+}
+
+/* Newton-GMRES on the whole horizon: F_u(rollout(U)) = 0 at horizon T (single shooting form). */
+static double horizon_newton(ftc_nmpc* s, double T, const double* x0, int iterations, double tol, int* total_it) {
+    const int dim = s->dim;
+    double rel;
+    rollout(s, T, x0, s->Pa, s->U, NULL, NULL, s->X, s->L, s->Fu1);
+    double fn = norm(s->Fu1, dim);
+    op_ctx c = {T, x0, s->Pa, NULL, NULL};
+    for (int it = 0; it < iterations && fn > tol; ++it) {
+        for (int i = 0; i < dim; ++i) {
+            s->b[i] = -s->Fu1[i];
+            s->Udot[i] = 0.0;
+        }
+        *total_it += gmres(s, &c, s->Udot, &rel);
+        /* backtracking on ||F_u|| */
+        double alpha = 1.0, fn_t = fn;
+        for (int ls = 0; ls < 20; ++ls, alpha *= 0.5) {
+            for (int i = 0; i < dim; ++i) s->Ut[i] = s->U[i] + alpha * s->Udot[i];
+            rollout(s, T, x0, s->Pa, s->Ut, NULL, NULL, s->Xr, s->Lr, s->Fut);
+            fn_t = norm(s->Fut, dim);
+            if (isfinite(fn_t) && fn_t < (1.0 - 1e-4 * alpha) * fn) break;
+        }
+        if (!(fn_t < fn)) break;
+        memcpy(s->U, s->Ut, sizeof(double) * (size_t)dim);
+        memcpy(s->Fu1, s->Fut, sizeof(double) * (size_t)dim);
+        fn = fn_t;
+    }
+    rollout(s, T, x0, s->Pa, s->U, NULL, NULL, s->X, s->L, s->Fu1);
+    memset(s->Udot, 0, sizeof(double) * (size_t)dim);
+    return fn;
+}
+
+/* ------------------------------------------------------------------ reporting */
+
+static void report(ftc_nmpc* s, double t, const double* x, double* u_out, double* info) {
+    const int dim = s->dim, nxa = s->n * NX;
+    const double T = horizon(s, t);
+    residual(s, T, x, s->P1, s->U, s->X, s->L, s->Fu, s->Fx, s->Fl);
+    double fu = norm(s->Fu, dim), fx = norm(s->Fx, nxa), fl = norm(s->Fl, nxa);
+    double c2 = 0.0;
+    for (int i = 0; i < s->n; ++i)
+        for (int j = 0; j < NU; ++j) c2 += s->Fu[i * NV + 2 * NU + j] * s->Fu[i * NV + 2 * NU + j];
+    info[FTC_INFO_RESIDUAL] = sqrt(fu * fu + fx * fx + fl * fl);
+    info[FTC_INFO_RESIDUAL_U] = fu;
+    info[FTC_INFO_RESIDUAL_X] = fx;
+    info[FTC_INFO_RESIDUAL_L] = fl;
+    info[FTC_INFO_CONSTRAINT] = sqrt(c2);
+    info[FTC_INFO_HORIZON_S] = T;
+    for (int j = 0; j < NU; ++j) {
+        double uj = s->U[j];
+        if (uj < s->s.thrust_min_n) uj = s->s.thrust_min_n;
+        if (uj > s->s.thrust_max_n) uj = s->s.thrust_max_n;
+        u_out[j] = uj;
+    }
+}
+
+static int solution_finite(const ftc_nmpc* s) {
+    return all_finite(s->U, s->dim) && all_finite(s->X, s->n * NX) && all_finite(s->L, s->n * NX);
+}
+
+/* ------------------------------------------------------------------ public */
+
+int ftc_nmpc_sizes(int* nx, int* nv, int* np) {
+    *nx = NX;
+    *nv = NV;
+    *np = NP;
+    return 0;
+}
+
+ftc_nmpc* ftc_nmpc_create(const ftc_nmpc_settings* settings) {
+    if (settings->grid_points < 1 || settings->gmres_max_iterations < 1 || settings->steps_per_period < 1) return NULL;
+    ftc_nmpc* s = (ftc_nmpc*)calloc(1, sizeof(ftc_nmpc));
+    if (!s) return NULL;
+    s->s = *settings;
+    const int n = settings->grid_points, kmax = settings->gmres_max_iterations;
+    s->n = n;
+    s->dim = n * NV;
+    const size_t dim = (size_t)s->dim, nxa = (size_t)n * NX, npa = (size_t)(n + 1) * NP;
+    double** bufs[] = {&s->U, &s->Udot, &s->Fu, &s->Fu1, &s->Fut, &s->Ut, &s->b, &s->r};
+    for (size_t k = 0; k < sizeof bufs / sizeof bufs[0]; ++k) *bufs[k] = (double*)calloc(dim, sizeof(double));
+    double** sbufs[] = {&s->X, &s->L, &s->Fx, &s->Fl, &s->Xr, &s->Lr};
+    for (size_t k = 0; k < sizeof sbufs / sizeof sbufs[0]; ++k) *sbufs[k] = (double*)calloc(nxa, sizeof(double));
+    double** pbufs[] = {&s->P0, &s->P1, &s->Pa, &s->Pb};
+    for (size_t k = 0; k < sizeof pbufs / sizeof pbufs[0]; ++k) *pbufs[k] = (double*)calloc(npa, sizeof(double));
+    s->V = (double*)calloc((size_t)(kmax + 1) * dim, sizeof(double));
+    s->Hm = (double*)calloc((size_t)(kmax + 1) * (size_t)kmax, sizeof(double));
+    s->cs = (double*)calloc((size_t)kmax + 1, sizeof(double));
+    s->sn = (double*)calloc((size_t)kmax + 1, sizeof(double));
+    s->g = (double*)calloc((size_t)kmax + 1, sizeof(double));
+    s->y = (double*)calloc((size_t)kmax + 1, sizeof(double));
+    long long int sa = 0, sr = 0, si = 0, sw = 0, ma = 0, mr = 0, mi = 1, mw = 1;
+    for (int k = 0; k < FN_COUNT; ++k) {
+        fn_work(k, &sa, &sr, &si, &sw);
+        if (sa > ma) ma = sa;
+        if (sr > mr) mr = sr;
+        if (si > mi) mi = si;
+        if (sw > mw) mw = sw;
+    }
+    s->iw = (long long int*)calloc((size_t)mi, sizeof(long long int));
+    s->w = (double*)calloc((size_t)mw, sizeof(double));
+    int ok = ma <= 16 && mr <= 16 && s->iw && s->w && s->V && s->Hm && s->cs && s->sn && s->g && s->y;
+    for (size_t k = 0; k < sizeof bufs / sizeof bufs[0]; ++k) ok = ok && *bufs[k];
+    for (size_t k = 0; k < sizeof sbufs / sizeof sbufs[0]; ++k) ok = ok && *sbufs[k];
+    for (size_t k = 0; k < sizeof pbufs / sizeof pbufs[0]; ++k) ok = ok && *pbufs[k];
+    if (!ok) {
+        ftc_nmpc_destroy(s);
+        return NULL;
+    }
+    return s;
+}
+
+void ftc_nmpc_destroy(ftc_nmpc* s) {
+    if (!s) return;
+    double* all[] = {s->U, s->Udot, s->Fu, s->Fu1, s->Fut, s->Ut, s->b, s->r, s->X, s->L, s->Fx, s->Fl,
+                     s->Xr, s->Lr, s->P0, s->P1, s->Pa, s->Pb, s->V, s->Hm, s->cs, s->sn, s->g, s->y, s->w};
+    for (size_t k = 0; k < sizeof all / sizeof all[0]; ++k) free(all[k]);
+    free(s->iw);
+    free(s);
+}
+
+int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* params, double* u_out, double* info) {
+    const int n = s->n;
+    memset(info, 0, sizeof(double) * FTC_INFO_SIZE);
+    s->t0 = t0;
+    s->t_prev = t0;
+    memcpy(s->x_prev, x0, sizeof(double) * NX);
+    fill_params(s->P0, params, n + 1);
+    fill_params(s->P1, params, n + 1);
+    fill_params(s->Pa, params, n + 1);
+
+    /* zero-horizon Newton from the thrust reference */
+    double v[NV];
+    stage_guess(s, params + 13, v);
+    stage_newton(s, x0, params, v);
+    double lam[NX];
+    eval_phix(s, x0, params + n * NP, lam);
+    for (int i = 0; i < n; ++i) {
+        memcpy(s->U + i * NV, v, sizeof v);
+        memcpy(s->X + i * NX, x0, sizeof(double) * NX);
+        memcpy(s->L + i * NX, lam, sizeof lam);
+    }
+    memset(s->Udot, 0, sizeof(double) * (size_t)s->dim);
+    int it = 0;
+    const double T = horizon(s, t0);
+    if (T > 0.0) {
+        /* homotopy in the horizon length: Newton at geometrically growing T up to T(t0),
+         * each from the previous solution (the zero-horizon one first) */
+        double Tk = T < FTC_HOMOTOPY_FIRST_S ? T : FTC_HOMOTOPY_FIRST_S;
+        const double ratio = pow(T / Tk, 1.0 / FTC_HOMOTOPY_STAGES);
+        for (int k = 0; k <= FTC_HOMOTOPY_STAGES; ++k, Tk *= ratio) {
+            if (Tk > T || k == FTC_HOMOTOPY_STAGES) Tk = T;
+            horizon_newton(s, Tk, x0, s->s.newton_iterations, s->s.newton_tolerance, &it);
+            if (Tk >= T) break;
+        }
+    }
+    info[FTC_INFO_GMRES_ITERATIONS] = it;
+    s->initialised = solution_finite(s);
+    report(s, t0, x0, u_out, info);
+    return s->initialised ? FTC_OK : FTC_NONFINITE;
+}
+
+int ftc_nmpc_newton(ftc_nmpc* s, double t, const double* x, int iterations, double tolerance, double* info) {
+    double u[NU];
+    memset(info, 0, sizeof(double) * FTC_INFO_SIZE);
+    fill_params(s->Pa, s->P1, s->n + 1);
+    int it = 0;
+    horizon_newton(s, horizon(s, t), x, iterations, tolerance, &it);
+    info[FTC_INFO_GMRES_ITERATIONS] = it;
+    report(s, t, x, u, info);
+    return solution_finite(s) ? FTC_OK : FTC_NONFINITE;
+}
+
+int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params, double* u_out, double* info) {
+    const int n = s->n, npa = (n + 1) * NP;
+    memset(info, 0, sizeof(double) * FTC_INFO_SIZE);
+    if (!s->initialised) return FTC_NONFINITE;
+    const double elapsed = t - s->t_prev;
+    if (elapsed < 0.0) return FTC_BAD_TIME;
+    if (elapsed > s->s.max_gap_s) {
+        int rc = ftc_nmpc_reset(s, t, x, params, u_out, info);
+        return rc == FTC_OK ? FTC_GAP : rc;
+    }
+    fill_params(s->P1, params, n + 1);
+    int steps = s->s.steps_per_period;
+    if (elapsed > 0.0 && s->s.nominal_step_s > 0.0) {
+        int need = (int)ceil(elapsed / s->s.nominal_step_s - 1e-9);
+        if (need > steps) steps = need;
+    }
+    int total = 0;
+    double rel = 0.0;
+    if (elapsed > 0.0) {
+        const double dt = elapsed / steps, h = s->s.fd_step;
+        double xs[NX], xsdot[NX];
+        for (int j = 0; j < NX; ++j) xsdot[j] = (x[j] - s->x_prev[j]) / elapsed;
+        for (int k = 0; k < steps; ++k) {
+            const double wa = (double)k / steps, wb = wa + h / elapsed;
+            for (int j = 0; j < NX; ++j) xs[j] = s->x_prev[j] + wa * (x[j] - s->x_prev[j]);
+            for (int i = 0; i < npa; ++i) {
+                const double d = s->P1[i] - s->P0[i];
+                s->Pa[i] = s->P0[i] + wa * d;
+                s->Pb[i] = s->P0[i] + wb * d;
+            }
+            total += continuation_step(s, s->t_prev + k * dt, xs, xsdot, dt, &rel);
+        }
+    }
+    s->t_prev = t;
+    memcpy(s->x_prev, x, sizeof(double) * NX);
+    fill_params(s->P0, s->P1, n + 1);
+    info[FTC_INFO_GMRES_ITERATIONS] = total;
+    info[FTC_INFO_GMRES_RESIDUAL] = rel;
+    info[FTC_INFO_STEPS] = elapsed > 0.0 ? steps : 0;
+    if (!solution_finite(s)) {
+        s->initialised = 0;
+        return FTC_NONFINITE;
+    }
+    report(s, t, x, u_out, info);
+    if (s->s.corrector_iterations > 0 && s->s.corrector_threshold > 0.0 &&
+        !(info[FTC_INFO_RESIDUAL] <= s->s.corrector_threshold)) {
+        /* the continuation lost the solution: Newton-GMRES back onto it at (t, x) */
+        fill_params(s->Pa, s->P1, n + 1);
+        int it = 0;
+        horizon_newton(s, horizon(s, t), x, s->s.corrector_iterations, 0.0, &it);
+        double keep_it = info[FTC_INFO_GMRES_ITERATIONS] + it, keep_rel = info[FTC_INFO_GMRES_RESIDUAL];
+        report(s, t, x, u_out, info);
+        info[FTC_INFO_GMRES_ITERATIONS] = keep_it;
+        info[FTC_INFO_GMRES_RESIDUAL] = keep_rel;
+        info[FTC_INFO_STEPS] = steps;
+        info[FTC_INFO_CORRECTOR] = s->s.corrector_iterations;
+    }
+    if (!all_finite(info, FTC_INFO_SIZE)) {
+        s->initialised = 0;
+        return FTC_NONFINITE;
+    }
+    return FTC_OK;
+}
+
+void ftc_nmpc_get_solution(const ftc_nmpc* s, double* U, double* X, double* L) {
+    memcpy(U, s->U, sizeof(double) * (size_t)s->dim);
+    memcpy(X, s->X, sizeof(double) * (size_t)s->n * NX);
+    memcpy(L, s->L, sizeof(double) * (size_t)s->n * NX);
+}
+
+void ftc_nmpc_set_solution(ftc_nmpc* s, const double* U, const double* X, const double* L) {
+    memcpy(s->U, U, sizeof(double) * (size_t)s->dim);
+    memcpy(s->X, X, sizeof(double) * (size_t)s->n * NX);
+    memcpy(s->L, L, sizeof(double) * (size_t)s->n * NX);
+    memset(s->Udot, 0, sizeof(double) * (size_t)s->dim);
+    s->initialised = solution_finite(s);
+}
+
+void ftc_nmpc_residual(ftc_nmpc* s, double t, const double* x, const double* params, double* Fu, double* Fx, double* Fl) {
+    residual(s, horizon(s, t), x, params, s->U, s->X, s->L, Fu, Fx, Fl);
+}

@@ -1,0 +1,209 @@
+"""The loaded C/GMRES solver: a thin ctypes wrapper around ``cgmres.c``.
+
+All buffers are allocated once; a control update is one C call
+(:meth:`CgmresSolver.update`) that takes the measured state and the parameter rows and
+writes the thrusts and the figures of :data:`INFO_FIELDS`.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from pathlib import Path
+
+import numpy as np
+
+from companion.config import Solver, Vehicle
+
+from .problem import PARAMETER_SIZE, STAGE_SIZE, STATE_SIZE
+
+__all__ = ["INFO_FIELDS", "STATUS_TEXT", "CgmresSolver", "solver_settings"]
+
+#: names of the figures the C solver reports after every update (cgmres.h FTC_INFO_*)
+INFO_FIELDS = (
+    "residual",
+    "residual_u",
+    "residual_x",
+    "residual_lambda",
+    "constraint",
+    "gmres_iterations",
+    "gmres_relative_residual",
+    "horizon_s",
+    "steps",
+    "corrector_iterations",
+)
+STATUS_OK = 0
+STATUS_TEXT = {
+    0: "ok",
+    -1: "solution not finite",
+    -2: "time went backwards",
+    -3: "out of memory",
+    -4: "update after a long gap: solver re-initialised",
+}
+
+
+class _Settings(ctypes.Structure):
+    """Mirror of ftc_nmpc_settings in cgmres.h (same order)."""
+
+    _fields_ = [
+        ("horizon_final_s", ctypes.c_double),
+        ("horizon_initial_s", ctypes.c_double),
+        ("horizon_growth_per_s", ctypes.c_double),
+        ("stabilization_per_s", ctypes.c_double),
+        ("fd_step", ctypes.c_double),
+        ("gmres_tolerance", ctypes.c_double),
+        ("newton_tolerance", ctypes.c_double),
+        ("nominal_step_s", ctypes.c_double),
+        ("max_gap_s", ctypes.c_double),
+        ("thrust_min_n", ctypes.c_double),
+        ("thrust_max_n", ctypes.c_double),
+        ("grid_points", ctypes.c_int),
+        ("gmres_max_iterations", ctypes.c_int),
+        ("steps_per_period", ctypes.c_int),
+        ("newton_iterations", ctypes.c_int),
+        ("multiple_shooting", ctypes.c_int),
+        ("corrector_iterations", ctypes.c_int),
+        ("corrector_threshold", ctypes.c_double),
+    ]
+
+
+def solver_settings(solver: Solver, vehicle: Vehicle, sampling_period_s: float) -> _Settings:
+    """The C settings for ``solver`` at the control period ``sampling_period_s``."""
+    return _Settings(
+        horizon_final_s=solver.horizon_final_s,
+        horizon_initial_s=solver.horizon_initial_s,
+        horizon_growth_per_s=solver.horizon_growth_per_s,
+        stabilization_per_s=solver.stabilization_per_s,
+        fd_step=solver.finite_difference_step,
+        gmres_tolerance=solver.gmres_tolerance,
+        newton_tolerance=solver.initial_newton_tolerance,
+        nominal_step_s=sampling_period_s / solver.steps_per_period,
+        max_gap_s=solver.max_update_gap_s,
+        thrust_min_n=vehicle.thrust_min_n,
+        thrust_max_n=vehicle.thrust_max_n,
+        grid_points=solver.grid_points,
+        gmres_max_iterations=solver.gmres_max_iterations,
+        steps_per_period=solver.steps_per_period,
+        newton_iterations=solver.initial_newton_iterations,
+        multiple_shooting=1 if solver.shooting == "multiple" else 0,
+        corrector_iterations=solver.corrector_iterations,
+        corrector_threshold=solver.corrector_threshold,
+    )
+
+
+_P = ctypes.c_void_p
+_D = ctypes.c_double
+_I = ctypes.c_int
+
+_SIGNATURES = {
+    "ftc_nmpc_sizes": (_I, [_P, _P, _P]),
+    "ftc_nmpc_create": (_P, [ctypes.POINTER(_Settings)]),
+    "ftc_nmpc_destroy": (None, [_P]),
+    "ftc_nmpc_reset": (_I, [_P, _D, _P, _P, _P, _P]),
+    "ftc_nmpc_update": (_I, [_P, _D, _P, _P, _P, _P]),
+    "ftc_nmpc_newton": (_I, [_P, _D, _P, _I, _D, _P]),
+    "ftc_nmpc_get_solution": (None, [_P, _P, _P, _P]),
+    "ftc_nmpc_set_solution": (None, [_P, _P, _P, _P]),
+    "ftc_nmpc_residual": (None, [_P, _D, _P, _P, _P, _P, _P]),
+}
+
+
+def _load(path: Path) -> ctypes.CDLL:
+    lib = ctypes.CDLL(str(path))
+    for name, (res, args) in _SIGNATURES.items():
+        fn = getattr(lib, name)
+        fn.restype = res
+        fn.argtypes = args
+    sizes = [ctypes.c_int() for _ in range(3)]
+    lib.ftc_nmpc_sizes(*[ctypes.addressof(s) for s in sizes])
+    got = tuple(s.value for s in sizes)
+    if got != (STATE_SIZE, STAGE_SIZE, PARAMETER_SIZE):
+        raise RuntimeError(f"{path}: solver dimensions {got} do not match the problem {STATE_SIZE, STAGE_SIZE, PARAMETER_SIZE}")
+    return lib
+
+
+class CgmresSolver:
+    """One C/GMRES solver instance in a compiled library (not thread-safe: one caller).
+
+    Args:
+        library: path of the shared library built by :func:`codegen.build_solver_library`.
+        settings: from :func:`solver_settings`.
+    """
+
+    def __init__(self, library: Path, settings: _Settings):
+        self._lib = _load(library)
+        self.grid_points = settings.grid_points
+        self._settings = settings
+        handle = self._lib.ftc_nmpc_create(ctypes.byref(settings))
+        if not handle:
+            raise MemoryError("ftc_nmpc_create failed (invalid settings or out of memory)")
+        self._handle = handle
+        n = self.grid_points
+        self._x = np.zeros(STATE_SIZE)
+        self._params = np.zeros((n + 1, PARAMETER_SIZE))
+        self._u = np.zeros(4)
+        self._info = np.zeros(len(INFO_FIELDS))
+        self._ptr = {k: getattr(self, k).ctypes.data for k in ("_x", "_params", "_u", "_info")}
+
+    def __del__(self):
+        handle = getattr(self, "_handle", None)
+        if handle:
+            self._lib.ftc_nmpc_destroy(handle)
+            self._handle = None
+
+    # -- per-cycle calls: arguments are copied into preallocated buffers ----------
+    def reset(self, t0: float, x0: np.ndarray, params: np.ndarray) -> int:
+        """Initial solution at (t0, x0); params (N+1, 19). Returns the C status."""
+        self._x[:] = x0
+        self._params[:] = params
+        p = self._ptr
+        return self._lib.ftc_nmpc_reset(self._handle, t0, p["_x"], p["_params"], p["_u"], p["_info"])
+
+    def update(self, t: float, x: np.ndarray, params: np.ndarray) -> int:
+        """One control update at (t, x); params (N+1, 19) or (19,) for all rows."""
+        self._x[:] = x
+        self._params[:] = params
+        p = self._ptr
+        return self._lib.ftc_nmpc_update(self._handle, t, p["_x"], p["_params"], p["_u"], p["_info"])
+
+    def newton(self, t: float, x: np.ndarray, iterations: int, tolerance: float) -> int:
+        """Newton-GMRES on the whole horizon at (t, x) with the last parameters."""
+        self._x[:] = x
+        p = self._ptr
+        return self._lib.ftc_nmpc_newton(self._handle, t, p["_x"], int(iterations), float(tolerance), p["_info"])
+
+    @property
+    def thrust_n(self) -> np.ndarray:
+        """First-stage thrusts of the last call, clipped to [u_min, u_max] (a view)."""
+        return self._u
+
+    @property
+    def info(self) -> np.ndarray:
+        """Figures of the last call, in the order of :data:`INFO_FIELDS` (a view)."""
+        return self._info
+
+    # -- inspection ---------------------------------------------------------------
+    def solution(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Copies of (U (N, 12), X (N, 13) = x_1..x_N, L (N, 13) = lambda_1..lambda_N)."""
+        n = self.grid_points
+        u = np.zeros((n, STAGE_SIZE))
+        x = np.zeros((n, STATE_SIZE))
+        lmd = np.zeros((n, STATE_SIZE))
+        self._lib.ftc_nmpc_get_solution(self._handle, u.ctypes.data, x.ctypes.data, lmd.ctypes.data)
+        return u, x, lmd
+
+    def set_solution(self, u: np.ndarray, x: np.ndarray, lmd: np.ndarray) -> None:
+        """Overwrite the solution (e.g. a warm start from elsewhere)."""
+        n = self.grid_points
+        bufs = [np.ascontiguousarray(a, dtype=float).reshape(n, k) for a, k in ((u, STAGE_SIZE), (x, STATE_SIZE), (lmd, STATE_SIZE))]
+        self._lib.ftc_nmpc_set_solution(self._handle, *[b.ctypes.data for b in bufs])
+
+    def residual(self, t: float, x: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """KKT residual (F_u (N, 12), F_x (N, 13), F_lambda (N, 13)) of the current solution."""
+        n = self.grid_points
+        xb = np.ascontiguousarray(x, dtype=float)
+        pb = np.ascontiguousarray(np.broadcast_to(params, (n + 1, PARAMETER_SIZE)), dtype=float)
+        fu = np.zeros((n, STAGE_SIZE))
+        fx = np.zeros((n, STATE_SIZE))
+        fl = np.zeros((n, STATE_SIZE))
+        self._lib.ftc_nmpc_residual(self._handle, t, xb.ctypes.data, pb.ctypes.data, fu.ctypes.data, fx.ctypes.data, fl.ctypes.data)
+        return fu, fx, fl
