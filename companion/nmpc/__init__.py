@@ -230,9 +230,11 @@ class NmpcController:
         x = np.asarray(x, dtype=float)
         if x.shape != (model.STATE_SIZE,):
             raise ValueError(f"state must have {model.STATE_SIZE} elements, got shape {x.shape}")
+        if not np.all(np.isfinite(x)):
+            return False
         self._x[:] = x
         qn = math.sqrt(float(self._x[9:13] @ self._x[9:13]))
-        if qn > 0.0 and math.isfinite(qn):
+        if qn > 0.0:
             self._x[9:13] /= qn
             return True
         return False

@@ -1,0 +1,41 @@
+"""Shared, session-scoped fixtures (keep generic: other suites add theirs here)."""
+
+from __future__ import annotations
+
+import pytest
+
+from companion.config import load_controller, load_solver, load_vehicle
+
+
+@pytest.fixture(scope="session")
+def vehicle():
+    """The packaged vehicle (Table I)."""
+    return load_vehicle()
+
+
+@pytest.fixture(scope="session")
+def controller_config():
+    """The packaged controller configuration (Table II weights, eq. 11 penalty)."""
+    return load_controller()
+
+
+@pytest.fixture(scope="session")
+def solver_config():
+    """The packaged NMPC solver configuration (Table III and safeguards)."""
+    return load_solver()
+
+
+@pytest.fixture(scope="session")
+def nmpc_build(vehicle, controller_config):
+    """The compiled NMPC library for the packaged configuration, built (or loaded) once."""
+    from companion.nmpc.codegen import build_solver_library
+
+    return build_solver_library(vehicle, controller_config)
+
+
+@pytest.fixture
+def nmpc(nmpc_build, vehicle, controller_config, solver_config):
+    """A fresh NMPC controller on the session's library (construction does not compile)."""
+    from companion.nmpc import NmpcController
+
+    return NmpcController(nmpc_build, vehicle, controller_config, solver_config)

@@ -1,0 +1,216 @@
+"""Compiled C/GMRES NMPC (issue 4): derivatives, compiled residual, closed loop, direct solve, cache."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from companion import model
+from companion.nmpc import CompilerNotFoundError, NmpcController, NmpcParameters
+from companion.nmpc.codegen import build_solver_library
+from companion.nmpc.problem import PARAMETER_SIZE, build_problem, discretised_nlp
+from companion.rotations import quaternion_from_euler
+
+RNG = np.random.default_rng(20261213)
+
+
+def _random_point(vehicle):
+    x = model.hover_state(RNG.normal(0, 0.1, 3))
+    x[3:9] = RNG.normal(0, 0.5, 6)
+    x[6:9] += (4.2, -4.3, 0.1)  # rates near the gyro limit: the penalty's steep part contributes
+    x[9:13] = quaternion_from_euler(*RNG.normal(0, 0.3, 3))
+    v = np.concatenate([RNG.uniform(1, 9, 4), RNG.uniform(0.5, 4, 4), RNG.uniform(0.01, 1, 4)])
+    lmd = RNG.normal(0, 50, 13)
+    p = np.concatenate([RNG.uniform(0.3, 1, 4), RNG.normal(0, 0.1, 6), RNG.normal(0, 1, 3), RNG.uniform(1, 4, 4), [0.02], [1000.0]])
+    return x, v, lmd, p
+
+
+def _central_gradient(fun, z, step=1e-6):
+    g = np.zeros_like(z)
+    for i in range(z.size):
+        e = np.zeros_like(z)
+        e[i] = step * max(1.0, abs(z[i]))
+        g[i] = (fun(z + e) - fun(z - e)) / (2 * e[i])
+    return g
+
+
+def test_generated_hamiltonian_derivatives_match_finite_differences(vehicle, controller_config):
+    prob = build_problem(vehicle, controller_config)
+    for _ in range(3):
+        x, v, lmd, p = _random_point(vehicle)
+
+        def ham(xx, vv):
+            return float(prob.stage_cost(xx, vv, p)) + lmd @ np.asarray(prob.f(xx, vv, p)).ravel() + v[8:] @ np.asarray(prob.constraint(vv)).ravel()
+
+        hx, hv = (np.asarray(a).ravel() for a in prob.hxu(x, v, lmd, p))
+        # mu enters H linearly through C; hold it at v's value while differencing u, u'
+        hx_fd = _central_gradient(lambda xx: ham(xx, v), x)
+        hv_fd = _central_gradient(lambda vv: float(prob.stage_cost(x, vv, p)) + lmd @ np.asarray(prob.f(x, vv, p)).ravel() + vv[8:] @ np.asarray(prob.constraint(vv)).ravel(), v)
+        np.testing.assert_allclose(hx, hx_fd, rtol=1e-6, atol=1e-6 * np.abs(hx).max())
+        np.testing.assert_allclose(hv, hv_fd, rtol=1e-6, atol=1e-6 * np.abs(hv).max())
+        phix = np.asarray(prob.phix(x, p)).ravel()
+        phix_fd = _central_gradient(lambda xx: float(prob.terminal_cost(xx, p)), x)
+        np.testing.assert_allclose(phix, phix_fd, rtol=1e-6, atol=1e-6 * np.abs(phix).max())
+        jac = np.asarray(prob.hv0_jac(x, v, p))
+        jac_fd = np.column_stack([_central_gradient(lambda vv: float(np.asarray(prob.hv0(x, vv, p))[i, 0]), v) for i in range(12)]).T
+        np.testing.assert_allclose(jac, jac_fd, rtol=1e-5, atol=1e-5 * np.abs(jac).max())
+
+
+def test_constraint_holds_exactly_on_the_thrust_bounds(vehicle, controller_config):
+    prob = build_problem(vehicle, controller_config)
+    for u in (vehicle.thrust_min_n, vehicle.thrust_max_n):
+        v = np.concatenate([[u] * 4, [0.0] * 4, [0.0] * 4])
+        np.testing.assert_allclose(np.asarray(prob.constraint(v)).ravel(), 0.0, atol=1e-12)
+
+
+def test_compiled_residual_agrees_with_symbolic(nmpc, vehicle, controller_config):
+    prob = build_problem(vehicle, controller_config)
+    n = nmpc.grid_points
+    x0, _, _, p = _random_point(vehicle)
+    params = np.tile(p, (n + 1, 1))
+    params[n, 4] += 0.05  # a distinct terminal row: the compiled code must use it for phi_x
+    nmpc.reset(model.hover_state(), 0.0, NmpcParameters.hover(vehicle, controller_config))
+    U = np.column_stack([RNG.uniform(1, 9, (n, 4)), RNG.uniform(0.5, 4, (n, 4)), RNG.uniform(0, 1, (n, 4))])
+    X = x0 + RNG.normal(0, 0.01, (n, 13))
+    L = RNG.normal(0, 10, (n, 13))
+    nmpc._c.set_solution(U, X, L)
+    t = 0.3
+    fu, fx, fl = nmpc._c.residual(t, x0, params)
+
+    horizon = nmpc._horizon(t)
+    dtau = horizon / n
+    xs = np.vstack([x0, X])
+    fu_ref = np.zeros_like(fu)
+    fx_ref = np.zeros_like(fx)
+    fl_ref = np.zeros_like(fl)
+    for i in range(n):
+        xdot = np.asarray(prob.f(xs[i], U[i], params[i])).ravel()
+        fx_ref[i] = xs[i] + dtau * xdot - X[i]
+        hx, hv = (np.asarray(a).ravel() for a in prob.hxu(xs[i], U[i], L[i], params[i]))
+        fu_ref[i] = hv
+        if i > 0:
+            fl_ref[i - 1] = L[i] + dtau * hx - L[i - 1]
+    fl_ref[n - 1] = np.asarray(prob.phix(X[n - 1], params[n])).ravel() - L[n - 1]
+    for got, want in ((fu, fu_ref), (fx, fx_ref), (fl, fl_ref)):
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
+
+
+def _fly(ctrl, vehicle, x0, duration_s, params, period_s=0.005):
+    """Closed loop with the foundation's plant (thrust clipped to [u_min, u_max])."""
+    from sim.plant import Plant
+
+    plant = Plant(vehicle, rate_hz=1000.0)
+    plant.reset(x0)
+    u = ctrl.reset(plant.state, 0.0, params)
+    log = []
+    for k in range(int(round(duration_s / period_s))):
+        assert np.all(np.isfinite(u)) and np.all(u >= vehicle.thrust_min_n) and np.all(u <= vehicle.thrust_max_n)
+        plant.step(u, period_s)
+        u = ctrl.update(plant.time_s, plant.state, params)
+        log.append((plant.state, ctrl.last))
+    return log
+
+
+@pytest.mark.slow
+def test_closed_loop_returns_to_hover_from_a_perturbed_start(nmpc, vehicle, controller_config):
+    params = NmpcParameters.hover(vehicle, controller_config)
+    x0 = model.hover_state((0.05, 0.05, 0.05))
+    x0[9:13] = quaternion_from_euler(0.1, 0.1, 0.1)
+    log = _fly(nmpc, vehicle, x0, 2.5, params)
+    final, info = log[-1]
+    assert np.linalg.norm(final[0:3]) < 0.01  # within 1 cm of the reference
+    assert np.linalg.norm(final[3:6]) < 0.02
+    assert np.abs(final[6:9]).max() < 0.05
+    assert info.residual < 1e-2
+    assert not any(i.fallback for _, i in log)
+
+
+def test_continuation_agrees_with_a_direct_solve_by_ipopt(nmpc, vehicle, controller_config):
+    """At a fixed faulty state the C/GMRES solution converges to the NLP's KKT point."""
+    params = NmpcParameters.hover(vehicle, controller_config).replace(effectiveness=(0.8, 1.0, 1.0, 1.0))
+    x = model.hover_state((0.01, -0.01, 0.005))
+    x[9:13] = quaternion_from_euler(0.02, -0.01, 0.0)
+    nmpc.reset(x, 0.0, params)
+    t = 0.0
+    for _ in range(400):  # 2 s of continuation at a frozen state: T -> 0.98 T_f, F -> 0
+        t += 0.005
+        nmpc.update(t, x, params)
+    # floor of ||F|| under continuation: forward differences of h = 1e-8 on terms ~1e4
+    # (weights 8e4) cancel to ~1e-16 * 1e4 / 1e-8 = 1e-4
+    assert nmpc.last.residual < 1e-3
+    horizon = nmpc.last.horizon_s
+    rows = nmpc._shaper.rows.copy()
+    u_cgmres = nmpc.solution()[0]
+
+    prob = build_problem(vehicle, controller_config)
+    nlp, unpack = discretised_nlp(prob, x, rows, horizon, nmpc.grid_points)
+    solver = ca.nlpsol("direct", "ipopt", nlp, {"ipopt.print_level": 0, "print_time": 0, "ipopt.tol": 1e-12})
+    n = nmpc.grid_points
+    w0 = np.concatenate([np.tile([vehicle.hover_thrust_n] * 4 + [4.0] * 4, n), np.tile(x, n)])
+    sol = solver(x0=w0, lbg=0, ubg=0)
+    assert solver.stats()["success"]
+    u_direct, _ = unpack(sol["x"])
+    np.testing.assert_allclose(u_cgmres[:, 0:4], u_direct[:, 0:4], atol=1e-3)  # N
+    # Newton-GMRES on the same horizon removes the continuation's lag; it is itself limited
+    # by the same forward differences (measured: ||F|| 2e-5, thrusts within 3e-5 N)
+    info = nmpc.converge(t, x, iterations=10, tolerance=1e-10)
+    u_newton = nmpc.solution()[0]
+    assert info.residual < 1e-4
+    np.testing.assert_allclose(u_newton[:, 0:8], u_direct, atol=2e-4)
+    assert np.all(u_newton[:, 0:4] > vehicle.thrust_min_n) and np.all(u_newton[:, 0:4] < vehicle.thrust_max_n)
+
+
+def test_commands_are_finite_and_within_bounds_far_from_hover(nmpc, vehicle, controller_config, caplog):
+    params = NmpcParameters.hover(vehicle, controller_config)
+    x = model.hover_state((1.0, -1.0, 2.0))
+    x[6:9] = (6.0, -6.0, 3.0)
+    x[9:13] = quaternion_from_euler(0.8, -0.6, 1.0)
+    u = nmpc.reset(x, 0.0, params)
+    t = 0.0
+    for _ in range(40):
+        assert np.all(np.isfinite(u)) and np.all(u >= vehicle.thrust_min_n) and np.all(u <= vehicle.thrust_max_n)
+        t += 0.005
+        u = nmpc.update(t, x, params)
+    bad = x.copy()
+    bad[2] = np.nan
+    u = nmpc.update(t + 0.005, bad, params)
+    assert nmpc.last.fallback and "state not finite" in caplog.text
+    np.testing.assert_allclose(u, vehicle.hover_thrust_n)
+
+
+def test_parameter_changes_do_not_rebuild_and_are_validated(nmpc, vehicle, controller_config):
+    params = NmpcParameters.hover(vehicle, controller_config)
+    x = model.hover_state()
+    nmpc.reset(x, 0.0, params)
+    library = nmpc.build_info.library
+    u = nmpc.update(0.005, x, params.replace(effectiveness=(0.6, 1, 1, 1), rate_penalty_gain=0.0))
+    assert np.all(np.isfinite(u)) and nmpc.build_info.library == library
+    with pytest.raises(ValueError, match="effectiveness"):
+        params.replace(effectiveness=(1, 1, 1))
+    with pytest.raises(ValueError, match="thrust_ref_n"):
+        params.replace(thrust_ref_n=(1, 1, np.nan, 1))
+    assert params.vector.shape == (PARAMETER_SIZE,)
+
+
+def test_cache_hit_does_not_rebuild_and_a_changed_weight_does(tmp_path, vehicle, controller_config):
+    first = build_solver_library(vehicle, controller_config, cache_root=tmp_path)
+    again = build_solver_library(vehicle, controller_config, cache_root=tmp_path)
+    assert first.compiled and not again.compiled
+    assert again.library == first.library and again.manifest["hash"] == first.manifest["hash"]
+    mtime = first.library.stat().st_mtime_ns
+    weights = dataclasses.replace(controller_config.weights, tilt=controller_config.weights.tilt * 2)
+    changed = build_solver_library(vehicle, dataclasses.replace(controller_config, weights=weights), cache_root=tmp_path)
+    assert changed.compiled and changed.library != first.library
+    assert first.library.stat().st_mtime_ns == mtime  # the old entry is untouched
+    for key in ("casadi_version", "generator_version", "compiler", "flags", "sources_sha256"):
+        assert key in first.manifest
+
+
+def test_missing_compiler_gives_one_clear_error(tmp_path, monkeypatch, vehicle, controller_config):
+    monkeypatch.delenv("CC", raising=False)
+    monkeypatch.setenv("PATH", str(tmp_path))
+    with pytest.raises(CompilerNotFoundError, match="C compiler"):
+        build_solver_library(vehicle, controller_config, cache_root=tmp_path)
