@@ -319,7 +319,8 @@ class MavlinkLink:
             self.send(self._heartbeat())
             self.stats.heartbeats_sent += 1
         req = self._head_request()
-        if req is not None and now_s - req.last_sent_s >= _REQUEST_RETRY_S:
+        # requests wait for the peer's first heartbeat: before it, nobody may be listening
+        if req is not None and self.peer.heartbeats > 0 and now_s - req.last_sent_s >= _REQUEST_RETRY_S:
             req.last_sent_s = now_s
             req.attempts += 1
             self.send(self._interval_command(req.message_id, req.interval_us, req.attempts - 1))
@@ -333,7 +334,7 @@ class MavlinkLink:
     def _next_service_s(self) -> float:
         nxt = self._last_heartbeat_sent_s + self.heartbeat_period_s if self._heartbeat is not None else float("inf")
         req = self._head_request()
-        if req is not None:
+        if req is not None and self.peer.heartbeats > 0:
             nxt = min(nxt, req.last_sent_s + _REQUEST_RETRY_S)
         return min(nxt, time.monotonic() + 0.5)
 
@@ -381,9 +382,9 @@ class MavlinkLink:
     def request_message_interval(self, message_id: int, rate_hz: float) -> None:
         """Ask the peer for ``message_id`` at ``rate_hz``; queued, one in flight at a time.
 
-        The head of the queue is (re)sent once a second until the peer acknowledges it
-        (for a udpin link nothing leaves before the peer has been heard); the result is
-        then in ``stream_results``. ``rate_hz`` <= 0 asks to stop the stream.
+        The head of the queue is sent once the peer's first HEARTBEAT has arrived and
+        re-sent once a second until the peer acknowledges it; the result is then in
+        ``stream_results``. ``rate_hz`` <= 0 asks to stop the stream.
         """
         interval_us = -1 if rate_hz <= 0 else int(round(1e6 / rate_hz))
         self._pending[int(message_id)] = _PendingRequest(int(message_id), interval_us)
