@@ -185,6 +185,9 @@ class EquilibriumSolver:
         self._ainv = np.linalg.inv(np.array(vehicle.allocation_matrix(), dtype=float))
         self._j = np.array(vehicle.inertia_diag)
         self._d = np.array(vehicle.drag_diag)
+        self._ainv_t = tuple(tuple(float(v) for v in row) for row in self._ainv)
+        self._j_t = tuple(float(v) for v in self._j)
+        self._d_t = tuple(float(v) for v in self._d)
         axis = np.linspace(-self.tilt_limit_rad, self.tilt_limit_rad, self.grid_points)
         self._spacing = float(axis[1] - axis[0])
         phi, theta = np.meshgrid(axis, axis, indexing="ij")
@@ -266,7 +269,7 @@ class EquilibriumSolver:
             lib = load_library("des_search", SEARCH_SOURCE)
             dbl = np.ctypeslib.ndpointer(np.float64, flags="C_CONTIGUOUS")
             i32 = np.ctypeslib.ndpointer(np.int32, flags="C_CONTIGUOUS")
-            lib.des_scan.argtypes = [ctypes.c_int, dbl, dbl, dbl, dbl]
+            lib.des_scan.argtypes = [ctypes.c_int, dbl, dbl, dbl, ctypes.c_int, dbl]
             lib.des_scan.restype = None
             lib.des_tube_grid.argtypes = [dbl, ctypes.c_int, ctypes.c_int, dbl, dbl, ctypes.c_int, i32, dbl, dbl, ctypes.c_int]
             lib.des_tube_grid.restype = ctypes.c_int
@@ -281,10 +284,12 @@ class EquilibriumSolver:
         lib = self._kernel()
         n = phi.size
         out = np.empty((n, 4))
-        lib.des_scan(n, phi, theta, prm, out)
+        lib.des_scan(n, phi, theta, prm, 0, out)
         feasible = np.isfinite(out[:, 1])
-        rows = [np.column_stack((phi[feasible], theta[feasible], out[feasible, 0], out[feasible, 1], np.zeros(feasible.sum()))),
-                np.column_stack((phi, theta, out[:, 2], np.full(n, np.inf), out[:, 3]))]
+        rows = [np.column_stack((phi[feasible], theta[feasible], out[feasible, 0], out[feasible, 1], np.zeros(feasible.sum())))]
+        if not feasible.any():  # least-violation samples are only needed when nothing is feasible
+            lib.des_scan(n, phi, theta, prm, 1, out)
+            rows.append(np.column_stack((phi, theta, out[:, 2], np.full(n, np.inf), out[:, 3])))
         if pairs:
             pi, pb = self._pair_arrays(pairs)
             cap = 2 * n * len(pairs)
@@ -366,31 +371,42 @@ class EquilibriumSolver:
 
     # ------------------------------------------------------------------ results
 
+    def _thrust_scalar(self, phi, theta, s):
+        """effective_thrust for one point in plain float arithmetic (fast path)."""
+        sp, cp, st, ct = math.sin(phi), math.cos(phi), math.sin(theta), math.cos(theta)
+        n1, n2, n3 = -st, sp * ct, cp * ct
+        jx, jy, jz = self._j_t
+        d1, d2, d3 = self._d_t
+        b0 = self._weight_n / n3
+        t1 = s * d1 * n1 + s * s * (jz - jy) * n2 * n3
+        t2 = s * d2 * n2 + s * s * (jx - jz) * n3 * n1
+        t3 = s * d3 * n3 + s * s * (jy - jx) * n1 * n2
+        return [r[0] * b0 + r[1] * t1 + r[2] * t2 + r[3] * t3 for r in self._ainv_t], (n1, n2, n3)
+
     def _result(self, m, phi, theta, s) -> Equilibrium:
         veh = self.vehicle
-        f = self.effective_thrust(phi, theta, s)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.where(m > 0, f / np.where(m > 0, m, 1.0), veh.thrust_min_n)
-        u = np.clip(u, veh.thrust_min_n, veh.thrust_max_n)
-        w = rate_from_attitude(phi, theta, s)
-        f_cmd = m * u
-        w3 = float(w[2])
-        cost = w3 * w3 + self.beta * float(f_cmd @ f_cmd)
-        if abs(w3) < YAW_FREE_RATE_RADPS:
+        u_min, u_max = veh.thrust_min_n, veh.thrust_max_n
+        phi, theta, s = float(phi), float(theta), float(s)
+        f, n = self._thrust_scalar(phi, theta, s)
+        mm = [float(v) for v in m]
+        u = [min(u_max, max(u_min, fi / mi)) if mi > 0 else u_min for fi, mi in zip(f, mm)]
+        w = (s * n[0], s * n[1], s * n[2])
+        cost = w[2] * w[2] + self.beta * sum((mi * ui) ** 2 for mi, ui in zip(mm, u))
+        if abs(w[2]) < YAW_FREE_RATE_RADPS:
             cls = "a"
-        elif abs(w3) <= veh.gyro_limit_radps:
+        elif abs(w[2]) <= veh.gyro_limit_radps:
             cls = "b"
         else:
             cls = "c"
         return Equilibrium(
-            effectiveness=tuple(float(v) for v in m),
+            effectiveness=tuple(mm),
             feasibility=cls,
-            roll_rad=float(phi),
-            pitch_rad=float(theta),
-            yaw_rate_radps=float(s),
-            rate_radps=tuple(float(v) for v in w),
-            thrust_n=tuple(float(v) for v in u),
-            tilt=float(tilt_from_attitude(phi, theta)),
+            roll_rad=phi,
+            pitch_rad=theta,
+            yaw_rate_radps=s,
+            rate_radps=w,
+            thrust_n=tuple(u),
+            tilt=0.5 * (1.0 - n[2]),
             cost=cost,
         )
 

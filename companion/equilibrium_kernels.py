@@ -20,7 +20,7 @@ from pathlib import Path
 
 from .cache import cache_dir, content_hash
 
-__all__ = ["CompilerNotFound", "load_library", "SEARCH_SOURCE", "QUERY_SOURCE", "PROBLEM_LAYOUT"]
+__all__ = ["CompilerNotFound", "load_library", "SEARCH_SOURCE", "QUERY_SOURCE", "PROBLEM_LAYOUT", "NODE_FIELDS", "QUERY_PARAMS", "QUERY_OUT"]
 
 FLAGS = ("-O2", "-fPIC", "-shared", "-fno-math-errno", "-std=c99")
 
@@ -102,7 +102,8 @@ static void score(const double *p, double c, const double *f0, const double *f1,
 }
 
 /* One attitude: the feasible yaw rate of least cost (J = inf if none) and the least-violation one. */
-static void scan_point(const double *p, double ph, double th, double *s_best, double *j_best, double *s_lv, double *v_lv)
+static void scan_point(const double *p, double ph, double th, int want_lv,
+                       double *s_best, double *j_best, double *s_lv, double *v_lv)
 {
     double c, f0[4], f1[4], f2[4], cand[17];
     int m = 0;
@@ -123,19 +124,29 @@ static void scan_point(const double *p, double ph, double th, double *s_best, do
     }
     double bs = 0.0, bj = INFINITY, vs = 0.0, bv = INFINITY;
     for (int r = 0; r < m; r++) {
-        double J, V;
+        double J, V, w3 = cand[r] * c;
+        if (!want_lv) {
+            /* cost only: skip what cannot beat the best, stop at the first violated bound */
+            if (w3 * w3 >= bj) continue;
+            int ok = 1;
+            for (int i = 0; i < 4 && ok; i++) {
+                double f = f0[i] + (f1[i] + f2[i] * cand[r]) * cand[r];
+                ok = f >= p[25 + i] - p[24] && f <= p[29 + i] + p[24];
+            }
+            if (!ok) continue;
+        }
         score(p, c, f0, f1, f2, cand[r], &J, &V);
         if (V <= p[24] && J < bj) { bj = J; bs = cand[r]; }
         if (V < bv) { bv = V; vs = cand[r]; }
     }
-    *s_best = bs; *j_best = bj; *s_lv = vs; *v_lv = bv;
+    *s_best = bs; *j_best = bj; *s_lv = vs; *v_lv = want_lv ? bv : INFINITY;
 }
 
-/* out (n x 4): s_best, J_best (inf if none feasible), s_leastviol, V_least (N). */
-void des_scan(int n, const double *phi, const double *theta, const double *p, double *out)
+/* out (n x 4): s_best, J_best (inf if none feasible), s_leastviol, V_least (N; inf unless want_lv). */
+void des_scan(int n, const double *phi, const double *theta, const double *p, int want_lv, double *out)
 {
     for (int k = 0; k < n; k++)
-        scan_point(p, phi[k], theta[k], out + 4 * k, out + 4 * k + 1, out + 4 * k + 2, out + 4 * k + 3);
+        scan_point(p, phi[k], theta[k], want_lv, out + 4 * k, out + 4 * k + 1, out + 4 * k + 2, out + 4 * k + 3);
 }
 
 static double resultant_at(const double *p, double ph, double th, int i, double bi, int j, double bj,
@@ -259,7 +270,7 @@ void des_zoom(const double *p, double tau, double h, double hmin, int points, in
                 phi[k] = clampd(best[0] + h * off[a], tau);
                 theta[k] = clampd(best[1] + h * off[b], tau);
                 double sb, jb, sv, vv;
-                scan_point(p, phi[k], theta[k], &sb, &jb, &sv, &vv);
+                scan_point(p, phi[k], theta[k], !feasible_seen, &sb, &jb, &sv, &vv);
                 o[0] = phi[k]; o[1] = theta[k];
                 if (isfinite(jb)) { o[2] = sb; o[3] = jb; o[4] = 0.0; }
                 else { o[2] = sv; o[3] = INFINITY; o[4] = vv; }
@@ -277,6 +288,78 @@ void des_zoom(const double *p, double tau, double h, double hmin, int points, in
 }
 """
 
+#: Columns of one reference-table node.
+NODE_FIELDS = ("class", "own", "phi", "theta", "psidot", "f1", "f2", "f3", "f4")
+#: Layout of the query parameter array.
+QUERY_PARAMS = ("weight_n", "thrust_min_n", "thrust_max_n", "gyro_limit_radps", "yaw_free_radps")
+#: Layout of the query output array.
+QUERY_OUT = ("class", "source", "phi", "theta", "psidot", "w1", "w2", "w3", "u1", "u2", "u3", "u4", "tilt")
+
 QUERY_SOURCE = r"""
-/* filled in by companion.reference_table */
+#include <math.h>
+
+/* One reference query. tab: n^4 nodes x 9 doubles (class 0..3 = a..d, own solution flag,
+   phi, theta, psidot, effective thrusts f1..f4), node (i0,i1,i2,i3) at ((i0*n+i1)*n+i2)*n+i3.
+   axis: n increasing effectiveness values. prm: m g, u_min, u_max, omega_max, yaw-free rate.
+   out: class, source (0 exact, 1 interpolated, 2 fallback), phi, theta, psidot, omega (3),
+   u (4), tilt. Returns 0, or -1 if m is not finite. */
+int des_query(const double *tab, const double *axis, int n, const double *prm, const double *m, double *out)
+{
+    const double hover = 0.25 * prm[0], umin = prm[1], umax = prm[2];
+    int level = 1;
+    for (int d = 0; d < 4; d++) {
+        if (!isfinite(m[d])) return -1;
+        if (!(hover <= m[d] * umax && hover >= m[d] * umin)) level = 0;
+    }
+    if (level) {   /* class (a) in closed form: level, no spin, f_i = m g / 4 */
+        out[0] = 0.0; out[1] = 0.0;
+        for (int k = 2; k < 8; k++) out[k] = 0.0;
+        for (int d = 0; d < 4; d++) out[8 + d] = hover / m[d];
+        out[12] = 0.0;
+        return 0;
+    }
+    int idx[4], clamped = 0, on_node = 1;
+    double t[4], mq[4];
+    for (int d = 0; d < 4; d++) {
+        double x = m[d] < 0.0 ? 0.0 : m[d];
+        mq[d] = x;
+        if (x < axis[0]) x = axis[0];
+        if (x > axis[n - 1]) x = axis[n - 1];
+        if (x != m[d]) clamped = 1;
+        int lo = 0, hi = n - 1;
+        while (hi - lo > 1) { int mid = (lo + hi) / 2; if (axis[mid] <= x) lo = mid; else hi = mid; }
+        idx[d] = lo;
+        t[d] = (x - axis[lo]) / (axis[lo + 1] - axis[lo]);
+        if (t[d] != 0.0 && t[d] != 1.0) on_node = 0;
+    }
+    double acc[7] = {0, 0, 0, 0, 0, 0, 0}, feasible = 0.0;
+    int borrowed = 0;
+    for (int corner = 0; corner < 16; corner++) {
+        double w = 1.0;
+        int node = 0;
+        for (int d = 0; d < 4; d++) {
+            int bit = (corner >> (3 - d)) & 1;
+            w *= bit ? t[d] : 1.0 - t[d];
+            node = node * n + idx[d] + bit;
+        }
+        if (w == 0.0) continue;
+        const double *v = tab + 9 * (long)node;
+        if (v[0] < 2.5) feasible += w;
+        if (v[1] < 0.5) borrowed = 1;
+        for (int k = 0; k < 7; k++) acc[k] += w * v[2 + k];
+    }
+    double ph = acc[0], th = acc[1], s = acc[2];
+    double n1 = -sin(th), n2 = sin(ph) * cos(th), n3 = cos(ph) * cos(th);
+    out[2] = ph; out[3] = th; out[4] = s;
+    out[5] = s * n1; out[6] = s * n2; out[7] = s * n3;
+    for (int d = 0; d < 4; d++) {
+        double u = mq[d] > 1e-12 ? acc[3 + d] / mq[d] : umin;
+        out[8 + d] = u < umin ? umin : (u > umax ? umax : u);
+    }
+    out[12] = 0.5 * (1.0 - n3);
+    double w3 = fabs(out[7]);
+    out[0] = feasible < 0.5 ? 3.0 : (w3 < prm[4] ? 0.0 : (w3 <= prm[3] ? 1.0 : 2.0));
+    out[1] = (borrowed || clamped || out[0] == 3.0) ? 2.0 : (on_node ? 0.0 : 1.0);
+    return 0;
+}
 """

@@ -1,0 +1,262 @@
+"""The online reference table: optimal DES precomputed over the fault space, queried per cycle.
+
+The NMPC (Sec. III-D) tracks omega_de, u_de and (q1^2 + q2^2)_de of the current fault
+estimate m_hat. Solving eq. (9) takes milliseconds, so the optimum is precomputed on a
+tensor grid over m_hat in [0, 1.2]^4 and interpolated multilinearly in the 5 ms loop.
+
+Grid (:data:`AXIS`, the same on every rotor): 0, 0.04, 0.08, 0.12, 0.16, 0.2, 0.3, 0.45,
+0.6, 0.8, 1.0, 1.2 -> 12^4 = 20736 nodes. Why:
+
+* class (a) (m_i >= m g / (4 u_max) = 0.1984 for all i) is answered in closed form at
+  query time, exactly, so nodes are only needed where some rotor is below 0.2; half the
+  nodes sit in [0, 0.2] (steps of 0.04), where omega_de varies by ~0.9 rad/s per step;
+* above 0.2 a rotor's effectiveness changes the optimum only weakly (the weak rotor sets
+  the spin), so 0.1-0.2 steps suffice; 1.0 is a node (healthy is exact), 1.2 covers
+  m_hat > 1 from diagnosis noise or a too-strong rotor;
+* it is the full tensor grid, not only the single/double-fault faces: with noisy m_hat
+  the healthy rotors read 0.97 or 1.03, so every query lies in a 4-D cell. All single,
+  double, triple and quadruple fault patterns on the axis are nodes.
+
+Interpolated quantities are phi, theta, psidot and the *effective* thrusts f = m * u
+(a saturated rotor, f = m u_max, is linear in m and so interpolates exactly); omega_de
+follows from eq. (7), u_de = clip(f / m_hat, u_min, u_max) (u_min for a dead rotor).
+
+Behaviour by class and at boundaries (:class:`Reference.source`):
+
+* (a) anywhere: exact closed form (level, no spin, u_i = m g / (4 m_i)), source 'exact';
+* inside a cell whose 16 corners all hold their own optimum: multilinear interpolation,
+  continuous in m_hat, source 'interpolated' ('exact' on a node). Across an (a)/(b)
+  boundary the reference is continuous (the spin grows from 0); the class of a query is
+  decided from the interpolated |omega_3| (a < 1e-3 rad/s <= b <= omega_max < c);
+* (c): the optimal DES anyway, flagged 'c' (the NMPC's rate penalty keeps the gyro in range);
+* (d) nodes store a best effort: the optimum of the nearest feasible node met by stepping
+  every faulty rotor one grid node at a time toward healthy (1.0), i.e. the equilibrium of
+  the closest less-damaged vehicle; a query is class (d) when corners without an
+  equilibrium carry more than half of its interpolation weight, and any query touching
+  such a corner, or outside the grid (clamped), has source 'fallback'.
+
+The table is stored in ``cache_dir('equilibrium')`` under a content hash of the vehicle
+configuration, the grid, the solver settings and the solver's source code: a changed
+vehicle or solver never reuses a stale table; :func:`load_table` rebuilds it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import json
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .cache import cache_dir, content_hash
+from .config import Vehicle, config_hash
+from .equilibrium import DEFAULT_BETA, TILT_LIMIT_RAD, YAW_FREE_RATE_RADPS, rate_from_attitude, tilt_from_attitude
+from .equilibrium_kernels import NODE_FIELDS, QUERY_SOURCE, load_library
+
+__all__ = ["AXIS", "Reference", "ReferenceTable", "load_table", "build_table", "table_path", "table_key"]
+
+log = logging.getLogger(__name__)
+
+AXIS = (0.0, 0.04, 0.08, 0.12, 0.16, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 1.2)
+FORMAT_VERSION = 1
+_SOURCES = ("exact", "interpolated", "fallback")
+
+
+@dataclass(frozen=True, slots=True)
+class Reference:
+    """NMPC reference for one fault estimate (rad, rad/s body frame, N)."""
+
+    feasibility: str  # Fig. 3 class 'a'..'d' at this m_hat
+    roll_rad: float
+    pitch_rad: float
+    yaw_rate_radps: float
+    rate_radps: tuple[float, float, float]  # omega_de
+    thrust_n: tuple[float, float, float, float]  # u_de
+    tilt: float  # (q1^2 + q2^2)_de
+    source: str  # 'exact', 'interpolated' or 'fallback'
+
+
+def _solver_source_digest() -> str:
+    from . import equilibrium, equilibrium_kernels
+
+    h = hashlib.sha256()
+    for mod in (equilibrium, equilibrium_kernels):
+        h.update(Path(mod.__file__).read_bytes())
+    return h.hexdigest()
+
+
+def table_key(vehicle: Vehicle, axis=AXIS) -> str:
+    """Content hash naming the table of ``vehicle`` (config, grid, solver settings and code)."""
+    return content_hash(
+        "des-table", FORMAT_VERSION, config_hash(vehicle), list(axis),
+        {"beta": DEFAULT_BETA, "tilt_limit_rad": TILT_LIMIT_RAD, "yaw_free_radps": YAW_FREE_RATE_RADPS},
+        _solver_source_digest(),
+    )
+
+
+def table_path(vehicle: Vehicle, axis=AXIS) -> Path:
+    """Where the table of ``vehicle`` lives (it may not exist yet)."""
+    return cache_dir("equilibrium") / f"des-table-{table_key(vehicle, axis)[:20]}.npz"
+
+
+def build_table(vehicle: Vehicle, axis=AXIS, *, workers: int = 2, progress: bool = True) -> np.ndarray:
+    """Solve every node; returns values (n, n, n, n, len(NODE_FIELDS)) with (d) fallbacks filled."""
+    from .feasibility import solve_patterns
+
+    axis = np.asarray(axis, dtype=float)
+    if axis.ndim != 1 or axis.size < 2 or np.any(np.diff(axis) <= 0) or axis[0] < 0:
+        raise ValueError(f"table axis must be >= 0 and strictly increasing, got {axis.tolist()}")
+    n = axis.size
+    grids = np.meshgrid(axis, axis, axis, axis, indexing="ij")
+    patterns = np.stack([g.ravel() for g in grids], axis=1)
+    results = solve_patterns(patterns, vehicle, workers=workers, progress=progress, description="DES table")
+    values = np.empty((patterns.shape[0], len(NODE_FIELDS)))
+    for k, r in enumerate(results):
+        values[k] = ("abcd".index(r.feasibility), 1.0, r.roll_rad, r.pitch_rad, r.yaw_rate_radps, *r.effective_thrust_n)
+    values = values.reshape(n, n, n, n, -1)
+    _fill_fallbacks(values, axis)
+    return values
+
+
+def _fill_fallbacks(values: np.ndarray, axis: np.ndarray) -> None:
+    """(d) nodes take the optimum of the first feasible node stepping every rotor toward 1.0."""
+    healthy = int(np.argmin(np.abs(axis - 1.0)))
+    infeasible = np.argwhere(values[..., 0] == 3)
+    for idx in infeasible:
+        k = idx.copy()
+        while True:
+            k = np.where(k < healthy, k + 1, np.where(k > healthy, k - 1, k))
+            v = values[tuple(k)]
+            if v[0] != 3 and v[1] == 1.0:
+                break
+            if np.all(k == healthy):
+                break
+        target = values[tuple(idx)]
+        target[2:] = v[2:]
+        target[1] = 0.0  # not its own solution
+
+
+class ReferenceTable:
+    """A loaded table with a compiled interpolating :meth:`query` (a few microseconds).
+
+    Construct with :func:`load_table`; the constructor only wraps arrays already in memory.
+    """
+
+    def __init__(self, vehicle: Vehicle, axis, values, key: str = ""):
+        axis = np.ascontiguousarray(axis, dtype=float)
+        values = np.ascontiguousarray(values, dtype=float)
+        n = axis.size
+        if values.shape != (n, n, n, n, len(NODE_FIELDS)):
+            raise ValueError(f"table values must have shape {(n,) * 4 + (len(NODE_FIELDS),)}, got {values.shape}")
+        self.vehicle = vehicle
+        self.axis = axis
+        self.values = values
+        self.key = key
+        self._prm = np.array([vehicle.mass_kg * vehicle.gravity_mps2, vehicle.thrust_min_n, vehicle.thrust_max_n,
+                              vehicle.gyro_limit_radps, YAW_FREE_RATE_RADPS])
+        self._fn = None
+        self._m = (ctypes.c_double * 4)()
+        self._out = (ctypes.c_double * 13)()
+
+    def _bind(self):
+        lib = load_library("des_query", QUERY_SOURCE)
+        fn = lib.des_query
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+        self._lib = lib
+        tab, ax, prm = self.values.ctypes.data, self.axis.ctypes.data, self._prm.ctypes.data
+        n = int(self.axis.size)
+        m_ptr, out_ptr = ctypes.addressof(self._m), ctypes.addressof(self._out)
+        self._fn = lambda: fn(tab, ax, n, prm, m_ptr, out_ptr)
+
+    def query(self, m_hat) -> Reference:
+        """Reference and class for effectiveness m_hat (4 values; see the module docstring)."""
+        if self._fn is None:
+            self._bind()
+        m = self._m
+        try:
+            m[0], m[1], m[2], m[3] = m_hat
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"effectiveness must be 4 numbers (rotors 1..4), got {m_hat!r}") from exc
+        if self._fn() != 0:
+            raise ValueError(f"effectiveness must be finite, got {list(m_hat)}")
+        o = self._out
+        return Reference("abcd"[int(o[0])], o[2], o[3], o[4], (o[5], o[6], o[7]),
+                         (o[8], o[9], o[10], o[11]), o[12], _SOURCES[int(o[1])])
+
+    def query_python(self, m_hat) -> Reference:
+        """The same interpolation in numpy (slow); the reference for testing :meth:`query`."""
+        m = np.asarray(m_hat, dtype=float)
+        if m.shape != (4,) or not np.all(np.isfinite(m)):
+            raise ValueError(f"effectiveness must be 4 finite values, got {m_hat!r}")
+        veh = self.vehicle
+        hover = veh.mass_kg * veh.gravity_mps2 / 4
+        if np.all(hover <= m * veh.thrust_max_n) and np.all(hover >= m * veh.thrust_min_n):
+            return Reference("a", 0.0, 0.0, 0.0, (0.0, 0.0, 0.0), tuple(float(v) for v in hover / m), 0.0, "exact")
+        mq = np.maximum(m, 0.0)
+        x = np.clip(mq, self.axis[0], self.axis[-1])
+        clamped = bool(np.any(x != m))
+        idx = np.clip(np.searchsorted(self.axis, x, side="right") - 1, 0, self.axis.size - 2)
+        t = (x - self.axis[idx]) / (self.axis[idx + 1] - self.axis[idx])
+        acc = np.zeros(7)
+        feasible = 0.0
+        borrowed = False
+        for corner in range(16):
+            bits = np.array([(corner >> (3 - d)) & 1 for d in range(4)])
+            w = float(np.prod(np.where(bits == 1, t, 1 - t)))
+            if w == 0:
+                continue
+            v = self.values[tuple(idx + bits)]
+            feasible += w * (v[0] != 3)
+            borrowed |= v[1] < 0.5
+            acc += w * v[2:]
+        ph, th, s = acc[:3]
+        w = rate_from_attitude(ph, th, s)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.where(mq > 1e-12, acc[3:] / np.where(mq > 1e-12, mq, 1.0), veh.thrust_min_n)
+        u = np.clip(u, veh.thrust_min_n, veh.thrust_max_n)
+        w3 = abs(w[2])
+        cls = "d" if feasible < 0.5 else ("a" if w3 < YAW_FREE_RATE_RADPS else ("b" if w3 <= veh.gyro_limit_radps else "c"))
+        on_node = bool(np.all((t == 0) | (t == 1)))
+        source = "fallback" if (borrowed or clamped or cls == "d") else ("exact" if on_node else "interpolated")
+        return Reference(cls, float(ph), float(th), float(s), tuple(float(v) for v in w), tuple(float(v) for v in u),
+                         float(tilt_from_attitude(ph, th)), source)
+
+    def class_counts(self) -> dict[str, int]:
+        """Number of nodes per class, for reports."""
+        codes = self.values[..., 0].ravel().astype(int)
+        return {k: int(np.sum(codes == i)) for i, k in enumerate("abcd")}
+
+
+def load_table(
+    vehicle: Vehicle, *, build: bool = True, workers: int = 2, progress: bool = True, axis=AXIS
+) -> ReferenceTable:
+    """The table of ``vehicle`` from the cache, built (and saved) first if missing or stale.
+
+    With ``build=False`` a missing table raises FileNotFoundError naming the build command.
+    """
+    key = table_key(vehicle, axis)
+    path = table_path(vehicle, axis)
+    if path.exists():
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(str(data["meta"]))
+            if meta.get("key") == key:
+                return ReferenceTable(vehicle, data["axis"], data["values"], key)
+        log.warning("reference table %s has a different key; rebuilding", path)
+    if not build:
+        raise FileNotFoundError(
+            f"no equilibrium reference table for vehicle {vehicle.name!r} at {path}; "
+            "build it with 'python -m companion table build'"
+        )
+    log.info("building the equilibrium reference table (%d nodes) into %s", len(axis) ** 4, path)
+    values = build_table(vehicle, axis, workers=workers, progress=progress)
+    meta = {"key": key, "vehicle": vehicle.name, "vehicle_config_sha256": config_hash(vehicle),
+            "axis": list(axis), "fields": list(NODE_FIELDS), "format": FORMAT_VERSION}
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp.npz")
+    np.savez(tmp, axis=np.asarray(axis, float), values=values, meta=np.array(json.dumps(meta)))
+    os.replace(tmp, path)  # atomic: a concurrent reader never sees a half-written table
+    return ReferenceTable(vehicle, axis, values, key)
