@@ -1,0 +1,168 @@
+"""The simulated quadcopter: the shared model integrated by RK4, with rotor faults.
+
+The plant is more exact than the controller's prediction model: it integrates at
+``rate_hz`` (default 1 kHz, 5 sub-steps per 5 ms control period), clips commands to what
+motors can do ([u_min, u_max]; they cannot reverse), optionally lags them through a
+first-order motor model, and applies a fault schedule the controller does not know.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from companion import model
+from companion.compiled import load_compiled
+from companion.config import Vehicle
+
+__all__ = ["Fault", "Plant", "effectiveness_at"]
+
+_CHUNK = 5  # RK4 steps per compiled call (one 5 ms control period at 1 kHz)
+
+
+@dataclass(frozen=True)
+class Fault:
+    """From ``time_s`` on, rotor ``rotor`` (1..4, PX4 motor number) produces ``effectiveness`` x its thrust."""
+
+    time_s: float
+    rotor: int
+    effectiveness: float
+
+    def _check(self, err):
+        if self.rotor not in (1, 2, 3, 4):
+            raise err("rotor", f"must be 1, 2, 3 or 4 (PX4 motor number), got {self.rotor}")
+        if self.effectiveness < 0:
+            raise err("effectiveness", f"must be >= 0, got {self.effectiveness}")
+        if self.time_s < 0:
+            raise err("time_s", f"must be >= 0, got {self.time_s}")
+
+
+def effectiveness_at(faults, time_s: float) -> np.ndarray:
+    """Effectiveness of the four rotors at ``time_s`` under a fault schedule (later entries win)."""
+    m = np.ones(4)
+    for f in sorted(faults, key=lambda f: f.time_s):
+        if f.time_s <= time_s + 1e-12:
+            m[f.rotor - 1] = f.effectiveness
+    return m
+
+
+class Plant:
+    """RK4 integration of :func:`companion.model.state_derivative` with faults and motor limits.
+
+    Args:
+        vehicle: physical parameters.
+        rate_hz: integration rate (>= 1 kHz recommended).
+        motor_time_constant_s: first-order motor lag; 0 means thrust follows the command at once.
+        faults: schedule of :class:`Fault`.
+    """
+
+    def __init__(self, vehicle: Vehicle, rate_hz: float = 1000.0, motor_time_constant_s: float = 0.0, faults=()):
+        if not rate_hz > 0:
+            raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        if motor_time_constant_s < 0:
+            raise ValueError(f"motor_time_constant_s must be >= 0, got {motor_time_constant_s}")
+        self.vehicle = vehicle
+        self.rate_hz = float(rate_hz)
+        self.motor_time_constant_s = float(motor_time_constant_s)
+        self.faults = tuple(sorted(faults, key=lambda f: f.time_s))
+        self._steppers = {}  # n sub-steps -> compiled n chained RK4 steps, built on first step
+        self.reset(model.hover_state())
+
+    # ------------------------------------------------------------------ state
+    def reset(self, x0, t0: float = 0.0) -> None:
+        """Start from state ``x0`` (13) at time ``t0``; motors at hover thrust."""
+        x0 = np.array(x0, dtype=float)
+        if x0.shape != (model.STATE_SIZE,) or not np.all(np.isfinite(x0)):
+            raise ValueError(f"initial state must be 13 finite numbers, got {x0}")
+        x0[model.QUATERNION] /= np.linalg.norm(x0[model.QUATERNION])
+        self._x = x0
+        self._t = float(t0)
+        self._thrust = np.full(4, self.vehicle.hover_thrust_n)
+        self._last_thrust = self._thrust.copy()
+
+    @property
+    def state(self) -> np.ndarray:
+        """Copy of the state (13): position, velocity, body rates, quaternion (paper frames)."""
+        return self._x.copy()
+
+    @property
+    def time_s(self) -> float:
+        return self._t
+
+    @property
+    def effectiveness(self) -> np.ndarray:
+        """True rotor effectiveness now (unknown to the controller)."""
+        return effectiveness_at(self.faults, self._t)
+
+    @property
+    def thrust_n(self) -> np.ndarray:
+        """Commanded-and-limited thrust of each motor at the end of the last step, N (before faults)."""
+        return self._last_thrust.copy()
+
+    @property
+    def specific_force_mps2(self) -> np.ndarray:
+        """Specific force in the body frame (m/s^2) of the rotor thrust acting over the last step."""
+        return model.specific_force_body(self._last_thrust, effectiveness_at(self.faults, self._t - 1e-9), self.vehicle)
+
+    @property
+    def angular_acceleration_radps2(self) -> np.ndarray:
+        """Body angular acceleration at the current state under the last acting thrust, rad/s^2."""
+        m = effectiveness_at(self.faults, self._t - 1e-9)
+        return model.angular_acceleration(self._x[model.RATE], self._last_thrust, m, self.vehicle)
+
+    # ------------------------------------------------------------------ integration
+    def step(self, thrust_cmd_n, duration_s: float) -> np.ndarray:
+        """Hold ``thrust_cmd_n`` (4, N) for ``duration_s``; returns the new state.
+
+        Non-finite commands are rejected: a real ESC would not receive them either.
+        """
+        cmd = np.asarray(thrust_cmd_n, dtype=float)
+        if cmd.shape != (4,) or not np.all(np.isfinite(cmd)):
+            raise ValueError(f"thrust command must be 4 finite numbers (N), got {cmd}")
+        cmd = np.clip(cmd, self.vehicle.thrust_min_n, self.vehicle.thrust_max_n)
+        n = max(1, int(round(duration_s * self.rate_hz)))
+        dt = duration_s / n
+        t_end = self._t + duration_s
+        fault_inside = any(self._t + 1e-12 < f.time_s < t_end - 1e-12 for f in self.faults)
+        if self.motor_time_constant_s == 0.0 and not fault_inside:
+            self._thrust = cmd
+            m = effectiveness_at(self.faults, self._t)
+            self._x = self._integrate(self._x, cmd, m, dt, n)
+            self._t = t_end
+        else:
+            alpha = 1.0 - math.exp(-dt / self.motor_time_constant_s) if self.motor_time_constant_s > 0 else 1.0
+            for _ in range(n):
+                self._thrust = self._thrust + alpha * (cmd - self._thrust)
+                m = effectiveness_at(self.faults, self._t)
+                self._x = self._integrate(self._x, self._thrust, m, dt, 1)
+                self._t += dt
+            self._t = t_end
+        self._last_thrust = self._thrust.copy()
+        return self.state
+
+    def _integrate(self, x, u, m, dt, n):
+        if not self._steppers:
+            self._steppers = {k: _compiled_stepper(self.vehicle, k) for k in (1, _CHUNK)}
+        chunks, rest = divmod(n, _CHUNK)
+        for k, count in ((_CHUNK, chunks), (1, rest)):
+            for _ in range(count):
+                (x,) = self._steppers[k](x, u, m, dt)
+        # RK4 does not preserve |q| = 1 exactly; renormalise (a projection, error O(dt^5)).
+        x[model.QUATERNION] /= np.linalg.norm(x[model.QUATERNION])
+        return x
+
+
+def _compiled_stepper(vehicle: Vehicle, n: int):
+    """n chained RK4 steps of the shared model, compiled to C (built once, then cached on disk)."""
+    x = ca.SX.sym("x", model.STATE_SIZE)
+    u = ca.SX.sym("u", model.INPUT_SIZE)
+    m = ca.SX.sym("m", model.INPUT_SIZE)
+    dt = ca.SX.sym("dt")
+    y = x
+    for _ in range(n):
+        y = model.rk4_step(y, u, m, dt, vehicle)
+    fn = ca.Function(f"plant_rk4x{n}", [x, u, m, dt], [y])
+    return load_compiled([fn], "plant", f"plant_rk4x{n}")[fn.name()]

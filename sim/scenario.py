@@ -1,0 +1,137 @@
+"""Scenario files: initial state, duration, fault schedule, sensor noise, seed.
+
+A scenario is a versioned YAML file (``schema: scenario``, ``version: 1``) validated by
+the same loader as the companion's configuration, so errors name the file and the key.
+Packaged scenarios live in ``sim/scenarios/``; :func:`load_scenario` accepts either a
+path or the name of a packaged one (``fig4``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from companion import model
+from companion.config import ConfigError, Vehicle, build, load_vehicle
+from companion.rotations import quaternion_from_euler
+
+from .plant import Fault
+from .sensors import SensorNoise
+
+__all__ = ["PlantSettings", "InitialState", "Scenario", "load_scenario", "packaged_scenarios"]
+
+
+@dataclass(frozen=True)
+class PlantSettings:
+    """Integration rate (Hz) and first-order motor lag (s; 0 = none, as in the paper)."""
+
+    rate_hz: float = 1000.0
+    motor_time_constant_s: float = 0.0
+
+    def _check(self, err):
+        if self.rate_hz < 200.0:
+            raise err("rate_hz", f"must be >= 200 Hz (the control rate), got {self.rate_hz}")
+        if self.motor_time_constant_s < 0:
+            raise err("motor_time_constant_s", f"must be >= 0, got {self.motor_time_constant_s}")
+
+
+@dataclass(frozen=True)
+class InitialState:
+    """Initial position (m), velocity (m/s), ZYX Euler attitude (rad), body rates (rad/s); z up."""
+
+    position_m: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    velocity_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    euler_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rate_radps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def state(self) -> np.ndarray:
+        """The 13-element model state."""
+        x = model.hover_state(self.position_m)
+        x[model.VELOCITY] = self.velocity_mps
+        x[model.RATE] = self.rate_radps
+        x[model.QUATERNION] = quaternion_from_euler(*self.euler_rad)
+        return x
+
+
+@dataclass(frozen=True)
+class _ScenarioFile:
+    name: str
+    duration_s: float
+    description: str = ""
+    seed: int = 0
+    vehicle: str | None = None  # path of a vehicle YAML, relative to the scenario; None = Clover 4.2
+    control_period_s: float = 0.005
+    plant: PlantSettings = field(default_factory=PlantSettings)
+    initial: InitialState = field(default_factory=InitialState)
+    faults: tuple[Fault, ...] = ()
+    sensors: SensorNoise = field(default_factory=lambda: SensorNoise(enabled=False))
+
+    def _check(self, err):
+        if not self.duration_s > 0:
+            raise err("duration_s", f"must be > 0, got {self.duration_s}")
+        if not self.control_period_s > 0:
+            raise err("control_period_s", f"must be > 0, got {self.control_period_s}")
+        for i, f in enumerate(self.faults):
+            if f.time_s > self.duration_s:
+                raise err(f"faults[{i}].time_s", f"is after the end of the run ({self.duration_s} s)")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A loaded, validated scenario."""
+
+    name: str
+    description: str
+    duration_s: float
+    seed: int
+    control_period_s: float
+    vehicle: Vehicle
+    plant: PlantSettings
+    initial_state: np.ndarray
+    faults: tuple[Fault, ...]
+    sensors: SensorNoise
+    path: Path
+
+
+def packaged_scenarios() -> dict[str, Path]:
+    """Name -> path of the scenarios shipped with ``sim``."""
+    folder = Path(str(resources.files("sim") / "scenarios"))
+    return {p.stem: p for p in sorted(folder.glob("*.yaml"))}
+
+
+def load_scenario(path_or_name) -> Scenario:
+    """Load a scenario file, or a packaged scenario by name (e.g. ``'fig4'``)."""
+    path = Path(path_or_name)
+    if not path.exists() and str(path_or_name) in packaged_scenarios():
+        path = packaged_scenarios()[str(path_or_name)]
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read scenario: {exc.strerror or exc}") from exc
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path.name}: not valid YAML: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path.name}: top level must be a mapping")
+    if data.pop("schema", None) != "scenario":
+        raise ConfigError(f"{path.name}: key 'schema': expected 'scenario'")
+    if data.pop("version", None) != 1:
+        raise ConfigError(f"{path.name}: key 'version': expected 1")
+    spec = build(_ScenarioFile, data, path.name)
+    vehicle = load_vehicle(None if spec.vehicle is None else (path.parent / spec.vehicle))
+    return Scenario(
+        name=spec.name,
+        description=spec.description,
+        duration_s=spec.duration_s,
+        seed=spec.seed,
+        control_period_s=spec.control_period_s,
+        vehicle=vehicle,
+        plant=spec.plant,
+        initial_state=spec.initial.state(),
+        faults=spec.faults,
+        sensors=spec.sensors,
+        path=path,
+    )

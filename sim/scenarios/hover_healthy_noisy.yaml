@@ -1,0 +1,9 @@
+# Healthy hover with sensor noise: for false-alarm checks of the diagnosis.
+schema: scenario
+version: 1
+name: hover_healthy_noisy
+description: "60 s healthy hover with IMU and estimate noise"
+duration_s: 60.0
+seed: 3
+initial: {position_m: [0.0, 0.0, 1.0]}
+sensors: {enabled: true}
