@@ -1,0 +1,220 @@
+"""Command line of the companion: ``python -m companion <command> ...``.
+
+Each command is a pair: ``add_<command>(subparsers)`` declares its arguments and sets
+``handler``; the handler takes the parsed namespace, delegates to its module and returns
+the exit code. To add a command, write such a pair and list the adder in ``COMMANDS``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from pathlib import Path
+
+__all__ = ["main", "build_parser", "COMMANDS"]
+
+log = logging.getLogger("companion")
+
+
+def _vehicle(args):
+    from .config import load_vehicle
+
+    return load_vehicle(args.vehicle)
+
+
+def _add_vehicle_option(p):
+    p.add_argument("--vehicle", metavar="YAML", default=None,
+                   help="vehicle configuration file (default: the packaged Clover 4.2)")
+
+
+def _effectiveness(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"effectiveness must be finite and >= 0, got {text}")
+    return value
+
+
+def _json_value(v):
+    return None if isinstance(v, float) and not math.isfinite(v) else v
+
+
+# ------------------------------------------------------------------ equilibrium
+
+
+def add_equilibrium(sub) -> None:
+    p = sub.add_parser("equilibrium", help="optimal dynamic equilibrium state and Fig. 3 class of one fault pattern",
+                       description="Solve eqs. (7)-(9) for rotor effectiveness M1..M4 (PX4 quad-X order: "
+                                   "1 front-right, 2 rear-left, 3 front-left, 4 rear-right; 1 = healthy, 0 = lost).")
+    p.add_argument("m", nargs=4, type=_effectiveness, metavar="M", help="effectiveness of rotors 1..4")
+    p.add_argument("--json", action="store_true", help="print one JSON object with the CSV field names (null for NaN)")
+    _add_vehicle_option(p)
+    p.set_defaults(handler=run_equilibrium)
+
+
+def run_equilibrium(args) -> int:
+    from .equilibrium import CLASSES, EquilibriumSolver
+
+    eq = EquilibriumSolver(_vehicle(args)).solve(args.m)
+    if args.json:
+        print(json.dumps({k: _json_value(v) for k, v in eq.as_dict().items()}))
+        return 0
+    print(f"m_hat          {' '.join(f'{v:g}' for v in eq.effectiveness)}")
+    print(f"class          ({eq.feasibility}) {CLASSES[eq.feasibility]}")
+    if eq.exists:
+        print(f"roll, pitch    {eq.roll_rad:+.6f} {eq.pitch_rad:+.6f} rad")
+        print(f"yaw rate       {eq.yaw_rate_radps:+.6f} rad/s")
+        print(f"omega_de       {' '.join(f'{v:+.6f}' for v in eq.rate_radps)} rad/s (body)")
+        print(f"u_de           {' '.join(f'{v:.6f}' for v in eq.thrust_n)} N")
+        print(f"(q1^2+q2^2)_de {eq.tilt:.3e}")
+    return 0
+
+
+# ------------------------------------------------------------------ feasibility
+
+
+def add_feasibility(sub) -> None:
+    p = sub.add_parser("feasibility", help="feasibility maps (Fig. 3) as CSV and PNG",
+                       description="Classify a grid of fault patterns (or a given list) and write "
+                                   "DIR/feasibility_<name>.csv and .png.")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--pair", choices=("diagonal", "adjacent", "single"),
+                      help="diagonal: rotors 1+2; adjacent: rotors 1+3; single: each rotor alone")
+    what.add_argument("--patterns", metavar="FILE", help="text file, four effectiveness values per line")
+    what.add_argument("--pattern", nargs=4, type=_effectiveness, action="append", metavar="M",
+                      help="one fault pattern (repeatable)")
+    p.add_argument("--grid", type=int, default=101, help="grid points per axis from 0 to 1 (default 101)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_vehicle_option(p)
+    p.set_defaults(handler=run_feasibility)
+
+
+def run_feasibility(args) -> int:
+    from collections import Counter
+
+    import numpy as np
+
+    from . import feasibility as fz
+
+    vehicle = _vehicle(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.pair in fz.PAIRS:
+        name, patterns = args.pair, fz.pair_patterns(args.pair, args.grid)
+    elif args.pair == "single":
+        name, patterns = "single", fz.single_patterns(args.grid)
+    elif args.patterns:
+        name, patterns = "patterns", fz.read_patterns(args.patterns)
+    else:
+        name, patterns = "patterns", np.array(args.pattern, dtype=float)
+    results = fz.solve_patterns(patterns, vehicle, workers=args.workers, progress=not args.no_progress,
+                                description=f"feasibility {name}")
+    csv_path = fz.write_csv(results, out / f"feasibility_{name}.csv")
+    written = [csv_path]
+    if name in fz.PAIRS:
+        written.append(fz.plot_pair_map(results, name, out / f"feasibility_{name}.png", vehicle))
+    elif name == "single":
+        written.append(fz.plot_single_map(results, out / f"feasibility_{name}.png", vehicle))
+    counts = Counter(r.feasibility for r in results)
+    print(f"{len(results)} patterns: " + ", ".join(f"({k}) {counts.get(k, 0)}" for k in "abcd"))
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
+# ------------------------------------------------------------------ table
+
+
+def add_table(sub) -> None:
+    p = sub.add_parser("table", help="the online DES reference table (build, query, path)")
+    tsub = p.add_subparsers(dest="table_command", required=True)
+    b = tsub.add_parser("build", help="build the table for the vehicle (reuses the cached one if current)")
+    b.add_argument("--workers", type=int, default=2)
+    b.add_argument("--force", action="store_true", help="rebuild even if a current table exists")
+    b.add_argument("--no-progress", action="store_true")
+    _add_vehicle_option(b)
+    b.set_defaults(handler=run_table_build)
+    q = tsub.add_parser("query", help="interpolated reference for one fault estimate")
+    q.add_argument("m", nargs=4, type=_effectiveness, metavar="M", help="effectiveness of rotors 1..4")
+    q.add_argument("--json", action="store_true")
+    _add_vehicle_option(q)
+    q.set_defaults(handler=run_table_query)
+    w = tsub.add_parser("path", help="print where the table of the vehicle is cached")
+    _add_vehicle_option(w)
+    w.set_defaults(handler=run_table_path)
+
+
+def run_table_build(args) -> int:
+    import time
+
+    from . import reference_table as rt
+
+    vehicle = _vehicle(args)
+    path = rt.table_path(vehicle)
+    if args.force and path.exists():
+        path.unlink()
+    start = time.perf_counter()
+    table = rt.load_table(vehicle, build=True, workers=args.workers, progress=not args.no_progress)
+    elapsed = time.perf_counter() - start
+    counts = table.class_counts()
+    print(f"table {path} ({table.axis.size}^4 nodes, {elapsed:.1f} s): "
+          + ", ".join(f"({k}) {counts[k]}" for k in "abcd"))
+    return 0
+
+
+def run_table_query(args) -> int:
+    import dataclasses
+
+    from . import reference_table as rt
+
+    ref = rt.load_table(_vehicle(args), build=False).query(args.m)
+    if args.json:
+        print(json.dumps(dataclasses.asdict(ref)))
+    else:
+        for field in dataclasses.fields(ref):
+            print(f"{field.name:16s} {getattr(ref, field.name)}")
+    return 0
+
+
+def run_table_path(args) -> int:
+    from . import reference_table as rt
+
+    print(rt.table_path(_vehicle(args)))
+    return 0
+
+
+# ------------------------------------------------------------------ entry point
+
+COMMANDS = [add_equilibrium, add_feasibility, add_table]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m companion", description="Fault-tolerant quadcopter companion")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in COMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from .config import ConfigError
+
+    try:
+        return args.handler(args)
+    except (ConfigError, ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
