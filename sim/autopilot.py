@@ -299,8 +299,8 @@ class AutopilotCore:
         if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             caps = (
                 mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
-                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ACTUATOR_TARGET
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE  # as PX4
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
             )
             version = (1 << 24) | (13 << 16) | (0 << 8) | 255  # reports itself as a PX4 v1.13.0 release

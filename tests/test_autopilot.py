@@ -1,0 +1,353 @@
+"""Mock autopilot and companion loop (issue 6).
+
+The autopilot core is tested without sockets (commands, heartbeats, failsafe, the plant
+under known commands); then an end-to-end lockstep flight with the autopilot and the
+companion as separate processes over real UDP sockets, read back with pymavlink's
+mavlogdump.py; then MAVSDK, a third-party MAVLink client, discovers the mock autopilot
+and reads its attitude, position and armed state.
+
+The hover controller below is this test's own (a PD position / geometric attitude
+controller); the fault-tolerant controller is tested elsewhere. Subprocesses are
+started with this folder on PYTHONPATH so the companion can load it.
+"""
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from companion.config import load_vehicle
+from companion.rotations import rotation_matrix
+from firmware_bridge import telemetry
+from firmware_bridge.logs import read_tlog
+from firmware_bridge.motors import ThrustModel, actuator_message
+from sim.autopilot import AutopilotCore, AutopilotSettings, FailsafeSettings
+from sim.scenario import load_scenario
+
+HERE = Path(__file__).resolve().parent
+VEHICLE = load_vehicle()
+G = VEHICLE.gravity_mps2
+PERIOD = 0.005
+PROCESS_TIMEOUT_S = 60
+
+
+# ----------------------------------------------------------------------------- test controller
+class HoverPD:
+    """PD hover: position PD -> desired acceleration; geometric attitude PD -> torque; exact allocation."""
+
+    def __init__(self, vehicle):
+        self.vehicle = vehicle
+        self.inverse_allocation = np.linalg.inv(np.array(vehicle.allocation_matrix()))
+        self.inertia = np.array(vehicle.inertia_diag)
+        self.reference = None
+        self.updates = 0
+
+    def engage(self, position_m):
+        self.reference = np.array(position_m, dtype=float)
+
+    def update(self, imu, attitude, position):
+        v = self.vehicle
+        R = rotation_matrix(attitude.quaternion)
+        accel = -4.0 * (position.position_m - self.reference) - 3.2 * position.velocity_mps + np.array([0.0, 0.0, v.gravity_mps2])
+        thrust = v.mass_kg * float(accel @ R[:, 2])
+        b3 = accel / np.linalg.norm(accel)
+        b2 = np.cross(b3, [1.0, 0.0, 0.0])
+        b2 /= np.linalg.norm(b2)
+        Rd = np.column_stack([np.cross(b2, b3), b2, b3])  # yaw 0
+        E = 0.5 * (Rd.T @ R - R.T @ Rd)
+        attitude_error = np.array([E[2, 1], E[0, 2], E[1, 0]])
+        torque = -self.inertia * (225.0 * attitude_error + 24.0 * imu.rate_radps)  # 15 rad/s, damping 0.8
+        self.updates += 1
+        u = self.inverse_allocation @ np.concatenate(([thrust], torque))
+        return np.clip(u, v.thrust_min_n, v.thrust_max_n)
+
+    def status(self):
+        return {"updates": self.updates}
+
+
+def make_hover_controller(vehicle):
+    """Controller factory for ``--controller test_autopilot:make_hover_controller``."""
+    return HoverPD(vehicle)
+
+
+# ----------------------------------------------------------------------------- helpers
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def write_scenario(folder: Path, duration_s=2.0, noise=True, faults="[]", z=1.0) -> Path:
+    path = folder / "hover.yaml"
+    path.write_text(textwrap.dedent(f"""\
+        schema: scenario
+        version: 1
+        name: hover_test
+        duration_s: {duration_s}
+        seed: 11
+        initial: {{position_m: [0.0, 0.0, {z}]}}
+        faults: {faults}
+        sensors: {{enabled: {str(noise).lower()}}}
+        """))
+    return path
+
+
+def core(tmp_path, **settings) -> AutopilotCore:
+    return AutopilotCore(load_scenario(write_scenario(tmp_path, noise=False)), AutopilotSettings(**settings))
+
+
+def command_long(command, *params):
+    p = list(params) + [0.0] * (7 - len(params))
+    return mavlink.MAVLink_command_long_message(1, 1, command, 0, *p)
+
+
+def hover_command():
+    return ThrustModel.from_vehicle(VEHICLE).command(np.full(4, VEHICLE.hover_thrust_n))
+
+
+def env_with_tests_on_path():
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(HERE)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+    return env
+
+
+# ----------------------------------------------------------------------------- core, no sockets
+def test_heartbeat_is_a_px4_quadrotor_and_reports_arming_and_offboard(tmp_path):
+    ap = core(tmp_path, auto_engage=False)
+    hb = ap.heartbeat()
+    assert (hb.type, hb.autopilot) == (mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4)
+    assert hb.base_mode == mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and (hb.custom_mode >> 16) & 0xFF != 6
+    ap.accept_command(actuator_message(hover_command(), 0))
+    assert ap.handle(command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1))[0].result == mavlink.MAV_RESULT_ACCEPTED
+    ack = ap.handle(command_long(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6))[0]
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    hb = ap.heartbeat()
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 6 << 16
+
+
+def test_offboard_is_refused_without_a_setpoint_stream(tmp_path):
+    ap = core(tmp_path, auto_engage=False)
+    ack = ap.handle(command_long(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6))[0]
+    assert ack.result == mavlink.MAV_RESULT_DENIED and not ap.offboard
+
+
+def test_message_interval_requests_set_the_rates(tmp_path):
+    ap = core(tmp_path)
+    ack = ap.handle(command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 2500))[0]
+    assert (ack.command, ack.result) == (mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAV_RESULT_ACCEPTED)
+    assert ap.rates_hz["HIGHRES_IMU"] == pytest.approx(400.0)
+    ap.handle(command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, -1))
+    assert ap.rates_hz["LOCAL_POSITION_NED"] == 0.0
+    ack = ap.handle(command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, 1e5))[0]
+    assert ack.result == mavlink.MAV_RESULT_UNSUPPORTED
+
+
+def test_answers_what_a_ground_station_asks_on_discovery(tmp_path):
+    ap = core(tmp_path)
+    ack, version = ap.handle(command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    assert version.get_type() == "AUTOPILOT_VERSION" and version.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    params = ap.handle(mavlink.MAVLink_param_request_list_message(1, 1))
+    names = [p.param_id for p in params]
+    assert "COM_OF_LOSS_T" in names and all(p.param_count == len(params) for p in params)
+    (one,) = ap.handle(mavlink.MAVLink_param_request_read_message(1, 1, b"COM_OF_LOSS_T", -1))
+    assert one.param_value == pytest.approx(1.0)
+    assert ap.handle(command_long(31999))[0].result == mavlink.MAV_RESULT_UNSUPPORTED
+
+
+def test_telemetry_at_rest_in_px4_frames(tmp_path):
+    ap = core(tmp_path)
+    msgs = ap.telemetry()
+    assert list(msgs) == ["LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "HIGHRES_IMU"]
+    assert msgs["LOCAL_POSITION_NED"].z == pytest.approx(-1.0)  # 1 m up
+    assert msgs["HIGHRES_IMU"].zacc == pytest.approx(-G)
+    q = msgs["ATTITUDE_QUATERNION"]
+    assert (q.q1, q.q2, q.q3, q.q4) == pytest.approx((1.0, 0.0, 0.0, 0.0))
+
+
+def test_auto_engage_after_the_stream_runs_and_the_stand_holds_the_vehicle_until_then(tmp_path):
+    ap = core(tmp_path, auto_engage_after_s=0.1)
+    zero = np.zeros(4)
+    for k in range(30):
+        ap.accept_command(actuator_message(zero, k))  # motors off: would fall if it flew
+        if ap.engaged_at_s is None:
+            np.testing.assert_array_equal(ap.plant.state[:3], [0.0, 0.0, 1.0])
+        ap.step()
+    assert ap.engaged_at_s == pytest.approx(0.1, abs=1e-9) and ap.armed and ap.offboard
+    assert ap.plant.state[2] < 1.0  # flying free since then, with the motors at their minimum
+
+
+def test_applied_commands_move_the_plant_as_the_thrust_model_says(tmp_path):
+    ap = core(tmp_path, auto_engage_after_s=0.0)
+    for k in range(100):  # hover command: the vehicle stays where it is
+        ap.accept_command(actuator_message(hover_command(), k))
+        ap.step()
+    np.testing.assert_allclose(ap.plant.state[:3], [0.0, 0.0, 1.0], atol=1e-9)
+    z0, t = ap.plant.state[2], 0.0
+    for k in range(40):  # c = 0: thrust 0, clipped by the plant to u_min on each rotor
+        ap.accept_command(actuator_message(np.zeros(4), k))
+        ap.step()
+        t += PERIOD
+    accel = 4 * VEHICLE.thrust_min_n / VEHICLE.mass_kg - G
+    assert ap.plant.state[2] - z0 == pytest.approx(0.5 * accel * t * t, rel=1e-6)
+
+
+@pytest.mark.parametrize("action", ["hover", "cut"])
+def test_offboard_loss_holds_the_last_command_then_applies_the_failsafe(tmp_path, action):
+    ap = core(tmp_path, auto_engage_after_s=0.0, failsafe=FailsafeSettings(loss_timeout_s=0.05, action=action))
+    last = np.array([0.3, 0.1, 0.2, 0.25])
+    ap.accept_command(actuator_message(last, 0))
+    ap.step()
+    assert ap.offboard
+    thrust = []
+    for _ in range(20):  # no more commands
+        thrust.append(ap.applied_thrust_n())
+        ap.step()
+    held = [k for k, u in enumerate(thrust) if np.allclose(u, ThrustModel.from_vehicle(VEHICLE).thrust_n(last))]
+    # held while its age is <= 0.05 s: the periods starting at 0.005, 0.010, ..., 0.050 s
+    assert held == list(range(len(held))) and len(held) == 10
+    after = np.zeros(4) if action == "cut" else np.full(4, VEHICLE.hover_thrust_n)
+    np.testing.assert_allclose(thrust[len(held):], [after] * (len(thrust) - len(held)))
+    assert not ap.offboard and ap.failsafe_at_s == pytest.approx(0.055, abs=1e-9)
+    assert ap.armed == (action == "hover")
+
+
+def test_corrupt_commands_are_rejected_and_the_previous_one_kept(tmp_path):
+    ap = core(tmp_path)
+    ap.accept_command(actuator_message(hover_command(), 0))
+    bad = mavlink.MAVLink_set_actuator_control_target_message(5000, 0, 1, 1, [float("nan")] + [0.0] * 7)
+    assert not ap.accept_command(bad)
+    assert ap.counts["commands_rejected"] == 1
+    np.testing.assert_allclose(ap.last_command, hover_command())
+
+
+# ----------------------------------------------------------------------------- separate processes
+def run_processes(autopilot_args, companion_args, tmp_path):
+    """Start autopilot then companion; wait for the autopilot, SIGTERM the companion."""
+    env = env_with_tests_on_path()
+    ap = subprocess.Popen([sys.executable, "-m", "sim.autopilot", *autopilot_args], cwd=tmp_path, env=env,
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    comp = subprocess.Popen([sys.executable, "-m", "companion.app", *companion_args], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        ap_out, ap_err = ap.communicate(timeout=PROCESS_TIMEOUT_S)
+        comp.send_signal(signal.SIGTERM)
+        comp_out, comp_err = comp.communicate(timeout=15)
+    finally:
+        for p in (ap, comp):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    return (ap.returncode, ap_out, ap_err), (comp.returncode, comp_out, comp_err)
+
+
+def test_end_to_end_lockstep_flight_between_separate_processes(tmp_path):
+    port = free_udp_port()
+    scenario = write_scenario(tmp_path, duration_s=2.0, noise=True)
+    (ap_rc, _, ap_err), (comp_rc, comp_out, comp_err) = run_processes(
+        ["--scenario", str(scenario), "--lockstep", "--connect", f"udpout:127.0.0.1:{port}",
+         "--tlog", "autopilot.tlog", "--summary-json", "summary.json", "--wait-for-companion", "30"],
+        ["--connect", f"udpin:127.0.0.1:{port}", "--controller", "test_autopilot:make_hover_controller",
+         "--tlog", "companion.tlog", "--status-period", "0.5"],
+        tmp_path,
+    )
+    assert ap_rc == 0, ap_err
+    assert comp_rc == 0, comp_err  # SIGTERM is a clean shutdown
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    cycles = round(2.0 / PERIOD)
+    assert summary["sim_time_s"] == pytest.approx(2.0) and summary["cycles"] == cycles
+    assert summary["lockstep_timeouts"] == 0 and summary["commands_rejected"] == 0
+    assert summary["engaged_at_s"] == pytest.approx(0.1, abs=1e-9) and summary["failsafe_at_s"] is None
+    assert summary["max_position_error_m"] < 0.02  # hover with noisy sensors under the PD
+    assert "engaged at" in comp_out and "cycles" in comp_out and "latency_median_ms" in comp_out
+
+    # the companion's tlog: every command answers one IMU sample, with its time stamp
+    flight = read_tlog(tmp_path / "companion.tlog")
+    imu_times = {round(s.time_s * 1e6) for s in flight.imu}
+    command_times = [round(s.time_s * 1e6) for s in flight.motors]
+    assert len(flight.imu) >= cycles and len(command_times) >= cycles
+    assert set(command_times) <= imu_times
+    assert flight.dropped == {}
+
+    # pymavlink's own tool reads both tlogs
+    mavlogdump = Path(sys.executable).parent / "mavlogdump.py"
+    for name, wanted in (("companion.tlog", "SET_ACTUATOR_CONTROL_TARGET"), ("autopilot.tlog", "HIGHRES_IMU")):
+        out = subprocess.run([sys.executable, str(mavlogdump), "--types", wanted, str(tmp_path / name)],
+                             capture_output=True, text=True, timeout=60, check=True).stdout
+        lines = [line for line in out.splitlines() if wanted in line]
+        assert len(lines) >= cycles, out[-2000:]
+    out = subprocess.run([sys.executable, str(mavlogdump), "--types", "HEARTBEAT", str(tmp_path / "companion.tlog")],
+                         capture_output=True, text=True, timeout=60, check=True).stdout
+    assert "MAV_TYPE_ONBOARD_CONTROLLER" in out or "type : 18" in out
+    assert "MAV_TYPE_QUADROTOR" in out or "type : 2," in out
+
+
+MAVSDK_CLIENT = """
+import json, sys, time
+from mavsdk import ComponentType, Configuration, Mavsdk
+from mavsdk.plugins.action.action import Action
+from mavsdk.plugins.telemetry.telemetry import Telemetry
+
+port = int(sys.argv[1])
+sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+system = sdk.first_autopilot(20.0)
+if system is None:
+    print(json.dumps({"error": "no autopilot discovered"})); sys.exit(1)
+telemetry = Telemetry(system)
+out = {"connected": system.is_connected(), "armed_before": None}
+deadline = time.monotonic() + 15
+while time.monotonic() < deadline:
+    q = telemetry.attitude_quaternion()
+    pv = telemetry.position_velocity_ned()
+    if q.timestamp_us and pv.position.down_m != 0.0:
+        break
+    time.sleep(0.1)
+out["quaternion"] = [q.w, q.x, q.y, q.z]
+out["position_ned"] = [pv.position.north_m, pv.position.east_m, pv.position.down_m]
+out["armed_before"] = telemetry.armed()
+Action(system).arm()
+deadline = time.monotonic() + 5
+while time.monotonic() < deadline and not telemetry.armed():
+    time.sleep(0.05)
+out["armed_after"] = telemetry.armed()
+print(json.dumps(out))
+sys.stdout.flush()
+sdk.destroy()
+"""
+
+
+def test_mavsdk_discovers_the_mock_autopilot_and_reads_attitude_position_and_arming(tmp_path):
+    port = free_udp_port()
+    scenario = write_scenario(tmp_path, duration_s=30.0, noise=False, z=2.5)
+    ap = subprocess.Popen(
+        [sys.executable, "-m", "sim.autopilot", "--scenario", str(scenario), "--realtime", "--no-auto-engage",
+         "--connect", f"udpout:127.0.0.1:{port}"],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        client = subprocess.run([sys.executable, "-c", MAVSDK_CLIENT, str(port)], capture_output=True, text=True,
+                                timeout=PROCESS_TIMEOUT_S, cwd=tmp_path)
+    finally:
+        ap.send_signal(signal.SIGTERM)
+        try:
+            ap.communicate(timeout=15)
+        finally:
+            if ap.poll() is None:
+                ap.kill()
+                ap.wait()
+    assert client.returncode == 0, client.stdout + client.stderr
+    result = json.loads(client.stdout.strip().splitlines()[-1])
+    assert result["connected"]
+    np.testing.assert_allclose(result["quaternion"], [1.0, 0.0, 0.0, 0.0], atol=1e-6)  # level, facing north
+    np.testing.assert_allclose(result["position_ned"], [0.0, 0.0, -2.5], atol=1e-6)  # 2.5 m up
+    assert result["armed_before"] is False and result["armed_after"] is True
