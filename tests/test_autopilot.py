@@ -11,25 +11,29 @@ controller); the fault-tolerant controller is tested elsewhere. Subprocesses are
 started with this folder on PYTHONPATH so the companion can load it.
 """
 
+import io
 import json
-import math
 import os
 import signal
 import socket
 import subprocess
 import sys
 import textwrap
+import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion.app import AppSettings, CompanionApp
 from companion.config import load_vehicle
+from companion.measurements import AttitudeSample, ImuSample, PositionSample
 from companion.rotations import rotation_matrix
 from firmware_bridge import telemetry
+from firmware_bridge.link import MavlinkLink, px4_custom_mode
 from firmware_bridge.logs import read_tlog
-from firmware_bridge.motors import ThrustModel, actuator_message
+from firmware_bridge.motors import ThrustModel, actuator_message, decode_actuator_message
 from sim.autopilot import AutopilotCore, AutopilotSettings, FailsafeSettings
 from sim.scenario import load_scenario
 
@@ -351,3 +355,81 @@ def test_mavsdk_discovers_the_mock_autopilot_and_reads_attitude_position_and_arm
     np.testing.assert_allclose(result["quaternion"], [1.0, 0.0, 0.0, 0.0], atol=1e-6)  # level, facing north
     np.testing.assert_allclose(result["position_ned"], [0.0, 0.0, -2.5], atol=1e-6)  # 2.5 m up
     assert result["armed_before"] is False and result["armed_after"] is True
+
+
+# ----------------------------------------------------------------------------- companion loop, wire isolated
+class ScriptedController:
+    """Returns hover thrust, except NaN on the cycles listed in ``bad``; records engagements."""
+
+    def __init__(self, vehicle, bad=()):
+        self.hover = np.full(4, vehicle.hover_thrust_n)
+        self.bad = set(bad)
+        self.calls = 0
+        self.engaged_at = []
+
+    def engage(self, position_m):
+        self.engaged_at.append(np.array(position_m))
+
+    def update(self, imu, attitude, position):
+        self.calls += 1
+        return np.full(4, np.nan) if self.calls in self.bad else self.hover * (1.0 + 0.01 * self.calls)
+
+    def status(self):
+        return {"residual_norm": 1e-6, "effectiveness": [1, 1, 1, 1], "equilibrium": "hover"}
+
+
+def test_companion_engages_on_offboard_holds_on_bad_output_and_disengages():
+    port = free_udp_port()
+    controller = ScriptedController(VEHICLE, bad={2})
+    app = CompanionApp(AppSettings(vehicle=VEHICLE, connect_url=f"udpin:127.0.0.1:{port}", status_period_s=0.0,
+                                   max_duration_s=20.0), controller, out=io.StringIO())
+    worker = threading.Thread(target=app.run)
+    worker.start()
+    for _ in range(500):  # until the companion has bound its port (UDP sent before that is lost)
+        if app.link.is_open:
+            break
+        worker.join(0.01)
+    assert app.link.is_open
+    autopilot = MavlinkLink(f"udpout:127.0.0.1:{port}", component_id=1, peer_component=191, heartbeat=None)
+
+    def heartbeat(armed, offboard):
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+        autopilot.send(mavlink.MAVLink_heartbeat_message(2, 12, base, px4_custom_mode(6 if offboard else 3), 4, 3))
+
+    def cycle(k, z=1.0):
+        t = 0.005 * k
+        autopilot.send(telemetry_msgs["pos"](PositionSample(t, np.array([0.5, -0.25, z]), np.zeros(3))))
+        autopilot.send(telemetry_msgs["att"](AttitudeSample(t, np.array([1.0, 0, 0, 0]), np.zeros(3))))
+        autopilot.send(telemetry_msgs["imu"](ImuSample(t, np.array([0, 0, G]), np.zeros(3))))
+        for _ in range(200):
+            msg = autopilot.recv(0.01)
+            if msg is not None and msg.get_type() == "SET_ACTUATOR_CONTROL_TARGET":
+                assert msg.time_usec == round(t * 1e6)
+                return decode_actuator_message(msg)
+        raise AssertionError(f"no command for cycle {k}")
+
+    telemetry_msgs = {"pos": telemetry.encode_local_position_ned, "att": telemetry.encode_attitude_quaternion,
+                      "imu": telemetry.encode_highres_imu}
+    model = ThrustModel.from_vehicle(VEHICLE)
+    try:
+        with autopilot:
+            heartbeat(armed=False, offboard=False)
+            standby = cycle(0)
+            np.testing.assert_allclose(standby, hover_command(), rtol=1e-6)  # streams before engaging
+            assert controller.calls == 0
+            heartbeat(armed=True, offboard=True)
+            first = cycle(1)
+            np.testing.assert_allclose(model.thrust_n(first), controller.hover * 1.01, rtol=1e-5)
+            np.testing.assert_allclose(controller.engaged_at[0], [0.5, -0.25, 1.0], rtol=1e-6)  # reference = position now
+            np.testing.assert_allclose(cycle(2), first, rtol=1e-7)  # NaN output: the last command is re-sent
+            np.testing.assert_allclose(model.thrust_n(cycle(3)), controller.hover * 1.03, rtol=1e-5)
+            heartbeat(armed=True, offboard=False)
+            np.testing.assert_allclose(cycle(4), hover_command(), rtol=1e-6)  # left offboard: disengaged
+            heartbeat(armed=True, offboard=True)
+            cycle(5, z=2.0)
+            assert len(controller.engaged_at) == 2 and controller.engaged_at[1][2] == pytest.approx(2.0)
+    finally:
+        app.stop()
+        worker.join(timeout=10)
+    assert not worker.is_alive()
+    assert app.summary.commands_held == 1 and app.summary.engagements == 2 and app.summary.cycles == 6
