@@ -244,6 +244,7 @@ class Solver:
     parameter_time_constant_s: float = 0.0  # low-pass on m_hat and equilibrium references (0: off)
     corrector_threshold: float = 0.0  # ||F|| above which an update adds Newton corrector steps (0: never)
     corrector_iterations: int = 0  # Newton-GMRES iterations of that corrector
+    dummy_inputs: str = "continued"  # "continued": (u, u', mu) all in GMRES; "eliminated": (u', mu) closed form
 
     def _check(self, err):
         _positive(err, "horizon_final_s", self.horizon_final_s)
@@ -264,6 +265,8 @@ class Solver:
                 raise err(key, f"must be >= 1, got {getattr(self, key)}")
         if self.initial_newton_iterations < 0:
             raise err("initial_newton_iterations", "must be >= 0")
+        if self.dummy_inputs not in ("continued", "eliminated"):
+            raise err("dummy_inputs", f"must be 'continued' or 'eliminated', got {self.dummy_inputs!r}")
         if self.shooting not in ("multiple", "single"):
             raise err("shooting", f"must be 'multiple' or 'single', got {self.shooting!r}")
 

@@ -20,3 +20,5 @@ reference_bandwidth_radps: 2.0  # position reference enters from the state at re
 parameter_time_constant_s: 0.0  # low-pass on m_hat and the equilibrium references (0: linear ramp only)
 corrector_threshold: 0.0        # ||F|| above which an update adds Newton-GMRES corrector steps (0: never)
 corrector_iterations: 0
+dummy_inputs: eliminated        # (u', mu) solved per stage in closed form on the u' > 0 branch, GMRES
+                                # over u only ("continued": all 12 per stage in GMRES, as AutoGenU)

@@ -39,7 +39,8 @@ enum { FN_F, FN_HXU, FN_PHIX, FN_HV0, FN_HV0JAC, FN_COUNT };
 struct ftc_nmpc {
     ftc_nmpc_settings s;
     int n;          /* grid points */
-    int dim;        /* n * NV, size of the GMRES unknown */
+    int dim;        /* n * NV, size of U */
+    int gdim;       /* size of the GMRES unknown: n * NU when (u', mu) are eliminated, else dim */
     double t0;      /* time of the reset: horizon origin */
     double t_prev;  /* time of the previous update */
     double x_prev[NX];
@@ -49,6 +50,7 @@ struct ftc_nmpc {
     double *P0, *P1, *Pa, *Pb;      /* parameters: previous/new update, at tau, at tau + h */
     double *Fu, *Fx, *Fl;           /* residuals at (tau, x) */
     double *Fu1;                    /* F_u of the rollout at (tau+h, x+h xdot, U) */
+    double *Fu1g, *Fg;              /* their GMRES-space rows */
     double *Fut, *Ut, *Xr, *Lr;     /* scratch for matrix-vector products */
     double *V, *Hm, *cs, *sn, *g, *y, *b, *r;  /* GMRES */
 
@@ -152,6 +154,57 @@ static void stage_guess(const ftc_nmpc* s, const double* u, double* v) {
     }
 }
 
+/* (u', mu) of one stage from u on the branch u' > 0: C = 0 gives u' = sqrt(R^2 - (u - u_bar)^2),
+ * dH/du' = 0 gives mu = r' / (2 u'). u is kept a hair inside the bounds (u' >= R sqrt(2e-9)). */
+static void complete_stage(const ftc_nmpc* s, double* v) {
+    static const double r_dummy[NU] = FTC_DUMMY_WEIGHTS;
+    const double ubar = 0.5 * (s->s.thrust_max_n + s->s.thrust_min_n);
+    const double half = 0.5 * (s->s.thrust_max_n - s->s.thrust_min_n);
+    const double dmax = half * (1.0 - 1e-9);
+    for (int j = 0; j < NU; ++j) {
+        double d = v[j] - ubar;
+        if (!(d < dmax)) d = d > 0.0 || d != d ? dmax : d;  /* also maps NaN to the bound */
+        if (d < -dmax) d = -dmax;
+        v[j] = ubar + d;
+        v[NU + j] = sqrt(half * half - d * d);
+        v[2 * NU + j] = r_dummy[j] / (2.0 * v[NU + j]);
+    }
+}
+
+/* out = base + scale * delta, delta in the GMRES space; completes eliminated stages. */
+static void step_solution(const ftc_nmpc* s, const double* base, const double* delta, double scale, double* out) {
+    if (s->s.eliminate_dummy) {
+        const double ubar = 0.5 * (s->s.thrust_max_n + s->s.thrust_min_n);
+        const double half = 0.5 * (s->s.thrust_max_n - s->s.thrust_min_n);
+        const int damp = scale > 2.0 * s->s.fd_step; /* a solution update, not a difference probe */
+        for (int i = 0; i < s->n; ++i) {
+            const double* b = base + i * NV;
+            double* o = out + i * NV;
+            if (o != b) memcpy(o, b, sizeof(double) * NV);
+            for (int j = 0; j < NU; ++j) {
+                double d_old = o[j] - ubar, d_new = d_old + scale * delta[i * NU + j];
+                /* fraction to the boundary: an explicit step may close at most 90 % of the gap */
+                double lim = fabs(d_old) + 0.9 * (half - fabs(d_old));
+                if (damp && fabs(d_new) > lim) d_new = d_new > 0.0 ? lim : -lim;
+                o[j] = ubar + d_new;
+            }
+            complete_stage(s, o);
+        }
+    } else {
+        for (int i = 0; i < s->dim; ++i) out[i] = base[i] + scale * delta[i];
+    }
+}
+
+/* The rows of F_u that GMRES drives: H_u only when (u', mu) are eliminated. */
+static void gather(const ftc_nmpc* s, const double* full, double* g) {
+    if (s->s.eliminate_dummy) {
+        for (int i = 0; i < s->n; ++i)
+            for (int j = 0; j < NU; ++j) g[i * NU + j] = full[i * NV + j];
+    } else {
+        memcpy(g, full, sizeof(double) * (size_t)s->dim);
+    }
+}
+
 /* ------------------------------------------------------------------ recursions */
 
 /* Residuals of the current (U, X, L) at horizon T, state x0, parameters P. */
@@ -214,16 +267,17 @@ typedef struct {
 } op_ctx;
 
 static void apply_op(ftc_nmpc* s, const op_ctx* c, const double* v, double* out) {
-    const int dim = s->dim;
+    const int gdim = s->gdim;
     const double h = s->s.fd_step;
-    for (int i = 0; i < dim; ++i) s->Ut[i] = s->U[i] + h * v[i];
+    step_solution(s, s->U, v, h, s->Ut);
     rollout(s, c->T, c->x0, c->P, s->Ut, c->rx, c->rl, s->Xr, s->Lr, s->Fut);
-    for (int i = 0; i < dim; ++i) out[i] = (s->Fut[i] - s->Fu1[i]) / h;
+    gather(s, s->Fut, s->Fg);
+    for (int i = 0; i < gdim; ++i) out[i] = (s->Fg[i] - s->Fu1g[i]) / h;
 }
 
 /* Solve A x = b (b in s->b) from the initial guess in x; returns iterations, sets *rel_res. */
 static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double* rel_res) {
-    const int dim = s->dim, kmax = s->s.gmres_max_iterations;
+    const int dim = s->gdim, kmax = s->s.gmres_max_iterations;
     double* V = s->V;
     double* H = s->Hm; /* (kmax+1) x kmax, column k at H + k*(kmax+1) */
     apply_op(s, c, x, s->r);
@@ -289,10 +343,31 @@ static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double* rel_res) {
 
 /* ------------------------------------------------------------------ continuation */
 
+/* The equalities C = 0 and dH/du' = -r' + 2 mu u' = 0 are solved by (u', mu) and by
+ * (-u', -mu) alike; the -r' u' term makes u' > 0, mu > 0 the minimum. Near an active bound
+ * u' -> 0 and mu = r' / (2 u') grows, and an explicit continuation step can cross u' = 0
+ * onto the maximising branch, from which it does not return. Reflect such a stage back:
+ * u' -> |u'| (C unchanged) and mu from dH/du' = 0. */
+static void keep_dummy_branch(ftc_nmpc* s) {
+    static const double r_dummy[NU] = FTC_DUMMY_WEIGHTS;
+    const double floor_ud = 1e-6 * 0.5 * (s->s.thrust_max_n - s->s.thrust_min_n);
+    for (int i = 0; i < s->n; ++i) {
+        double* v = s->U + i * NV;
+        for (int j = 0; j < NU; ++j) {
+            double* ud = v + NU + j;
+            double* mu = v + 2 * NU + j;
+            if (*ud < floor_ud || *mu <= 0.0) {
+                *ud = fabs(*ud) > floor_ud ? fabs(*ud) : floor_ud;
+                *mu = r_dummy[j] / (2.0 * *ud);
+            }
+        }
+    }
+}
+
 /* One continuation step from tau to tau + dt at state xs moving at xsdot, parameters
  * Pa at tau and Pb at tau + h. Returns the GMRES iterations. */
 static int continuation_step(ftc_nmpc* s, double tau, const double* xs, const double* xsdot, double dt, double* rel_res) {
-    const int dim = s->dim, nxa = s->n * NX;
+    const int nxa = s->n * NX;
     const double h = s->s.fd_step, zeta = s->s.stabilization_per_s;
     const double T = horizon(s, tau), Th = horizon(s, tau + h);
     double x1[NX];
@@ -311,20 +386,23 @@ static int continuation_step(ftc_nmpc* s, double tau, const double* xs, const do
         rollout(s, T, xs, s->Pa, s->U, NULL, NULL, s->X, s->L, s->Fu);
     }
     rollout(s, Th, x1, s->Pb, s->U, c.rx, c.rl, s->Xr, s->Lr, s->Fu1);
-    for (int i = 0; i < dim; ++i) s->b[i] = ((1.0 - h * zeta) * s->Fu[i] - s->Fu1[i]) / h;
+    gather(s, s->Fu1, s->Fu1g);
+    gather(s, s->Fu, s->Fg);
+    for (int i = 0; i < s->gdim; ++i) s->b[i] = ((1.0 - h * zeta) * s->Fg[i] - s->Fu1g[i]) / h;
 
     int it = gmres(s, &c, s->Udot, rel_res);
 
     if (s->s.multiple_shooting) {
         /* X, L at tau + h that keep their residuals decaying, with U + h Udot */
-        for (int i = 0; i < dim; ++i) s->Ut[i] = s->U[i] + h * s->Udot[i];
+        step_solution(s, s->U, s->Udot, h, s->Ut);
         rollout(s, Th, x1, s->Pb, s->Ut, c.rx, c.rl, s->Xr, s->Lr, s->Fut);
         for (int i = 0; i < nxa; ++i) {
             s->X[i] += dt * (s->Xr[i] - s->X[i]) / h;
             s->L[i] += dt * (s->Lr[i] - s->L[i]) / h;
         }
     }
-    for (int i = 0; i < dim; ++i) s->U[i] += dt * s->Udot[i];
+    step_solution(s, s->U, s->Udot, dt, s->U);
+    if (!s->s.eliminate_dummy) keep_dummy_branch(s);
     return it;
 }
 
@@ -391,15 +469,16 @@ static double horizon_newton(ftc_nmpc* s, double T, const double* x0, int iterat
     double fn = norm(s->Fu1, dim);
     op_ctx c = {T, x0, s->Pa, NULL, NULL};
     for (int it = 0; it < iterations && fn > tol; ++it) {
-        for (int i = 0; i < dim; ++i) {
-            s->b[i] = -s->Fu1[i];
+        gather(s, s->Fu1, s->Fu1g);
+        for (int i = 0; i < s->gdim; ++i) {
+            s->b[i] = -s->Fu1g[i];
             s->Udot[i] = 0.0;
         }
         *total_it += gmres(s, &c, s->Udot, &rel);
         /* backtracking on ||F_u|| */
         double alpha = 1.0, fn_t = fn;
         for (int ls = 0; ls < 20; ++ls, alpha *= 0.5) {
-            for (int i = 0; i < dim; ++i) s->Ut[i] = s->U[i] + alpha * s->Udot[i];
+            step_solution(s, s->U, s->Udot, alpha, s->Ut);
             rollout(s, T, x0, s->Pa, s->Ut, NULL, NULL, s->Xr, s->Lr, s->Fut);
             fn_t = norm(s->Fut, dim);
             if (isfinite(fn_t) && fn_t < (1.0 - 1e-4 * alpha) * fn) break;
@@ -459,8 +538,9 @@ ftc_nmpc* ftc_nmpc_create(const ftc_nmpc_settings* settings) {
     const int n = settings->grid_points, kmax = settings->gmres_max_iterations;
     s->n = n;
     s->dim = n * NV;
+    s->gdim = settings->eliminate_dummy ? n * NU : n * NV;
     const size_t dim = (size_t)s->dim, nxa = (size_t)n * NX, npa = (size_t)(n + 1) * NP;
-    double** bufs[] = {&s->U, &s->Udot, &s->Fu, &s->Fu1, &s->Fut, &s->Ut, &s->b, &s->r};
+    double** bufs[] = {&s->U, &s->Udot, &s->Fu, &s->Fu1, &s->Fut, &s->Ut, &s->b, &s->r, &s->Fu1g, &s->Fg};
     for (size_t k = 0; k < sizeof bufs / sizeof bufs[0]; ++k) *bufs[k] = (double*)calloc(dim, sizeof(double));
     double** sbufs[] = {&s->X, &s->L, &s->Fx, &s->Fl, &s->Xr, &s->Lr};
     for (size_t k = 0; k < sizeof sbufs / sizeof sbufs[0]; ++k) *sbufs[k] = (double*)calloc(nxa, sizeof(double));
@@ -495,7 +575,7 @@ ftc_nmpc* ftc_nmpc_create(const ftc_nmpc_settings* settings) {
 
 void ftc_nmpc_destroy(ftc_nmpc* s) {
     if (!s) return;
-    double* all[] = {s->U, s->Udot, s->Fu, s->Fu1, s->Fut, s->Ut, s->b, s->r, s->X, s->L, s->Fx, s->Fl,
+    double* all[] = {s->U, s->Udot, s->Fu, s->Fu1, s->Fut, s->Ut, s->b, s->r, s->Fu1g, s->Fg, s->X, s->L, s->Fx, s->Fl,
                      s->Xr, s->Lr, s->P0, s->P1, s->Pa, s->Pb, s->V, s->Hm, s->cs, s->sn, s->g, s->y, s->w};
     for (size_t k = 0; k < sizeof all / sizeof all[0]; ++k) free(all[k]);
     free(s->iw);
@@ -516,6 +596,7 @@ int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* param
     double v[NV];
     stage_guess(s, params + 13, v);
     stage_newton(s, x0, params, v);
+    if (s->s.eliminate_dummy) complete_stage(s, v);
     double lam[NX];
     eval_phix(s, x0, params + n * NP, lam);
     for (int i = 0; i < n; ++i) {

@@ -40,6 +40,7 @@ typedef struct {
     int multiple_shooting;        /* 1: condensed multiple shooting; 0: single shooting */
     int corrector_iterations;     /* Newton-GMRES iterations when ||F|| > corrector_threshold */
     double corrector_threshold;   /* 0: never correct */
+    int eliminate_dummy;          /* 1: (u', mu) solved per stage in closed form, GMRES over u only */
 } ftc_nmpc_settings;
 
 /* Figures of the last update, mirrored in solver.py. */

@@ -157,13 +157,14 @@ def build_problem(vehicle: Vehicle, controller: Controller) -> Problem:
     phi_x = ca.gradient(phi, x)
     h_v0 = ca.substitute(h_v, lmd, phi_x)
 
+    cse = {"cse": True}  # common subexpressions of the reverse-mode gradients: ~4 % fewer operations
     return Problem(
-        f=ca.Function("ftc_nmpc_f", [x, v, p], [xdot], ["x", "v", "p"], ["xdot"]),
-        hxu=ca.Function("ftc_nmpc_hxu", [x, v, lmd, p], [h_x, h_v], ["x", "v", "lmd", "p"], ["hx", "hv"]),
-        phix=ca.Function("ftc_nmpc_phix", [x, p], [phi_x], ["x", "p"], ["phix"]),
-        hv0=ca.Function("ftc_nmpc_hv0", [x, v, p], [h_v0], ["x", "v", "p"], ["hv"]),
+        f=ca.Function("ftc_nmpc_f", [x, v, p], [xdot], ["x", "v", "p"], ["xdot"], cse),
+        hxu=ca.Function("ftc_nmpc_hxu", [x, v, lmd, p], [h_x, h_v], ["x", "v", "lmd", "p"], ["hx", "hv"], cse),
+        phix=ca.Function("ftc_nmpc_phix", [x, p], [phi_x], ["x", "p"], ["phix"], cse),
+        hv0=ca.Function("ftc_nmpc_hv0", [x, v, p], [h_v0], ["x", "v", "p"], ["hv"], cse),
         hv0_jac=ca.Function(
-            "ftc_nmpc_hv0_jac", [x, v, p], [ca.densify(ca.jacobian(h_v0, v))], ["x", "v", "p"], ["jac"]
+            "ftc_nmpc_hv0_jac", [x, v, p], [ca.densify(ca.jacobian(h_v0, v))], ["x", "v", "p"], ["jac"], cse
         ),
         stage_cost=ca.Function("stage_cost", [x, v, p], [stage]),
         terminal_cost=ca.Function("terminal_cost", [x, p], [phi]),

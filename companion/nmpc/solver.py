@@ -63,6 +63,7 @@ class _Settings(ctypes.Structure):
         ("multiple_shooting", ctypes.c_int),
         ("corrector_iterations", ctypes.c_int),
         ("corrector_threshold", ctypes.c_double),
+        ("eliminate_dummy", ctypes.c_int),
     ]
 
 
@@ -87,6 +88,7 @@ def solver_settings(solver: Solver, vehicle: Vehicle, sampling_period_s: float) 
         multiple_shooting=1 if solver.shooting == "multiple" else 0,
         corrector_iterations=solver.corrector_iterations,
         corrector_threshold=solver.corrector_threshold,
+        eliminate_dummy=1 if solver.dummy_inputs == "eliminated" else 0,
     )
 
 
