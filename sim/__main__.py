@@ -1,0 +1,133 @@
+"""Command line of the simulator.
+
+    python -m sim scenario FILE --controller proposed|no-des|no-des-no-penalty --out DIR [--compare]
+    python -m sim run --scenario FILE [--lockstep | --realtime]      (the mock autopilot, over MAVLink)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from companion.ftc import VARIANTS, FaultTolerantController
+
+from . import autopilot
+from .metrics import run_metrics
+from .plots import plot_run, plot_yaw_comparison
+from .runner import run_scenario
+from .scenario import load_scenario
+
+log = logging.getLogger("sim")
+
+
+def _progress_bar(label: str, enabled: bool):
+    if not enabled:
+        return None, lambda: None
+    from tqdm import tqdm
+
+    bar = tqdm(total=100, desc=label, unit="%", leave=False, file=sys.stderr)
+
+    def update(fraction):
+        bar.n = int(100 * fraction)
+        bar.refresh()
+
+    return update, bar.close
+
+
+def fly(scenario, variant: str, out: Path, progress: bool = True):
+    """Run one controller on ``scenario``; writes DIR/<variant>/{timeseries.npz, metrics.json, flight.png}."""
+    controller = FaultTolerantController.build(variant, vehicle=scenario.vehicle, progress=progress)
+    update, close = _progress_bar(f"{scenario.name} [{variant}]", progress)
+    try:
+        run = run_scenario(scenario, controller, update)
+    finally:
+        close()
+    folder = out / variant
+    folder.mkdir(parents=True, exist_ok=True)
+    metrics = run_metrics(run)
+    run.save_npz(folder / "timeseries.npz")
+    (folder / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    plot_run(run, folder / "flight.png")
+    return run, metrics
+
+
+def summary_table(all_metrics: list[dict]) -> str:
+    """Table IV of the paper (RMSE per axis) plus the rate and yaw figures, one row per controller."""
+    lines = [
+        f"{'controller':<20} {'RMSE x (mm)':>11} {'RMSE y (mm)':>11} {'RMSE z (mm)':>11} {'max|w| (rad/s)':>14} "
+        f"{'t>w_max (s)':>11}  steady yaw rate per fault (rad/s) [equilibrium]"
+    ]
+    for m in all_metrics:
+        yaw = "  ".join(
+            f"{f['steady_yaw_rate_radps']:+.3f} [{f['equilibrium_yaw_rate_radps']:+.3f}]"
+            if f["equilibrium_yaw_rate_radps"] is not None else f"{f['steady_yaw_rate_radps']:+.3f} [none]"
+            for f in m["faults"]
+        )
+        r = m["rmse_m"]
+        lines.append(
+            f"{m['controller']:<20} {r['x'] * 1e3:>11.3f} {r['y'] * 1e3:>11.3f} {r['z'] * 1e3:>11.3f} "
+            f"{max(m['max_abs_rate_radps']):>14.3f} {m['time_above_rate_limit_s']:>11.3f}  {yaw}"
+            + ("  DIVERGED" if m["diverged"] else "")
+        )
+    return "\n".join(lines)
+
+
+def diagnosis_table(m: dict) -> str:
+    rows = [f"diagnosis ({m['controller']}): false alarms {len(m['false_alarms'])}"]
+    for f in m["faults"]:
+        delay = "not within ±0.05" if f["diagnosis_delay_s"] is None else f"{f['diagnosis_delay_s']:.3f} s"
+        rows.append(
+            f"  fault at {f['time_s']:.1f} s -> m = {f['effectiveness']}: diagnosed in {delay}; "
+            f"steady error {[round(e, 4) for e in f['diagnosis_steady_error']]}; "
+            f"max position error {f['max_position_error_m'] * 1e3:.2f} mm; class {f['equilibrium_class']}; "
+            f"tilt {f['steady_tilt_rad']:.3f} rad [eq. {f['equilibrium_tilt_rad'] if f['equilibrium_tilt_rad'] is None else round(f['equilibrium_tilt_rad'], 3)}], "
+            f"circle radius {f['steady_circle_radius_m'] * 1e3:.1f} mm"
+        )
+    return "\n".join(rows)
+
+
+def cmd_scenario(args) -> int:
+    scenario = load_scenario(args.file)
+    args.out.mkdir(parents=True, exist_ok=True)
+    variants = list(VARIANTS) if args.compare else [args.controller]
+    runs, metrics = [], []
+    for variant in variants:
+        run, m = fly(scenario, variant, args.out, progress=not args.quiet)
+        runs.append(run)
+        metrics.append(m)
+    if args.compare:
+        plot_yaw_comparison(runs, args.out / "yaw_comparison.png")
+    table = summary_table(metrics)
+    (args.out / "table.txt").write_text(table + "\n")
+    (args.out / "metrics.json").write_text(json.dumps(metrics if args.compare else metrics[0], indent=2))
+    print(table)
+    for m in metrics:
+        print(diagnosis_table(m))
+    print(f"wrote {args.out}/")
+    return 1 if any(m["diverged"] for m in metrics) else 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim", description="Fault-tolerant quadcopter simulator")
+    parser.add_argument("-v", "--verbose", action="store_true")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("scenario", help="fly a scenario in one process (plant + controller)")
+    p.add_argument("file", help="scenario YAML file or packaged name (fig4, fig4_noisy, ...)")
+    p.add_argument("--controller", choices=VARIANTS, default="proposed")
+    p.add_argument("--compare", action="store_true", help="fly all three controllers; adds Fig. 5 and Table IV")
+    p.add_argument("--out", type=Path, default=Path("out/scenario"))
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_scenario)
+    p = sub.add_parser("run", help="the mock autopilot: the plant behind MAVLink (see the contract)")
+    autopilot.add_run_arguments(p)
+    p.set_defaults(func=autopilot.run_from_args)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,132 @@
+"""Run a scenario through plant + sensors + controller in one process (fast, deterministic).
+
+The controller sees only what a flight controller would report (``sim.sensors``); the
+plant alone knows the true faults. One control cycle per control period: sensors sample
+the plant at t, the controller answers, the plant integrates the command over [t, t + dt].
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion import model
+from companion.measurements import MeasurementError
+
+from .plant import Plant
+from .scenario import Scenario
+from .sensors import SensorModel
+
+__all__ = ["Run", "run_scenario"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Run:
+    """Time series of one run, sampled at each control cycle (paper frames, SI units).
+
+    Arrays have one row per cycle: ``state`` (n, 13) true plant state at ``time_s``;
+    ``effectiveness`` true m; ``effectiveness_hat`` diagnosed m_hat; ``thrust_n`` command;
+    ``rate_ref_radps``, ``thrust_ref_n``, ``tilt_ref`` the NMPC references; ``feasibility``
+    the class letter of the reference ('-' for fixed references); ``residual`` ||F||;
+    ``solve_time_s`` controller time per cycle.
+    """
+
+    scenario: Scenario
+    variant: str
+    target_position_m: np.ndarray
+    time_s: np.ndarray
+    state: np.ndarray
+    effectiveness: np.ndarray
+    effectiveness_hat: np.ndarray
+    thrust_n: np.ndarray
+    rate_ref_radps: np.ndarray
+    thrust_ref_n: np.ndarray
+    tilt_ref: np.ndarray
+    feasibility: np.ndarray
+    residual: np.ndarray
+    solve_time_s: np.ndarray
+    fault_events: tuple
+    diverged: bool
+
+    def save_npz(self, path) -> None:
+        """Write the arrays (no pickle) to ``path``."""
+        np.savez_compressed(
+            path,
+            time_s=self.time_s,
+            state=self.state,
+            effectiveness=self.effectiveness,
+            effectiveness_hat=self.effectiveness_hat,
+            thrust_n=self.thrust_n,
+            rate_ref_radps=self.rate_ref_radps,
+            thrust_ref_n=self.thrust_ref_n,
+            tilt_ref=self.tilt_ref,
+            feasibility=self.feasibility.astype("U1"),
+            residual=self.residual,
+            solve_time_s=self.solve_time_s,
+            target_position_m=self.target_position_m,
+        )
+
+
+def run_scenario(scenario: Scenario, controller, progress=None) -> Run:
+    """Fly ``scenario`` with ``controller`` (a :class:`companion.ftc.FaultTolerantController`).
+
+    ``progress``: optional callable(fraction) for long runs. A run stops early, with
+    ``diverged`` set, if the vehicle leaves a 10 m box or tilts past 90 degrees.
+    """
+    dt = scenario.control_period_s
+    steps = int(round(scenario.duration_s / dt))
+    plant = Plant(scenario.vehicle, scenario.plant.rate_hz, scenario.plant.motor_time_constant_s, scenario.faults)
+    plant.reset(scenario.initial_state)
+    sensors = SensorModel(scenario.sensors, scenario.seed)
+    target = scenario.initial_state[model.POSITION].copy()
+    controller.engage(target)
+    rec = {k: [] for k in ("t", "x", "m", "mh", "u", "w", "ur", "tilt", "cls", "res", "cpu")}
+    diverged = False
+    command = np.full(4, scenario.vehicle.hover_thrust_n)
+    for k in range(steps + 1):
+        t = k * dt
+        x = plant.state
+        try:
+            command = controller.update(
+                sensors.imu(t, x, plant.specific_force_mps2), sensors.attitude(t, x), sensors.position(t, x)
+            )
+        except MeasurementError as exc:  # keep the previous command, as the companion does
+            log.warning("t=%.3f s: %s; previous command held", t, exc)
+        r = controller.last
+        for key, value in (
+            ("t", t), ("x", x), ("m", plant.effectiveness), ("mh", r.effectiveness), ("u", command),
+            ("w", r.parameters.rate_ref_radps), ("ur", r.parameters.thrust_ref_n), ("tilt", r.parameters.tilt_ref),
+            ("cls", r.feasibility), ("res", r.residual), ("cpu", r.solve_time_s),
+        ):
+            rec[key].append(value)
+        if np.any(np.abs(x[model.POSITION] - target) > 10.0) or model.tilt_measure(x[model.QUATERNION]) > 0.5:
+            diverged = True
+            log.warning("t=%.3f s: vehicle diverged (left the 10 m box or tilted past 90 deg)", t)
+            break
+        if k == steps:
+            break
+        plant.step(command, dt)
+        if progress is not None and k % 200 == 0:
+            progress(k / steps)
+    return Run(
+        scenario=scenario,
+        variant=controller.variant,
+        target_position_m=target,
+        time_s=np.array(rec["t"]),
+        state=np.array(rec["x"]),
+        effectiveness=np.array(rec["m"]),
+        effectiveness_hat=np.array(rec["mh"]),
+        thrust_n=np.array(rec["u"]),
+        rate_ref_radps=np.array(rec["w"]),
+        thrust_ref_n=np.array(rec["ur"]),
+        tilt_ref=np.array(rec["tilt"]),
+        feasibility=np.array(rec["cls"]),
+        residual=np.array(rec["res"]),
+        solve_time_s=np.array(rec["cpu"]),
+        fault_events=tuple(controller.diagnosis.events),
+        diverged=diverged,
+    )

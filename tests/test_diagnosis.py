@@ -1,0 +1,104 @@
+"""Thrust estimation and fault diagnosis (issue 5, Sec. III-B)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from companion import model
+from companion.config import load_controller, load_vehicle
+from companion.diagnosis import FaultDiagnosis, ThrustEstimator
+from companion.measurements import ImuSample, MeasurementError
+from sim.plant import Fault, Plant
+
+VEHICLE = load_vehicle()
+SETTINGS = load_controller().diagnosis
+
+
+def test_estimator_recovers_exact_effective_thrusts():
+    rng = np.random.default_rng(2)
+    est = ThrustEstimator(VEHICLE)
+    for _ in range(100):
+        w = rng.normal(0, 3, 3)
+        u = rng.uniform(0.141, 10.1, 4)
+        m = rng.uniform(0, 1.3, 4)
+        fz = model.specific_force_body(u, m, VEHICLE)[2]
+        wdot = model.angular_acceleration(w, u, m, VEHICLE)
+        np.testing.assert_allclose(est.estimate(fz, w, wdot), m * u, rtol=0, atol=1e-9)
+
+
+# From gyro samples the angular acceleration is a difference quotient: while the vehicle
+# tumbles it is exact only to O(dt^2 * d2omega/dt2); 1e-4 bounds that error here.
+DIFFERENCING_TOL = 1e-4
+
+
+def _open_loop(faults, command, seconds, imu_period_s=0.005):
+    """Feed the diagnosis noise-free IMU samples of a plant held at constant commands."""
+    plant = Plant(VEHICLE, faults=faults)
+    plant.reset(model.hover_state((0, 0, 1)))
+    diag = FaultDiagnosis(VEHICLE, SETTINGS)
+    history = []
+    for k in range(int(round(seconds / imu_period_s)) + 1):
+        t = k * imu_period_s
+        imu = ImuSample(t, plant.specific_force_mps2, plant.state[model.RATE])
+        history.append((t, diag.update(imu, command)))
+        plant.step(command, imu_period_s)
+    return diag, history
+
+
+def test_noise_free_diagnosis_is_exact_in_a_steady_hover():
+    # constant rates: the difference quotient is exact, so m_hat is exact
+    command = np.full(4, VEHICLE.hover_thrust_n)
+    _, history = _open_loop((), command, 0.5)
+    np.testing.assert_allclose(history[-1][1], 1.0, atol=1e-12)
+
+
+def test_noise_free_diagnosis_converges_to_the_true_effectiveness():
+    command = np.full(4, VEHICLE.hover_thrust_n)
+    diag, history = _open_loop((Fault(0.2, 2, 0.45),), command, 0.6)
+    t, m_hat = history[-1]
+    # the vehicle is yawing and rolling by now: the estimate must still be exact
+    np.testing.assert_allclose(m_hat, [1.0, 0.45, 1.0, 1.0], atol=DIFFERENCING_TOL)
+    assert [e.rotor for e in diag.events] == [2]
+    event = diag.events[0]
+    assert 0.2 + SETTINGS.fault_confirm_s <= event.time_s <= 0.2 + SETTINGS.fault_confirm_s + 0.1
+
+
+def test_diagnosis_measures_the_sample_interval_at_a_50_hz_imu():
+    command = np.full(4, VEHICLE.hover_thrust_n)
+    diag, history = _open_loop((Fault(0.2, 3, 0.7),), command, 1.0, imu_period_s=0.02)
+    assert diag.sample_interval_s == pytest.approx(0.02)
+    np.testing.assert_allclose(history[-1][1], [1.0, 1.0, 0.7, 1.0], atol=DIFFERENCING_TOL)
+
+
+def test_diagnosis_allows_effectiveness_above_one_and_keeps_it_non_negative():
+    command = np.full(4, 3.0)
+    _, history = _open_loop((Fault(0.0, 1, 1.25), Fault(0.0, 4, 0.0)), command, 0.5)
+    m_hat = history[-1][1]
+    np.testing.assert_allclose(m_hat, [1.25, 1.0, 1.0, 0.0], atol=DIFFERENCING_TOL)
+    assert all(np.all(m >= 0) for _, m in history)
+
+
+def test_non_finite_imu_is_rejected_by_name_and_loses_nothing():
+    diag = FaultDiagnosis(VEHICLE, SETTINGS)
+    u = np.full(4, VEHICLE.hover_thrust_n)
+    diag.update(ImuSample(0.0, np.array([0, 0, 9.81]), np.zeros(3)), u)
+    diag.update(ImuSample(0.005, np.array([0, 0, 9.81]), np.zeros(3)), u)
+    before = diag.effectiveness
+    with pytest.raises(MeasurementError, match="IMU body rate is not finite"):
+        diag.update(ImuSample(0.010, np.array([0, 0, 9.81]), np.array([0, np.nan, 0])), u)
+    np.testing.assert_array_equal(diag.effectiveness, before)
+    m = diag.update(ImuSample(0.010, np.array([0, 0, 9.81]), np.zeros(3)), u)
+    np.testing.assert_allclose(m, 1.0, atol=1e-12)
+
+
+def test_short_departures_below_the_confirmation_time_raise_no_event():
+    settings = dataclasses.replace(SETTINGS, fault_confirm_s=10.0)
+    diag = FaultDiagnosis(VEHICLE, settings)
+    command = np.full(4, VEHICLE.hover_thrust_n)
+    plant = Plant(VEHICLE, faults=(Fault(0.1, 1, 0.5),))
+    plant.reset(model.hover_state())
+    for k in range(100):
+        diag.update(ImuSample(k * 0.005, plant.specific_force_mps2, plant.state[model.RATE]), command)
+        plant.step(command, 0.005)
+    assert diag.effectiveness[0] == pytest.approx(0.5, abs=1e-3) and diag.events == []
