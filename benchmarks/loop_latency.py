@@ -14,6 +14,7 @@ Targets (issue 6): median <= 1 ms, p99 <= 2.5 ms, no missed cycle.
 
     python benchmarks/loop_latency.py                         # 60 s, baseline controller only
     python benchmarks/loop_latency.py --seconds 10 --controller my.module:factory
+    python benchmarks/loop_latency.py --rt-priority 50     # both processes under SCHED_FIFO (root)
 
 The factory takes the :class:`companion.config.Vehicle` and returns a
 :class:`companion.app.Controller`. The last line printed is one JSON object of figures.
@@ -71,20 +72,21 @@ def _scenario(folder: Path, seconds: float) -> Path:
     return path
 
 
-def measure(factory, seconds: float, folder: Path, label: str) -> dict:
+def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int | None = None) -> dict:
     """Fly ``seconds`` of real time with the controller from ``factory``; returns figures."""
     vehicle = load_vehicle()
     port = _free_udp_port()
     summary_path = folder / f"{label}_autopilot.json"
     autopilot = subprocess.Popen(
         [sys.executable, "-m", "sim.autopilot", "--realtime", "--scenario", str(_scenario(folder, seconds)),
-         "--connect", f"udpout:127.0.0.1:{port}", "--summary-json", str(summary_path), "--wait-for-companion", "20"],
+         "--connect", f"udpout:127.0.0.1:{port}", "--summary-json", str(summary_path), "--wait-for-companion", "20"]
+        + (["--rt-priority", str(rt_priority)] if rt_priority is not None else []),
         stdout=subprocess.DEVNULL,
     )
     try:
         settings = AppSettings(
             vehicle=vehicle, connect_url=f"udpin:127.0.0.1:{port}", status_period_s=0.0,
-            max_duration_s=seconds + _STARTUP_S, exit_when_peer_lost=True,
+            max_duration_s=seconds + _STARTUP_S, exit_when_peer_lost=True, realtime_priority=rt_priority,
         )
         app = CompanionApp(settings, factory(vehicle))
         app_summary = app.run()
@@ -113,13 +115,15 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=60.0, help="measured flight time per controller (default 60)")
     parser.add_argument("--baseline-seconds", type=float, default=None, help="for the baseline (default: same as --seconds, at most 20)")
     parser.add_argument("--controller", default=None, help="factory 'module:callable' of the controller under test")
+    parser.add_argument("--rt-priority", type=int, default=None,
+                        help="run companion and autopilot under SCHED_FIFO at this priority (Linux, root)")
     args = parser.parse_args(argv)
     baseline_s = args.baseline_seconds if args.baseline_seconds is not None else min(args.seconds, 20.0)
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        results = {"baseline": measure(HoverBaseline, baseline_s, folder, "baseline")}
+        results = {"baseline": measure(HoverBaseline, baseline_s, folder, "baseline", args.rt_priority)}
         if args.controller:
-            results["controller"] = measure(load_factory(args.controller), args.seconds, folder, "controller")
+            results["controller"] = measure(load_factory(args.controller), args.seconds, folder, "controller", args.rt_priority)
     print(f"{'run':<11} {'cycles':>7} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'>5 ms':>6} {'AP missed':>10} {'RTT med/p99 ms':>15}")
     for name, r in results.items():
         rtt = f"{r['round_trip_median_ms'] or float('nan'):.2f}/{r['round_trip_p99_ms'] or float('nan'):.2f}"
@@ -131,6 +135,7 @@ def main(argv=None) -> int:
     figures = {
         "controller": args.controller or "baseline (hover constant)",
         "seconds": args.seconds,
+        "sched_fifo_priority": args.rt_priority,
         "cycles": main_run["cycles"],
         "latency_median_us": round(main_run["median_ms"] * 1e3, 1),
         "latency_p99_us": round(main_run["p99_ms"] * 1e3, 1),

@@ -32,6 +32,7 @@ import argparse
 import importlib
 import logging
 import math
+import os
 import signal
 import sys
 import threading
@@ -59,6 +60,7 @@ __all__ = [
     "CompanionApp",
     "DEFAULT_STREAM_RATES_HZ",
     "load_factory",
+    "set_realtime_priority",
     "add_run_arguments",
     "run_from_args",
     "main",
@@ -100,6 +102,7 @@ class AppSettings:
     status_period_s: float = 1.0  # <= 0: no status lines
     max_duration_s: float | None = None  # stop after this wall time (tests, benchmarks)
     exit_when_peer_lost: bool = False  # stop once a heard autopilot falls silent (tests)
+    realtime_priority: int | None = None  # SCHED_FIFO priority (1..99) for the loop; None: normal scheduling
 
 
 @dataclass
@@ -156,6 +159,8 @@ class CompanionApp:
         handlers = {}
         if threading.current_thread() is threading.main_thread():
             handlers = {s: signal.signal(s, self.stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        if self.settings.realtime_priority is not None:
+            set_realtime_priority(self.settings.realtime_priority)
         start = time.monotonic()
         self.link.connect()
         try:
@@ -280,6 +285,20 @@ class CompanionApp:
             self.summary.imu_interval_median_ms = float(np.median(self.imu_intervals_s)) * 1e3
 
 
+def set_realtime_priority(priority: int) -> None:
+    """Run the calling thread under SCHED_FIFO at ``priority`` (Linux; needs CAP_SYS_NICE or root).
+
+    A control loop sharing its cores with other work otherwise waits for the scheduler
+    (milliseconds under load), which shows as the tail of the loop latency.
+    """
+    if not 1 <= priority <= 99:
+        raise ValueError(f"SCHED_FIFO priority must be in 1..99, got {priority}")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        raise RuntimeError(f"cannot run under SCHED_FIFO priority {priority}: {exc} (Linux only; needs CAP_SYS_NICE or root)") from exc
+
+
 def format_status(status: Mapping) -> list[str]:
     """Status-line fragments for a controller's status() dict."""
     parts = []
@@ -333,6 +352,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     parser.add_argument("--exit-when-autopilot-lost", action="store_true", help="stop when the autopilot stops sending heartbeats")
     parser.add_argument("--status-period", type=float, default=1.0, help="seconds between status lines (0: none)")
+    parser.add_argument("--rt-priority", type=int, default=None, help="run the loop under SCHED_FIFO at this priority (1..99; Linux, root)")
 
 
 def run_from_args(args: argparse.Namespace, factory: ControllerFactory | None = None) -> int:
@@ -351,6 +371,7 @@ def run_from_args(args: argparse.Namespace, factory: ControllerFactory | None = 
         status_period_s=args.status_period,
         max_duration_s=args.duration,
         exit_when_peer_lost=args.exit_when_autopilot_lost,
+        realtime_priority=args.rt_priority,
     )
     summary = CompanionApp(settings, controller).run()
     print(summary.table())

@@ -48,6 +48,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion import model
+from companion.app import set_realtime_priority
 from firmware_bridge import telemetry
 from firmware_bridge.link import DEFAULT_AUTOPILOT_URL, MavlinkLink, PX4_MAIN_MODE_OFFBOARD, px4_custom_mode
 from firmware_bridge.motors import MotorCommandError, ThrustModel, decode_actuator_message
@@ -312,6 +313,11 @@ class AutopilotCore:
         return None
 
     # ------------------------------------------------------------------ plant
+    def warm_up(self) -> None:
+        """Make the plant load (or build) its integrator now rather than at the first engaged period."""
+        self.plant.step(self._hover, self.period_s)
+        self.plant.reset(self.scenario.initial_state, 0.0)
+
     def applied_thrust_n(self) -> np.ndarray:
         """Motor thrusts (N) the autopilot applies now; runs the offboard-loss failsafe."""
         fs = self.settings.failsafe
@@ -462,6 +468,7 @@ class MockAutopilot:
     # ------------------------------------------------------------------ run
     def run(self) -> AutopilotSummary:
         """Connect, fly the scenario, close; returns the summary."""
+        self.core.warm_up()
         wall0 = time.monotonic()
         self.link.connect()
         try:
@@ -516,6 +523,8 @@ class MockAutopilot:
         tick = 0
         last_imu_usec = None
         while not self._stop and not core.finished:
+            while (msg := self.link.recv(0.0)) is not None:  # answers that came in while the plant stepped
+                self._dispatch(msg)
             due = [n for n in TELEMETRY_ORDER if core.rates_hz.get(n, 0) > 0 and core.time_s >= next_due[n] - 1e-9]
             for n in due:
                 next_due[n] = max(next_due[n] + 1.0 / core.rates_hz[n], core.time_s)
@@ -591,6 +600,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lockstep-timeout", type=float, default=0.5, help="wall time to wait for a command, s")
     parser.add_argument("--wait-for-companion", type=float, default=30.0, help="give up after this long without any command, s")
     parser.add_argument("--summary-json", type=Path, default=None, help="also write the summary here as JSON")
+    parser.add_argument("--rt-priority", type=int, default=None, help="run under SCHED_FIFO at this priority (1..99; Linux, root)")
 
 
 def run_from_args(args: argparse.Namespace) -> int:
@@ -605,6 +615,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         wait_for_companion_s=args.wait_for_companion,
         tlog_path=args.tlog,
     )
+    if args.rt_priority is not None:
+        set_realtime_priority(args.rt_priority)
     autopilot = MockAutopilot(scenario, settings)
     previous = {s: signal.signal(s, autopilot.stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
