@@ -23,14 +23,21 @@ The smallest-|psidot| feasible yaw rate at an attitude is 0 or a root of one of 
 
 1. class (a) is decided in closed form: psidot = 0 forces f_i = m g / (4 c) for all i;
 2. otherwise the roots of the eight quadratics are computed on a dense attitude grid
-   (vectorised), every root is checked against all bounds, and the feasible ones are
+   (49 x 49 over [-tau_max, tau_max]^2, 0.028 rad), every root is checked against all
+   bounds, and the feasible ones are
    ranked by J. This removes one dimension exactly; only (phi, theta) are sampled;
-3. where two rotors are weak, the feasible set is a thin tube around the curve on which
+3. where two rotors are weak (m_i <= 0.05), the feasible set is a thin tube around the curve on which
    both sit on a bound (a curve in (phi, theta, psidot)); it is found exactly by the sign
    changes of the resultant of the two quadratics along the grid lines;
-4. the best candidate of each distinct attitude basin is polished by SLSQP on the
-   3-variable problem with analytic derivatives (and, if no candidate is feasible, the
-   least-violation candidates are polished, so a thin feasible set is not missed).
+4. the best candidate of each distinct basin (attitude more than 0.12 rad apart, or a
+   different yaw rate) within the grid error of the best is refined by nested attitude
+   grids shrinking 4x per level down to 1e-9 rad, each level again solved exactly in
+   psidot (roots and tube points); if no sample is feasible, the least-violation samples
+   are followed down instead, so a feasible set thinner than the grid is still found.
+
+Steps 2-4 run in a small compiled C kernel (:mod:`companion.equilibrium_kernels`); a
+class (a) solve takes ~0.07 ms, the others ~1.5-3 ms, versus ~2 s per cell for the paper's
+50-start SLSQP on the same machine (see ``benchmarks/equilibrium.py``).
 
 A dead rotor (m_i = 0) turns its two bounds into the equality f_i = 0, which the roots
 and the resultant handle exactly (the eliminated dimension). Physics leaves its command

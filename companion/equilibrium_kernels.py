@@ -362,4 +362,9 @@ int des_query(const double *tab, const double *axis, int n, const double *prm, c
     out[1] = (borrowed || clamped || out[0] == 3.0) ? 2.0 : (on_node ? 0.0 : 1.0);
     return 0;
 }
+
+/* The same with every argument in one struct: one ctypes argument per call is cheaper. */
+typedef struct { const double *tab; const double *axis; long n; const double *prm; const double *m; double *out; } des_ctx;
+
+int des_query_ctx(const des_ctx *c) { return des_query(c->tab, c->axis, (int)c->n, c->prm, c->m, c->out); }
 """

@@ -66,7 +66,7 @@ FORMAT_VERSION = 1
 _SOURCES = ("exact", "interpolated", "fallback")
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True)
 class Reference:
     """NMPC reference for one fault estimate (rad, rad/s body frame, N)."""
 
@@ -80,12 +80,24 @@ class Reference:
     source: str  # 'exact', 'interpolated' or 'fallback'
 
 
+_new = object.__new__
+
+
+class _QueryContext(ctypes.Structure):
+    _fields_ = [("tab", ctypes.c_void_p), ("axis", ctypes.c_void_p), ("n", ctypes.c_long), ("prm", ctypes.c_void_p),
+                ("m", ctypes.c_void_p), ("out", ctypes.c_void_p)]
+
+
 def _solver_source_digest() -> str:
+    """Hash of the code that determines node values: the solver, its search kernel, the build."""
+    import inspect
+
     from . import equilibrium, equilibrium_kernels
 
-    h = hashlib.sha256()
-    for mod in (equilibrium, equilibrium_kernels):
-        h.update(Path(mod.__file__).read_bytes())
+    h = hashlib.sha256(Path(equilibrium.__file__).read_bytes())
+    h.update(equilibrium_kernels.SEARCH_SOURCE.encode())
+    for fn in (build_table, _fill_fallbacks):
+        h.update(inspect.getsource(fn).encode())
     return h.hexdigest()
 
 
@@ -164,14 +176,14 @@ class ReferenceTable:
 
     def _bind(self):
         lib = load_library("des_query", QUERY_SOURCE)
-        fn = lib.des_query
+        fn = lib.des_query_ctx
         fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
-        self._lib = lib
-        tab, ax, prm = self.values.ctypes.data, self.axis.ctypes.data, self._prm.ctypes.data
-        n = int(self.axis.size)
-        m_ptr, out_ptr = ctypes.addressof(self._m), ctypes.addressof(self._out)
-        self._fn = lambda: fn(tab, ax, n, prm, m_ptr, out_ptr)
+        fn.argtypes = [ctypes.c_void_p]
+        self._ctx = _QueryContext(self.values.ctypes.data, self.axis.ctypes.data, self.axis.size, self._prm.ctypes.data,
+                                  ctypes.addressof(self._m), ctypes.addressof(self._out))
+        self._lib = lib  # keep the library loaded as long as the table
+        address = ctypes.addressof(self._ctx)
+        self._fn = lambda: fn(address)
 
     def query(self, m_hat) -> Reference:
         """Reference and class for effectiveness m_hat (4 values; see the module docstring)."""
@@ -184,9 +196,13 @@ class ReferenceTable:
             raise ValueError(f"effectiveness must be 4 numbers (rotors 1..4), got {m_hat!r}") from exc
         if self._fn() != 0:
             raise ValueError(f"effectiveness must be finite, got {list(m_hat)}")
-        o = self._out
-        return Reference("abcd"[int(o[0])], o[2], o[3], o[4], (o[5], o[6], o[7]),
-                         (o[8], o[9], o[10], o[11]), o[12], _SOURCES[int(o[1])])
+        o = self._out[:]
+        # frozen-dataclass construction without its per-field __setattr__ (3x faster; same object)
+        ref = _new(Reference)
+        ref.__dict__.update(feasibility="abcd"[int(o[0])], roll_rad=o[2], pitch_rad=o[3], yaw_rate_radps=o[4],
+                            rate_radps=(o[5], o[6], o[7]), thrust_n=(o[8], o[9], o[10], o[11]), tilt=o[12],
+                            source=_SOURCES[int(o[1])])
+        return ref
 
     def query_python(self, m_hat) -> Reference:
         """The same interpolation in numpy (slow); the reference for testing :meth:`query`."""
