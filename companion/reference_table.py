@@ -156,6 +156,7 @@ class ReferenceTable:
     """A loaded table with a compiled interpolating :meth:`query` (a few microseconds).
 
     Construct with :func:`load_table`; the constructor only wraps arrays already in memory.
+    :meth:`query` reuses preallocated buffers: it is not thread-safe (one table per thread).
     """
 
     def __init__(self, vehicle: Vehicle, axis, values, key: str = ""):

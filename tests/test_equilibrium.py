@@ -111,6 +111,14 @@ def test_paper_scenario_fault_is_tilted_spin(vehicle, solver):
     assert math.hypot(eq.roll_rad, eq.pitch_rad) == pytest.approx(0.072, abs=2e-3)
     assert eq.yaw_rate_radps == pytest.approx(-3.49, abs=0.01)
     assert_is_equilibrium(eq, vehicle, solver)
+    # a level spin is also an equilibrium: f3 = (m g + d3 psidot / k) / 4 = m3 u_max; the
+    # global optimum must beat this nearby competitor
+    k, d3 = vehicle.torque_coefficient_m, vehicle.drag_diag[2]
+    level_spin = k * (4 * 0.1 * vehicle.thrust_max_n - vehicle.mass_kg * vehicle.gravity_mps2) / d3
+    assert level_spin == pytest.approx(-3.4978, abs=1e-4)
+    level = solver.effective_thrust(0.0, 0.0, level_spin)
+    assert level[2] == pytest.approx(0.1 * vehicle.thrust_max_n) and np.all(level <= np.array([0.6, 1, 0.1, 1]) * 10.1 + 1e-9)
+    assert abs(eq.rate_radps[2]) < abs(level_spin) - 0.015
 
 
 def test_input_validation(solver):
