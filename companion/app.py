@@ -188,7 +188,7 @@ class CompanionApp:
         return self.summary
 
     def _on_message(self, msg) -> None:
-        received = time.perf_counter()
+        received = self.link.last_receive_perf_s  # when the link had the parsed frame
         mtype = msg.get_type()
         if mtype == "HEARTBEAT":
             self._heard_peer = self._heard_peer or self.link.peer.heartbeats > 0
@@ -252,10 +252,10 @@ class CompanionApp:
             reason = f"unusable controller output: {exc}"
         except Exception as exc:  # noqa: BLE001 - a flying vehicle must get a command whatever the controller does
             reason = f"controller raised {type(exc).__name__}: {exc}"
-            log.exception("controller update failed")
         self.summary.commands_held += 1
-        if self.summary.commands_held <= 10 or self.summary.commands_held % 1000 == 0:
-            log.error("%s; re-sending the last command (%d times so far)", reason, self.summary.commands_held)
+        n = self.summary.commands_held
+        if n <= 10 or n % 1000 == 0:
+            log.error("%s; re-sending the last command (%d times so far)", reason, n, exc_info=n <= 3)
         return self._last_command
 
     # ------------------------------------------------------------------ reporting
@@ -347,7 +347,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--connect", default=DEFAULT_COMPANION_URL, help=f"link URL (default {DEFAULT_COMPANION_URL}); udpin:/udpout:/tcp:/tcpin:HOST:PORT or serial:DEVICE[:BAUD]")
     parser.add_argument("--config", type=Path, default=None, help="vehicle YAML (default: the packaged Clover 4.2)")
     parser.add_argument("--controller", default=DEFAULT_CONTROLLER_FACTORY, help="controller factory 'module:callable' taking the Vehicle")
-    parser.add_argument("--tlog", type=Path, default=None, help="record all MAVLink traffic to this .tlog")
+    parser.add_argument("--tlog", type=Path, default=None,
+                        help="record all MAVLink traffic here (default: companion-YYYYmmddTHHMMSSZ.tlog in the current folder)")
+    parser.add_argument("--no-tlog", action="store_true", help="do not record a .tlog")
     parser.add_argument("--engage", action="store_true", help="engage at once, without waiting for armed + offboard (bench tests)")
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     parser.add_argument("--exit-when-autopilot-lost", action="store_true", help="stop when the autopilot stops sending heartbeats")
@@ -366,7 +368,7 @@ def run_from_args(args: argparse.Namespace, factory: ControllerFactory | None = 
     settings = AppSettings(
         vehicle=vehicle,
         connect_url=args.connect,
-        tlog_path=args.tlog,
+        tlog_path=None if args.no_tlog else (args.tlog or Path(time.strftime("companion-%Y%m%dT%H%M%SZ.tlog", time.gmtime()))),
         engage_immediately=args.engage,
         status_period_s=args.status_period,
         max_duration_s=args.duration,

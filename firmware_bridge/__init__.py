@@ -1,1 +1,12 @@
-"""The one place that knows MAVLink and PX4: links, typed messages, frame conversions."""
+"""The one place that knows MAVLink and PX4: links, typed messages, frame conversions.
+
+- :mod:`firmware_bridge.frames`: NED/FRD <-> the paper's frames (a 180 deg turn about x).
+- :mod:`firmware_bridge.telemetry`: HIGHRES_IMU / ATTITUDE_QUATERNION / LOCAL_POSITION_NED
+  <-> :mod:`companion.measurements` samples, with field-by-field validation.
+- :mod:`firmware_bridge.motors`: thrust (N) <-> normalised motor command, and
+  SET_ACTUATOR_CONTROL_TARGET.
+- :mod:`firmware_bridge.link`: a MAVLink 2 link chosen by its URL, heartbeats, stream
+  requests, peer (armed / offboard) state, .tlog recording.
+- :mod:`firmware_bridge.logs`: .tlog and PX4 .ulg readers for replay.
+- ``firmware_bridge/px4/``: mixer, parameter and stream files for a real PX4 (docs/px4.md).
+"""

@@ -223,6 +223,7 @@ class MavlinkLink:
         self._last_heartbeat_sent_s = -1e9
         self._last_flush_s = 0.0
         self._pending: dict[int, _PendingRequest] = {}
+        self.last_receive_perf_s = 0.0  # time.perf_counter() when recv() last had a parsed message
 
     # ------------------------------------------------------------------ life cycle
     @property
@@ -300,6 +301,7 @@ class MavlinkLink:
             self.service()
             msg = self._conn.recv_msg()
             if msg is not None:
+                self.last_receive_perf_s = time.perf_counter()
                 if msg.get_type() == "BAD_DATA":
                     self.stats.bad_data += 1
                     continue

@@ -15,7 +15,9 @@ Two clocks:
   the run: after ``lockstep_timeout_s`` without an answer the plant advances at wall-clock
   pace, holding the last command, until answers come back.
 - real time: the plant advances with the wall clock, telemetry goes out at the requested
-  rates and the latest command is held.
+  rates (MAV_CMD_SET_MESSAGE_INTERVAL; the contract's 200 / 50 / 50 Hz until asked) and
+  the latest command is held. In lockstep, interval requests are acknowledged but the
+  contract's one sample of each per period stays.
 
 Like PX4 it applies commands only while armed and in offboard mode, and it accepts
 offboard only once a setpoint stream is running. ``auto_engage`` plays the pilot who
