@@ -132,7 +132,7 @@ class NmpcParameters:
         return self._vector
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class UpdateInfo:
     """What the last reset/update did. Residual norms are of the KKT system at (t, x)."""
 
@@ -170,7 +170,9 @@ class NmpcController:
         self._settings = solver_settings(solver, vehicle, controller.sampling_period_s)
         self._c = CgmresSolver(build.library, self._settings)
         self._n = solver.grid_points
-        self._shaper = ReferenceShaper(self._n, solver.reference_bandwidth_radps, solver.parameter_time_constant_s)
+        self._shaper = ReferenceShaper(
+            self._c.shape_function, self._n, solver.reference_bandwidth_radps, solver.parameter_time_constant_s
+        )
         self._t0 = 0.0
         self._lo, self._hi = vehicle.thrust_min_n, vehicle.thrust_max_n
         self._params: NmpcParameters | None = None
@@ -220,8 +222,7 @@ class NmpcController:
             return traj
         return None
 
-    def _rows(self, t, params, trajectory):
-        rows = self._shaper.stage_rows(self._horizon(t), params.vector)
+    def _rows(self, rows, trajectory):
         if trajectory is not None:
             rows[:, 4:10] = trajectory
         return rows
@@ -248,29 +249,20 @@ class NmpcController:
             u = np.clip(np.asarray(self._params.thrust_ref_n), self._lo, self._hi)
             if finite_state and rc != -2:
                 self._t0 = float(t)
-                self._shaper.reset(t, self._x[0:3], self._x[3:6], self._params.vector)
-                self._c.reset(t, self._x, self._rows(t, self._params, self._traj))
+                rows = self._shaper.reset(t, self._x[0:3], self._x[3:6], self._params.vector, self._horizon(t))
+                self._c.reset(t, self._x, self._rows(rows, self._traj))
         else:
-            u = self._c.thrust_n.copy()
-            if not np.all(np.isfinite(u)):  # defensive: the C side already checks
+            u = self._c.thrust_n.copy()  # clipped to the bounds in C
+            if not np.isfinite(u).all():  # defensive: the C side already checks the solution
                 u = np.clip(np.asarray(self._params.thrust_ref_n), self._lo, self._hi)
                 fallback = True
+        v = info.tolist()
         self.last = UpdateInfo(
-            time_s=float(t),
-            residual=float(info[0]),
-            residual_u=float(info[1]),
-            residual_x=float(info[2]),
-            residual_lambda=float(info[3]),
-            constraint=float(info[4]),
-            gmres_iterations=int(info[5]),
-            gmres_relative_residual=float(info[6]),
-            horizon_s=float(info[7]),
-            steps=int(info[8]),
-            corrector_iterations=int(info[9]),
-            status=STATUS_TEXT.get(rc, f"status {rc}") if finite_state else "state not finite",
-            fallback=fallback,
+            float(t), v[0], v[1], v[2], v[3], v[4], int(v[5]), v[6], v[7], int(v[8]), int(v[9]),
+            STATUS_TEXT.get(rc, f"status {rc}") if finite_state else "state not finite",
+            fallback,
         )
-        return np.clip(u, self._lo, self._hi)
+        return u
 
     # ------------------------------------------------------------------ API
     def reset(self, x0, t0: float = 0.0, params: NmpcParameters | None = None, reference_trajectory=None) -> np.ndarray:
@@ -287,8 +279,8 @@ class NmpcController:
         if not finite:
             raise ValueError(f"reset: initial state must be finite with a non-zero quaternion, got {x0}")
         self._params, self._traj, self._t0 = params, traj, float(t0)
-        self._shaper.reset(t0, self._x[0:3], self._x[3:6], params.vector)
-        rc = self._c.reset(float(t0), self._x, self._rows(t0, params, traj))
+        rows = self._shaper.reset(t0, self._x[0:3], self._x[3:6], params.vector, self._horizon(t0))
+        rc = self._c.reset(float(t0), self._x, self._rows(rows, traj))
         return self._finish(t0, rc, True)
 
     def update(self, t: float, x, params: NmpcParameters | None = None, reference_trajectory=None) -> np.ndarray:
@@ -310,8 +302,8 @@ class NmpcController:
         finite = self._state(x)
         if not finite:
             return self._finish(t, -1, False)
-        self._shaper.advance(t, params.vector)
-        rc = self._c.update(float(t), self._x, self._rows(t, params, self._traj))
+        rows = self._shaper.advance(t, params.vector, self._horizon(t))
+        rc = self._c.update(float(t), self._x, self._rows(rows, self._traj))
         if rc == -4:  # long gap: the C side re-initialised at (t, x); restart the horizon too
             self._t0 = float(t)
         return self._finish(t, rc, finite)

@@ -716,3 +716,50 @@ void ftc_nmpc_set_solution(ftc_nmpc* s, const double* U, const double* X, const 
 void ftc_nmpc_residual(ftc_nmpc* s, double t, const double* x, const double* params, double* Fu, double* Fx, double* Fl) {
     residual(s, horizon(s, t), x, params, s->U, s->X, s->L, Fu, Fx, Fl);
 }
+
+/* ------------------------------------------------------------------ reference shaping */
+
+void ftc_nmpc_shape(int n, double horizon_s, double omega, double tau_s, double dt, int reset, const double* x_meas,
+                    double* state, const double* command, double* rows) {
+    double* r = state;          /* position reference, m */
+    double* rd = state + 3;     /* its rate, m/s */
+    double* p = state + 6;      /* low-passed parameters */
+    const double* cp = command + FTC_P_POS;
+    const double* cv = command + FTC_P_VEL;
+    if (reset) {
+        memcpy(p, command, sizeof(double) * NP);
+        for (int j = 0; j < 3; ++j) {
+            r[j] = omega > 0.0 ? x_meas[j] : cp[j];
+            rd[j] = omega > 0.0 ? x_meas[3 + j] : cv[j];
+        }
+    } else {
+        const double a = tau_s > 0.0 ? 1.0 - exp(-dt / tau_s) : 1.0;
+        for (int i = 0; i < NP; ++i) p[i] += a * (command[i] - p[i]);
+        const double d = exp(-omega * dt);
+        for (int j = 0; j < 3; ++j) {
+            if (omega > 0.0) {
+                double e0 = r[j] - cp[j], ed0 = rd[j] - cv[j], c = ed0 + omega * e0;
+                r[j] = cp[j] + cv[j] * dt + (e0 + c * dt) * d;
+                rd[j] = cv[j] + (ed0 - omega * c * dt) * d;
+            } else {
+                r[j] = cp[j];
+                rd[j] = cv[j];
+            }
+        }
+    }
+    double e0[3], ed0[3], c[3];
+    for (int j = 0; j < 3; ++j) {
+        e0[j] = r[j] - cp[j];
+        ed0[j] = rd[j] - cv[j];
+        c[j] = ed0[j] + omega * e0[j];
+    }
+    for (int i = 0; i <= n; ++i) {
+        double* row = rows + i * NP;
+        memcpy(row, p, sizeof(double) * NP);
+        const double tau = horizon_s * i / n, d = omega > 0.0 ? exp(-omega * tau) : 0.0;
+        for (int j = 0; j < 3; ++j) {
+            row[FTC_P_POS + j] = cp[j] + tau * cv[j] + (e0[j] + c[j] * tau) * d;
+            row[FTC_P_VEL + j] = cv[j] + (ed0[j] - omega * c[j] * tau) * d;
+        }
+    }
+}

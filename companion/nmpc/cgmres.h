@@ -87,6 +87,12 @@ void ftc_nmpc_get_solution(const ftc_nmpc* s, double* U, double* X, double* L);
 void ftc_nmpc_set_solution(ftc_nmpc* s, const double* U, const double* X, const double* L);
 void ftc_nmpc_residual(ftc_nmpc* s, double t, const double* x, const double* params, double* Fu, double* Fx, double* Fl);
 
+/* Reference shaping (see reference.py): advance the filters in state = (r(3), r'(3),
+ * p(NP)) by dt towards command (or start them at x_meas when reset) and write the
+ * (n+1) x NP stage rows for the horizon horizon_s. */
+void ftc_nmpc_shape(int n, double horizon_s, double omega, double tau_s, double dt, int reset, const double* x_meas,
+                    double* state, const double* command, double* rows);
+
 #ifdef __cplusplus
 }
 #endif

@@ -13,12 +13,14 @@ solution. Both are avoided by shaping what the solver sees:
   agree with each other along the horizon.
 * m_hat, omega_de, u_de, tilt_de, gamma: a first-order low-pass of time constant ``tau``.
 
-Both filters are integrated exactly for inputs held over an update period.
+Both filters are integrated exactly for inputs held over an update period. The arithmetic
+is ``ftc_nmpc_shape`` in ``cgmres.c`` (about 50x cheaper than the same numpy code on
+(N+1) x 19 rows); this class holds the filter state.
 """
 
 from __future__ import annotations
 
-import math
+import ctypes
 
 import numpy as np
 
@@ -34,84 +36,54 @@ class ReferenceShaper:
     """Filters the parameter vector and expands it into per-stage rows.
 
     Args:
+        shape_fn: ``ftc_nmpc_shape`` of the loaded library (``CgmresSolver.shape_function``).
         grid_points: N.
         omega_radps: bandwidth of the position reference filter; 0 passes commands through.
         tau_s: time constant of the other parameters' low-pass; 0 passes them through.
     """
 
-    def __init__(self, grid_points: int, omega_radps: float, tau_s: float):
+    def __init__(self, shape_fn, grid_points: int, omega_radps: float, tau_s: float):
         if omega_radps < 0 or tau_s < 0:
             raise ValueError(f"filter settings must be >= 0, got omega={omega_radps}, tau={tau_s}")
+        self._fn = shape_fn
         self.n = grid_points
         self.omega = float(omega_radps)
         self.tau = float(tau_s)
-        self._p = np.zeros(PARAMETER_SIZE)  # filtered parameters
-        self._r = np.zeros(3)  # position reference state
-        self._rd = np.zeros(3)  # its rate
         self._t = 0.0
-        self._stage_frac = np.arange(grid_points + 1) / grid_points
+        self._state = np.zeros(6 + PARAMETER_SIZE)  # r (3), r' (3), filtered parameters
+        self._x = np.zeros(6)
+        self._cmd = np.zeros(PARAMETER_SIZE)
         self.rows = np.zeros((grid_points + 1, PARAMETER_SIZE))
+        self._ptr = [a.ctypes.data for a in (self._x, self._state, self._cmd, self.rows)]
 
-    def reset(self, t0: float, position_m: np.ndarray, velocity_mps: np.ndarray, command: np.ndarray) -> None:
-        """Start the filters: position reference at the measured position and velocity."""
+    def _call(self, horizon_s, dt, reset):
+        px, ps, pc, pr = self._ptr
+        self._fn(self.n, horizon_s, self.omega, self.tau, dt, reset, px, ps, pc, pr)
+
+    def reset(self, t0: float, position_m, velocity_mps, command: np.ndarray, horizon_s: float) -> np.ndarray:
+        """Start the filters (position reference at the measured position and velocity); rows at t0."""
         self._t = float(t0)
-        self._p[:] = command
-        if self.omega > 0:
-            self._r[:] = position_m
-            self._rd[:] = velocity_mps
-        else:
-            self._r[:] = command[_POS]
-            self._rd[:] = command[_VEL]
+        self._x[0:3] = position_m
+        self._x[3:6] = velocity_mps
+        self._cmd[:] = command
+        self._call(horizon_s, 0.0, 1)
+        return self.rows
 
-    def advance(self, t: float, command: np.ndarray) -> None:
-        """Integrate the filters to time ``t``; ``command`` is taken as held since the last call
-        (its position moving at its velocity)."""
+    def advance(self, t: float, command: np.ndarray, horizon_s: float) -> np.ndarray:
+        """Integrate the filters to ``t`` (``command`` held since the last call, its position
+        moving at its velocity) and return the stage rows for the horizon ``horizon_s``."""
         dt = max(0.0, float(t) - self._t)
         self._t = float(t)
-        if self.tau > 0 and dt > 0:
-            a = 1.0 - math.exp(-dt / self.tau)
-            self._p += a * (command - self._p)
-        else:
-            self._p[:] = command
-        if self.omega > 0:
-            e, ed = self._error_at(dt, command)
-            self._r[:] = command[_POS] + command[_VEL] * dt + e
-            self._rd[:] = command[_VEL] + ed
-        else:
-            self._r[:] = command[_POS]
-            self._rd[:] = command[_VEL]
-
-    def _error_at(self, tau, command):
-        """Filter error e = r - p_cmd(tau) and its rate after ``tau`` s (closed form)."""
-        w = self.omega
-        e0 = self._r - command[_POS]
-        ed0 = self._rd - command[_VEL]
-        tau = np.asarray(tau, dtype=float)[..., None] if np.ndim(tau) else tau
-        decay = np.exp(-w * tau)
-        c = ed0 + w * e0
-        return (e0 + c * tau) * decay, (ed0 - w * c * tau) * decay
-
-    def stage_rows(self, horizon_s: float, command: np.ndarray) -> np.ndarray:
-        """(N+1, 19) rows for the stages t + i T/N: filtered parameters, reference future."""
-        self.rows[:] = self._p
-        if self.omega > 0:
-            # the filter state is at the current time; its command is the latest one
-            tau = self._stage_frac * horizon_s
-            e, ed = self._error_at(tau, command)
-            self.rows[:, _POS] = command[_POS] + np.outer(tau, command[_VEL]) + e
-            self.rows[:, _VEL] = command[_VEL] + ed
-        else:
-            tau = self._stage_frac * horizon_s
-            self.rows[:, _POS] = command[_POS] + np.outer(tau, command[_VEL])
-            self.rows[:, _VEL] = command[_VEL]
+        self._cmd[:] = command
+        self._call(horizon_s, dt, 0)
         return self.rows
 
     @property
     def position_ref_m(self) -> np.ndarray:
         """Current filtered position reference (copy)."""
-        return self._r.copy()
+        return self._state[0:3].copy()
 
     @property
     def velocity_ref_mps(self) -> np.ndarray:
         """Current filtered velocity reference (copy)."""
-        return self._rd.copy()
+        return self._state[3:6].copy()

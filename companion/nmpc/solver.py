@@ -106,6 +106,7 @@ _SIGNATURES = {
     "ftc_nmpc_get_solution": (None, [_P, _P, _P, _P]),
     "ftc_nmpc_set_solution": (None, [_P, _P, _P, _P]),
     "ftc_nmpc_residual": (None, [_P, _D, _P, _P, _P, _P, _P]),
+    "ftc_nmpc_shape": (None, [_I, _D, _D, _D, _D, _I, _P, _P, _P, _P]),
 }
 
 
@@ -172,6 +173,11 @@ class CgmresSolver:
         self._x[:] = x
         p = self._ptr
         return self._lib.ftc_nmpc_newton(self._handle, t, p["_x"], int(iterations), float(tolerance), p["_info"])
+
+    @property
+    def shape_function(self):
+        """``ftc_nmpc_shape`` of this library, for :class:`reference.ReferenceShaper`."""
+        return self._lib.ftc_nmpc_shape
 
     @property
     def thrust_n(self) -> np.ndarray:
