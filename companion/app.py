@@ -32,7 +32,6 @@ import argparse
 import importlib
 import logging
 import math
-import os
 import signal
 import sys
 import threading
@@ -48,6 +47,7 @@ import numpy as np
 from firmware_bridge import telemetry
 from firmware_bridge.link import DEFAULT_COMPANION_URL, MavlinkLink
 from firmware_bridge.motors import MotorCommandError, ThrustModel, actuator_message
+from firmware_bridge.scheduling import set_realtime_priority
 
 from .config import Vehicle, load_vehicle
 from .measurements import AttitudeSample, ImuSample, PositionSample
@@ -60,7 +60,6 @@ __all__ = [
     "CompanionApp",
     "DEFAULT_STREAM_RATES_HZ",
     "load_factory",
-    "set_realtime_priority",
     "add_run_arguments",
     "run_from_args",
     "main",
@@ -283,20 +282,6 @@ class CompanionApp:
             self.summary.latency_p99_ms = float(np.percentile(lat, 99))
         if self.imu_intervals_s:
             self.summary.imu_interval_median_ms = float(np.median(self.imu_intervals_s)) * 1e3
-
-
-def set_realtime_priority(priority: int) -> None:
-    """Run the calling thread under SCHED_FIFO at ``priority`` (Linux; needs CAP_SYS_NICE or root).
-
-    A control loop sharing its cores with other work otherwise waits for the scheduler
-    (milliseconds under load), which shows as the tail of the loop latency.
-    """
-    if not 1 <= priority <= 99:
-        raise ValueError(f"SCHED_FIFO priority must be in 1..99, got {priority}")
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (AttributeError, OSError) as exc:
-        raise RuntimeError(f"cannot run under SCHED_FIFO priority {priority}: {exc} (Linux only; needs CAP_SYS_NICE or root)") from exc
 
 
 def format_status(status: Mapping) -> list[str]:

@@ -50,10 +50,10 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion import model
-from companion.app import set_realtime_priority
 from firmware_bridge import telemetry
 from firmware_bridge.link import DEFAULT_AUTOPILOT_URL, MavlinkLink, PX4_MAIN_MODE_OFFBOARD, px4_custom_mode
 from firmware_bridge.motors import MotorCommandError, ThrustModel, decode_actuator_message
+from firmware_bridge.scheduling import set_realtime_priority
 
 from .plant import Plant
 from .scenario import Scenario, load_scenario

@@ -19,6 +19,7 @@ from companion.rotations import quaternion_from_euler, rotation_matrix
 from firmware_bridge import frames, telemetry
 from firmware_bridge.link import LinkError, MavlinkLink, PeerState, parse_url, px4_custom_mode
 from firmware_bridge.motors import MotorCommandError, ThrustModel, actuator_message, decode_actuator_message
+from firmware_bridge.scheduling import set_realtime_priority
 
 VEHICLE = load_vehicle()
 G = VEHICLE.gravity_mps2
@@ -328,3 +329,8 @@ def test_corrupt_frames_and_fields_do_not_lose_the_rest_of_the_stream():
         assert decoded == pytest.approx([0.005, 0.010])
         assert len(rejected) == 1 and "HIGHRES_IMU.xacc" in rejected[0]
         assert link.stats.bad_data >= 1
+
+
+def test_realtime_priority_outside_1_to_99_is_refused():
+    with pytest.raises(ValueError, match="1..99"):
+        set_realtime_priority(0)

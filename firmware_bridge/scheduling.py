@@ -1,0 +1,25 @@
+"""Real-time scheduling for the processes at either end of a link (Linux)."""
+
+from __future__ import annotations
+
+import os
+
+__all__ = ["set_realtime_priority"]
+
+
+def set_realtime_priority(priority: int) -> None:
+    """Run the calling thread under SCHED_FIFO at ``priority`` (1..99; needs CAP_SYS_NICE or root).
+
+    A control loop that shares its cores with other work otherwise waits for the
+    scheduler, milliseconds under load, which shows as the tail of the loop latency.
+    The loops at both ends of the link block in select() between messages, so they
+    do not starve other processes.
+    """
+    if not 1 <= priority <= 99:
+        raise ValueError(f"SCHED_FIFO priority must be in 1..99, got {priority}")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        raise RuntimeError(
+            f"cannot run under SCHED_FIFO priority {priority}: {exc} (Linux only; needs CAP_SYS_NICE or root)"
+        ) from exc
