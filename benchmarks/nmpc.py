@@ -293,8 +293,8 @@ def run_benchmark():
     print(json.dumps(figures))
 
 
-def run_offsets(duration_s=3.0):
-    vehicle, controller, solver = VEHICLE, load_controller(), load_solver()
+def run_offsets(duration_s=3.0, solver=None):
+    vehicle, controller, solver = VEHICLE, load_controller(), solver or load_solver()
     ctrl = NmpcController.build(vehicle, controller, solver)
     hover = NmpcParameters.hover(vehicle, controller)
     cases = [
@@ -323,9 +323,9 @@ def run_offsets(duration_s=3.0):
     print(json.dumps(figures))
 
 
-def run_scenario():
+def run_scenario(solver=None):
     """Fig. 4: rotor 1 loses 40 % at 3 s, rotor 3 loses 90 % at 10 s; NMPC told the truth."""
-    vehicle, controller, solver = VEHICLE, load_controller(), load_solver()
+    vehicle, controller, solver = VEHICLE, load_controller(), solver or load_solver()
     ctrl = NmpcController.build(vehicle, controller, solver)
     faults = (Fault(3.0, 1, 0.6), Fault(10.0, 3, 0.1))
     m_at = {0.0: (1.0, 1.0, 1.0, 1.0), 3.0: (0.6, 1.0, 1.0, 1.0), 10.0: (0.6, 1.0, 0.1, 1.0)}
@@ -371,11 +371,14 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--offsets", action="store_true", help="closed-loop convergence from initial offsets")
     ap.add_argument("--scenario", action="store_true", help="the paper's Fig. 4 fault schedule")
+    ap.add_argument("--duration", type=float, default=6.0, help="seconds of flight for --offsets")
+    ap.add_argument("--solver", type=Path, help="NMPC solver YAML (default: the packaged Table III file)")
     args = ap.parse_args()
+    solver = load_solver(args.solver) if args.solver else None
     if args.offsets:
-        run_offsets()
+        run_offsets(args.duration, solver)
     elif args.scenario:
-        run_scenario()
+        run_scenario(solver)
     else:
         run_benchmark()
 

@@ -242,8 +242,6 @@ class Solver:
     max_update_gap_s: float = 0.1  # an update later than this after the previous one re-initialises
     reference_bandwidth_radps: float = 0.0  # position reference filter from the state at reset (0: off)
     parameter_time_constant_s: float = 0.0  # low-pass on m_hat and equilibrium references (0: off)
-    corrector_threshold: float = 0.0  # ||F|| above which an update adds Newton corrector steps (0: never)
-    corrector_iterations: int = 0  # Newton-GMRES iterations of that corrector
     dummy_inputs: str = "continued"  # "continued": (u, u', mu) all in GMRES; "eliminated": (u', mu) closed form
 
     def _check(self, err):
@@ -253,7 +251,7 @@ class Solver:
         if not 0.0 <= self.gmres_tolerance < 1.0:
             raise err("gmres_tolerance", f"must be in [0, 1), got {self.gmres_tolerance}")
         _positive(err, "max_update_gap_s", self.max_update_gap_s)
-        for key in ("reference_bandwidth_radps", "parameter_time_constant_s", "corrector_threshold", "corrector_iterations"):
+        for key in ("reference_bandwidth_radps", "parameter_time_constant_s"):
             if getattr(self, key) < 0:
                 raise err(key, f"must be >= 0, got {getattr(self, key)}")
         _positive(err, "horizon_growth_per_s", self.horizon_growth_per_s)

@@ -214,3 +214,45 @@ def test_missing_compiler_gives_one_clear_error(tmp_path, monkeypatch, vehicle, 
     monkeypatch.setenv("PATH", str(tmp_path))
     with pytest.raises(CompilerNotFoundError, match="C compiler"):
         build_solver_library(vehicle, controller_config, cache_root=tmp_path)
+
+
+def test_position_reference_enters_as_a_critically_damped_filter(nmpc, vehicle, controller_config, solver_config):
+    """r(t) = p + (r0 - p)(1 + w t) e^{-w t} from a start at rest 0.2 m from the command."""
+    params = NmpcParameters.hover(vehicle, controller_config)
+    x = model.hover_state((0.2, -0.1, 0.3))
+    nmpc.reset(x, 0.0, params)
+    w = solver_config.reference_bandwidth_radps
+    rows = nmpc._shaper.rows
+    np.testing.assert_allclose(rows[0, 4:7], x[0:3], atol=1e-15)  # stage 0 at the measured position
+    for t in np.arange(1, 201) * 0.005:
+        nmpc._shaper.advance(t, params.vector, 0.1)
+    expected = x[0:3] * (1 + w * 1.0) * np.exp(-w * 1.0)
+    np.testing.assert_allclose(nmpc._shaper.position_ref_m, expected, rtol=1e-12)
+    np.testing.assert_allclose(nmpc._shaper.velocity_ref_mps, -x[0:3] * w**2 * 1.0 * np.exp(-w * 1.0), rtol=1e-12)
+    # the stage rows are the filter's future over the horizon, consistent with each other
+    tau = 0.1 * np.arange(nmpc.grid_points + 1) / nmpc.grid_points
+    pos = x[0:3] * ((1 + w * (1.0 + tau)) * np.exp(-w * (1.0 + tau)))[:, None]
+    np.testing.assert_allclose(rows[:, 4:7], pos, rtol=1e-12, atol=1e-15)
+    with pytest.raises(ValueError, match="reference_trajectory"):
+        nmpc.update(1.005, x, params, reference_trajectory=np.zeros((3, 6)))
+
+
+@pytest.mark.parametrize("shooting, dummy", [("multiple", "continued"), ("single", "eliminated"), ("single", "continued")])
+def test_other_solver_forms_hold_hover_with_a_fault(nmpc_build, vehicle, controller_config, solver_config, shooting, dummy):
+    cfg = dataclasses.replace(solver_config, shooting=shooting, dummy_inputs=dummy)
+    ctrl = NmpcController(nmpc_build, vehicle, controller_config, cfg)
+    params = NmpcParameters.hover(vehicle, controller_config).replace(effectiveness=(0.6, 1.0, 1.0, 1.0))
+    from sim.plant import Fault
+
+    x0 = model.hover_state()
+    plant_faults = (Fault(0.0, 1, 0.6),)
+    from sim.plant import Plant
+
+    plant = Plant(vehicle, faults=plant_faults)
+    plant.reset(x0)
+    u = ctrl.reset(plant.state, 0.0, params)
+    for _ in range(300):
+        plant.step(u, 0.005)
+        u = ctrl.update(plant.time_s, plant.state, params)
+    assert np.linalg.norm(plant.state[0:3]) < 5e-3
+    assert ctrl.last.residual < 1e-2 and not ctrl.last.fallback

@@ -12,13 +12,11 @@ steps_per_period: 5             # continuation steps per 5 ms control period (1 
 initial_newton_iterations: 50   # Newton on the initial horizon at reset (Ohtsuka 2004)
 initial_newton_tolerance: 1.0e-8
 shooting: multiple              # condensed multiple shooting ("single" also available)
-horizon_initial_s: 0.01         # T at reset; the paper's T(t) = T_f (1 - exp(-alpha t)) starts at 0,
+horizon_initial_s: 0.03         # T at reset; the paper's T(t) = T_f (1 - exp(-alpha t)) starts at 0,
                                 # where the solution moves on a T-scale of ~0.2 ms (see nmpc docs)
 gmres_tolerance: 1.0e-4         # relative GMRES residual that ends a solve before k_max (0: always k_max)
 max_update_gap_s: 0.1           # a later update re-initialises the solver at the measured state
-reference_bandwidth_radps: 2.0  # position reference enters from the state at reset, critically damped
+reference_bandwidth_radps: 1.5  # position reference enters from the state at reset, critically damped
 parameter_time_constant_s: 0.0  # low-pass on m_hat and the equilibrium references (0: linear ramp only)
-corrector_threshold: 0.0        # ||F|| above which an update adds Newton-GMRES corrector steps (0: never)
-corrector_iterations: 0
 dummy_inputs: eliminated        # (u', mu) solved per stage in closed form on the u' > 0 branch, GMRES
                                 # over u only ("continued": all 12 per stage in GMRES, as AutoGenU)

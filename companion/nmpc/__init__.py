@@ -9,18 +9,48 @@ Usage::
     ctrl.last.residual                            # ||F|| after the update
 
 Modules: :mod:`.problem` (the optimal control problem, casadi SX), :mod:`.codegen`
-(C generation and cached compilation), :mod:`.solver` (the loaded C solver).
+(C generation and cached compilation), :mod:`.solver` (the loaded C solver, ctypes),
+:mod:`.reference` (smooth entry of references), ``cgmres.c`` (the method, hand-written C).
 
-What an update does: the solver advances its solution from the previous update time to
-``t`` in ``steps_per_period`` continuation steps (1 ms each at the 5 ms period). The
-state is interpolated linearly between the previous and the current measurement and the
-parameters are ramped linearly from the previous update's to the new ones, so a jump in
-m_hat or a reference is seen by the dF/dt term of the continuation over one period rather
-than as a step. The first-stage thrust is returned, clipped to [u_min, u_max].
+The method (Ohtsuka 2004, condensed multiple shooting as in AutoGenU's
+MultipleShootingCGMRES): continuation dF/dt = -zeta F of the forward-Euler KKT system,
+forward-difference matrix-free GMRES (at most k_max iterations), T(t) growing towards T_f.
+Predicted states and costates are continuation variables too, so a measured state that
+departs from the prediction decays at rate zeta instead of being pushed through the whole
+horizon at once. One ``update`` is one C call.
+
+Choices beyond the paper, each measured (``python benchmarks/nmpc.py --offsets`` and
+``--scenario``; the figures are in the issue report):
+
+* Continuation steps: an update advances the solution from the previous update time to
+  ``t`` in ``steps_per_period`` steps (5 x 1 ms at the 5 ms period). The state is
+  interpolated linearly between the previous and the current measurement (its rate is
+  the measured one), the parameters are ramped linearly from the previous update's, so a
+  jump of m_hat or of a reference enters dF/dt over one period instead of as a step.
+  With one step per 5 ms, 20 cm / 0.3 rad starts are lost.
+* Dummy inputs: on the branch the -r' u' term selects (u' > 0), C = 0 and dH/du' = 0 give
+  u' = sqrt((du/2)^2 - (u - u_bar)^2) and mu = r' / (2 u') in closed form. With
+  ``dummy_inputs: eliminated`` (default) each stage's (u', mu) follow u exactly and GMRES
+  runs over the 4 N thrusts; explicit continuation steps close at most 90 % of the distance
+  to a thrust bound (fraction to the boundary). This is the same optimal control problem
+  and KKT point; it only stops the continuation from crossing u' = 0 onto the maximising
+  branch (mu < 0), which is how the 12-per-stage form (``continued``, kept for comparison,
+  with a reflection safeguard) loses the solution when thrusts saturate.
+* Start: the zero-horizon optimality condition is solved by Newton's method (Ohtsuka),
+  then the whole horizon by Newton-GMRES with a homotopy in T up to T(t0) =
+  ``horizon_initial_s`` (0.03 s). At T -> 0+ the solution moves on a horizon scale of
+  r m^2 / s_6 ~ 0.15 ms (terminal weights 1e4 against input weights 2.3), i.e. far faster
+  than the horizon grows, so starting at T = 0 exactly costs a transient of ||F|| ~ 10; very
+  short horizons are also myopic with the Table II weights (bang-bang commands).
+  T(t) = T0 + (T_f - T0)(1 - exp(-alpha (t - t0))).
+* Reference entry: the position reference starts at the measured position and velocity
+  and follows the commanded one through a critically damped filter of
+  ``reference_bandwidth_radps`` (1.5 rad/s), its future given per stage over the horizon.
+  The 8e4 position weights otherwise turn a start 20 cm away into saturated commands.
 
 Failure handling: a non-finite solution (or state) never reaches the motors. The update
 then returns the thrust reference clipped to the bounds, sets ``last.fallback``, logs a
-warning and re-initialises the solver at the measured state.
+warning and re-initialises the solver at the measured state (for a finite state).
 """
 
 from __future__ import annotations
@@ -146,7 +176,6 @@ class UpdateInfo:
     gmres_relative_residual: float
     horizon_s: float
     steps: int
-    corrector_iterations: int  # Newton corrector iterations this update (0: continuation sufficed)
     status: str
     fallback: bool  # True: the thrust reference was sent, the solver re-initialised
 
@@ -258,7 +287,7 @@ class NmpcController:
                 fallback = True
         v = info.tolist()
         self.last = UpdateInfo(
-            float(t), v[0], v[1], v[2], v[3], v[4], int(v[5]), v[6], v[7], int(v[8]), int(v[9]),
+            float(t), v[0], v[1], v[2], v[3], v[4], int(v[5]), v[6], v[7], int(v[8]),
             STATUS_TEXT.get(rc, f"status {rc}") if finite_state else "state not finite",
             fallback,
         )

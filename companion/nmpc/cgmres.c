@@ -679,19 +679,6 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
         return FTC_NONFINITE;
     }
     report(s, t, x, u_out, info);
-    if (s->s.corrector_iterations > 0 && s->s.corrector_threshold > 0.0 &&
-        !(info[FTC_INFO_RESIDUAL] <= s->s.corrector_threshold)) {
-        /* the continuation lost the solution: Newton-GMRES back onto it at (t, x) */
-        fill_params(s->Pa, s->P1, n + 1);
-        int it = 0;
-        horizon_newton(s, horizon(s, t), x, s->s.corrector_iterations, 0.0, &it);
-        double keep_it = info[FTC_INFO_GMRES_ITERATIONS] + it, keep_rel = info[FTC_INFO_GMRES_RESIDUAL];
-        report(s, t, x, u_out, info);
-        info[FTC_INFO_GMRES_ITERATIONS] = keep_it;
-        info[FTC_INFO_GMRES_RESIDUAL] = keep_rel;
-        info[FTC_INFO_STEPS] = steps;
-        info[FTC_INFO_CORRECTOR] = s->s.corrector_iterations;
-    }
     if (!all_finite(info, FTC_INFO_SIZE)) {
         s->initialised = 0;
         return FTC_NONFINITE;

@@ -38,8 +38,6 @@ typedef struct {
     int steps_per_period;         /* minimum continuation steps per update */
     int newton_iterations;        /* at reset */
     int multiple_shooting;        /* 1: condensed multiple shooting; 0: single shooting */
-    int corrector_iterations;     /* Newton-GMRES iterations when ||F|| > corrector_threshold */
-    double corrector_threshold;   /* 0: never correct */
     int eliminate_dummy;          /* 1: (u', mu) solved per stage in closed form, GMRES over u only */
 } ftc_nmpc_settings;
 
@@ -54,7 +52,6 @@ enum {
     FTC_INFO_GMRES_RESIDUAL,     /* relative GMRES residual of the last step */
     FTC_INFO_HORIZON_S,          /* T(t) */
     FTC_INFO_STEPS,              /* continuation steps taken */
-    FTC_INFO_CORRECTOR,          /* Newton corrector iterations run (0 normally) */
     FTC_INFO_SIZE
 };
 

@@ -15,7 +15,6 @@ import json
 import logging
 import os
 import platform
-import shutil
 import subprocess
 import tempfile
 import time
@@ -26,6 +25,7 @@ from pathlib import Path
 import casadi as ca
 
 from companion.cache import cache_dir, content_hash
+from companion.compiled import CompilerNotFound, c_compiler
 from companion.config import Controller, Vehicle, config_hash
 
 from .problem import PARAMETER_LAYOUT, PARAMETER_SIZE, STAGE_SIZE, STATE_SIZE, Problem, build_problem
@@ -50,8 +50,8 @@ MODEL_NAME = "ftc_nmpc_model"
 _C_SOURCES = ("cgmres.c", "cgmres.h")
 
 
-class CompilerNotFoundError(RuntimeError):
-    """No C compiler on this machine; the NMPC solver cannot be built."""
+#: raised when there is no C compiler: the project's one error for it (companion.compiled)
+CompilerNotFoundError = CompilerNotFound
 
 
 class BuildError(RuntimeError):
@@ -69,15 +69,8 @@ class Build:
 
 
 def find_compiler() -> str:
-    """Path of the C compiler: ``$CC``, else ``cc``, ``gcc`` or ``clang`` on PATH."""
-    for name in filter(None, (os.environ.get("CC"), "cc", "gcc", "clang")):
-        path = shutil.which(name)
-        if path:
-            return path
-    raise CompilerNotFoundError(
-        "the compiled NMPC needs a C compiler and none was found (tried $CC, cc, gcc, clang): "
-        "install one (Debian/Raspberry Pi OS: 'sudo apt install gcc') or set CC=/path/to/compiler"
-    )
+    """Path of the C compiler (``$CC``, else cc, gcc or clang); :class:`CompilerNotFoundError` if none."""
+    return c_compiler()
 
 
 def _compiler_version(cc: str) -> str:

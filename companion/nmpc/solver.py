@@ -29,7 +29,6 @@ INFO_FIELDS = (
     "gmres_relative_residual",
     "horizon_s",
     "steps",
-    "corrector_iterations",
 )
 STATUS_OK = 0
 STATUS_TEXT = {
@@ -61,8 +60,6 @@ class _Settings(ctypes.Structure):
         ("steps_per_period", ctypes.c_int),
         ("newton_iterations", ctypes.c_int),
         ("multiple_shooting", ctypes.c_int),
-        ("corrector_iterations", ctypes.c_int),
-        ("corrector_threshold", ctypes.c_double),
         ("eliminate_dummy", ctypes.c_int),
     ]
 
@@ -86,8 +83,6 @@ def solver_settings(solver: Solver, vehicle: Vehicle, sampling_period_s: float) 
         steps_per_period=solver.steps_per_period,
         newton_iterations=solver.initial_newton_iterations,
         multiple_shooting=1 if solver.shooting == "multiple" else 0,
-        corrector_iterations=solver.corrector_iterations,
-        corrector_threshold=solver.corrector_threshold,
         eliminate_dummy=1 if solver.dummy_inputs == "eliminated" else 0,
     )
 
