@@ -45,6 +45,7 @@ struct ftc_nmpc {
     double t_prev;  /* time of the previous update */
     double x_prev[NX];
     int initialised;
+    int residual_valid; /* Fu, Fx, Fl hold the residual at (t_prev, x_prev, P0) of the current solution */
 
     double *U, *X, *L, *Udot;       /* solution and last solution rate */
     double *P0, *P1, *Pa, *Pb;      /* parameters: previous/new update, at tau, at tau + h */
@@ -53,6 +54,7 @@ struct ftc_nmpc {
     double *Fu1g, *Fg;              /* their GMRES-space rows */
     double *Fut, *Ut, *Xr, *Lr;     /* scratch for matrix-vector products */
     double *V, *Hm, *cs, *sn, *g, *y, *b, *r;  /* GMRES */
+    double *Minv, *z;               /* diagonal right preconditioner and its product */
 
     /* casadi work */
     const double* arg[16];
@@ -280,6 +282,7 @@ static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double* rel_res) {
     const int dim = s->gdim, kmax = s->s.gmres_max_iterations;
     double* V = s->V;
     double* H = s->Hm; /* (kmax+1) x kmax, column k at H + k*(kmax+1) */
+    const double* Minv = s->Minv;
     apply_op(s, c, x, s->r);
     for (int i = 0; i < dim; ++i) s->r[i] = s->b[i] - s->r[i];
     double bnorm = norm(s->b, dim);
@@ -293,7 +296,8 @@ static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double* rel_res) {
     for (; k < kmax; ++k) {
         double* vk1 = V + (k + 1) * dim;
         double* hk = H + k * (kmax + 1);
-        apply_op(s, c, V + k * dim, vk1);
+        for (int i = 0; i < dim; ++i) s->z[i] = Minv[i] * V[k * dim + i];
+        apply_op(s, c, s->z, vk1);
         for (int j = 0; j <= k; ++j) { /* modified Gram-Schmidt */
             double hjk = dot(vk1, V + j * dim, dim);
             hk[j] = hjk;
@@ -334,14 +338,34 @@ static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double* rel_res) {
         double d = H[i * (kmax + 1) + i];
         s->y[i] = d != 0.0 ? acc / d : 0.0;
     }
+    memset(s->z, 0, sizeof(double) * (size_t)dim);
     for (int j = 0; j < k; ++j) {
         const double* vj = V + j * dim;
-        for (int i = 0; i < dim; ++i) x[i] += s->y[j] * vj[i];
+        for (int i = 0; i < dim; ++i) s->z[i] += s->y[j] * vj[i];
     }
+    for (int i = 0; i < dim; ++i) x[i] += Minv[i] * s->z[i];
     return k;
 }
 
 /* ------------------------------------------------------------------ continuation */
+
+/* Diagonal of dH_u/du that the stage alone determines: 2 r + the curvature r' R^2 / u'^3
+ * of the eliminated dummy term. It grows without bound as a thrust nears a bound, and
+ * it is there that GMRES needs the scaling. Identity for the 12-per-stage form. */
+static void update_preconditioner(ftc_nmpc* s) {
+    if (!s->s.eliminate_dummy) {
+        for (int i = 0; i < s->gdim; ++i) s->Minv[i] = 1.0;
+        return;
+    }
+    static const double r_dummy[NU] = FTC_DUMMY_WEIGHTS;
+    static const double r_thrust[NU] = FTC_THRUST_WEIGHTS;
+    const double half = 0.5 * (s->s.thrust_max_n - s->s.thrust_min_n);
+    for (int i = 0; i < s->n; ++i)
+        for (int j = 0; j < NU; ++j) {
+            const double ud = s->U[i * NV + NU + j];
+            s->Minv[i * NU + j] = 1.0 / (2.0 * r_thrust[j] + r_dummy[j] * half * half / (ud * ud * ud));
+        }
+}
 
 /* The equalities C = 0 and dH/du' = -r' + 2 mu u' = 0 are solved by (u', mu) and by
  * (-u', -mu) alike; the -r' u' term makes u' > 0, mu > 0 the minimum. Near an active bound
@@ -375,7 +399,9 @@ static int continuation_step(ftc_nmpc* s, double tau, const double* xs, const do
     op_ctx c = {Th, x1, s->Pb, NULL, NULL};
 
     if (s->s.multiple_shooting) {
-        residual(s, T, xs, s->Pa, s->U, s->X, s->L, s->Fu, s->Fx, s->Fl);
+        /* the first step of an update starts where the last report evaluated F */
+        if (!s->residual_valid) residual(s, T, xs, s->Pa, s->U, s->X, s->L, s->Fu, s->Fx, s->Fl);
+        s->residual_valid = 0;
         for (int i = 0; i < nxa; ++i) {
             s->Fx[i] *= 1.0 - h * zeta;
             s->Fl[i] *= 1.0 - h * zeta;
@@ -384,12 +410,14 @@ static int continuation_step(ftc_nmpc* s, double tau, const double* xs, const do
         c.rl = s->Fl;
     } else {
         rollout(s, T, xs, s->Pa, s->U, NULL, NULL, s->X, s->L, s->Fu);
+        s->residual_valid = 0;
     }
     rollout(s, Th, x1, s->Pb, s->U, c.rx, c.rl, s->Xr, s->Lr, s->Fu1);
     gather(s, s->Fu1, s->Fu1g);
     gather(s, s->Fu, s->Fg);
     for (int i = 0; i < s->gdim; ++i) s->b[i] = ((1.0 - h * zeta) * s->Fg[i] - s->Fu1g[i]) / h;
 
+    update_preconditioner(s);
     int it = gmres(s, &c, s->Udot, rel_res);
 
     if (s->s.multiple_shooting) {
@@ -474,6 +502,7 @@ static double horizon_newton(ftc_nmpc* s, double T, const double* x0, int iterat
             s->b[i] = -s->Fu1g[i];
             s->Udot[i] = 0.0;
         }
+        update_preconditioner(s);
         *total_it += gmres(s, &c, s->Udot, &rel);
         /* backtracking on ||F_u|| */
         double alpha = 1.0, fn_t = fn;
@@ -499,6 +528,7 @@ static void report(ftc_nmpc* s, double t, const double* x, double* u_out, double
     const int dim = s->dim, nxa = s->n * NX;
     const double T = horizon(s, t);
     residual(s, T, x, s->P1, s->U, s->X, s->L, s->Fu, s->Fx, s->Fl);
+    s->residual_valid = 1;
     double fu = norm(s->Fu, dim), fx = norm(s->Fx, nxa), fl = norm(s->Fl, nxa);
     double c2 = 0.0;
     for (int i = 0; i < s->n; ++i)
@@ -540,7 +570,7 @@ ftc_nmpc* ftc_nmpc_create(const ftc_nmpc_settings* settings) {
     s->dim = n * NV;
     s->gdim = settings->eliminate_dummy ? n * NU : n * NV;
     const size_t dim = (size_t)s->dim, nxa = (size_t)n * NX, npa = (size_t)(n + 1) * NP;
-    double** bufs[] = {&s->U, &s->Udot, &s->Fu, &s->Fu1, &s->Fut, &s->Ut, &s->b, &s->r, &s->Fu1g, &s->Fg};
+    double** bufs[] = {&s->U, &s->Udot, &s->Fu, &s->Fu1, &s->Fut, &s->Ut, &s->b, &s->r, &s->Fu1g, &s->Fg, &s->Minv, &s->z};
     for (size_t k = 0; k < sizeof bufs / sizeof bufs[0]; ++k) *bufs[k] = (double*)calloc(dim, sizeof(double));
     double** sbufs[] = {&s->X, &s->L, &s->Fx, &s->Fl, &s->Xr, &s->Lr};
     for (size_t k = 0; k < sizeof sbufs / sizeof sbufs[0]; ++k) *sbufs[k] = (double*)calloc(nxa, sizeof(double));
@@ -575,7 +605,7 @@ ftc_nmpc* ftc_nmpc_create(const ftc_nmpc_settings* settings) {
 
 void ftc_nmpc_destroy(ftc_nmpc* s) {
     if (!s) return;
-    double* all[] = {s->U, s->Udot, s->Fu, s->Fu1, s->Fut, s->Ut, s->b, s->r, s->Fu1g, s->Fg, s->X, s->L, s->Fx, s->Fl,
+    double* all[] = {s->U, s->Udot, s->Fu, s->Fu1, s->Fut, s->Ut, s->b, s->r, s->Fu1g, s->Fg, s->Minv, s->z, s->X, s->L, s->Fx, s->Fl,
                      s->Xr, s->Lr, s->P0, s->P1, s->Pa, s->Pb, s->V, s->Hm, s->cs, s->sn, s->g, s->y, s->w};
     for (size_t k = 0; k < sizeof all / sizeof all[0]; ++k) free(all[k]);
     free(s->iw);
@@ -632,6 +662,7 @@ int ftc_nmpc_newton(ftc_nmpc* s, double t, const double* x, int iterations, doub
     horizon_newton(s, horizon(s, t), x, iterations, tolerance, &it);
     info[FTC_INFO_GMRES_ITERATIONS] = it;
     report(s, t, x, u, info);
+    s->residual_valid = 0; /* evaluated at (t, x), not at the previous update's point */
     return solution_finite(s) ? FTC_OK : FTC_NONFINITE;
 }
 
@@ -697,6 +728,7 @@ void ftc_nmpc_set_solution(ftc_nmpc* s, const double* U, const double* X, const 
     memcpy(s->X, X, sizeof(double) * (size_t)s->n * NX);
     memcpy(s->L, L, sizeof(double) * (size_t)s->n * NX);
     memset(s->Udot, 0, sizeof(double) * (size_t)s->dim);
+    s->residual_valid = 0;
     s->initialised = solution_finite(s);
 }
 

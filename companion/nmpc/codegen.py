@@ -78,7 +78,7 @@ def _compiler_version(cc: str) -> str:
     return (out.stdout or out.stderr).splitlines()[0].strip() if (out.stdout or out.stderr) else "unknown"
 
 
-def _generate(problem: Problem, dummy_weights) -> dict[str, str]:
+def _generate(problem: Problem, weights) -> dict[str, str]:
     """C sources of the problem functions and the dimensions header, name -> text."""
     with tempfile.TemporaryDirectory() as tmp:
         gen = ca.CodeGenerator(
@@ -94,7 +94,8 @@ def _generate(problem: Problem, dummy_weights) -> dict[str, str]:
         f"#define FTC_NX {STATE_SIZE}\n#define FTC_NV {STAGE_SIZE}\n#define FTC_NP {PARAMETER_SIZE}\n"
         f"#define FTC_P_POS {PARAMETER_LAYOUT['position_ref_m'].start}\n"
         f"#define FTC_P_VEL {PARAMETER_LAYOUT['velocity_ref_mps'].start}\n"
-        f"#define FTC_DUMMY_WEIGHTS {{{', '.join(repr(float(w)) for w in dummy_weights)}}}\n"
+        f"#define FTC_DUMMY_WEIGHTS {{{', '.join(repr(float(w)) for w in weights.dummy)}}}\n"
+        f"#define FTC_THRUST_WEIGHTS {{{', '.join(repr(float(w)) for w in weights.thrust)}}}\n"
         f'#include "{MODEL_NAME}.h"\n#endif\n'
     )
     for name in _C_SOURCES:
@@ -115,7 +116,7 @@ def build_solver_library(vehicle: Vehicle, controller: Controller, *, cache_root
     """
     start = time.perf_counter()
     cc = find_compiler()
-    files = _generate(build_problem(vehicle, controller), controller.weights.dummy)
+    files = _generate(build_problem(vehicle, controller), controller.weights)
     flags = list(COMPILE_FLAGS)
     manifest = {
         "generator_version": GENERATOR_VERSION,
