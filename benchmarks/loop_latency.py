@@ -15,6 +15,7 @@ Targets (issue 6): median <= 1 ms, p99 <= 2.5 ms, no missed cycle.
     python benchmarks/loop_latency.py                         # 60 s, baseline controller only
     python benchmarks/loop_latency.py --seconds 10 --controller my.module:factory
     python benchmarks/loop_latency.py --rt-priority 50     # both processes under SCHED_FIFO (root)
+    python benchmarks/loop_latency.py --ftc proposed        # the fault-tolerant controller
 
 The factory takes the :class:`companion.config.Vehicle` and returns a
 :class:`companion.app.Controller`. The last line printed is one JSON object of figures.
@@ -56,6 +57,15 @@ class HoverBaseline:
         return {}
 
 
+def _ftc_factory(variant: str):
+    def factory(vehicle):
+        from companion.ftc import FaultTolerantController
+
+        return FaultTolerantController.build(variant, vehicle=vehicle, progress=False)
+
+    return factory
+
+
 def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -75,6 +85,7 @@ def _scenario(folder: Path, seconds: float) -> Path:
 def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int | None = None) -> dict:
     """Fly ``seconds`` of real time with the controller from ``factory``; returns figures."""
     vehicle = load_vehicle()
+    controller = factory(vehicle)  # before the autopilot's clock starts: building may take a while
     port = _free_udp_port()
     summary_path = folder / f"{label}_autopilot.json"
     autopilot = subprocess.Popen(
@@ -88,7 +99,7 @@ def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int 
             vehicle=vehicle, connect_url=f"udpin:127.0.0.1:{port}", status_period_s=0.0,
             max_duration_s=seconds + _STARTUP_S, exit_when_peer_lost=True, realtime_priority=rt_priority,
         )
-        app = CompanionApp(settings, factory(vehicle))
+        app = CompanionApp(settings, controller)
         app_summary = app.run()
     finally:
         autopilot.terminate()  # SIGTERM: the autopilot stops and writes its summary
@@ -107,6 +118,7 @@ def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int 
         "round_trip_median_ms": ap.get("command_round_trip_median_ms"),
         "round_trip_p99_ms": ap.get("command_round_trip_p99_ms"),
         "imu_interval_median_ms": app_summary.imu_interval_median_ms,
+        "max_position_error_m": ap.get("max_position_error_m", float("nan")),
     }
 
 
@@ -115,6 +127,8 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=60.0, help="measured flight time per controller (default 60)")
     parser.add_argument("--baseline-seconds", type=float, default=None, help="for the baseline (default: same as --seconds, at most 20)")
     parser.add_argument("--controller", default=None, help="factory 'module:callable' of the controller under test")
+    parser.add_argument("--ftc", choices=("proposed", "no-des", "no-des-no-penalty"), default=None,
+                        help="measure companion.ftc.FaultTolerantController of this variant (instead of --controller)")
     parser.add_argument("--rt-priority", type=int, default=None,
                         help="run companion and autopilot under SCHED_FIFO at this priority (Linux, root)")
     args = parser.parse_args(argv)
@@ -122,18 +136,21 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         results = {"baseline": measure(HoverBaseline, baseline_s, folder, "baseline", args.rt_priority)}
-        if args.controller:
-            results["controller"] = measure(load_factory(args.controller), args.seconds, folder, "controller", args.rt_priority)
-    print(f"{'run':<11} {'cycles':>7} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'>5 ms':>6} {'AP missed':>10} {'RTT med/p99 ms':>15}")
+        factory = _ftc_factory(args.ftc) if args.ftc else load_factory(args.controller) if args.controller else None
+        if factory is not None:
+            results["controller"] = measure(factory, args.seconds, folder, "controller", args.rt_priority)
+    print(f"{'run':<11} {'cycles':>7} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'>5 ms':>6} {'AP missed':>10} "
+          f"{'RTT med/p99 ms':>15} {'max |dp| m':>11}")
     for name, r in results.items():
         rtt = f"{r['round_trip_median_ms'] or float('nan'):.2f}/{r['round_trip_p99_ms'] or float('nan'):.2f}"
-        print(f"{name:<11} {r['cycles']:>7} {r['median_ms']:>10.3f} {r['p99_ms']:>8.3f} {r['max_ms']:>8.3f} {r['over_5ms']:>6} {r['autopilot_missed']:>10} {rtt:>15}")
+        print(f"{name:<11} {r['cycles']:>7} {r['median_ms']:>10.3f} {r['p99_ms']:>8.3f} {r['max_ms']:>8.3f} {r['over_5ms']:>6} "
+              f"{r['autopilot_missed']:>10} {rtt:>15} {r['max_position_error_m']:>11.4f}")
     main_run = results.get("controller", results["baseline"])
     base = results["baseline"]
     ok = main_run["median_ms"] <= TARGET_MEDIAN_MS and main_run["p99_ms"] <= TARGET_P99_MS and main_run["autopilot_missed"] == 0
     print(f"targets: median <= {TARGET_MEDIAN_MS} ms, p99 <= {TARGET_P99_MS} ms, no missed cycle -> {'met' if ok else 'NOT met'}")
     figures = {
-        "controller": args.controller or "baseline (hover constant)",
+        "controller": f"companion.ftc {args.ftc}" if args.ftc else args.controller or "baseline (hover constant)",
         "seconds": args.seconds,
         "sched_fifo_priority": args.rt_priority,
         "cycles": main_run["cycles"],
@@ -145,6 +162,7 @@ def main(argv=None) -> int:
         "baseline_latency_median_us": round(base["median_ms"] * 1e3, 1),
         "baseline_latency_p99_us": round(base["p99_ms"] * 1e3, 1),
         "latency_median_ratio_vs_baseline": round(main_run["median_ms"] / base["median_ms"], 3),
+        "max_position_error_m": main_run["max_position_error_m"],
         "targets_met": ok,
     }
     print(json.dumps(figures))
