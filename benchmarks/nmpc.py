@@ -7,7 +7,7 @@
 Timing: a closed-loop hover of 3 s with the plant of ``sim.plant`` (RK4 at 1 kHz, thrust
 clipped to [u_min, u_max]); rotor 1 loses 40 % at t = 1 s and the NMPC is given the true
 m_hat from then on. Every ``update`` call is timed (Python wrapper included). The same
-run is repeated with one continuation step per update (as the reference C++ solver runs),
+run is repeated with another number of continuation steps per update (5 x 1 ms),
 and a few updates are evaluated by the same algorithm written in Python over uncompiled
 casadi functions (casadi's SX virtual machine), from the same solution and states; their
 thrusts must agree with the compiled ones.
@@ -55,6 +55,9 @@ class CasadiPythonCgmres:
         ubar = 0.5 * (vehicle.thrust_max_n + vehicle.thrust_min_n)
         half = 0.5 * (vehicle.thrust_max_n - vehicle.thrust_min_n)
         rd = controller.weights.dummy
+        self.ubar, self.half = ubar, half
+        self.r_dummy = np.tile(rd, n)
+        self.r_thrust = np.tile(controller.weights.thrust, n)
         T = ca.SX.sym("T")
         x0 = ca.SX.sym("x0", 13)
         uu = ca.SX.sym("u", 4 * n)
@@ -108,7 +111,7 @@ class CasadiPythonCgmres:
         U, X, L = ctrl.solution()
         self.u = U[:, 0:4].ravel().copy()
         self.X, self.L = X.ravel().copy(), L.ravel().copy()
-        self.udot = np.zeros_like(self.u)
+        self.udot = ctrl._c.solution_rate().ravel().copy()
         self.t_prev, self.x_prev = t_prev, np.array(x_prev, dtype=float)
         self.P0 = ctrl._shaper.rows.ravel().copy()
         self.t0 = ctrl._t0
@@ -117,7 +120,8 @@ class CasadiPythonCgmres:
         s = self.s
         return s.horizon_initial_s + (s.horizon_final_s - s.horizon_initial_s) * (1 - math.exp(-s.horizon_growth_per_s * max(0.0, t - self.t0)))
 
-    def _gmres(self, op, b, x):
+    def _gmres(self, op, b, x, minv):
+        """GMRES right-preconditioned by diag(minv), as in cgmres.c."""
         kmax = self.s.gmres_max_iterations
         r = b - op(x)
         bn, beta = np.linalg.norm(b), np.linalg.norm(r)
@@ -128,7 +132,7 @@ class CasadiPythonCgmres:
         V[0] = r / beta
         k_done = 0
         for k in range(kmax):
-            w = op(V[k])
+            w = op(minv * V[k])
             for j in range(k + 1):
                 H[j, k] = w @ V[j]
                 w -= H[j, k] * V[j]
@@ -141,7 +145,7 @@ class CasadiPythonCgmres:
             y, *_ = np.linalg.lstsq(H[: k + 2, : k + 1], e1, rcond=None)
             if np.linalg.norm(H[: k + 2, : k + 1] @ y - e1) <= self.s.gmres_tolerance * bn or H[k + 1, k] == 0:
                 break
-        return x + V[:k_done].T @ y
+        return x + minv * (V[:k_done].T @ y)
 
     def update(self, t, x, rows):
         s, h, zeta = self.s, self.s.finite_difference_step, self.s.stabilization_per_s
@@ -166,7 +170,9 @@ class CasadiPythonCgmres:
             def op(v):
                 return (np.asarray(self.roll(Th, x1, self.u + h * v, pb, rx, rl)[0]).ravel() - fu1) / h
 
-            self.udot = self._gmres(op, b, self.udot)
+            ud = np.sqrt(self.half**2 - (self.u - self.ubar) ** 2)
+            minv = 1.0 / (2.0 * self.r_thrust + self.r_dummy * self.half**2 / ud**3)
+            self.udot = self._gmres(op, b, self.udot, minv)
             _, xr, lr = (np.asarray(a).ravel() for a in self.roll(Th, x1, self.u + h * self.udot, pb, rx, rl))
             self.X += dt * (xr - self.X) / h
             self.L += dt * (lr - self.L) / h
@@ -228,7 +234,8 @@ def run_benchmark():
 
     x0 = model.hover_state()
     runs = {}
-    for label, steps in (("default", solver.steps_per_period), ("one_step", 1)):
+    other = 5 if solver.steps_per_period != 5 else 1
+    for label, steps in (("default", solver.steps_per_period), (f"{other}_steps", other)):
         cfg = dataclasses.replace(solver, steps_per_period=steps)
         ctrl = NmpcController(build, vehicle, controller, cfg)
         fly(ctrl, x0, 0.3, params_at)  # warm-up (page faults, caches)
@@ -263,7 +270,7 @@ def run_benchmark():
         med, p99, mx = _stats(out["us"])
         steps = cfg.steps_per_period
         table.append((label, steps, med, p99, mx, med / steps, float(np.median(out["gmres"])), float(out["residual"][-1])))
-        prefix = "update" if label == "default" else "one_step_update"
+        prefix = "update" if label == "default" else f"{label}_update"
         figures.update({f"{prefix}_median_us": med, f"{prefix}_p99_us": p99, f"{prefix}_max_us": mx})
         if label == "default":
             figures["step_median_us"] = med / steps
@@ -278,8 +285,8 @@ def run_benchmark():
     figures["first_compile_s"] = round(first.seconds, 3)
     figures["cached_load_s"] = round(cached.seconds, 4)
     figures["cache_hit"] = not cached.compiled
-    figures["ratio_one_step_vs_autogenu_ms"] = figures["one_step_update_median_us"] / AUTOGENU_MS_US
-    figures["ratio_default_vs_autogenu_ms"] = figures["update_median_us"] / AUTOGENU_MS_US
+    figures["ratio_vs_autogenu_ms"] = figures["update_median_us"] / AUTOGENU_MS_US
+    figures["ratio_vs_autogenu_ss"] = figures["update_median_us"] / AUTOGENU_SS_US
 
     print("C/GMRES NMPC, closed-loop hover 3 s with a 40 % loss of rotor 1 at 1 s (N = 50, k_max = 20, 5 ms period)")
     print(f"{'variant':<10} {'steps':>5} {'median us':>10} {'p99 us':>9} {'max us':>9} {'per step us':>12} {'GMRES it':>9} {'final ||F||':>12}")

@@ -8,7 +8,7 @@ grid_points: 50                 # N
 stabilization_per_s: 200.0      # zeta
 # Safeguards of this implementation (not in the paper):
 finite_difference_step: 1.0e-8  # h of forward-difference Jacobian-vector products
-steps_per_period: 5             # continuation steps per 5 ms control period (1 ms each)
+steps_per_period: 1             # continuation steps per control period (1: as the reference solver; see nmpc docs)
 initial_newton_iterations: 50   # Newton on the initial horizon at reset (Ohtsuka 2004)
 initial_newton_tolerance: 1.0e-8
 shooting: multiple              # condensed multiple shooting ("single" also available)

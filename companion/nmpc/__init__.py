@@ -23,19 +23,22 @@ Choices beyond the paper, each measured (``python benchmarks/nmpc.py --offsets``
 ``--scenario``; the figures are in the issue report):
 
 * Continuation steps: an update advances the solution from the previous update time to
-  ``t`` in ``steps_per_period`` steps (5 x 1 ms at the 5 ms period). The state is
-  interpolated linearly between the previous and the current measurement (its rate is
-  the measured one), the parameters are ramped linearly from the previous update's, so a
-  jump of m_hat or of a reference enters dF/dt over one period instead of as a step.
-  With one step per 5 ms, 20 cm / 0.3 rad starts are lost.
+  ``t`` in ``steps_per_period`` steps. The state is interpolated linearly between the
+  previous and the current measurement (its rate is the measured one) and the parameters
+  are ramped linearly from the previous update's, so a jump of m_hat or of a reference
+  enters dF/dt over one period instead of as a step. With the forms below one step per
+  5 ms period (the default, as the reference solver runs) flies every case measured; 5 x
+  1 ms steps give smaller transients of ||F|| for 2.7x the time.
 * Dummy inputs: on the branch the -r' u' term selects (u' > 0), C = 0 and dH/du' = 0 give
   u' = sqrt((du/2)^2 - (u - u_bar)^2) and mu = r' / (2 u') in closed form. With
   ``dummy_inputs: eliminated`` (default) each stage's (u', mu) follow u exactly and GMRES
-  runs over the 4 N thrusts; explicit continuation steps close at most 90 % of the distance
-  to a thrust bound (fraction to the boundary). This is the same optimal control problem
-  and KKT point; it only stops the continuation from crossing u' = 0 onto the maximising
-  branch (mu < 0), which is how the 12-per-stage form (``continued``, kept for comparison,
-  with a reflection safeguard) loses the solution when thrusts saturate.
+  runs over the 4 N thrusts, right-preconditioned by the diagonal 2 r + r' (du/2)^2 / u'^3
+  (the curvature the eliminated term adds, unbounded as a thrust nears a bound); explicit
+  continuation steps close at most 90 % of the distance to a thrust bound (fraction to the
+  boundary). This is the same optimal control problem and KKT point; it stops the
+  continuation from crossing u' = 0 onto the maximising branch (mu < 0), which is how the
+  12-per-stage form (``continued``, kept for comparison, with a reflection safeguard) loses
+  the solution when thrusts saturate.
 * Start: the zero-horizon optimality condition is solved by Newton's method (Ohtsuka),
   then the whole horizon by Newton-GMRES with a homotopy in T up to T(t0) =
   ``horizon_initial_s`` (0.03 s). At T -> 0+ the solution moves on a horizon scale of

@@ -723,6 +723,8 @@ void ftc_nmpc_get_solution(const ftc_nmpc* s, double* U, double* X, double* L) {
     memcpy(L, s->L, sizeof(double) * (size_t)s->n * NX);
 }
 
+void ftc_nmpc_get_rate(const ftc_nmpc* s, double* Udot) { memcpy(Udot, s->Udot, sizeof(double) * (size_t)s->gdim); }
+
 void ftc_nmpc_set_solution(ftc_nmpc* s, const double* U, const double* X, const double* L) {
     memcpy(s->U, U, sizeof(double) * (size_t)s->dim);
     memcpy(s->X, X, sizeof(double) * (size_t)s->n * NX);

@@ -30,7 +30,6 @@ INFO_FIELDS = (
     "horizon_s",
     "steps",
 )
-STATUS_OK = 0
 STATUS_TEXT = {
     0: "ok",
     -1: "solution not finite",
@@ -99,6 +98,7 @@ _SIGNATURES = {
     "ftc_nmpc_update": (_I, [_P, _D, _P, _P, _P, _P]),
     "ftc_nmpc_newton": (_I, [_P, _D, _P, _I, _D, _P]),
     "ftc_nmpc_get_solution": (None, [_P, _P, _P, _P]),
+    "ftc_nmpc_get_rate": (None, [_P, _P]),
     "ftc_nmpc_set_solution": (None, [_P, _P, _P, _P]),
     "ftc_nmpc_residual": (None, [_P, _D, _P, _P, _P, _P, _P]),
     "ftc_nmpc_shape": (None, [_I, _D, _D, _D, _D, _I, _P, _P, _P, _P]),
@@ -193,6 +193,14 @@ class CgmresSolver:
         lmd = np.zeros((n, STATE_SIZE))
         self._lib.ftc_nmpc_get_solution(self._handle, u.ctypes.data, x.ctypes.data, lmd.ctypes.data)
         return u, x, lmd
+
+    def solution_rate(self) -> np.ndarray:
+        """Copy of the last solution rate dU/dt (GMRES space: N x 4 thrusts when (u', mu) are
+        eliminated, else N x 12), the warm start of the next GMRES solve."""
+        width = 4 if self._settings.eliminate_dummy else STAGE_SIZE
+        out = np.zeros((self.grid_points, width))
+        self._lib.ftc_nmpc_get_rate(self._handle, out.ctypes.data)
+        return out
 
     def set_solution(self, u: np.ndarray, x: np.ndarray, lmd: np.ndarray) -> None:
         """Overwrite the solution (e.g. a warm start from elsewhere)."""
