@@ -256,3 +256,17 @@ def test_other_solver_forms_hold_hover_with_a_fault(nmpc_build, vehicle, control
         u = ctrl.update(plant.time_s, plant.state, params)
     assert np.linalg.norm(plant.state[0:3]) < 5e-3
     assert ctrl.last.residual < 1e-2 and not ctrl.last.fallback
+
+
+def test_time_going_backwards_and_long_gaps_are_handled(nmpc, vehicle, controller_config):
+    params = NmpcParameters.hover(vehicle, controller_config)
+    x = model.hover_state()
+    nmpc.reset(x, 1.0, params)
+    nmpc.update(1.005, x, params)
+    u = nmpc.update(1.0, x, params)  # earlier than the previous update
+    assert nmpc.last.fallback and nmpc.last.status == "time went backwards"
+    np.testing.assert_allclose(u, vehicle.hover_thrust_n)
+    u = nmpc.update(2.0, x, params)  # 1 s gap > max_update_gap_s: fresh start at (t, x)
+    assert nmpc.last.status.startswith("update after a long gap") and not nmpc.last.fallback
+    assert nmpc.last.horizon_s == pytest.approx(nmpc.solver.horizon_initial_s)
+    assert np.all(np.isfinite(u))
