@@ -35,6 +35,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import casadi as ca
+import numpy as np
 
 from companion import model
 from companion.config import Controller, Vehicle
@@ -183,8 +184,6 @@ def discretised_nlp(problem: Problem, x0, params, horizon_s: float, grid_points:
     ``unpack(w) -> (U (N x 8), X (N x 13))``. ``params`` is a (N+1) x 19 array (row i
     for stage i, row N for the terminal cost) or one 19-vector for all stages.
     """
-    import numpy as np
-
     n = grid_points
     dtau = horizon_s / n
     params = np.atleast_2d(np.asarray(params, dtype=float))

@@ -11,7 +11,9 @@ solution. Both are avoided by shaping what the solver sees:
   r'' = omega^2 (p_cmd - r) + 2 omega (v_cmd - r'). Its future over the horizon (with the
   command held) is given to the solver per stage, so position and velocity references
   agree with each other along the horizon.
-* m_hat, omega_de, u_de, tilt_de, gamma: a first-order low-pass of time constant ``tau``.
+* m_hat, omega_de, u_de, tilt_de, gamma: a first-order low-pass of time constant ``tau``
+  (``parameter_time_constant_s``; default 0, since the solver's own linear ramp of the
+  parameters over one update period flies the Fig. 4 fault steps).
 
 Both filters are integrated exactly for inputs held over an update period. The arithmetic
 is ``ftc_nmpc_shape`` in ``cgmres.c`` (about 50x cheaper than the same numpy code on
@@ -20,16 +22,11 @@ is ``ftc_nmpc_shape`` in ``cgmres.c`` (about 50x cheaper than the same numpy cod
 
 from __future__ import annotations
 
-import ctypes
-
 import numpy as np
 
-from .problem import PARAMETER_LAYOUT, PARAMETER_SIZE
+from .problem import PARAMETER_SIZE
 
 __all__ = ["ReferenceShaper"]
-
-_POS = PARAMETER_LAYOUT["position_ref_m"]
-_VEL = PARAMETER_LAYOUT["velocity_ref_mps"]
 
 
 class ReferenceShaper:
