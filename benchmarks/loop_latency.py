@@ -72,24 +72,24 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def _scenario(folder: Path, seconds: float) -> Path:
+def _scenario(folder: Path, seconds: float, noise: bool) -> Path:
     path = folder / "latency_hover.yaml"
     path.write_text(
         "schema: scenario\nversion: 1\nname: latency_hover\n"
         f"duration_s: {seconds + _STARTUP_S + 2.0}\nseed: 5\n"
-        "initial: {position_m: [0.0, 0.0, 1.0]}\nsensors: {enabled: true}\n"
+        f"initial: {{position_m: [0.0, 0.0, 1.0]}}\nsensors: {{enabled: {'true' if noise else 'false'}}}\n"
     )
     return path
 
 
-def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int | None = None) -> dict:
+def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int | None = None, noise: bool = True) -> dict:
     """Fly ``seconds`` of real time with the controller from ``factory``; returns figures."""
     vehicle = load_vehicle()
     controller = factory(vehicle)  # before the autopilot's clock starts: building may take a while
     port = _free_udp_port()
     summary_path = folder / f"{label}_autopilot.json"
     autopilot = subprocess.Popen(
-        [sys.executable, "-m", "sim.autopilot", "--realtime", "--scenario", str(_scenario(folder, seconds)),
+        [sys.executable, "-m", "sim.autopilot", "--realtime", "--scenario", str(_scenario(folder, seconds, noise)),
          "--connect", f"udpout:127.0.0.1:{port}", "--summary-json", str(summary_path), "--wait-for-companion", "20"]
         + (["--rt-priority", str(rt_priority)] if rt_priority is not None else []),
         stdout=subprocess.DEVNULL,
@@ -129,16 +129,17 @@ def main(argv=None) -> int:
     parser.add_argument("--controller", default=None, help="factory 'module:callable' of the controller under test")
     parser.add_argument("--ftc", choices=("proposed", "no-des", "no-des-no-penalty"), default=None,
                         help="measure companion.ftc.FaultTolerantController of this variant (instead of --controller)")
+    parser.add_argument("--no-noise", dest="noise", action="store_false", help="noise-free sensors (default: the sim's noise model)")
     parser.add_argument("--rt-priority", type=int, default=None,
                         help="run companion and autopilot under SCHED_FIFO at this priority (Linux, root)")
     args = parser.parse_args(argv)
     baseline_s = args.baseline_seconds if args.baseline_seconds is not None else min(args.seconds, 20.0)
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        results = {"baseline": measure(HoverBaseline, baseline_s, folder, "baseline", args.rt_priority)}
+        results = {"baseline": measure(HoverBaseline, baseline_s, folder, "baseline", args.rt_priority, args.noise)}
         factory = _ftc_factory(args.ftc) if args.ftc else load_factory(args.controller) if args.controller else None
         if factory is not None:
-            results["controller"] = measure(factory, args.seconds, folder, "controller", args.rt_priority)
+            results["controller"] = measure(factory, args.seconds, folder, "controller", args.rt_priority, args.noise)
     print(f"{'run':<11} {'cycles':>7} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'>5 ms':>6} {'AP missed':>10} "
           f"{'RTT med/p99 ms':>15} {'max |dp| m':>11}")
     for name, r in results.items():
@@ -153,6 +154,7 @@ def main(argv=None) -> int:
         "controller": f"companion.ftc {args.ftc}" if args.ftc else args.controller or "baseline (hover constant)",
         "seconds": args.seconds,
         "sched_fifo_priority": args.rt_priority,
+        "sensor_noise": args.noise,
         "cycles": main_run["cycles"],
         "latency_median_us": round(main_run["median_ms"] * 1e3, 1),
         "latency_p99_us": round(main_run["p99_ms"] * 1e3, 1),

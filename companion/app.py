@@ -60,6 +60,7 @@ __all__ = [
     "CompanionApp",
     "DEFAULT_STREAM_RATES_HZ",
     "load_factory",
+    "fault_tolerant_controller",
     "add_run_arguments",
     "run_from_args",
     "main",
@@ -69,7 +70,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_STREAM_RATES_HZ = {"HIGHRES_IMU": 200.0, "ATTITUDE_QUATERNION": 100.0, "LOCAL_POSITION_NED": 50.0}
 CONTROL_PERIOD_S = 0.005
-DEFAULT_CONTROLLER_FACTORY: str | None = None  # "module:callable" of the fault-tolerant controller (set by the lead)
+DEFAULT_CONTROLLER_FACTORY = "companion.app:fault_tolerant_controller"
 
 
 @runtime_checkable
@@ -309,6 +310,13 @@ def format_status(status: Mapping) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- CLI
+def fault_tolerant_controller(vehicle: Vehicle, variant: str = "proposed") -> Controller:
+    """The default factory: :class:`companion.ftc.FaultTolerantController` (compiled NMPC + DES table)."""
+    from .ftc import FaultTolerantController
+
+    return FaultTolerantController.build(variant, vehicle=vehicle)
+
+
 def load_factory(spec: str) -> ControllerFactory:
     """``'package.module:callable'`` -> the callable (a :data:`ControllerFactory`)."""
     module_name, sep, attr = spec.partition(":")
@@ -331,7 +339,8 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``python -m companion run`` (added by companion/__main__.py)."""
     parser.add_argument("--connect", default=DEFAULT_COMPANION_URL, help=f"link URL (default {DEFAULT_COMPANION_URL}); udpin:/udpout:/tcp:/tcpin:HOST:PORT or serial:DEVICE[:BAUD]")
     parser.add_argument("--config", type=Path, default=None, help="vehicle YAML (default: the packaged Clover 4.2)")
-    parser.add_argument("--controller", default=DEFAULT_CONTROLLER_FACTORY, help="controller factory 'module:callable' taking the Vehicle")
+    parser.add_argument("--controller", default=DEFAULT_CONTROLLER_FACTORY,
+                        help=f"controller factory 'module:callable' taking the Vehicle (default {DEFAULT_CONTROLLER_FACTORY})")
     parser.add_argument("--tlog", type=Path, default=None,
                         help="record all MAVLink traffic here (default: companion-YYYYmmddTHHMMSSZ.tlog in the current folder)")
     parser.add_argument("--no-tlog", action="store_true", help="do not record a .tlog")
