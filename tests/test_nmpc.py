@@ -11,7 +11,7 @@ import pytest
 from companion import model
 from companion.nmpc import CompilerNotFoundError, NmpcController, NmpcParameters
 from companion.nmpc.codegen import build_solver_library
-from companion.nmpc.problem import PARAMETER_SIZE, build_problem, discretised_nlp
+from companion.nmpc.problem import PARAMETER_LAYOUT, PARAMETER_SIZE, build_problem, discretised_nlp
 from companion.rotations import quaternion_from_euler
 
 RNG = np.random.default_rng(20261213)
@@ -192,7 +192,12 @@ def test_parameter_changes_do_not_rebuild_and_are_validated(nmpc, vehicle, contr
         params.replace(effectiveness=(1, 1, 1))
     with pytest.raises(ValueError, match="thrust_ref_n"):
         params.replace(thrust_ref_n=(1, 1, np.nan, 1))
+    with pytest.raises(ValueError, match="effectiveness"):
+        params.replace(effectiveness=(1, -0.1, 1, 1))
+    params = params.replace(effectiveness=(0.6, 1, 0.1, 1), rate_ref_radps=(0.1, 0.2, -3.5), tilt_ref=0.01, thrust_ref_n=(5, 3, 10, 1))
     assert params.vector.shape == (PARAMETER_SIZE,)
+    for name, sl in PARAMETER_LAYOUT.items():
+        np.testing.assert_array_equal(params.vector[sl], np.atleast_1d(getattr(params, name)))
 
 
 def test_cache_hit_does_not_rebuild_and_a_changed_weight_does(tmp_path, vehicle, controller_config):

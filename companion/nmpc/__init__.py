@@ -69,7 +69,7 @@ from companion import model
 from companion.config import Controller, Solver, Vehicle, load_controller, load_solver, load_vehicle
 
 from .codegen import Build, BuildError, CompilerNotFoundError, build_solver_library
-from .problem import PARAMETER_LAYOUT, PARAMETER_SIZE, STAGE_SIZE
+from .problem import PARAMETER_SIZE, STAGE_SIZE
 from .reference import ReferenceShaper
 from .solver import INFO_FIELDS, STATUS_TEXT, CgmresSolver, solver_settings
 
@@ -85,14 +85,17 @@ log = logging.getLogger(__name__)
 
 
 def _vec(name, value, size, nonneg=False):
-    arr = np.asarray(value, dtype=float).reshape(-1)
-    if arr.shape != (size,):
-        raise ValueError(f"NmpcParameters.{name}: expected {size} numbers, got {np.shape(value)}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"NmpcParameters.{name}: must be finite, got {arr.tolist()}")
-    if nonneg and np.any(arr < 0):
-        raise ValueError(f"NmpcParameters.{name}: must be >= 0, got {arr.tolist()}")
-    return tuple(float(v) for v in arr)
+    # plain Python on 3-4 numbers: several times cheaper than numpy, and this runs every cycle
+    try:
+        vals = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"NmpcParameters.{name}: expected {size} numbers, got {value!r}") from None
+    if len(vals) != size:
+        raise ValueError(f"NmpcParameters.{name}: expected {size} numbers, got {len(vals)}")
+    for v in vals:
+        if not math.isfinite(v) or (nonneg and v < 0):
+            raise ValueError(f"NmpcParameters.{name}: must be finite{' and >= 0' if nonneg else ''}, got {list(vals)}")
+    return vals
 
 
 @dataclass(frozen=True)
@@ -153,9 +156,11 @@ class NmpcParameters:
         return dataclasses.replace(self, **changes)
 
     def _pack(self) -> np.ndarray:
-        p = np.zeros(PARAMETER_SIZE)
-        for name, sl in PARAMETER_LAYOUT.items():
-            p[sl] = getattr(self, name)
+        # order of problem.PARAMETER_LAYOUT
+        p = np.array(
+            self.effectiveness + self.position_ref_m + self.velocity_ref_mps + self.rate_ref_radps
+            + self.thrust_ref_n + (self.tilt_ref, self.rate_penalty_gain)
+        )
         p.setflags(write=False)
         return p
 
