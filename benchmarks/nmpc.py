@@ -125,7 +125,7 @@ class CasadiPythonCgmres:
         kmax = self.s.gmres_max_iterations
         r = b - op(x)
         bn, beta = np.linalg.norm(b), np.linalg.norm(r)
-        if beta == 0:
+        if not beta > self.s.gmres_absolute_tolerance:
             return x
         V = np.zeros((kmax + 1, b.size))
         H = np.zeros((kmax + 1, kmax))
@@ -143,7 +143,8 @@ class CasadiPythonCgmres:
             e1 = np.zeros(k + 2)
             e1[0] = beta
             y, *_ = np.linalg.lstsq(H[: k + 2, : k + 1], e1, rcond=None)
-            if np.linalg.norm(H[: k + 2, : k + 1] @ y - e1) <= self.s.gmres_tolerance * bn or H[k + 1, k] == 0:
+            res = np.linalg.norm(H[: k + 2, : k + 1] @ y - e1)
+            if res <= self.s.gmres_tolerance * bn or res <= self.s.gmres_absolute_tolerance or H[k + 1, k] == 0:
                 break
         return x + minv * (V[:k_done].T @ y)
 

@@ -239,6 +239,7 @@ class Solver:
     shooting: str  # "multiple" (condensed) or "single"
     horizon_initial_s: float = 0.0  # T at reset: T(t) = T0 + (T_f - T0)(1 - exp(-alpha (t - t0)))
     gmres_tolerance: float = 0.0  # relative residual that stops GMRES before k_max (0: never)
+    gmres_absolute_tolerance: float = 0.0  # absolute residual (units of dF/dt) that stops GMRES too
     max_update_gap_s: float = 0.1  # an update later than this after the previous one re-initialises
     reference_bandwidth_radps: float = 0.0  # position reference filter from the state at reset (0: off)
     parameter_time_constant_s: float = 0.0  # low-pass on m_hat and equilibrium references (0: off)
@@ -248,6 +249,8 @@ class Solver:
         _positive(err, "horizon_final_s", self.horizon_final_s)
         if not 0.0 <= self.horizon_initial_s < self.horizon_final_s:
             raise err("horizon_initial_s", f"must be in [0, horizon_final_s), got {self.horizon_initial_s}")
+        if self.gmres_absolute_tolerance < 0:
+            raise err("gmres_absolute_tolerance", f"must be >= 0, got {self.gmres_absolute_tolerance}")
         if not 0.0 <= self.gmres_tolerance < 1.0:
             raise err("gmres_tolerance", f"must be in [0, 1), got {self.gmres_tolerance}")
         _positive(err, "max_update_gap_s", self.max_update_gap_s)

@@ -15,6 +15,8 @@ shooting: multiple              # condensed multiple shooting ("single" also ava
 horizon_initial_s: 0.03         # T at reset; the paper's T(t) = T_f (1 - exp(-alpha t)) starts at 0,
                                 # where the solution moves on a T-scale of ~0.2 ms (see nmpc docs)
 gmres_tolerance: 1.0e-4         # relative GMRES residual that ends a solve before k_max (0: always k_max)
+gmres_absolute_tolerance: 1.0e-2  # ... or absolute, in units of dF/dt: the forward differences carry
+                                # ~1e-16 * 1e4 / h = 1e-4 per component (1.4e-3 over 4N = 200) of noise
 max_update_gap_s: 0.1           # a later update re-initialises the solver at the measured state
 reference_bandwidth_radps: 1.5  # position reference enters from the state at reset, critically damped
 parameter_time_constant_s: 0.0  # low-pass on m_hat and the equilibrium references (0: linear ramp only)

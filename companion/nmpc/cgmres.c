@@ -278,7 +278,8 @@ static void apply_op(ftc_nmpc* s, const op_ctx* c, const double* v, double* out)
 }
 
 /* Solve A x = b (b in s->b) from the initial guess in x; returns iterations, sets *rel_res. */
-static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double* rel_res) {
+/* atol: absolute residual that also ends the solve (in the units of b). */
+static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double atol, double* rel_res) {
     const int dim = s->gdim, kmax = s->s.gmres_max_iterations;
     double* V = s->V;
     double* H = s->Hm; /* (kmax+1) x kmax, column k at H + k*(kmax+1) */
@@ -288,7 +289,7 @@ static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double* rel_res) {
     double bnorm = norm(s->b, dim);
     double beta = norm(s->r, dim);
     *rel_res = bnorm > 0.0 ? beta / bnorm : 0.0;
-    if (!(beta > 0.0) || !isfinite(beta)) return 0;
+    if (!(beta > atol) || !isfinite(beta)) return 0;
     for (int i = 0; i < dim; ++i) V[i] = s->r[i] / beta;
     memset(s->g, 0, sizeof(double) * (size_t)(kmax + 1));
     s->g[0] = beta;
@@ -326,7 +327,7 @@ static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double* rel_res) {
         s->g[k + 1] = -s->sn[k] * s->g[k];
         s->g[k] = s->cs[k] * s->g[k];
         *rel_res = bnorm > 0.0 ? fabs(s->g[k + 1]) / bnorm : 0.0;
-        if (hn == 0.0 || *rel_res <= s->s.gmres_tolerance) {
+        if (hn == 0.0 || *rel_res <= s->s.gmres_tolerance || fabs(s->g[k + 1]) <= atol) {
             ++k;
             break;
         }
@@ -418,7 +419,7 @@ static int continuation_step(ftc_nmpc* s, double tau, const double* xs, const do
     for (int i = 0; i < s->gdim; ++i) s->b[i] = ((1.0 - h * zeta) * s->Fg[i] - s->Fu1g[i]) / h;
 
     update_preconditioner(s);
-    int it = gmres(s, &c, s->Udot, rel_res);
+    int it = gmres(s, &c, s->Udot, s->s.gmres_absolute_tolerance, rel_res);
 
     if (s->s.multiple_shooting) {
         /* X, L at tau + h that keep their residuals decaying, with U + h Udot */
@@ -503,7 +504,8 @@ static double horizon_newton(ftc_nmpc* s, double T, const double* x0, int iterat
             s->Udot[i] = 0.0;
         }
         update_preconditioner(s);
-        *total_it += gmres(s, &c, s->Udot, &rel);
+        /* b = -F here: stop at a tenth of the Newton tolerance, not at the dF/dt floor */
+        *total_it += gmres(s, &c, s->Udot, 0.1 * tol, &rel);
         /* backtracking on ||F_u|| */
         double alpha = 1.0, fn_t = fn;
         for (int ls = 0; ls < 20; ++ls, alpha *= 0.5) {

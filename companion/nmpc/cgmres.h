@@ -38,6 +38,7 @@ typedef struct {
     int steps_per_period;         /* minimum continuation steps per update */
     int newton_iterations;        /* at reset */
     int multiple_shooting;        /* 1: condensed multiple shooting; 0: single shooting */
+    double gmres_absolute_tolerance; /* GMRES also stops when ||b - A x|| is below this */
     int eliminate_dummy;          /* 1: (u', mu) solved per stage in closed form, GMRES over u only */
 } ftc_nmpc_settings;
 

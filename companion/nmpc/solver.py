@@ -59,6 +59,7 @@ class _Settings(ctypes.Structure):
         ("steps_per_period", ctypes.c_int),
         ("newton_iterations", ctypes.c_int),
         ("multiple_shooting", ctypes.c_int),
+        ("gmres_absolute_tolerance", ctypes.c_double),
         ("eliminate_dummy", ctypes.c_int),
     ]
 
@@ -82,6 +83,7 @@ def solver_settings(solver: Solver, vehicle: Vehicle, sampling_period_s: float) 
         steps_per_period=solver.steps_per_period,
         newton_iterations=solver.initial_newton_iterations,
         multiple_shooting=1 if solver.shooting == "multiple" else 0,
+        gmres_absolute_tolerance=solver.gmres_absolute_tolerance,
         eliminate_dummy=1 if solver.dummy_inputs == "eliminated" else 0,
     )
 
