@@ -190,9 +190,44 @@ def run_table_path(args) -> int:
     return 0
 
 
+# ------------------------------------------------------------------ run (the companion process)
+
+
+def add_run(sub) -> None:
+    from .app import add_run_arguments
+
+    p = sub.add_parser("run", help="the companion process: MAVLink telemetry in, per-motor commands out",
+                       description="One control cycle per HIGHRES_IMU (see docs/px4.md and the MAVLink contract).")
+    add_run_arguments(p)
+    p.add_argument("--variant", choices=("proposed", "no-des", "no-des-no-penalty"), default="proposed",
+                   help="fault-tolerant controller variant (used when --controller is not given)")
+    p.add_argument("--record", type=Path, default=None, help="also write the controller's cycle records (npz) here")
+    p.set_defaults(handler=run_companion, controller=None)  # None: the fault-tolerant controller below
+
+
+def run_companion(args) -> int:
+    from .app import run_from_args
+    from .ftc import FaultTolerantController
+
+    built = []
+
+    def factory(vehicle):
+        ctrl = FaultTolerantController.build(args.variant, vehicle=vehicle, progress=False)
+        ctrl.recording = args.record is not None
+        built.append(ctrl)
+        return ctrl
+
+    try:
+        return run_from_args(args, None if args.controller else factory)
+    finally:
+        if args.record is not None and built:
+            built[0].save_records(args.record)
+            print(f"cycle records written to {args.record}")
+
+
 # ------------------------------------------------------------------ entry point
 
-COMMANDS = [add_equilibrium, add_feasibility, add_table]
+COMMANDS = [add_equilibrium, add_feasibility, add_table, add_run]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -77,6 +77,8 @@ class FaultTolerantController:
         self._needs_reset = True
         self._command = np.full(4, self.vehicle.hover_thrust_n)
         self.last: CycleRecord | None = None
+        self.recording = False  # keep every CycleRecord (for save_records)
+        self.records: list[CycleRecord] = []
 
     @classmethod
     def build(
@@ -135,7 +137,28 @@ class FaultTolerantController:
         self._command = u
         info = self.nmpc.last
         self.last = CycleRecord(t, x, m_hat, u.copy(), params, feasibility, info.residual if info else float("nan"), elapsed)
+        if self.recording:
+            self.records.append(self.last)
         return u.copy()
+
+    def save_records(self, path) -> None:
+        """Write the recorded cycles as arrays (npz, no pickle): what the controller saw and did."""
+        r = self.records
+        np.savez_compressed(
+            path,
+            time_s=np.array([c.time_s for c in r]),
+            state=np.array([c.state for c in r]).reshape(len(r), model.STATE_SIZE),
+            effectiveness_hat=np.array([c.effectiveness for c in r]).reshape(len(r), 4),
+            thrust_n=np.array([c.thrust_n for c in r]).reshape(len(r), 4),
+            rate_ref_radps=np.array([c.parameters.rate_ref_radps for c in r]).reshape(len(r), 3),
+            thrust_ref_n=np.array([c.parameters.thrust_ref_n for c in r]).reshape(len(r), 4),
+            tilt_ref=np.array([c.parameters.tilt_ref for c in r]),
+            position_ref_m=np.array([c.parameters.position_ref_m for c in r]).reshape(len(r), 3),
+            feasibility=np.array([c.feasibility for c in r], dtype="U1"),
+            residual=np.array([c.residual for c in r]),
+            solve_time_s=np.array([c.solve_time_s for c in r]),
+            fault_events=np.array([(e.time_s, e.rotor, e.effectiveness) for e in self.diagnosis.events]).reshape(-1, 3),
+        )
 
     def _parameters(self, m_hat) -> tuple[NmpcParameters, str]:
         position, velocity = self._target

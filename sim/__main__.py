@@ -15,7 +15,7 @@ from pathlib import Path
 from companion.ftc import VARIANTS, FaultTolerantController
 
 from . import autopilot
-from .metrics import run_metrics
+from .metrics import diagnosis_table, run_metrics, summary_table
 from .plots import plot_run, plot_yaw_comparison
 from .runner import run_scenario
 from .scenario import load_scenario
@@ -54,41 +54,6 @@ def fly(scenario, variant: str, out: Path, progress: bool = True):
     return run, metrics
 
 
-def summary_table(all_metrics: list[dict]) -> str:
-    """Table IV of the paper (RMSE per axis) plus the rate and yaw figures, one row per controller."""
-    lines = [
-        f"{'controller':<20} {'RMSE x (mm)':>11} {'RMSE y (mm)':>11} {'RMSE z (mm)':>11} {'max|w| (rad/s)':>14} "
-        f"{'t>w_max (s)':>11}  steady yaw rate per fault (rad/s) [equilibrium]"
-    ]
-    for m in all_metrics:
-        yaw = "  ".join(
-            f"{f['steady_yaw_rate_radps']:+.3f} [{f['equilibrium_yaw_rate_radps']:+.3f}]"
-            if f["equilibrium_yaw_rate_radps"] is not None else f"{f['steady_yaw_rate_radps']:+.3f} [none]"
-            for f in m["faults"]
-        )
-        r = m["rmse_m"]
-        lines.append(
-            f"{m['controller']:<20} {r['x'] * 1e3:>11.3f} {r['y'] * 1e3:>11.3f} {r['z'] * 1e3:>11.3f} "
-            f"{max(m['max_abs_rate_radps']):>14.3f} {m['time_above_rate_limit_s']:>11.3f}  {yaw}"
-            + ("  DIVERGED" if m["diverged"] else "")
-        )
-    return "\n".join(lines)
-
-
-def diagnosis_table(m: dict) -> str:
-    rows = [f"diagnosis ({m['controller']}): false alarms {len(m['false_alarms'])}"]
-    for f in m["faults"]:
-        delay = "not within ±0.05" if f["diagnosis_delay_s"] is None else f"{f['diagnosis_delay_s']:.3f} s"
-        rows.append(
-            f"  fault at {f['time_s']:.1f} s -> m = {f['effectiveness']}: diagnosed in {delay}; "
-            f"steady error {[round(e, 4) for e in f['diagnosis_steady_error']]}; "
-            f"max position error {f['max_position_error_m'] * 1e3:.2f} mm; class {f['equilibrium_class']}; "
-            f"tilt {f['steady_tilt_rad']:.3f} rad [eq. {f['equilibrium_tilt_rad'] if f['equilibrium_tilt_rad'] is None else round(f['equilibrium_tilt_rad'], 3)}], "
-            f"circle radius {f['steady_circle_radius_m'] * 1e3:.1f} mm"
-        )
-    return "\n".join(rows)
-
-
 def cmd_scenario(args) -> int:
     scenario = load_scenario(args.file)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -110,6 +75,13 @@ def cmd_scenario(args) -> int:
     return 1 if any(m["diverged"] for m in metrics) else 0
 
 
+def cmd_sitl(args) -> int:
+    from .sitl import fly_sitl
+
+    metrics = fly_sitl(args.scenario, args.out, args.controller, args.port)
+    return 1 if metrics["diverged"] else 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sim", description="Fault-tolerant quadcopter simulator")
     parser.add_argument("-v", "--verbose", action="store_true")
@@ -121,6 +93,12 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=Path("out/scenario"))
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_scenario)
+    p = sub.add_parser("sitl", help="the main job: mock autopilot + companion as two processes over MAVLink (lockstep)")
+    p.add_argument("scenario", nargs="?", default="fig4", help="scenario YAML file or packaged name (default fig4)")
+    p.add_argument("--controller", choices=VARIANTS, default="proposed")
+    p.add_argument("--out", type=Path, default=Path("out/sitl"))
+    p.add_argument("--port", type=int, default=None, help="UDP port on 127.0.0.1 (default: a free one)")
+    p.set_defaults(func=cmd_sitl)
     p = sub.add_parser("run", help="the mock autopilot: the plant behind MAVLink (see the contract)")
     autopilot.add_run_arguments(p)
     p.set_defaults(func=autopilot.run_from_args)

@@ -107,6 +107,7 @@ class AutopilotSettings:
     lockstep_timeout_s: float = 0.5  # wall time to wait for an answer before advancing without
     wait_for_companion_s: float = 30.0  # give up when no command at all arrives in this wall time
     tlog_path: Path | None = None
+    truth_path: Path | None = None  # write the true plant history (npz) here at the end
     rates_hz: dict = field(default_factory=lambda: dict(CONTRACT_RATES_HZ))  # real-time start-up rates
 
 
@@ -130,6 +131,7 @@ class AutopilotCore:
         )
         self.plant.reset(scenario.initial_state, 0.0)
         self.sensors = SensorModel(scenario.sensors, seed=scenario.seed)
+        self.history = []  # (time_s, true state, true effectiveness, applied thrust N) after each engaged step
         self.armed = False
         self.main_mode = PX4_MAIN_MODE_POSCTL
         self.sub_mode = 0
@@ -356,6 +358,7 @@ class AutopilotCore:
             return
         self.plant.step(thrust, self.period_s)
         x = self.plant.state
+        self.history.append((self.plant.time_s, x, self.plant.effectiveness, thrust))
         self.max_position_error_m = max(self.max_position_error_m, float(np.linalg.norm(x[model.POSITION] - self._reference_m)))
         self.min_altitude_m = min(self.min_altitude_m, float(x[2]))
 
@@ -480,7 +483,21 @@ class MockAutopilot:
                 self._run_realtime()
         finally:
             self.link.close()
+            if self.settings.truth_path is not None:
+                self._save_truth(self.settings.truth_path)
         return self._summary(time.monotonic() - wall0)
+
+    def _save_truth(self, path) -> None:
+        """The plant's true history (paper frames, SI), for metrics: only the simulator knows it."""
+        h = self.core.history
+        np.savez_compressed(
+            path,
+            time_s=np.array([r[0] for r in h]),
+            state=np.array([r[1] for r in h]).reshape(len(h), model.STATE_SIZE),
+            effectiveness=np.array([r[2] for r in h]).reshape(len(h), 4),
+            applied_thrust_n=np.array([r[3] for r in h]).reshape(len(h), 4),
+            reference_position_m=np.asarray(self.core._reference_m, dtype=float),
+        )
 
     def _run_lockstep(self):
         core, period = self.core, self.core.period_s
@@ -602,6 +619,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lockstep-timeout", type=float, default=0.5, help="wall time to wait for a command, s")
     parser.add_argument("--wait-for-companion", type=float, default=30.0, help="give up after this long without any command, s")
     parser.add_argument("--summary-json", type=Path, default=None, help="also write the summary here as JSON")
+    parser.add_argument("--truth", type=Path, default=None, help="write the true plant history (npz) here")
     parser.add_argument("--rt-priority", type=int, default=None, help="run under SCHED_FIFO at this priority (1..99; Linux, root)")
 
 
@@ -616,6 +634,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         lockstep_timeout_s=args.lockstep_timeout,
         wait_for_companion_s=args.wait_for_companion,
         tlog_path=args.tlog,
+        truth_path=args.truth,
     )
     if args.rt_priority is not None:
         set_realtime_priority(args.rt_priority)

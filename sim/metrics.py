@@ -13,7 +13,7 @@ from companion.equilibrium import solve_equilibrium
 
 from .runner import Run
 
-__all__ = ["run_metrics", "STEADY_WINDOW_S", "DIAGNOSIS_TOLERANCE"]
+__all__ = ["run_metrics", "summary_table", "diagnosis_table", "STEADY_WINDOW_S", "DIAGNOSIS_TOLERANCE"]
 
 STEADY_WINDOW_S = 2.0  # steady state = the last 2 s of a fault segment
 DIAGNOSIS_TOLERANCE = 0.05  # |m_hat - m| that counts as diagnosed
@@ -94,3 +94,39 @@ def run_metrics(run: Run) -> dict:
             }
         )
     return out
+
+
+def summary_table(all_metrics: list[dict]) -> str:
+    """Table IV of the paper (RMSE per axis) plus the rate and yaw figures, one row per controller."""
+    lines = [
+        f"{'controller':<20} {'RMSE x (mm)':>11} {'RMSE y (mm)':>11} {'RMSE z (mm)':>11} {'max|w| (rad/s)':>14} "
+        f"{'t>w_max (s)':>11}  steady yaw rate per fault (rad/s) [equilibrium]"
+    ]
+    for m in all_metrics:
+        yaw = "  ".join(
+            f"{f['steady_yaw_rate_radps']:+.3f} [{f['equilibrium_yaw_rate_radps']:+.3f}]"
+            if f["equilibrium_yaw_rate_radps"] is not None else f"{f['steady_yaw_rate_radps']:+.3f} [none]"
+            for f in m["faults"]
+        )
+        r = m["rmse_m"]
+        lines.append(
+            f"{m['controller']:<20} {r['x'] * 1e3:>11.3f} {r['y'] * 1e3:>11.3f} {r['z'] * 1e3:>11.3f} "
+            f"{max(m['max_abs_rate_radps']):>14.3f} {m['time_above_rate_limit_s']:>11.3f}  {yaw}"
+            + ("  DIVERGED" if m["diverged"] else "")
+        )
+    return "\n".join(lines)
+
+
+def diagnosis_table(m: dict) -> str:
+    """Diagnosis delay and error, position error, motion flown, per fault."""
+    rows = [f"diagnosis ({m['controller']}): false alarms {len(m['false_alarms'])}"]
+    for f in m["faults"]:
+        delay = "not within ±0.05" if f["diagnosis_delay_s"] is None else f"{f['diagnosis_delay_s']:.3f} s"
+        rows.append(
+            f"  fault at {f['time_s']:.1f} s -> m = {f['effectiveness']}: diagnosed in {delay}; "
+            f"steady error {[round(e, 4) for e in f['diagnosis_steady_error']]}; "
+            f"max position error {f['max_position_error_m'] * 1e3:.2f} mm; class {f['equilibrium_class']}; "
+            f"tilt {f['steady_tilt_rad']:.3f} rad [eq. {f['equilibrium_tilt_rad'] if f['equilibrium_tilt_rad'] is None else round(f['equilibrium_tilt_rad'], 3)}], "
+            f"circle radius {f['steady_circle_radius_m'] * 1e3:.1f} mm"
+        )
+    return "\n".join(rows)

@@ -34,9 +34,9 @@ def plot_run(run: Run, path) -> None:
     fig, axes = plt.subplots(4, 1, figsize=(9, 11), sharex=True)
     err = run.state[:, model.POSITION] - run.target_position_m
     for i, name in enumerate("xyz"):
-        axes[0].plot(t, err[:, i] * 100, label=name)
+        axes[0].plot(t, err[:, i] * 1e3, label=name)
     axes[0].axhline(0, color="k", ls="--", lw=0.8)
-    axes[0].set_ylabel("position error (cm)")
+    axes[0].set_ylabel("position error (mm)")
     omega = run.state[:, model.RATE]
     for i in range(3):
         line = axes[1].plot(t, omega[:, i], label=f"ω{i + 1}")[0]

@@ -95,6 +95,7 @@ class Scenario:
     faults: tuple[Fault, ...]
     sensors: SensorNoise
     path: Path
+    vehicle_path: Path | None  # None: the packaged Clover 4.2
 
 
 def packaged_scenarios() -> dict[str, Path]:
@@ -121,7 +122,8 @@ def load_scenario(path_or_name) -> Scenario:
     if data.pop("version", None) != 1:
         raise ConfigError(f"{path.name}: key 'version': expected 1")
     spec = build(_ScenarioFile, data, path.name)
-    vehicle = load_vehicle(None if spec.vehicle is None else (path.parent / spec.vehicle))
+    vehicle_path = None if spec.vehicle is None else path.parent / spec.vehicle
+    vehicle = load_vehicle(vehicle_path)
     return Scenario(
         name=spec.name,
         description=spec.description,
@@ -134,4 +136,5 @@ def load_scenario(path_or_name) -> Scenario:
         faults=spec.faults,
         sensors=spec.sensors,
         path=path,
+        vehicle_path=vehicle_path,
     )
