@@ -225,9 +225,40 @@ def run_companion(args) -> int:
             print(f"cycle records written to {args.record}")
 
 
+# ------------------------------------------------------------------ replay
+
+
+def add_replay(sub) -> None:
+    p = sub.add_parser("replay", help="run a recorded .tlog or PX4 .ulg through diagnosis, the table and the NMPC",
+                       description="Writes DIR/replay.csv and DIR/replay.png; prints a summary.")
+    p.add_argument("log", type=Path, help=".tlog (MAVLink) or .ulg (PX4) file")
+    p.add_argument("--out", type=Path, default=Path("out/replay"))
+    p.add_argument("--config", type=Path, default=None, help="vehicle YAML of the logged vehicle (default Clover 4.2)")
+    p.add_argument("--nmpc", action="store_true", help="also compute the commands the NMPC would have sent")
+    p.set_defaults(handler=run_replay)
+
+
+def run_replay(args) -> int:
+    from firmware_bridge.logs import LogError
+
+    from .config import load_vehicle
+    from .replay import replay, write_outputs
+
+    try:
+        result = replay(args.log, load_vehicle(args.config), with_nmpc=args.nmpc)
+    except LogError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    summary = write_outputs(result, args.out)
+    for key, value in summary.items():
+        print(f"{key:<20} {value}")
+    print(f"wrote {args.out}/replay.csv and replay.png")
+    return 0
+
+
 # ------------------------------------------------------------------ entry point
 
-COMMANDS = [add_equilibrium, add_feasibility, add_table, add_run]
+COMMANDS = [add_equilibrium, add_feasibility, add_table, add_run, add_replay]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -18,7 +18,8 @@ from the messages' own fields (the autopilot's clock; the companion echoes the I
 - attitude: ``vehicle_attitude`` (q, FRD->NED) with body rates from
   ``vehicle_angular_velocity`` when logged, else the latest IMU gyro sample;
 - position: ``vehicle_local_position`` (x, y, z, vx, vy, vz; NED);
-- motors: ``actuator_motors`` (control[0..3], already normalised) or
+- motors: ``actuator_motors`` (control[0..3], normalised thrust: linear in thrust, see
+  ``FlightLog.motors_linear_in_thrust``) or
   ``actuator_outputs`` (output[0..3] PWM, normalised with PWM_MAIN_MIN/MAX parameters,
   1000/2000 us when the log has none).
 ulog times are the log's own microsecond timestamps in seconds (boot time on hardware;
@@ -77,6 +78,10 @@ class FlightLog:
     motors: tuple[MotorCommandSample, ...]
     sources: dict = field(default_factory=dict)
     dropped: dict = field(default_factory=dict)  # reason -> count of samples left out
+    # True when the commands are normalised *thrust* (PX4 actuator_motors, after control
+    # allocation; the THR_MDL_FAC curve is applied later, at the output), False when they
+    # are the contract's commands c or PWM outputs, to which the thrust curve applies.
+    motors_linear_in_thrust: bool = False
 
     @property
     def duration_s(self) -> float:
@@ -308,5 +313,8 @@ def read_ulog(
                                ("position", "position", position), ("motor command", "motors", motors)):
         if not samples:
             raise LogError(f"{path.name}: topic '{sources[key]}' has no usable {kind} sample")
-    return FlightLog(path=path, imu=imu, attitude=attitude, position=position, motors=motors, sources=sources, dropped=dropped)
+    return FlightLog(
+        path=path, imu=imu, attitude=attitude, position=position, motors=motors, sources=sources, dropped=dropped,
+        motors_linear_in_thrust=sources.get("motors") == "actuator_motors",
+    )
 
