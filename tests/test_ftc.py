@@ -1,0 +1,95 @@
+"""The integrated controller of Fig. 2 on the paper's fault sequence (issue 5, Sec. IV-B).
+
+A shortened Fig. 4 scenario keeps the suite fast: rotor 1 loses 40 % at 1 s, the adjacent
+rotor 3 loses 90 % at 4 s, 8 s in all (the paper: 3 s, 10 s, 20 s; the full run is
+'python -m sim scenario fig4 --compare' and benchmarks/scenario.py). Noise-free, the
+plant saturating thrust to [u_min, u_max], real diagnosis (no true effectiveness given).
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from companion.ftc import FaultTolerantController
+from companion.measurements import AttitudeSample, ImuSample, MeasurementError, PositionSample
+from sim.metrics import run_metrics
+from sim.plant import Fault
+from sim.runner import run_scenario
+from sim.scenario import load_scenario
+
+SHORT_FIG4 = dict(duration_s=8.0, faults=(Fault(1.0, 1, 0.6), Fault(4.0, 3, 0.1)))
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return dataclasses.replace(load_scenario("fig4"), name="fig4-short", **SHORT_FIG4)
+
+
+@pytest.fixture(scope="module")
+def flights(scenario):
+    out = {}
+    for variant in ("proposed", "no-des", "no-des-no-penalty"):
+        run = run_scenario(scenario, FaultTolerantController.build(variant, progress=False))
+        out[variant] = (run, run_metrics(run))
+    return out
+
+
+def test_proposed_controller_meets_the_paper_figures(flights, scenario):
+    run, m = flights["proposed"]
+    assert not m["diverged"]
+    for axis in "xyz":
+        assert m["rmse_m"][axis] <= 2e-3, m["rmse_m"]
+    first, second = m["faults"]
+    assert first["max_position_error_m"] < 0.01 and second["max_position_error_m"] < 0.01
+    assert max(m["max_abs_rate_radps"]) <= scenario.vehicle.gyro_limit_radps + 0.05
+    assert m["time_above_rate_limit_s"] <= 0.05
+    # (a): no yaw needed after the 40 % fault; (b): spin within 5 % of the optimal equilibrium's
+    assert first["equilibrium_class"] == "a" and abs(first["steady_yaw_rate_radps"]) < 0.05
+    assert second["equilibrium_class"] == "b"
+    assert second["steady_yaw_rate_radps"] == pytest.approx(second["equilibrium_yaw_rate_radps"], rel=0.05)
+    # diagnosis: within +-0.05 of the truth within 0.3 s, no false fault before the first one
+    assert first["diagnosis_delay_s"] is not None and first["diagnosis_delay_s"] <= 0.3
+    assert second["diagnosis_delay_s"] is not None and second["diagnosis_delay_s"] <= 0.3
+    assert m["false_alarms"] == []
+    assert [e.rotor for e in run.fault_events] == [1, 3]
+    # commands always finite and within the motor range
+    v = scenario.vehicle
+    assert np.all(np.isfinite(run.thrust_n))
+    assert np.all((run.thrust_n >= v.thrust_min_n) & (run.thrust_n <= v.thrust_max_n))
+
+
+def test_fixed_hover_reference_yaws_needlessly_and_spins_faster(flights):
+    _, proposed = flights["proposed"]
+    _, fixed = flights["no-des"]
+    assert abs(fixed["faults"][0]["steady_yaw_rate_radps"]) > 0.1  # paper: needless yaw after the first fault
+    assert abs(fixed["faults"][1]["steady_yaw_rate_radps"]) > abs(proposed["faults"][1]["steady_yaw_rate_radps"]) + 0.1
+
+
+def test_without_the_penalty_the_rate_limit_is_violated_where_the_proposed_keeps_it(flights):
+    _, proposed = flights["proposed"]
+    _, no_penalty = flights["no-des-no-penalty"]
+    assert no_penalty["time_above_rate_limit_s"] > 1.0
+    assert proposed["time_above_rate_limit_s"] < 0.05
+
+
+def test_non_finite_telemetry_raises_a_named_error_and_keeps_the_controller_usable():
+    ctrl = FaultTolerantController.build("no-des", progress=False)
+    ctrl.engage(np.array([0.0, 0.0, 1.0]))
+    q = np.array([1.0, 0, 0, 0])
+    imu = ImuSample(0.0, np.array([0, 0, 9.81]), np.zeros(3))
+    att = AttitudeSample(0.0, q, np.zeros(3))
+    pos = PositionSample(0.0, np.array([0.0, 0.0, 1.0]), np.zeros(3))
+    u0 = ctrl.update(imu, att, pos)
+    with pytest.raises(MeasurementError, match="position is not finite"):
+        ctrl.update(ImuSample(0.005, imu.specific_force_mps2, imu.rate_radps), att,
+                    PositionSample(0.005, np.array([0.0, np.nan, 1.0]), np.zeros(3)))
+    u1 = ctrl.update(ImuSample(0.005, imu.specific_force_mps2, imu.rate_radps), att, PositionSample(0.005, pos.position_m, np.zeros(3)))
+    assert np.all(np.isfinite(u0)) and np.all(np.isfinite(u1))
+    np.testing.assert_allclose(u1, ctrl.vehicle.hover_thrust_n, atol=0.05)
+
+
+def test_update_before_engage_is_refused():
+    ctrl = FaultTolerantController.build("no-des", progress=False)
+    with pytest.raises(RuntimeError, match="before engage"):
+        ctrl.update(None, None, None)
