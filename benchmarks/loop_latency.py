@@ -1,6 +1,6 @@
 """Companion loop latency over real UDP loopback, against the mock autopilot in real time.
 
-The mock autopilot (``python -m sim.autopilot --realtime``) runs in its own process and
+The mock autopilot (``python -m sim run --realtime``) runs in its own process and
 streams the contract's telemetry at 200 Hz; the companion loop (:class:`companion.app.
 CompanionApp`) runs here with the controller under test. Measured per engaged cycle:
 the time from the HIGHRES_IMU leaving the companion's receive call to the
@@ -89,7 +89,7 @@ def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int 
     port = _free_udp_port()
     summary_path = folder / f"{label}_autopilot.json"
     autopilot = subprocess.Popen(
-        [sys.executable, "-m", "sim.autopilot", "--realtime", "--scenario", str(_scenario(folder, seconds, noise)),
+        [sys.executable, "-m", "sim", "run", "--realtime", "--scenario", str(_scenario(folder, seconds, noise)),
          "--connect", f"udpout:127.0.0.1:{port}", "--summary-json", str(summary_path), "--wait-for-companion", "20"]
         + (["--rt-priority", str(rt_priority)] if rt_priority is not None else []),
         stdout=subprocess.DEVNULL,

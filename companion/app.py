@@ -372,16 +372,3 @@ def run_from_args(args: argparse.Namespace, factory: ControllerFactory | None = 
     summary = CompanionApp(settings, controller).run()
     print(summary.table())
     return 0
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m companion.app", description="Run the companion loop")
-    add_run_arguments(parser)
-    parser.add_argument("-v", "--verbose", action="store_true")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    return run_from_args(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -40,7 +40,6 @@ import json
 import logging
 import math
 import signal
-import sys
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
@@ -649,16 +648,3 @@ def run_from_args(args: argparse.Namespace) -> int:
     if args.summary_json is not None:
         args.summary_json.write_text(summary.to_json())
     return 0 if summary.commands > 0 else 1
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m sim.autopilot", description="Mock PX4-like autopilot around the simulated plant")
-    add_run_arguments(parser)
-    parser.add_argument("-v", "--verbose", action="store_true")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    return run_from_args(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

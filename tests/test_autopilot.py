@@ -238,9 +238,9 @@ def test_corrupt_commands_are_rejected_and_the_previous_one_kept(tmp_path):
 def run_processes(autopilot_args, companion_args, tmp_path):
     """Start autopilot then companion; wait for the autopilot, SIGTERM the companion."""
     env = env_with_tests_on_path()
-    ap = subprocess.Popen([sys.executable, "-m", "sim.autopilot", *autopilot_args], cwd=tmp_path, env=env,
+    ap = subprocess.Popen([sys.executable, "-m", "sim", "run", *autopilot_args], cwd=tmp_path, env=env,
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    comp = subprocess.Popen([sys.executable, "-m", "companion.app", *companion_args], cwd=tmp_path, env=env,
+    comp = subprocess.Popen([sys.executable, "-m", "companion", "run", *companion_args], cwd=tmp_path, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         ap_out, ap_err = ap.communicate(timeout=PROCESS_TIMEOUT_S)
@@ -334,7 +334,7 @@ def test_mavsdk_discovers_the_mock_autopilot_and_reads_attitude_position_and_arm
     port = free_udp_port()
     scenario = write_scenario(tmp_path, duration_s=30.0, noise=False, z=2.5)
     ap = subprocess.Popen(
-        [sys.executable, "-m", "sim.autopilot", "--scenario", str(scenario), "--realtime", "--no-auto-engage",
+        [sys.executable, "-m", "sim", "run", "--scenario", str(scenario), "--realtime", "--no-auto-engage",
          "--connect", f"udpout:127.0.0.1:{port}"],
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
