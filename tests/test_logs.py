@@ -1,6 +1,6 @@
 """Log readers for replay (issue 6): a real PX4 ulog and synthetic tlogs.
 
-``/work/shared/logs/sample_px4_events.ulg`` is a PX4 SITL quadcopter flight (take-off to
+``tests/data/sample_px4_events.ulg`` is a PX4 SITL quadcopter flight (take-off to
 about 2.2 m, 31 s; see the README beside it). Its physical truths give the checks: at
 rest on the ground the accelerometer reads +g on the paper's z (up) axis, the vehicle is
 level, the highest position is about 2.2 m up, and the motors hover near
@@ -22,7 +22,7 @@ from firmware_bridge import telemetry
 from firmware_bridge.logs import LogError, read_log, read_tlog, read_ulog
 from firmware_bridge.motors import actuator_message
 
-ULG = Path("/work/shared/logs/sample_px4_events.ulg")
+ULG = Path(__file__).resolve().parent / "data" / "sample_px4_events.ulg"
 G = 9.81
 
 

@@ -12,7 +12,7 @@ from companion.replay import replay, write_outputs
 from firmware_bridge.logs import LogError
 from sim.sitl import fly_sitl
 
-SAMPLE_ULOG = Path(__file__).resolve().parents[2] / "shared" / "logs" / "sample_px4_events.ulg"
+SAMPLE_ULOG = Path(__file__).resolve().parent / "data" / "sample_px4_events.ulg"
 
 
 @pytest.fixture(scope="module")
