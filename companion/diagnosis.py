@@ -48,15 +48,20 @@ class ThrustEstimator:
         self.vehicle = vehicle
         rows = np.vstack([np.ones(4) / vehicle.mass_kg, np.array(vehicle.torque_map())])
         self._pinv = np.linalg.pinv(rows)
-        self._j = np.array(vehicle.inertia_diag)
-        self._d = np.array(vehicle.drag_diag)
 
     def estimate(self, specific_force_z_mps2: float, rate_radps, angular_acceleration_radps2) -> np.ndarray:
         """Effective thrusts f_hat (4, N) given body-z specific force, body rates and their derivative."""
-        w = np.asarray(rate_radps, dtype=float)
-        jw = self._j * w
-        torque = self._j * np.asarray(angular_acceleration_radps2, dtype=float) + self._d * w + np.cross(w, jw)
-        return self._pinv @ np.concatenate(([specific_force_z_mps2], torque))
+        w1, w2, w3 = (float(v) for v in rate_radps)
+        a1, a2, a3 = (float(v) for v in angular_acceleration_radps2)
+        (jx, jy, jz), (d1, d2, d3) = self.vehicle.inertia_diag, self.vehicle.drag_diag
+        # J omega_dot + D omega + omega x J omega, J diagonal (scalar arithmetic: np.cross costs ~10 us)
+        b = np.array([
+            specific_force_z_mps2,
+            jx * a1 + d1 * w1 + (jz - jy) * w2 * w3,
+            jy * a2 + d2 * w2 + (jx - jz) * w3 * w1,
+            jz * a3 + d3 * w3 + (jy - jx) * w1 * w2,
+        ])
+        return self._pinv @ b
 
 
 class _LowPass:

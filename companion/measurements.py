@@ -25,7 +25,7 @@ class MeasurementError(ValueError):
 def check_finite(name: str, value) -> np.ndarray:
     """``value`` as a float array; raises MeasurementError naming ``name`` if it is not finite."""
     arr = np.asarray(value, dtype=float)
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise MeasurementError(f"{name} is not finite: {arr.tolist()}")
     return arr
 

@@ -8,6 +8,7 @@ first-order motor model, and applies a fault schedule the controller does not kn
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -155,8 +156,9 @@ class Plant:
         return x
 
 
+@functools.lru_cache(maxsize=16)
 def _compiled_stepper(vehicle: Vehicle, n: int):
-    """n chained RK4 steps of the shared model, compiled to C (built once, then cached on disk)."""
+    """n chained RK4 steps of the shared model, compiled to C (cached on disk, and per process)."""
     x = ca.SX.sym("x", model.STATE_SIZE)
     u = ca.SX.sym("u", model.INPUT_SIZE)
     m = ca.SX.sym("m", model.INPUT_SIZE)
