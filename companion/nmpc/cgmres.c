@@ -553,6 +553,17 @@ static int solution_finite(const ftc_nmpc* s) {
     return all_finite(s->U, s->dim) && all_finite(s->X, s->n * NX) && all_finite(s->L, s->n * NX);
 }
 
+/* U = v at every stage, X = x0, L = phi_x(x0) (terminal parameters). */
+static void fill_constant(ftc_nmpc* s, const double* x0, const double* params, const double* v) {
+    double lam[NX];
+    eval_phix(s, x0, params + s->n * NP, lam);
+    for (int i = 0; i < s->n; ++i) {
+        memcpy(s->U + i * NV, v, sizeof(double) * NV);
+        memcpy(s->X + i * NX, x0, sizeof(double) * NX);
+        memcpy(s->L + i * NX, lam, sizeof lam);
+    }
+}
+
 /* ------------------------------------------------------------------ public */
 
 int ftc_nmpc_sizes(int* nx, int* nv, int* np) {
@@ -624,25 +635,39 @@ int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* param
     fill_params(s->P1, params, n + 1);
     fill_params(s->Pa, params, n + 1);
 
-    /* zero-horizon Newton from the thrust reference */
-    double v[NV];
-    stage_guess(s, params + 13, v);
-    stage_newton(s, x0, params, v);
-    if (s->s.eliminate_dummy) complete_stage(s, v);
-    double lam[NX];
-    eval_phix(s, x0, params + n * NP, lam);
-    for (int i = 0; i < n; ++i) {
-        memcpy(s->U + i * NV, v, sizeof v);
-        memcpy(s->X + i * NX, x0, sizeof(double) * NX);
-        memcpy(s->L + i * NX, lam, sizeof lam);
+    const double T = horizon(s, t0);
+    const double T1 = T < FTC_HOMOTOPY_FIRST_S ? T : FTC_HOMOTOPY_FIRST_S;
+    /* Two candidate starts, each held constant over the horizon: the thrust reference (the
+     * equilibrium of the current m_hat) and Ohtsuka's zero-horizon solution. The latter
+     * minimises L + phi_x^T f over u alone, whose only curvature in u is the input weight
+     * 2 r: with the Table II weights a body rate of a few mrad/s off the reference (gyro
+     * noise) already drives it to a bound, and Newton-GMRES on the horizon cannot leave a
+     * saturated start. At T > 0 the stage curvature f_u^T phi_xx f_u dtau dominates and the
+     * solution is near the reference, so the start with the smaller ||F_u|| at the first
+     * homotopy horizon is kept. At T(t0) = 0 only the zero-horizon one is defined. */
+    double v_ref[NV], v_zero[NV];
+    stage_guess(s, params + 13, v_ref);
+    complete_stage(s, v_ref); /* (u', mu) on the minimising branch for the reference thrusts */
+    memcpy(v_zero, v_ref, sizeof v_ref);
+    stage_newton(s, x0, params, v_zero);
+    if (s->s.eliminate_dummy) complete_stage(s, v_zero);
+    const double* v = v_zero;
+    if (T1 > 0.0) {
+        fill_constant(s, x0, params, v_ref);
+        rollout(s, T1, x0, s->Pa, s->U, NULL, NULL, s->X, s->L, s->Fu1);
+        const double f_ref = norm(s->Fu1, s->dim);
+        fill_constant(s, x0, params, v_zero);
+        rollout(s, T1, x0, s->Pa, s->U, NULL, NULL, s->X, s->L, s->Fu1);
+        const double f_zero = norm(s->Fu1, s->dim);
+        if (!(f_zero <= f_ref)) v = v_ref;  /* also when f_zero is NaN */
     }
+    fill_constant(s, x0, params, v);
     memset(s->Udot, 0, sizeof(double) * (size_t)s->dim);
     int it = 0;
-    const double T = horizon(s, t0);
     if (T > 0.0) {
         /* homotopy in the horizon length: Newton at geometrically growing T up to T(t0),
-         * each from the previous solution (the zero-horizon one first) */
-        double Tk = T < FTC_HOMOTOPY_FIRST_S ? T : FTC_HOMOTOPY_FIRST_S;
+         * each from the previous solution (the chosen start first) */
+        double Tk = T1;
         const double ratio = pow(T / Tk, 1.0 / FTC_HOMOTOPY_STAGES);
         for (int k = 0; k <= FTC_HOMOTOPY_STAGES; ++k, Tk *= ratio) {
             if (Tk > T || k == FTC_HOMOTOPY_STAGES) Tk = T;
