@@ -244,6 +244,8 @@ class Solver:
     reference_bandwidth_radps: float = 0.0  # position reference filter from the state at reset (0: off)
     parameter_time_constant_s: float = 0.0  # low-pass on m_hat and equilibrium references (0: off)
     dummy_inputs: str = "continued"  # "continued": (u, u', mu) all in GMRES; "eliminated": (u', mu) closed form
+    residual_bound: float = 100.0  # an update with ||F|| above this (or not finite) is rejected
+    corrector_iterations: int = 10  # Newton-GMRES iterations that replace a rejected update (0: re-initialise)
 
     def _check(self, err):
         _positive(err, "horizon_final_s", self.horizon_final_s)
@@ -266,6 +268,9 @@ class Solver:
                 raise err(key, f"must be >= 1, got {getattr(self, key)}")
         if self.initial_newton_iterations < 0:
             raise err("initial_newton_iterations", "must be >= 0")
+        _positive(err, "residual_bound", self.residual_bound)
+        if self.corrector_iterations < 0:
+            raise err("corrector_iterations", f"must be >= 0, got {self.corrector_iterations}")
         if self.dummy_inputs not in ("continued", "eliminated"):
             raise err("dummy_inputs", f"must be 'continued' or 'eliminated', got {self.dummy_inputs!r}")
         if self.shooting not in ("multiple", "single"):

@@ -22,3 +22,7 @@ reference_bandwidth_radps: 1.5  # position reference enters from the state at re
 parameter_time_constant_s: 0.0  # low-pass on m_hat and the equilibrium references (0: linear ramp only)
 dummy_inputs: eliminated        # (u', mu) solved per stage in closed form on the u' > 0 branch, GMRES
                                 # over u only ("continued": all 12 per stage in GMRES, as AutoGenU)
+residual_bound: 100.0           # an update whose ||F|| exceeds this (or is not finite) is rejected; measured
+                                # maxima of accepted updates: 21 (fig4), 36 (hover_healthy_noisy, all noise)
+corrector_iterations: 10        # Newton-GMRES iterations from the previous solution replacing a rejected
+                                # update; if they miss the bound too, the solver is re-initialised at (t, x)

@@ -39,21 +39,30 @@ Choices beyond the paper, each measured (``python benchmarks/nmpc.py --offsets``
   continuation from crossing u' = 0 onto the maximising branch (mu < 0), which is how the
   12-per-stage form (``continued``, kept for comparison, with a reflection safeguard) loses
   the solution when thrusts saturate.
-* Start: the zero-horizon optimality condition is solved by Newton's method (Ohtsuka),
-  then the whole horizon by Newton-GMRES with a homotopy in T up to T(t0) =
-  ``horizon_initial_s`` (0.03 s). At T -> 0+ the solution moves on a horizon scale of
-  r m^2 / s_6 ~ 0.15 ms (terminal weights 1e4 against input weights 2.3), i.e. far faster
-  than the horizon grows, so starting at T = 0 exactly costs a transient of ||F|| ~ 10; very
-  short horizons are also myopic with the Table II weights (bang-bang commands).
+* Start: the thrust reference held over the horizon, then Newton-GMRES on the whole
+  horizon at T(t0) = ``horizon_initial_s`` (0.03 s). At T -> 0+ the solution moves on a
+  horizon scale of r m^2 / s_6 ~ 0.15 ms (terminal weights 1e4 against input weights 2.3),
+  i.e. far faster than the horizon grows, so starting at T = 0 exactly costs a transient of
+  ||F|| ~ 10. Very short horizons are myopic with the Table II weights: the zero-horizon
+  solution (Ohtsuka's start, still used when T(t0) = 0) is on the thrust bounds for a body
+  rate of 5 mrad/s (one gyro-noise sample; |u - u_ref| ~ 2e3 N per rad/s), and
+  Newton-GMRES does not leave a saturated start, so neither it nor a homotopy through
+  shorter horizons is used (see ``ftc_nmpc_reset``).
   T(t) = T0 + (T_f - T0)(1 - exp(-alpha (t - t0))).
 * Reference entry: the position reference starts at the measured position and velocity
   and follows the commanded one through a critically damped filter of
   ``reference_bandwidth_radps`` (1.5 rad/s), its future given per stage over the horizon.
   The 8e4 position weights otherwise turn a start 20 cm away into saturated commands.
 
-Failure handling: a non-finite solution (or state) never reaches the motors. The update
-then returns the thrust reference clipped to the bounds, sets ``last.fallback``, logs a
-warning and re-initialises the solver at the measured state (for a finite state).
+Safeguard: an update whose result is not finite or whose ||F|| at (t, x) exceeds
+``residual_bound`` (100; accepted updates measured up to 36) is discarded in C; Newton-GMRES
+(``corrector_iterations``) from the previous solution replaces it, and if that misses the
+bound too the solver is re-initialised at (t, x). ``last.recovery`` says which.
+
+Failure handling: a non-finite solution (or state), or one above ``residual_bound`` even
+after re-initialisation, never reaches the motors. The update then returns the thrust
+reference clipped to the bounds, sets ``last.fallback``, logs a warning and (unless the C
+side just did) re-initialises the solver at the measured state (for a finite state).
 """
 
 from __future__ import annotations
@@ -71,7 +80,7 @@ from companion.config import Controller, Solver, Vehicle, load_controller, load_
 from .codegen import Build, BuildError, CompilerNotFoundError, build_solver_library
 from .problem import PARAMETER_SIZE, STAGE_SIZE
 from .reference import ReferenceShaper
-from .solver import INFO_FIELDS, STATUS_TEXT, CgmresSolver, solver_settings
+from .solver import INFO_FIELDS, RECOVERY_TEXT, STATUS_TEXT, CgmresSolver, solver_settings
 
 __all__ = [
     "NmpcController",
@@ -186,6 +195,7 @@ class UpdateInfo:
     steps: int
     status: str
     fallback: bool  # True: the thrust reference was sent, the solver re-initialised
+    recovery: str = ""  # "corrector" / "re-initialised": the continuation result was rejected (safeguard)
 
 
 class NmpcController:
@@ -279,12 +289,15 @@ class NmpcController:
 
     def _finish(self, t, rc, finite_state) -> np.ndarray:
         info = self._c.info
+        recovery = RECOVERY_TEXT.get(int(info[9]), "") if finite_state else ""
+        if recovery == "re-initialised":  # the C side restarted the horizon at (t, x)
+            self._t0 = float(t)
         fallback = rc not in (0, -4) or not finite_state
         if fallback:
             reason = "state not finite" if not finite_state else STATUS_TEXT.get(rc, f"status {rc}")
             log.warning("NMPC at t=%.4f s: %s; sending the thrust reference and re-initialising", t, reason)
             u = np.clip(np.asarray(self._params.thrust_ref_n), self._lo, self._hi)
-            if finite_state and rc != -2:
+            if finite_state and rc not in (-2, -5):  # -5: the C side has just re-initialised
                 self._t0 = float(t)
                 rows = self._shaper.reset(t, self._x[0:3], self._x[3:6], self._params.vector, self._horizon(t))
                 self._c.reset(t, self._x, self._rows(rows, self._traj))
@@ -298,6 +311,7 @@ class NmpcController:
             float(t), v[0], v[1], v[2], v[3], v[4], int(v[5]), v[6], v[7], int(v[8]),
             STATUS_TEXT.get(rc, f"status {rc}") if finite_state else "state not finite",
             fallback,
+            recovery,
         )
         return u
 
@@ -306,9 +320,10 @@ class NmpcController:
         """Initialise at the measured state ``x0`` (13) and time ``t0`` (s).
 
         The horizon starts at T(t0) = ``solver.horizon_initial_s`` (0 by default) and grows
-        as T(t) = T0 + (T_f - T0)(1 - exp(-alpha (t - t0))). The initial solution solves the
-        zero-horizon optimality condition by Newton's method (Ohtsuka 2004) and, if
-        T0 > 0, the whole initial horizon by Newton-GMRES. Returns the first thrusts (N).
+        as T(t) = T0 + (T_f - T0)(1 - exp(-alpha (t - t0))). If T0 > 0 the initial solution
+        is Newton-GMRES on the whole initial horizon from the thrust reference; if T0 = 0 it
+        solves the zero-horizon optimality condition by Newton's method (Ohtsuka 2004).
+        Returns the first thrusts (N).
         """
         params = params or self._params or NmpcParameters.hover(self.vehicle, self.controller)
         traj = self._check(params, reference_trajectory)

@@ -30,10 +30,6 @@
 #define NP FTC_NP
 #define NU 4
 
-/* initial-horizon homotopy at reset: first horizon and number of geometric stages */
-#define FTC_HOMOTOPY_FIRST_S 0.005
-#define FTC_HOMOTOPY_STAGES 8
-
 enum { FN_F, FN_HXU, FN_PHIX, FN_HV0, FN_HV0JAC, FN_COUNT };
 
 struct ftc_nmpc {
@@ -55,6 +51,7 @@ struct ftc_nmpc {
     double *Fut, *Ut, *Xr, *Lr;     /* scratch for matrix-vector products */
     double *V, *Hm, *cs, *sn, *g, *y, *b, *r;  /* GMRES */
     double *Minv, *z;               /* diagonal right preconditioner and its product */
+    double *Ub, *Xb, *Lb;           /* the solution before the update, for the safeguard */
 
     /* casadi work */
     const double* arg[16];
@@ -583,9 +580,9 @@ ftc_nmpc* ftc_nmpc_create(const ftc_nmpc_settings* settings) {
     s->dim = n * NV;
     s->gdim = settings->eliminate_dummy ? n * NU : n * NV;
     const size_t dim = (size_t)s->dim, nxa = (size_t)n * NX, npa = (size_t)(n + 1) * NP;
-    double** bufs[] = {&s->U, &s->Udot, &s->Fu, &s->Fu1, &s->Fut, &s->Ut, &s->b, &s->r, &s->Fu1g, &s->Fg, &s->Minv, &s->z};
+    double** bufs[] = {&s->U, &s->Udot, &s->Fu, &s->Fu1, &s->Fut, &s->Ut, &s->b, &s->r, &s->Fu1g, &s->Fg, &s->Minv, &s->z, &s->Ub};
     for (size_t k = 0; k < sizeof bufs / sizeof bufs[0]; ++k) *bufs[k] = (double*)calloc(dim, sizeof(double));
-    double** sbufs[] = {&s->X, &s->L, &s->Fx, &s->Fl, &s->Xr, &s->Lr};
+    double** sbufs[] = {&s->X, &s->L, &s->Fx, &s->Fl, &s->Xr, &s->Lr, &s->Xb, &s->Lb};
     for (size_t k = 0; k < sizeof sbufs / sizeof sbufs[0]; ++k) *sbufs[k] = (double*)calloc(nxa, sizeof(double));
     double** pbufs[] = {&s->P0, &s->P1, &s->Pa, &s->Pb};
     for (size_t k = 0; k < sizeof pbufs / sizeof pbufs[0]; ++k) *pbufs[k] = (double*)calloc(npa, sizeof(double));
@@ -619,7 +616,8 @@ ftc_nmpc* ftc_nmpc_create(const ftc_nmpc_settings* settings) {
 void ftc_nmpc_destroy(ftc_nmpc* s) {
     if (!s) return;
     double* all[] = {s->U, s->Udot, s->Fu, s->Fu1, s->Fut, s->Ut, s->b, s->r, s->Fu1g, s->Fg, s->Minv, s->z, s->X, s->L, s->Fx, s->Fl,
-                     s->Xr, s->Lr, s->P0, s->P1, s->Pa, s->Pb, s->V, s->Hm, s->cs, s->sn, s->g, s->y, s->w};
+                     s->Xr, s->Lr, s->P0, s->P1, s->Pa, s->Pb, s->V, s->Hm, s->cs, s->sn, s->g, s->y, s->w,
+                     s->Ub, s->Xb, s->Lb};
     for (size_t k = 0; k < sizeof all / sizeof all[0]; ++k) free(all[k]);
     free(s->iw);
     free(s);
@@ -636,49 +634,37 @@ int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* param
     fill_params(s->Pa, params, n + 1);
 
     const double T = horizon(s, t0);
-    const double T1 = T < FTC_HOMOTOPY_FIRST_S ? T : FTC_HOMOTOPY_FIRST_S;
-    /* Two candidate starts, each held constant over the horizon: the thrust reference (the
-     * equilibrium of the current m_hat) and Ohtsuka's zero-horizon solution. The latter
-     * minimises L + phi_x^T f over u alone, whose only curvature in u is the input weight
-     * 2 r: with the Table II weights a body rate of a few mrad/s off the reference (gyro
-     * noise) already drives it to a bound, and Newton-GMRES on the horizon cannot leave a
-     * saturated start. At T > 0 the stage curvature f_u^T phi_xx f_u dtau dominates and the
-     * solution is near the reference, so the start with the smaller ||F_u|| at the first
-     * homotopy horizon is kept. At T(t0) = 0 only the zero-horizon one is defined. */
-    double v_ref[NV], v_zero[NV];
-    stage_guess(s, params + 13, v_ref);
-    complete_stage(s, v_ref); /* (u', mu) on the minimising branch for the reference thrusts */
-    memcpy(v_zero, v_ref, sizeof v_ref);
-    stage_newton(s, x0, params, v_zero);
-    if (s->s.eliminate_dummy) complete_stage(s, v_zero);
-    const double* v = v_zero;
-    if (T1 > 0.0) {
-        fill_constant(s, x0, params, v_ref);
-        rollout(s, T1, x0, s->Pa, s->U, NULL, NULL, s->X, s->L, s->Fu1);
-        const double f_ref = norm(s->Fu1, s->dim);
-        fill_constant(s, x0, params, v_zero);
-        rollout(s, T1, x0, s->Pa, s->U, NULL, NULL, s->X, s->L, s->Fu1);
-        const double f_zero = norm(s->Fu1, s->dim);
-        if (!(f_zero <= f_ref)) v = v_ref;  /* also when f_zero is NaN */
+    /* Start, held constant over the horizon. T(t0) > 0: the thrust reference (the
+     * equilibrium of the current m_hat), then Newton-GMRES on the whole horizon at T(t0).
+     * T(t0) = 0: Ohtsuka's zero-horizon solution, the only one defined there.
+     * The zero-horizon condition is not used as a start for T > 0, nor is a homotopy
+     * through shorter horizons: both are myopic. At T = 0, u minimises L + phi_x^T f with
+     * the input weight 2 r = 4.7 as its only curvature in u, against a gradient
+     * phi_omega^T f_u = 2 s_7 omega l / J_xx = 9.7e3 omega (Tables I/II): |u - u_ref| ~
+     * 2e3 N per rad/s, so the gyro noise of one sample (5 mrad/s) already puts it on the
+     * thrust bounds; a 5 ms horizon is still bang-bang for a velocity reference that moves
+     * (translation has 1/m, not l/J, of authority). Newton-GMRES does not leave a
+     * saturated start (eliminated dummies: u' -> 0, curvature r' R^2 / u'^3 -> inf), while
+     * from the reference it converges at T(t0) = 0.03 s in a few iterations: measured
+     * ||F|| < 1e-8 for body rates up to 0.5 rad/s with or without a 1 m position offset. */
+    double v[NV];
+    stage_guess(s, params + 13, v);
+    complete_stage(s, v); /* (u', mu) on the minimising branch for the reference thrusts */
+    if (!(T > 0.0)) {
+        stage_newton(s, x0, params, v);
+        if (s->s.eliminate_dummy) complete_stage(s, v);
     }
     fill_constant(s, x0, params, v);
     memset(s->Udot, 0, sizeof(double) * (size_t)s->dim);
     int it = 0;
-    if (T > 0.0) {
-        /* homotopy in the horizon length: Newton at geometrically growing T up to T(t0),
-         * each from the previous solution (the chosen start first) */
-        double Tk = T1;
-        const double ratio = pow(T / Tk, 1.0 / FTC_HOMOTOPY_STAGES);
-        for (int k = 0; k <= FTC_HOMOTOPY_STAGES; ++k, Tk *= ratio) {
-            if (Tk > T || k == FTC_HOMOTOPY_STAGES) Tk = T;
-            horizon_newton(s, Tk, x0, s->s.newton_iterations, s->s.newton_tolerance, &it);
-            if (Tk >= T) break;
-        }
-    }
+    if (T > 0.0) horizon_newton(s, T, x0, s->s.newton_iterations, s->s.newton_tolerance, &it);
     info[FTC_INFO_GMRES_ITERATIONS] = it;
     s->initialised = solution_finite(s);
     report(s, t0, x0, u_out, info);
-    return s->initialised ? FTC_OK : FTC_NONFINITE;
+    if (!s->initialised) return FTC_NONFINITE;
+    /* finite but not a solution (e.g. a start far from hover whose optimum is saturated):
+     * usable as the next warm start, not as a command */
+    return info[FTC_INFO_RESIDUAL] <= s->s.residual_bound ? FTC_OK : FTC_DIVERGED;
 }
 
 int ftc_nmpc_newton(ftc_nmpc* s, double t, const double* x, int iterations, double tolerance, double* info) {
@@ -691,6 +677,37 @@ int ftc_nmpc_newton(ftc_nmpc* s, double t, const double* x, int iterations, doub
     report(s, t, x, u, info);
     s->residual_valid = 0; /* evaluated at (t, x), not at the previous update's point */
     return solution_finite(s) ? FTC_OK : FTC_NONFINITE;
+}
+
+/* The safeguard of ftc_nmpc_update: the continuation result (not finite, or ||F|| above
+ * residual_bound) is discarded. A continuation step is one linearised step of dF/dt =
+ * -zeta F; far from the solution manifold (e.g. after a poor start) it can throw the
+ * solution away in one period. Newton-GMRES from the previous solution at (t, x) then
+ * converges on F itself; only if that fails too is the solver re-initialised at (t, x). */
+static int recover(ftc_nmpc* s, double t, const double* x, const double* params, double* u_out, double* info) {
+    const int n = s->n;
+    const double gmres_it = info[FTC_INFO_GMRES_ITERATIONS], steps = info[FTC_INFO_STEPS];
+    memcpy(s->U, s->Ub, sizeof(double) * (size_t)s->dim);
+    memcpy(s->X, s->Xb, sizeof(double) * (size_t)n * NX);
+    memcpy(s->L, s->Lb, sizeof(double) * (size_t)n * NX);
+    memset(s->Udot, 0, sizeof(double) * (size_t)s->dim);
+    if (s->s.corrector_iterations > 0 && solution_finite(s)) {
+        int it = 0;
+        fill_params(s->Pa, s->P1, n + 1);
+        horizon_newton(s, horizon(s, t), x, s->s.corrector_iterations, s->s.newton_tolerance, &it);
+        if (solution_finite(s)) {
+            report(s, t, x, u_out, info);
+            info[FTC_INFO_GMRES_ITERATIONS] = gmres_it + it;
+            info[FTC_INFO_STEPS] = steps;
+            info[FTC_INFO_RECOVERY] = FTC_RECOVERY_CORRECTOR;
+            if (all_finite(info, FTC_INFO_SIZE) && info[FTC_INFO_RESIDUAL] <= s->s.residual_bound) return FTC_OK;
+        }
+    }
+    int rc = ftc_nmpc_reset(s, t, x, params, u_out, info);
+    info[FTC_INFO_GMRES_ITERATIONS] += gmres_it;
+    info[FTC_INFO_STEPS] = steps;
+    info[FTC_INFO_RECOVERY] = FTC_RECOVERY_RESET;
+    return rc;
 }
 
 int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params, double* u_out, double* info) {
@@ -711,6 +728,9 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
     }
     int total = 0;
     double rel = 0.0;
+    memcpy(s->Ub, s->U, sizeof(double) * (size_t)s->dim);
+    memcpy(s->Xb, s->X, sizeof(double) * (size_t)n * NX);
+    memcpy(s->Lb, s->L, sizeof(double) * (size_t)n * NX);
     if (elapsed > 0.0) {
         const double dt = elapsed / steps, h = s->s.fd_step;
         double xs[NX], xsdot[NX];
@@ -732,16 +752,11 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
     info[FTC_INFO_GMRES_ITERATIONS] = total;
     info[FTC_INFO_GMRES_RESIDUAL] = rel;
     info[FTC_INFO_STEPS] = elapsed > 0.0 ? steps : 0;
-    if (!solution_finite(s)) {
-        s->initialised = 0;
-        return FTC_NONFINITE;
+    if (solution_finite(s)) {
+        report(s, t, x, u_out, info);
+        if (all_finite(info, FTC_INFO_SIZE) && info[FTC_INFO_RESIDUAL] <= s->s.residual_bound) return FTC_OK;
     }
-    report(s, t, x, u_out, info);
-    if (!all_finite(info, FTC_INFO_SIZE)) {
-        s->initialised = 0;
-        return FTC_NONFINITE;
-    }
-    return FTC_OK;
+    return recover(s, t, x, params, u_out, info);
 }
 
 void ftc_nmpc_get_solution(const ftc_nmpc* s, double* U, double* X, double* L) {

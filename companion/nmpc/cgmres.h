@@ -40,6 +40,8 @@ typedef struct {
     int multiple_shooting;        /* 1: condensed multiple shooting; 0: single shooting */
     double gmres_absolute_tolerance; /* GMRES also stops when ||b - A x|| is below this */
     int eliminate_dummy;          /* 1: (u', mu) solved per stage in closed form, GMRES over u only */
+    double residual_bound;        /* an update whose ||F|| exceeds this (or is not finite) is rejected */
+    int corrector_iterations;     /* Newton-GMRES iterations of the corrector after a rejected update */
 } ftc_nmpc_settings;
 
 /* Figures of the last update, mirrored in solver.py. */
@@ -53,6 +55,7 @@ enum {
     FTC_INFO_GMRES_RESIDUAL,     /* relative GMRES residual of the last step */
     FTC_INFO_HORIZON_S,          /* T(t) */
     FTC_INFO_STEPS,              /* continuation steps taken */
+    FTC_INFO_RECOVERY,           /* FTC_RECOVERY_*: what replaced a rejected continuation update */
     FTC_INFO_SIZE
 };
 
@@ -62,6 +65,13 @@ enum {
 #define FTC_BAD_TIME (-2)        /* t earlier than the previous update */
 #define FTC_NO_MEMORY (-3)
 #define FTC_GAP (-4)             /* update after more than max_gap_s: re-initialised */
+#define FTC_DIVERGED (-5)        /* finite, but ||F|| above residual_bound after a reset (or after the
+                                  * corrector and a re-initialisation): do not use the command */
+
+/* Safeguard of ftc_nmpc_update (FTC_INFO_RECOVERY) */
+#define FTC_RECOVERY_NONE 0      /* the continuation update was accepted */
+#define FTC_RECOVERY_CORRECTOR 1 /* rejected; Newton-GMRES from the previous solution at (t, x) */
+#define FTC_RECOVERY_RESET 2     /* rejected, corrector failed too; re-initialised at (t, x), T restarts */
 
 typedef struct ftc_nmpc ftc_nmpc;
 
@@ -69,12 +79,17 @@ int ftc_nmpc_sizes(int* nx, int* nv, int* np);
 ftc_nmpc* ftc_nmpc_create(const ftc_nmpc_settings* settings);
 void ftc_nmpc_destroy(ftc_nmpc* s);
 
-/* Initial solution at (t0, x0): Newton on the zero-horizon condition (Ohtsuka), then,
- * when T(t0) > 0, Newton-GMRES on the whole horizon. u_out gets the first thrusts. */
+/* Initial solution at (t0, x0): when T(t0) > 0, Newton-GMRES on the whole horizon from the
+ * thrust reference; when T(t0) = 0, Newton on the zero-horizon condition (Ohtsuka). u_out
+ * gets the first thrusts. FTC_DIVERGED if the result is finite but ||F|| > residual_bound. */
 int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* params, double* u_out, double* info);
 
 /* One control update at (t, x) with new parameters; the parameters are ramped linearly
- * from the previous update's over the continuation steps, so dp/dt enters dF/dt. */
+ * from the previous update's over the continuation steps, so dp/dt enters dF/dt.
+ * Safeguard: if the continuation result is not finite or its ||F|| at (t, x) exceeds
+ * residual_bound, it is discarded; a Newton-GMRES corrector from the previous solution
+ * runs at (t, x), and if that also fails the bound the solver is re-initialised there
+ * (FTC_INFO_RECOVERY says which). FTC_DIVERGED if even that exceeds the bound. */
 int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params, double* u_out, double* info);
 
 /* Newton-GMRES on the whole horizon at (t, x) with the current parameters (no continuation). */

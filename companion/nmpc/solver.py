@@ -16,7 +16,7 @@ from companion.config import Solver, Vehicle
 
 from .problem import PARAMETER_SIZE, STAGE_SIZE, STATE_SIZE
 
-__all__ = ["INFO_FIELDS", "STATUS_TEXT", "CgmresSolver", "solver_settings"]
+__all__ = ["INFO_FIELDS", "RECOVERY_TEXT", "STATUS_TEXT", "CgmresSolver", "solver_settings"]
 
 #: names of the figures the C solver reports after every update (cgmres.h FTC_INFO_*)
 INFO_FIELDS = (
@@ -29,13 +29,17 @@ INFO_FIELDS = (
     "gmres_relative_residual",
     "horizon_s",
     "steps",
+    "recovery",
 )
+#: FTC_INFO_RECOVERY codes (cgmres.h FTC_RECOVERY_*): what replaced a rejected continuation update
+RECOVERY_TEXT = {0: "", 1: "corrector", 2: "re-initialised"}
 STATUS_TEXT = {
     0: "ok",
     -1: "solution not finite",
     -2: "time went backwards",
     -3: "out of memory",
     -4: "update after a long gap: solver re-initialised",
+    -5: "no solution: ||F|| above residual_bound after (re-)initialisation",
 }
 
 
@@ -61,6 +65,8 @@ class _Settings(ctypes.Structure):
         ("multiple_shooting", ctypes.c_int),
         ("gmres_absolute_tolerance", ctypes.c_double),
         ("eliminate_dummy", ctypes.c_int),
+        ("residual_bound", ctypes.c_double),
+        ("corrector_iterations", ctypes.c_int),
     ]
 
 
@@ -85,6 +91,8 @@ def solver_settings(solver: Solver, vehicle: Vehicle, sampling_period_s: float) 
         multiple_shooting=1 if solver.shooting == "multiple" else 0,
         gmres_absolute_tolerance=solver.gmres_absolute_tolerance,
         eliminate_dummy=1 if solver.dummy_inputs == "eliminated" else 0,
+        residual_bound=solver.residual_bound,
+        corrector_iterations=solver.corrector_iterations,
     )
 
 

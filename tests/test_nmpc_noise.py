@@ -1,0 +1,87 @@
+"""C/GMRES NMPC under gyro noise: the start at a noisy state and the update safeguard."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from companion import model
+from companion.nmpc import NmpcController, NmpcParameters
+from sim.plant import Plant
+
+# ADIS16448 class gyro (sim.sensors defaults): 0.000339 rad/s/sqrt(Hz) sampled at 200 Hz
+GYRO_SIGMA_RADPS = 0.000339198 * np.sqrt(200.0)
+PERIOD_S = 0.005
+
+
+@pytest.mark.parametrize("rate_radps", [0.005, 0.02, 0.1])
+def test_reset_at_a_body_rate_off_the_reference_converges_inside_the_bounds(nmpc, vehicle, controller_config, rate_radps):
+    # The zero-horizon start is on the thrust bounds for any of these rates (|u - u_ref| ~ 2e3 N
+    # per rad/s); the initial horizon's solution is not, and the reset must find it.
+    params = NmpcParameters.hover(vehicle, controller_config)
+    x = model.hover_state((0.0, 0.0, 1.0))
+    x[6:9] = rate_radps * np.array([1.0, -1.0, 0.5])
+    u = nmpc.reset(x, 0.0, params)
+    assert not nmpc.last.fallback
+    assert nmpc.last.residual < 1e-6
+    # small rates need small corrections: well inside (u_min, u_max), none saturated
+    margin = 0.5 * (vehicle.thrust_max_n - vehicle.thrust_min_n) * 0.5
+    assert np.all(np.abs(u - vehicle.hover_thrust_n) < margin)
+
+
+def test_hover_with_realistic_gyro_noise_keeps_the_residual_bounded(nmpc, vehicle, controller_config):
+    rng = np.random.default_rng(3)
+    params = NmpcParameters.hover(vehicle, controller_config, (0.0, 0.0, 1.0))
+    plant = Plant(vehicle, 1000.0)
+    plant.reset(model.hover_state((0.0, 0.0, 1.0)))
+    residuals = []
+    for k in range(200):  # 1 s
+        x = plant.state.copy()
+        x[6:9] += rng.normal(0.0, GYRO_SIGMA_RADPS, 3)
+        u = nmpc.reset(x, 0.0, params) if k == 0 else nmpc.update(k * PERIOD_S, x, params)
+        assert np.all(np.isfinite(u)) and np.all(u >= vehicle.thrust_min_n) and np.all(u <= vehicle.thrust_max_n)
+        assert not nmpc.last.fallback and nmpc.last.recovery == ""
+        residuals.append(nmpc.last.residual)
+        plant.step(u, PERIOD_S)
+    # measured: median 0.13, max 0.55 over 2 s (seed 3); noise-free hover: 1e-5
+    assert np.max(residuals) < 2.0
+    assert np.max(np.abs(plant.state[6:9])) < 0.1
+
+
+def _saturated_solution(nmpc, vehicle):
+    """The current horizon with every thrust 0.01 % above u_min: far from the KKT point."""
+    u, x, lmd = nmpc.solution()
+    ubar = 0.5 * (vehicle.thrust_max_n + vehicle.thrust_min_n)
+    half = 0.5 * (vehicle.thrust_max_n - vehicle.thrust_min_n)
+    u[:, 0:4] = vehicle.thrust_min_n * 1.0001
+    u[:, 4:8] = np.sqrt(half**2 - (u[:, 0:4] - ubar) ** 2)
+    u[:, 8:12] = np.asarray(nmpc.controller.weights.dummy) / (2.0 * u[:, 4:8])
+    return u, x, lmd
+
+
+@pytest.mark.parametrize("corrector_iterations, expected", [(10, "corrector"), (0, "re-initialised")])
+def test_an_update_far_from_the_solution_is_rejected_and_replaced(
+    nmpc_build, vehicle, controller_config, solver_config, corrector_iterations, expected
+):
+    solver = dataclasses.replace(solver_config, corrector_iterations=corrector_iterations)
+    nmpc = NmpcController(nmpc_build, vehicle, controller_config, solver)
+    params = NmpcParameters.hover(vehicle, controller_config)
+    x = model.hover_state()
+    nmpc.reset(x, 0.0, params)
+    for t in (0.005, 0.01):
+        nmpc.update(t, x, params)
+    horizon_before = nmpc.last.horizon_s
+    nmpc._c.set_solution(*_saturated_solution(nmpc, vehicle))
+    u = nmpc.update(0.015, x, params)
+    info = nmpc.last
+    assert info.recovery == expected and not info.fallback and info.status == "ok"
+    assert info.residual < 1e-4  # the corrector / reset converges at the hover state
+    np.testing.assert_allclose(u, vehicle.hover_thrust_n, atol=1e-3)
+    if expected == "re-initialised":  # the horizon restarts at T0 from (t, x)
+        assert info.horizon_s == pytest.approx(solver.horizon_initial_s)
+    else:
+        assert info.horizon_s > horizon_before
+    nmpc.update(0.02, x, params)
+    assert nmpc.last.recovery == "" and nmpc.last.residual < 1e-3
