@@ -16,11 +16,15 @@ GYRO_SIGMA_RADPS = 0.000339198 * np.sqrt(200.0)
 PERIOD_S = 0.005
 
 
+@pytest.mark.parametrize("reference_z_m", [1.0, 0.0])
 @pytest.mark.parametrize("rate_radps", [0.005, 0.02, 0.1])
-def test_reset_at_a_body_rate_off_the_reference_converges_inside_the_bounds(nmpc, vehicle, controller_config, rate_radps):
+def test_reset_at_a_body_rate_off_the_reference_converges_inside_the_bounds(
+    nmpc, vehicle, controller_config, rate_radps, reference_z_m
+):
     # The zero-horizon start is on the thrust bounds for any of these rates (|u - u_ref| ~ 2e3 N
-    # per rad/s); the initial horizon's solution is not, and the reset must find it.
-    params = NmpcParameters.hover(vehicle, controller_config)
+    # per rad/s); the initial horizon's solution is not, and the reset must find it, also
+    # 1 m away from the position reference (which then enters through the reference filter).
+    params = NmpcParameters.hover(vehicle, controller_config, (0.0, 0.0, reference_z_m))
     x = model.hover_state((0.0, 0.0, 1.0))
     x[6:9] = rate_radps * np.array([1.0, -1.0, 0.5])
     u = nmpc.reset(x, 0.0, params)

@@ -23,6 +23,7 @@ parameter_time_constant_s: 0.0  # low-pass on m_hat and the equilibrium referenc
 dummy_inputs: eliminated        # (u', mu) solved per stage in closed form on the u' > 0 branch, GMRES
                                 # over u only ("continued": all 12 per stage in GMRES, as AutoGenU)
 residual_bound: 100.0           # an update whose ||F|| exceeds this (or is not finite) is rejected; measured
-                                # maxima of accepted updates: 21 (fig4), 36 (hover_healthy_noisy, all noise)
+                                # maxima of accepted updates: 21 (fig4), 36 (hover_healthy_noisy, all noise),
+                                # 33 (benchmarks/nmpc.py --offsets, 20 cm / 0.3 rad start)
 corrector_iterations: 10        # Newton-GMRES iterations from the previous solution replacing a rejected
                                 # update; if they miss the bound too, the solver is re-initialised at (t, x)

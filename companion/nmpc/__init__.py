@@ -293,6 +293,12 @@ class NmpcController:
         if recovery == "re-initialised":  # the C side restarted the horizon at (t, x)
             self._t0 = float(t)
         fallback = rc not in (0, -4) or not finite_state
+        if recovery and not fallback:
+            log.warning(
+                "NMPC at t=%.4f s: continuation update rejected (||F|| not finite or above %g); %s",
+                t, self.solver.residual_bound,
+                "Newton corrector used" if recovery == "corrector" else "solver re-initialised at the measured state",
+            )
         if fallback:
             reason = "state not finite" if not finite_state else STATUS_TEXT.get(rc, f"status {rc}")
             log.warning("NMPC at t=%.4f s: %s; sending the thrust reference and re-initialising", t, reason)
