@@ -17,6 +17,7 @@ __all__ = ["run_metrics", "summary_table", "diagnosis_table", "STEADY_WINDOW_S",
 
 STEADY_WINDOW_S = 2.0  # steady state = the last 2 s of a fault segment
 DIAGNOSIS_TOLERANCE = 0.05  # |m_hat - m| that counts as diagnosed
+DIAGNOSIS_HOLD_S = 0.1  # ... when held for this long
 
 
 def _segments(run: Run):
@@ -66,15 +67,14 @@ def run_metrics(run: Run) -> dict:
         eq = solve_equilibrium(m_true, run.scenario.vehicle)
         mh = run.effectiveness_hat
         ok = np.all(np.abs(mh - m_true) <= DIAGNOSIS_TOLERANCE, axis=1)
-        # diagnosed at the first time after which m_hat stays within tolerance until the segment ends
+        # diagnosed when all four m_hat are within tolerance and stay there for DIAGNOSIS_HOLD_S;
+        # with noisy sensors m_hat still wanders afterwards, reported as RMS and time in tolerance
         seg_idx = np.flatnonzero(seg)
-        bad = seg_idx[~ok[seg_idx]]
-        if len(bad) == 0:
-            delay = 0.0
-        elif bad[-1] == seg_idx[-1]:
-            delay = None
-        else:
-            delay = float(t[bad[-1] + 1] - start)
+        hold = max(1, int(round(DIAGNOSIS_HOLD_S / dt)))
+        run_ok = np.convolve(ok[seg_idx].astype(int), np.ones(hold, dtype=int), "valid") == hold
+        first = np.flatnonzero(run_ok)
+        delay = float(t[seg_idx[first[0]]] - start) if len(first) else None
+        after = seg_idx[first[0]:] if len(first) else seg_idx[:0]
         horizontal = err[steady][:, :2]
         centre = horizontal.mean(axis=0)
         out["faults"].append(
@@ -89,6 +89,8 @@ def run_metrics(run: Run) -> dict:
                 "steady_tilt_rad": float(np.mean(np.arccos(np.clip(1 - 2 * np.sum(x[steady][:, 10:12] ** 2, axis=1), -1, 1)))),
                 "steady_circle_radius_m": float(np.mean(np.linalg.norm(horizontal - centre, axis=1))),
                 "diagnosis_delay_s": delay,
+                "diagnosis_in_tolerance_fraction": float(np.mean(ok[after])) if len(after) else 0.0,
+                "diagnosis_rms_error": [float(v) for v in np.sqrt(np.mean((mh[steady] - m_true) ** 2, axis=0))],
                 "diagnosis_steady_error": [float(v) for v in np.mean(mh[steady] - m_true, axis=0)],
                 "time_above_rate_limit_s": float(np.sum(above[seg]) * dt),
             }
@@ -124,7 +126,8 @@ def diagnosis_table(m: dict) -> str:
         delay = "not within ±0.05" if f["diagnosis_delay_s"] is None else f"{f['diagnosis_delay_s']:.3f} s"
         rows.append(
             f"  fault at {f['time_s']:.1f} s -> m = {f['effectiveness']}: diagnosed in {delay}; "
-            f"steady error {[round(e, 4) for e in f['diagnosis_steady_error']]}; "
+            f"then in tolerance {f['diagnosis_in_tolerance_fraction'] * 100:.1f} % of the time, "
+            f"steady RMS error {[round(e, 4) for e in f['diagnosis_rms_error']]}; "
             f"max position error {f['max_position_error_m'] * 1e3:.2f} mm; class {f['equilibrium_class']}; "
             f"tilt {f['steady_tilt_rad']:.3f} rad [eq. {f['equilibrium_tilt_rad'] if f['equilibrium_tilt_rad'] is None else round(f['equilibrium_tilt_rad'], 3)}], "
             f"circle radius {f['steady_circle_radius_m'] * 1e3:.1f} mm"

@@ -11,6 +11,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from companion.config import load_controller
 from companion.ftc import FaultTolerantController
 from companion.measurements import AttitudeSample, ImuSample, MeasurementError, PositionSample
 from sim.metrics import run_metrics
@@ -93,3 +94,17 @@ def test_update_before_engage_is_refused():
     ctrl = FaultTolerantController.build("no-des", progress=False)
     with pytest.raises(RuntimeError, match="before engage"):
         ctrl.update(None, None, None)
+
+
+@pytest.mark.slow
+def test_no_false_alarm_in_a_minute_of_noisy_healthy_hover():
+    scenario = load_scenario("hover_healthy_noisy")
+    assert scenario.duration_s == 60.0 and scenario.sensors.enabled
+    run = run_scenario(scenario, FaultTolerantController.build("proposed", progress=False))
+    m = run_metrics(run)
+    assert not m["diverged"]
+    assert run.fault_events == ()
+    assert np.max(np.abs(run.effectiveness_hat - 1.0)) < load_controller().diagnosis.fault_threshold
+    for axis in "xyz":
+        assert m["rmse_m"][axis] < 2e-3
+    assert np.all(np.isfinite(run.residual))
