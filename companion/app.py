@@ -51,6 +51,7 @@ from firmware_bridge.scheduling import set_realtime_priority
 
 from .config import Vehicle, load_vehicle
 from .measurements import AttitudeSample, ImuSample, PositionSample
+from .rotations import normalized, quaternion_multiply
 
 __all__ = [
     "Controller",
@@ -116,6 +117,7 @@ class AppSummary:
     latency_median_ms: float | None = None
     latency_p99_ms: float | None = None
     cycles_over_period: int = 0  # engaged cycles whose latency exceeded the 5 ms control period
+    imu_skipped: int = 0  # stale HIGHRES_IMU samples skipped because a newer one was already queued
     imu_interval_median_ms: float | None = None
     wall_time_s: float = 0.0
 
@@ -176,9 +178,7 @@ class CompanionApp:
                 if self.settings.status_period_s > 0 and now >= next_status:
                     self._print_status()
                     next_status = now + self.settings.status_period_s
-                msg = self.link.recv(0.1)
-                if msg is not None:
-                    self._on_message(msg)
+                self._drain(self.link.recv(0.1))
         finally:
             self.link.close()
             for s, h in handlers.items():
@@ -187,8 +187,27 @@ class CompanionApp:
         self._finish_summary()
         return self.summary
 
-    def _on_message(self, msg) -> None:
-        received = self.link.last_receive_perf_s  # when the link had the parsed frame
+    def _drain(self, msg) -> None:
+        """Handle ``msg`` and everything already queued behind it; one cycle, on the newest IMU.
+
+        When the loop has fallen behind (a slow cycle, a burst on the link), answering stale
+        samples one by one would keep every later command late: only the newest HIGHRES_IMU
+        gets a cycle and the skipped ones are counted. In steady operation nothing is queued.
+        """
+        pending = None
+        while msg is not None:
+            received = self.link.last_receive_perf_s  # when the link had the parsed frame
+            if msg.get_type() == "HIGHRES_IMU":
+                if pending is not None:
+                    self.summary.imu_skipped += 1
+                pending = (msg, received)
+            else:
+                self._on_message(msg, received)
+            msg = self.link.recv(0.0)
+        if pending is not None:
+            self._on_message(*pending)
+
+    def _on_message(self, msg, received: float) -> None:
         mtype = msg.get_type()
         if mtype == "HEARTBEAT":
             self._heard_peer = self._heard_peer or self.link.peer.heartbeats > 0
@@ -233,7 +252,7 @@ class CompanionApp:
             print(f"engaged at {np.round(self._position.position_m, 3).tolist()} m ({peer.describe()})", file=self.out, flush=True)
         command = self._standby
         if self.engaged:
-            command = self._controller_command(imu)
+            command = self._controller_command(imu, *propagated(self._attitude, self._position, imu))
         self.link.send(actuator_message(command, time_usec))
         self._last_command = command
         if self.engaged:
@@ -244,9 +263,9 @@ class CompanionApp:
         self.summary.cycles += 1
         self._window_cycles += 1
 
-    def _controller_command(self, imu) -> np.ndarray:
+    def _controller_command(self, imu, attitude, position) -> np.ndarray:
         try:
-            thrust = self.controller.update(imu, self._attitude, self._position)
+            thrust = self.controller.update(imu, attitude, position)
             return self.thrust_model.command(thrust)
         except MotorCommandError as exc:
             reason = f"unusable controller output: {exc}"
@@ -283,6 +302,31 @@ class CompanionApp:
             self.summary.latency_p99_ms = float(np.percentile(lat, 99))
         if self.imu_intervals_s:
             self.summary.imu_interval_median_ms = float(np.median(self.imu_intervals_s)) * 1e3
+
+
+MAX_PROPAGATION_S = 0.1  # older attitude/position samples are passed on as they are
+
+
+def propagated(attitude: AttitudeSample, position: PositionSample, imu: ImuSample):
+    """Attitude and position carried forward to the IMU sample's time.
+
+    ATTITUDE_QUATERNION and LOCAL_POSITION_NED may stream slower than HIGHRES_IMU (PX4
+    defaults; 50-100 Hz here), so the latest of each can be up to a few periods old. The
+    controller needs one consistent state at the IMU time: the quaternion is rotated by
+    the gyro rate over the gap (body frame, q <- q * exp(omega dt / 2)), the position moved
+    by the velocity. Gaps outside [0, MAX_PROPAGATION_S] are left alone.
+    """
+    dt_q = imu.time_s - attitude.time_s
+    if 0.0 < dt_q <= MAX_PROPAGATION_S:
+        angle = np.asarray(imu.rate_radps, dtype=float) * dt_q
+        half = 0.5 * float(np.linalg.norm(angle))
+        axis = angle / (2.0 * half) if half > 1e-12 else np.zeros(3)
+        dq = np.concatenate(([math.cos(half)], math.sin(half) * axis))
+        attitude = AttitudeSample(imu.time_s, normalized(quaternion_multiply(attitude.quaternion, dq)), imu.rate_radps)
+    dt_p = imu.time_s - position.time_s
+    if 0.0 < dt_p <= MAX_PROPAGATION_S:
+        position = PositionSample(imu.time_s, position.position_m + position.velocity_mps * dt_p, position.velocity_mps)
+    return attitude, position
 
 
 def format_status(status: Mapping) -> list[str]:

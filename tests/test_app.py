@@ -1,0 +1,92 @@
+"""The companion loop's handling of sample timing: propagation and stale-sample skipping."""
+
+import io
+import math
+
+import numpy as np
+import pytest
+
+from companion.app import AppSettings, CompanionApp, propagated
+from companion.config import load_vehicle
+from companion.measurements import AttitudeSample, ImuSample, PositionSample
+from firmware_bridge import telemetry
+
+VEHICLE = load_vehicle()
+
+
+def test_attitude_and_position_are_carried_to_the_imu_time():
+    att = AttitudeSample(1.000, np.array([1.0, 0, 0, 0]), np.zeros(3))
+    pos = PositionSample(0.990, np.array([1.0, 2.0, 3.0]), np.array([0.5, 0.0, -1.0]))
+    imu = ImuSample(1.010, np.array([0, 0, 9.81]), np.array([0.0, 0.0, 2.0]))  # yawing at 2 rad/s
+    a, p = propagated(att, pos, imu)
+    # 10 ms at 2 rad/s about body z: yaw 0.02 rad
+    np.testing.assert_allclose(a.quaternion, [math.cos(0.01), 0, 0, math.sin(0.01)], atol=1e-15)
+    np.testing.assert_allclose(p.position_m, [1.01, 2.0, 2.98], atol=1e-15)
+    assert a.time_s == p.time_s == 1.010
+    # a newer or much older sample is passed on unchanged
+    a2, p2 = propagated(att, pos, ImuSample(0.5, imu.specific_force_mps2, imu.rate_radps))
+    assert a2 is att and p2 is pos
+
+
+class QueueLink:
+    """Stands in for MavlinkLink: hands out queued messages, records what is sent."""
+
+    def __init__(self, messages):
+        self.queue = list(messages)
+        self.sent = []
+        self.last_receive_perf_s = 0.0
+
+        class Peer:
+            armed = offboard = True
+
+            def describe(self):
+                return "armed offboard"
+
+        self.peer = Peer()
+
+    def recv(self, timeout_s=0.0):
+        return self.queue.pop(0) if self.queue else None
+
+    def send(self, msg):
+        self.sent.append(msg)
+
+
+class CountingController:
+    def __init__(self):
+        self.seen = []
+
+    def engage(self, position_m):
+        pass
+
+    def update(self, imu, attitude, position):
+        self.seen.append((imu.time_s, attitude.time_s, position.time_s))
+        return np.full(4, VEHICLE.hover_thrust_n)
+
+    def status(self):
+        return {}
+
+
+def _msgs(t):
+    return [
+        telemetry.encode_local_position_ned(PositionSample(t, np.array([0.0, 0.0, 1.0]), np.zeros(3))),
+        telemetry.encode_attitude_quaternion(AttitudeSample(t, np.array([1.0, 0, 0, 0]), np.zeros(3))),
+        telemetry.encode_highres_imu(ImuSample(t, np.array([0, 0, 9.81]), np.zeros(3))),
+    ]
+
+
+def test_a_backlog_gets_one_cycle_on_the_newest_imu_sample():
+    controller = CountingController()
+    app = CompanionApp(AppSettings(vehicle=VEHICLE, engage_immediately=True, status_period_s=0.0), controller, out=io.StringIO())
+    backlog = _msgs(0.000) + _msgs(0.005) + _msgs(0.010)
+    link = QueueLink(backlog[1:])
+    app.link = link
+    app._drain(backlog[0])
+    assert [round(t, 3) for t, _, _ in controller.seen] == [0.010]  # attitude and position of 0.010 too
+    assert controller.seen[0][1] == pytest.approx(0.010) and controller.seen[0][2] == pytest.approx(0.010)
+    assert app.summary.imu_skipped == 2
+    commands = [m for m in link.sent if m.get_type() == "SET_ACTUATOR_CONTROL_TARGET"]
+    assert [m.time_usec for m in commands] == [10000]
+    # in steady operation (one sample at a time) nothing is skipped
+    link.queue = _msgs(0.015)[1:]
+    app._drain(_msgs(0.015)[0])
+    assert app.summary.imu_skipped == 2 and len(controller.seen) == 2
