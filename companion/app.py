@@ -51,7 +51,7 @@ from firmware_bridge.scheduling import set_realtime_priority
 
 from .config import Vehicle, load_vehicle
 from .measurements import AttitudeSample, ImuSample, PositionSample
-from .rotations import normalized, quaternion_multiply
+from .rotations import normalized, quaternion_multiply, rotation_matrix
 
 __all__ = [
     "Controller",
@@ -252,7 +252,7 @@ class CompanionApp:
             print(f"engaged at {np.round(self._position.position_m, 3).tolist()} m ({peer.describe()})", file=self.out, flush=True)
         command = self._standby
         if self.engaged:
-            command = self._controller_command(imu, *propagated(self._attitude, self._position, imu))
+            command = self._controller_command(imu, *propagated(self._attitude, self._position, imu, self.settings.vehicle.gravity_mps2))
         self.link.send(actuator_message(command, time_usec))
         self._last_command = command
         if self.engaged:
@@ -307,14 +307,17 @@ class CompanionApp:
 MAX_PROPAGATION_S = 0.1  # older attitude/position samples are passed on as they are
 
 
-def propagated(attitude: AttitudeSample, position: PositionSample, imu: ImuSample):
-    """Attitude and position carried forward to the IMU sample's time.
+def propagated(attitude: AttitudeSample, position: PositionSample, imu: ImuSample, gravity_mps2: float):
+    """Attitude, position and velocity carried forward to the IMU sample's time.
 
     ATTITUDE_QUATERNION and LOCAL_POSITION_NED may stream slower than HIGHRES_IMU (PX4
-    defaults; 50-100 Hz here), so the latest of each can be up to a few periods old. The
-    controller needs one consistent state at the IMU time: the quaternion is rotated by
-    the gyro rate over the gap (body frame, q <- q * exp(omega dt / 2)), the position moved
-    by the velocity. Gaps outside [0, MAX_PROPAGATION_S] are left alone.
+    defaults; 100 and 50 Hz requested here), so the latest of each can be a few periods
+    old. The controller needs one consistent state at the IMU time, and a velocity held
+    for 20 ms is enough to destabilise the NMPC's stiff vertical loop (s6 = 1.06e4). So,
+    as an estimator's prediction step does: the quaternion is rotated by the gyro rate
+    (q <- q * exp(omega dt / 2), body frame), the velocity integrated with the measured
+    acceleration a = Q(q) f - g e3 (f the accelerometer's specific force), the position
+    with p + v dt + a dt^2 / 2. Gaps outside (0, MAX_PROPAGATION_S] are left alone.
     """
     dt_q = imu.time_s - attitude.time_s
     if 0.0 < dt_q <= MAX_PROPAGATION_S:
@@ -325,7 +328,13 @@ def propagated(attitude: AttitudeSample, position: PositionSample, imu: ImuSampl
         attitude = AttitudeSample(imu.time_s, normalized(quaternion_multiply(attitude.quaternion, dq)), imu.rate_radps)
     dt_p = imu.time_s - position.time_s
     if 0.0 < dt_p <= MAX_PROPAGATION_S:
-        position = PositionSample(imu.time_s, position.position_m + position.velocity_mps * dt_p, position.velocity_mps)
+        accel = rotation_matrix(attitude.quaternion) @ np.asarray(imu.specific_force_mps2, dtype=float)
+        accel[2] -= gravity_mps2
+        position = PositionSample(
+            imu.time_s,
+            position.position_m + position.velocity_mps * dt_p + 0.5 * accel * dt_p * dt_p,
+            position.velocity_mps + accel * dt_p,
+        )
     return attitude, position
 
 

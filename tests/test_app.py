@@ -17,15 +17,49 @@ VEHICLE = load_vehicle()
 def test_attitude_and_position_are_carried_to_the_imu_time():
     att = AttitudeSample(1.000, np.array([1.0, 0, 0, 0]), np.zeros(3))
     pos = PositionSample(0.990, np.array([1.0, 2.0, 3.0]), np.array([0.5, 0.0, -1.0]))
-    imu = ImuSample(1.010, np.array([0, 0, 9.81]), np.array([0.0, 0.0, 2.0]))  # yawing at 2 rad/s
-    a, p = propagated(att, pos, imu)
+    # yawing at 2 rad/s, level, thrusting 2 m/s^2 more than gravity
+    imu = ImuSample(1.010, np.array([0, 0, 9.81 + 2.0]), np.array([0.0, 0.0, 2.0]))
+    a, p = propagated(att, pos, imu, 9.81)
     # 10 ms at 2 rad/s about body z: yaw 0.02 rad
     np.testing.assert_allclose(a.quaternion, [math.cos(0.01), 0, 0, math.sin(0.01)], atol=1e-15)
-    np.testing.assert_allclose(p.position_m, [1.01, 2.0, 2.98], atol=1e-15)
+    # 20 ms: v_z = -1 + 2 * 0.02; z = 3 - 1 * 0.02 + 0.5 * 2 * 0.02^2
+    np.testing.assert_allclose(p.velocity_mps, [0.5, 0.0, -0.96], atol=1e-12)
+    np.testing.assert_allclose(p.position_m, [1.01, 2.0, 3.0 - 0.02 + 0.0004], atol=1e-12)
     assert a.time_s == p.time_s == 1.010
     # a newer or much older sample is passed on unchanged
-    a2, p2 = propagated(att, pos, ImuSample(0.5, imu.specific_force_mps2, imu.rate_radps))
+    a2, p2 = propagated(att, pos, ImuSample(0.5, imu.specific_force_mps2, imu.rate_radps), 9.81)
     assert a2 is att and p2 is pos
+
+
+def test_slow_position_stream_does_not_destabilise_the_controller():
+    """Position at 50 Hz, attitude at 100 Hz, IMU at 200 Hz (PX4-like), through propagation."""
+    import dataclasses
+
+    from companion.ftc import FaultTolerantController
+    from sim.plant import Plant
+    from sim.scenario import load_scenario
+    from sim.sensors import SensorModel
+
+    sc = load_scenario("single_fault")
+    plant = Plant(sc.vehicle, faults=sc.faults)
+    plant.reset(sc.initial_state)
+    sensors = SensorModel(dataclasses.replace(sc.sensors, enabled=False))
+    ctrl = FaultTolerantController.build("proposed", progress=False)
+    ctrl.engage(sc.initial_state[:3])
+    worst = 0.0
+    for k in range(400):  # 2 s, the fault at 1 s
+        t, x = 0.005 * k, plant.state
+        if k % 2 == 0:
+            att = sensors.attitude(t, x)
+        if k % 4 == 0:
+            pos = sensors.position(t, x)
+        imu = sensors.imu(t, x, plant.specific_force_mps2)
+        u = ctrl.update(imu, *propagated(att, pos, imu, sc.vehicle.gravity_mps2))
+        worst = max(worst, ctrl.last.residual)
+        assert ctrl.nmpc.last.recovery == ""
+        plant.step(u, 0.005)
+    assert worst < 20.0
+    assert np.linalg.norm(plant.state[:3] - sc.initial_state[:3]) < 2e-3
 
 
 class QueueLink:
