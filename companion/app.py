@@ -64,7 +64,6 @@ __all__ = [
     "fault_tolerant_controller",
     "add_run_arguments",
     "run_from_args",
-    "main",
 ]
 
 log = logging.getLogger(__name__)

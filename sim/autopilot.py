@@ -66,7 +66,6 @@ __all__ = [
     "MockAutopilot",
     "add_run_arguments",
     "run_from_args",
-    "main",
 ]
 
 log = logging.getLogger(__name__)
