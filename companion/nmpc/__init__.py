@@ -71,6 +71,7 @@ import dataclasses
 import logging
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -179,9 +180,11 @@ class NmpcParameters:
         return self._vector
 
 
-@dataclass(frozen=True, slots=True)
-class UpdateInfo:
-    """What the last reset/update did. Residual norms are of the KKT system at (t, x)."""
+class UpdateInfo(NamedTuple):
+    """What the last reset/update did. Residual norms are of the KKT system at (t, x).
+
+    Immutable; a NamedTuple rather than a frozen dataclass because one is built every
+    control update (0.6 us instead of 4 us here)."""
 
     time_s: float
     residual: float  # ||F||: H_v, state continuity and costate recursion together
@@ -217,14 +220,19 @@ class NmpcController:
         self._settings = solver_settings(solver, vehicle, controller.sampling_period_s)
         self._c = CgmresSolver(build.library, self._settings)
         self._n = solver.grid_points
+        # the shaper writes the stage rows straight into the solver's parameter buffer
         self._shaper = ReferenceShaper(
-            self._c.shape_function, self._n, solver.reference_bandwidth_radps, solver.parameter_time_constant_s
+            self._c.shape_function,
+            self._n,
+            solver.reference_bandwidth_radps,
+            solver.parameter_time_constant_s,
+            rows=self._c.params_buffer,
         )
         self._t0 = 0.0
         self._lo, self._hi = vehicle.thrust_min_n, vehicle.thrust_max_n
         self._params: NmpcParameters | None = None
         self._traj: np.ndarray | None = None
-        self._x = np.zeros(model.STATE_SIZE)
+        self._x = self._c.state_buffer  # the measured state, normalised, as the C solver reads it
         self.last: UpdateInfo | None = None
 
     @classmethod
@@ -275,17 +283,19 @@ class NmpcController:
         return rows
 
     def _state(self, x):
+        # plain Python on the 13 numbers: several numpy calls here cost ~15 us per cycle
         x = np.asarray(x, dtype=float)
         if x.shape != (model.STATE_SIZE,):
             raise ValueError(f"state must have {model.STATE_SIZE} elements, got shape {x.shape}")
-        if not np.all(np.isfinite(x)):
+        vals = x.tolist()
+        if not all(map(math.isfinite, vals)):
             return False
-        self._x[:] = x
-        qn = math.sqrt(float(self._x[9:13] @ self._x[9:13]))
+        q0, q1, q2, q3 = vals[9:13]
+        qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
         if qn > 0.0:
-            self._x[9:13] /= qn
-            return True
-        return False
+            vals[9:13] = (q0 / qn, q1 / qn, q2 / qn, q3 / qn)
+        self._x[:] = vals
+        return qn > 0.0
 
     def _finish(self, t, rc, finite_state) -> np.ndarray:
         info = self._c.info
@@ -309,7 +319,7 @@ class NmpcController:
                 self._c.reset(t, self._x, self._rows(rows, self._traj))
         else:
             u = self._c.thrust_n.copy()  # clipped to the bounds in C
-            if not np.isfinite(u).all():  # defensive: the C side already checks the solution
+            if not all(map(math.isfinite, u.tolist())):  # defensive: the C side already checks the solution
                 u = np.clip(np.asarray(self._params.thrust_ref_n), self._lo, self._hi)
                 fallback = True
         v = info.tolist()

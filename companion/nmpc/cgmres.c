@@ -73,23 +73,31 @@ static void fn_work(int k, long long int* sa, long long int* sr, long long int* 
     }
 }
 
+/* The hot evaluations pass their arguments in local arrays: once the generated function is
+ * inlined (one translation unit with it, see codegen.py; FTC_FLATTEN on the horizon
+ * recursions) its per-input null-pointer tests fold away. */
+#if defined(__GNUC__)
+#define FTC_FLATTEN __attribute__((flatten))
+#else
+#define FTC_FLATTEN
+#endif
 static void eval_f(ftc_nmpc* s, const double* x, const double* v, const double* p, double* xdot) {
-    s->arg[0] = x; s->arg[1] = v; s->arg[2] = p;
-    s->res[0] = xdot;
-    ftc_nmpc_f(s->arg, s->res, s->iw, s->w, 0);
+    const double* arg[3] = {x, v, p};
+    double* res[1] = {xdot};
+    ftc_nmpc_f(arg, res, s->iw, s->w, 0);
 }
 
 static void eval_hxu(ftc_nmpc* s, const double* x, const double* v, const double* lmd, const double* p, double* hx,
                      double* hv) {
-    s->arg[0] = x; s->arg[1] = v; s->arg[2] = lmd; s->arg[3] = p;
-    s->res[0] = hx; s->res[1] = hv;
-    ftc_nmpc_hxu(s->arg, s->res, s->iw, s->w, 0);
+    const double* arg[4] = {x, v, lmd, p};
+    double* res[2] = {hx, hv};
+    ftc_nmpc_hxu(arg, res, s->iw, s->w, 0);
 }
 
 static void eval_phix(ftc_nmpc* s, const double* x, const double* p, double* phix) {
-    s->arg[0] = x; s->arg[1] = p;
-    s->res[0] = phix;
-    ftc_nmpc_phix(s->arg, s->res, s->iw, s->w, 0);
+    const double* arg[2] = {x, p};
+    double* res[1] = {phix};
+    ftc_nmpc_phix(arg, res, s->iw, s->w, 0);
 }
 
 static void eval_hv0(ftc_nmpc* s, const double* x, const double* v, const double* p, double* hv, double* jac) {
@@ -162,8 +170,8 @@ static void complete_stage(const ftc_nmpc* s, double* v) {
     const double dmax = half * (1.0 - 1e-9);
     for (int j = 0; j < NU; ++j) {
         double d = v[j] - ubar;
-        if (!(d < dmax)) d = d > 0.0 || d != d ? dmax : d;  /* also maps NaN to the bound */
-        if (d < -dmax) d = -dmax;
+        d = d < dmax ? d : dmax; /* also maps NaN to the bound; branch-free, so it vectorises */
+        d = d > -dmax ? d : -dmax;
         v[j] = ubar + d;
         v[NU + j] = sqrt(half * half - d * d);
         v[2 * NU + j] = r_dummy[j] / (2.0 * v[NU + j]);
@@ -207,7 +215,7 @@ static void gather(const ftc_nmpc* s, const double* full, double* g) {
 /* ------------------------------------------------------------------ recursions */
 
 /* Residuals of the current (U, X, L) at horizon T, state x0, parameters P. */
-static void residual(ftc_nmpc* s, double T, const double* x0, const double* P, const double* U, const double* X,
+FTC_FLATTEN static void residual(ftc_nmpc* s, double T, const double* x0, const double* P, const double* U, const double* X,
                      const double* L, double* Fu, double* Fx, double* Fl) {
     const int n = s->n;
     const double dtau = T / n;
@@ -225,7 +233,7 @@ static void residual(ftc_nmpc* s, double T, const double* x0, const double* P, c
 }
 
 /* States and costates that give residuals rx, rl (NULL: zero) for inputs U, and F_u there. */
-static void rollout(ftc_nmpc* s, double T, const double* x0, const double* P, const double* U, const double* rx,
+FTC_FLATTEN static void rollout(ftc_nmpc* s, double T, const double* x0, const double* P, const double* U, const double* rx,
                     const double* rl, double* X, double* L, double* Fu) {
     const int n = s->n;
     const double dtau = T / n;

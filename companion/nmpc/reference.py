@@ -37,9 +37,11 @@ class ReferenceShaper:
         grid_points: N.
         omega_radps: bandwidth of the position reference filter; 0 passes commands through.
         tau_s: time constant of the other parameters' low-pass; 0 passes them through.
+        rows: optional C-contiguous (N+1, 19) float array to write the stage rows into (e.g.
+            the solver's own parameter buffer, which saves a copy per update).
     """
 
-    def __init__(self, shape_fn, grid_points: int, omega_radps: float, tau_s: float):
+    def __init__(self, shape_fn, grid_points: int, omega_radps: float, tau_s: float, rows: np.ndarray | None = None):
         if omega_radps < 0 or tau_s < 0:
             raise ValueError(f"filter settings must be >= 0, got omega={omega_radps}, tau={tau_s}")
         self._fn = shape_fn
@@ -50,7 +52,12 @@ class ReferenceShaper:
         self._state = np.zeros(6 + PARAMETER_SIZE)  # r (3), r' (3), filtered parameters
         self._x = np.zeros(6)
         self._cmd = np.zeros(PARAMETER_SIZE)
-        self.rows = np.zeros((grid_points + 1, PARAMETER_SIZE))
+        shape = (grid_points + 1, PARAMETER_SIZE)
+        if rows is None:
+            rows = np.zeros(shape)
+        elif rows.shape != shape or rows.dtype != np.float64 or not rows.flags.c_contiguous:
+            raise ValueError(f"rows: expected a C-contiguous float64 array of shape {shape}, got {rows.shape} {rows.dtype}")
+        self.rows = rows
         self._ptr = [a.ctypes.data for a in (self._x, self._state, self._cmd, self.rows)]
 
     def _call(self, horizon_s, dt, reset):

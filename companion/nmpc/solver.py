@@ -151,6 +151,9 @@ class CgmresSolver:
         self._u = np.zeros(4)
         self._info = np.zeros(len(INFO_FIELDS))
         self._ptr = {k: getattr(self, k).ctypes.data for k in ("_x", "_params", "_u", "_info")}
+        p = self._ptr
+        self._update_fn = self._lib.ftc_nmpc_update
+        self._update_args = (p["_x"], p["_params"], p["_u"], p["_info"])
 
     def __del__(self):
         handle = getattr(self, "_handle", None)
@@ -161,23 +164,40 @@ class CgmresSolver:
     # -- per-cycle calls: arguments are copied into preallocated buffers ----------
     def reset(self, t0: float, x0: np.ndarray, params: np.ndarray) -> int:
         """Initial solution at (t0, x0); params (N+1, 19). Returns the C status."""
-        self._x[:] = x0
-        self._params[:] = params
+        if x0 is not self._x:
+            self._x[:] = x0
+        if params is not self._params:
+            self._params[:] = params
         p = self._ptr
         return self._lib.ftc_nmpc_reset(self._handle, t0, p["_x"], p["_params"], p["_u"], p["_info"])
 
     def update(self, t: float, x: np.ndarray, params: np.ndarray) -> int:
-        """One control update at (t, x); params (N+1, 19) or (19,) for all rows."""
-        self._x[:] = x
-        self._params[:] = params
-        p = self._ptr
-        return self._lib.ftc_nmpc_update(self._handle, t, p["_x"], p["_params"], p["_u"], p["_info"])
+        """One control update at (t, x); params (N+1, 19) or (19,) for all rows.
+
+        ``x`` and ``params`` may be :attr:`state_buffer` and :attr:`params_buffer`
+        themselves (filled by the caller): then nothing is copied."""
+        if x is not self._x:
+            self._x[:] = x
+        if params is not self._params:
+            self._params[:] = params
+        return self._update_fn(self._handle, t, *self._update_args)
 
     def newton(self, t: float, x: np.ndarray, iterations: int, tolerance: float) -> int:
         """Newton-GMRES on the whole horizon at (t, x) with the last parameters."""
-        self._x[:] = x
+        if x is not self._x:
+            self._x[:] = x
         p = self._ptr
         return self._lib.ftc_nmpc_newton(self._handle, t, p["_x"], int(iterations), float(tolerance), p["_info"])
+
+    @property
+    def state_buffer(self) -> np.ndarray:
+        """The (13,) state array the C calls read (write into it to avoid a copy)."""
+        return self._x
+
+    @property
+    def params_buffer(self) -> np.ndarray:
+        """The (N+1, 19) parameter rows the C calls read (write into it to avoid a copy)."""
+        return self._params
 
     @property
     def shape_function(self):
