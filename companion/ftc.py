@@ -133,13 +133,21 @@ class FaultTolerantController:
         else:
             u = self.nmpc.update(t, x, params)
         elapsed = time.perf_counter() - start
-        u = np.clip(np.nan_to_num(u, nan=self.vehicle.hover_thrust_n), self.vehicle.thrust_min_n, self.vehicle.thrust_max_n)
+        u = self._safe_command(u)
         self._command = u
         info = self.nmpc.last
         self.last = CycleRecord(t, x, m_hat, u.copy(), params, feasibility, info.residual if info else float("nan"), elapsed)
         if self.recording:
             self.records.append(self.last)
         return u.copy()
+
+    def _safe_command(self, u) -> np.ndarray:
+        """u with NaN -> hover thrust, clipped to [u_min, u_max] (plain Python on four numbers:
+        np.nan_to_num + np.clip cost ~25 us per cycle here)."""
+        v = self.vehicle
+        lo, hi, hover = v.thrust_min_n, v.thrust_max_n, v.hover_thrust_n
+        out = [hover if c != c else (lo if c < lo else hi if c > hi else c) for c in np.asarray(u, dtype=float).tolist()]
+        return np.array(out)
 
     def save_records(self, path) -> None:
         """Write the recorded cycles as arrays (npz, no pickle): what the controller saw and did."""

@@ -298,8 +298,8 @@ class NmpcController:
         return qn > 0.0
 
     def _finish(self, t, rc, finite_state) -> np.ndarray:
-        info = self._c.info
-        recovery = RECOVERY_TEXT.get(int(info[9]), "") if finite_state else ""
+        v = self._c.info.tolist()
+        recovery = RECOVERY_TEXT.get(int(v[9]), "") if finite_state else ""
         if recovery == "re-initialised":  # the C side restarted the horizon at (t, x)
             self._t0 = float(t)
         fallback = rc not in (0, -4) or not finite_state
@@ -322,7 +322,8 @@ class NmpcController:
             if not all(map(math.isfinite, u.tolist())):  # defensive: the C side already checks the solution
                 u = np.clip(np.asarray(self._params.thrust_ref_n), self._lo, self._hi)
                 fallback = True
-        v = info.tolist()
+        if fallback:  # the re-initialisation above rewrote the figures
+            v = self._c.info.tolist()
         self.last = UpdateInfo(
             float(t), v[0], v[1], v[2], v[3], v[4], int(v[5]), v[6], v[7], int(v[8]),
             STATUS_TEXT.get(rc, f"status {rc}") if finite_state else "state not finite",
