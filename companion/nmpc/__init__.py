@@ -97,7 +97,7 @@ log = logging.getLogger(__name__)
 def _vec(name, value, size, nonneg=False):
     # plain Python on 3-4 numbers: several times cheaper than numpy, and this runs every cycle
     try:
-        vals = tuple(float(v) for v in value)
+        vals = tuple(map(float, value))
     except (TypeError, ValueError):
         raise ValueError(f"NmpcParameters.{name}: expected {size} numbers, got {value!r}") from None
     if len(vals) != size:
@@ -131,6 +131,9 @@ class NmpcParameters:
     rate_penalty_gain: float
 
     def __post_init__(self):
+        # one is built every control cycle: the validated values are written to the instance
+        # dict directly (what object.__setattr__ does for a frozen dataclass, ~2x faster here)
+        d = self.__dict__
         for name, size, nonneg in (
             ("effectiveness", 4, True),
             ("position_ref_m", 3, False),
@@ -138,15 +141,15 @@ class NmpcParameters:
             ("rate_ref_radps", 3, False),
             ("thrust_ref_n", 4, True),
         ):
-            object.__setattr__(self, name, _vec(name, getattr(self, name), size, nonneg))
+            d[name] = _vec(name, d[name], size, nonneg)
         for name in ("tilt_ref", "rate_penalty_gain"):
-            value = float(getattr(self, name))
+            value = float(d[name])
             if not math.isfinite(value) or value < 0:
                 raise ValueError(f"NmpcParameters.{name}: must be finite and >= 0, got {value}")
-            object.__setattr__(self, name, value)
+            d[name] = value
         if self.tilt_ref > 1.0:
             raise ValueError(f"NmpcParameters.tilt_ref: q1^2 + q2^2 is at most 1, got {self.tilt_ref}")
-        object.__setattr__(self, "_vector", self._pack())
+        d["_vector"] = self._pack()
 
     @classmethod
     def hover(cls, vehicle: Vehicle, controller: Controller, position_m=(0.0, 0.0, 0.0)) -> "NmpcParameters":
