@@ -178,8 +178,9 @@ static void complete_stage(const ftc_nmpc* s, double* v) {
     }
 }
 
-/* out = base + scale * delta, delta in the GMRES space; completes eliminated stages. */
-static void step_solution(const ftc_nmpc* s, const double* base, const double* delta, double scale, double* out) {
+/* out = base + scale * delta, delta in the GMRES space; completes eliminated stages.
+ * Flattened: complete_stage inlined, its sqrt/div of successive stages overlap. */
+FTC_FLATTEN static void step_solution(const ftc_nmpc* s, const double* base, const double* delta, double scale, double* out) {
     if (s->s.eliminate_dummy) {
         const double ubar = 0.5 * (s->s.thrust_max_n + s->s.thrust_min_n);
         const double half = 0.5 * (s->s.thrust_max_n - s->s.thrust_min_n);
@@ -187,9 +188,8 @@ static void step_solution(const ftc_nmpc* s, const double* base, const double* d
         for (int i = 0; i < s->n; ++i) {
             const double* b = base + i * NV;
             double* o = out + i * NV;
-            if (o != b) memcpy(o, b, sizeof(double) * NV);
-            for (int j = 0; j < NU; ++j) {
-                double d_old = o[j] - ubar, d_new = d_old + scale * delta[i * NU + j];
+            for (int j = 0; j < NU; ++j) { /* (u', mu) are all rewritten by complete_stage */
+                double d_old = b[j] - ubar, d_new = d_old + scale * delta[i * NU + j];
                 /* fraction to the boundary: an explicit step may close at most 90 % of the gap */
                 double lim = fabs(d_old) + 0.9 * (half - fabs(d_old));
                 if (damp && fabs(d_new) > lim) d_new = d_new > 0.0 ? lim : -lim;
