@@ -71,6 +71,7 @@ import dataclasses
 import logging
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -96,7 +97,7 @@ log = logging.getLogger(__name__)
 def _vec(name, value, size, nonneg=False):
     # plain Python on 3-4 numbers: several times cheaper than numpy, and this runs every cycle
     try:
-        vals = tuple(float(v) for v in value)
+        vals = tuple(map(float, value))
     except (TypeError, ValueError):
         raise ValueError(f"NmpcParameters.{name}: expected {size} numbers, got {value!r}") from None
     if len(vals) != size:
@@ -130,6 +131,9 @@ class NmpcParameters:
     rate_penalty_gain: float
 
     def __post_init__(self):
+        # one is built every control cycle: the validated values are written to the instance
+        # dict directly (what object.__setattr__ does for a frozen dataclass, ~2x faster here)
+        d = self.__dict__
         for name, size, nonneg in (
             ("effectiveness", 4, True),
             ("position_ref_m", 3, False),
@@ -137,15 +141,15 @@ class NmpcParameters:
             ("rate_ref_radps", 3, False),
             ("thrust_ref_n", 4, True),
         ):
-            object.__setattr__(self, name, _vec(name, getattr(self, name), size, nonneg))
+            d[name] = _vec(name, d[name], size, nonneg)
         for name in ("tilt_ref", "rate_penalty_gain"):
-            value = float(getattr(self, name))
+            value = float(d[name])
             if not math.isfinite(value) or value < 0:
                 raise ValueError(f"NmpcParameters.{name}: must be finite and >= 0, got {value}")
-            object.__setattr__(self, name, value)
+            d[name] = value
         if self.tilt_ref > 1.0:
             raise ValueError(f"NmpcParameters.tilt_ref: q1^2 + q2^2 is at most 1, got {self.tilt_ref}")
-        object.__setattr__(self, "_vector", self._pack())
+        d["_vector"] = self._pack()
 
     @classmethod
     def hover(cls, vehicle: Vehicle, controller: Controller, position_m=(0.0, 0.0, 0.0)) -> "NmpcParameters":
@@ -179,9 +183,11 @@ class NmpcParameters:
         return self._vector
 
 
-@dataclass(frozen=True, slots=True)
-class UpdateInfo:
-    """What the last reset/update did. Residual norms are of the KKT system at (t, x)."""
+class UpdateInfo(NamedTuple):
+    """What the last reset/update did. Residual norms are of the KKT system at (t, x).
+
+    Immutable; a NamedTuple rather than a frozen dataclass because one is built every
+    control update (0.6 us instead of 4 us here)."""
 
     time_s: float
     residual: float  # ||F||: H_v, state continuity and costate recursion together
@@ -217,14 +223,19 @@ class NmpcController:
         self._settings = solver_settings(solver, vehicle, controller.sampling_period_s)
         self._c = CgmresSolver(build.library, self._settings)
         self._n = solver.grid_points
+        # the shaper writes the stage rows straight into the solver's parameter buffer
         self._shaper = ReferenceShaper(
-            self._c.shape_function, self._n, solver.reference_bandwidth_radps, solver.parameter_time_constant_s
+            self._c.shape_function,
+            self._n,
+            solver.reference_bandwidth_radps,
+            solver.parameter_time_constant_s,
+            rows=self._c.params_buffer,
         )
         self._t0 = 0.0
         self._lo, self._hi = vehicle.thrust_min_n, vehicle.thrust_max_n
         self._params: NmpcParameters | None = None
         self._traj: np.ndarray | None = None
-        self._x = np.zeros(model.STATE_SIZE)
+        self._x = self._c.state_buffer  # the measured state, normalised, as the C solver reads it
         self.last: UpdateInfo | None = None
 
     @classmethod
@@ -275,21 +286,23 @@ class NmpcController:
         return rows
 
     def _state(self, x):
+        # plain Python on the 13 numbers: several numpy calls here cost ~15 us per cycle
         x = np.asarray(x, dtype=float)
         if x.shape != (model.STATE_SIZE,):
             raise ValueError(f"state must have {model.STATE_SIZE} elements, got shape {x.shape}")
-        if not np.all(np.isfinite(x)):
+        vals = x.tolist()
+        if not all(map(math.isfinite, vals)):
             return False
-        self._x[:] = x
-        qn = math.sqrt(float(self._x[9:13] @ self._x[9:13]))
+        q0, q1, q2, q3 = vals[9:13]
+        qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
         if qn > 0.0:
-            self._x[9:13] /= qn
-            return True
-        return False
+            vals[9:13] = (q0 / qn, q1 / qn, q2 / qn, q3 / qn)
+        self._x[:] = vals
+        return qn > 0.0
 
     def _finish(self, t, rc, finite_state) -> np.ndarray:
-        info = self._c.info
-        recovery = RECOVERY_TEXT.get(int(info[9]), "") if finite_state else ""
+        v = self._c.info.tolist()
+        recovery = RECOVERY_TEXT.get(int(v[9]), "") if finite_state else ""
         if recovery == "re-initialised":  # the C side restarted the horizon at (t, x)
             self._t0 = float(t)
         fallback = rc not in (0, -4) or not finite_state
@@ -309,10 +322,11 @@ class NmpcController:
                 self._c.reset(t, self._x, self._rows(rows, self._traj))
         else:
             u = self._c.thrust_n.copy()  # clipped to the bounds in C
-            if not np.isfinite(u).all():  # defensive: the C side already checks the solution
+            if not all(map(math.isfinite, u.tolist())):  # defensive: the C side already checks the solution
                 u = np.clip(np.asarray(self._params.thrust_ref_n), self._lo, self._hi)
                 fallback = True
-        v = info.tolist()
+        if fallback:  # the re-initialisation above rewrote the figures
+            v = self._c.info.tolist()
         self.last = UpdateInfo(
             float(t), v[0], v[1], v[2], v[3], v[4], int(v[5]), v[6], v[7], int(v[8]),
             STATUS_TEXT.get(rc, f"status {rc}") if finite_state else "state not finite",

@@ -73,23 +73,31 @@ static void fn_work(int k, long long int* sa, long long int* sr, long long int* 
     }
 }
 
+/* The hot evaluations pass their arguments in local arrays: once the generated function is
+ * inlined (one translation unit with it, see codegen.py; FTC_FLATTEN on the horizon
+ * recursions) its per-input null-pointer tests fold away. */
+#if defined(__GNUC__)
+#define FTC_FLATTEN __attribute__((flatten))
+#else
+#define FTC_FLATTEN
+#endif
 static void eval_f(ftc_nmpc* s, const double* x, const double* v, const double* p, double* xdot) {
-    s->arg[0] = x; s->arg[1] = v; s->arg[2] = p;
-    s->res[0] = xdot;
-    ftc_nmpc_f(s->arg, s->res, s->iw, s->w, 0);
+    const double* arg[3] = {x, v, p};
+    double* res[1] = {xdot};
+    ftc_nmpc_f(arg, res, s->iw, s->w, 0);
 }
 
 static void eval_hxu(ftc_nmpc* s, const double* x, const double* v, const double* lmd, const double* p, double* hx,
                      double* hv) {
-    s->arg[0] = x; s->arg[1] = v; s->arg[2] = lmd; s->arg[3] = p;
-    s->res[0] = hx; s->res[1] = hv;
-    ftc_nmpc_hxu(s->arg, s->res, s->iw, s->w, 0);
+    const double* arg[4] = {x, v, lmd, p};
+    double* res[2] = {hx, hv};
+    ftc_nmpc_hxu(arg, res, s->iw, s->w, 0);
 }
 
 static void eval_phix(ftc_nmpc* s, const double* x, const double* p, double* phix) {
-    s->arg[0] = x; s->arg[1] = p;
-    s->res[0] = phix;
-    ftc_nmpc_phix(s->arg, s->res, s->iw, s->w, 0);
+    const double* arg[2] = {x, p};
+    double* res[1] = {phix};
+    ftc_nmpc_phix(arg, res, s->iw, s->w, 0);
 }
 
 static void eval_hv0(ftc_nmpc* s, const double* x, const double* v, const double* p, double* hv, double* jac) {
@@ -162,16 +170,17 @@ static void complete_stage(const ftc_nmpc* s, double* v) {
     const double dmax = half * (1.0 - 1e-9);
     for (int j = 0; j < NU; ++j) {
         double d = v[j] - ubar;
-        if (!(d < dmax)) d = d > 0.0 || d != d ? dmax : d;  /* also maps NaN to the bound */
-        if (d < -dmax) d = -dmax;
+        d = d < dmax ? d : dmax; /* also maps NaN to the bound; branch-free, so it vectorises */
+        d = d > -dmax ? d : -dmax;
         v[j] = ubar + d;
         v[NU + j] = sqrt(half * half - d * d);
         v[2 * NU + j] = r_dummy[j] / (2.0 * v[NU + j]);
     }
 }
 
-/* out = base + scale * delta, delta in the GMRES space; completes eliminated stages. */
-static void step_solution(const ftc_nmpc* s, const double* base, const double* delta, double scale, double* out) {
+/* out = base + scale * delta, delta in the GMRES space; completes eliminated stages.
+ * Flattened: complete_stage inlined, its sqrt/div of successive stages overlap. */
+FTC_FLATTEN static void step_solution(const ftc_nmpc* s, const double* base, const double* delta, double scale, double* out) {
     if (s->s.eliminate_dummy) {
         const double ubar = 0.5 * (s->s.thrust_max_n + s->s.thrust_min_n);
         const double half = 0.5 * (s->s.thrust_max_n - s->s.thrust_min_n);
@@ -179,9 +188,8 @@ static void step_solution(const ftc_nmpc* s, const double* base, const double* d
         for (int i = 0; i < s->n; ++i) {
             const double* b = base + i * NV;
             double* o = out + i * NV;
-            if (o != b) memcpy(o, b, sizeof(double) * NV);
-            for (int j = 0; j < NU; ++j) {
-                double d_old = o[j] - ubar, d_new = d_old + scale * delta[i * NU + j];
+            for (int j = 0; j < NU; ++j) { /* (u', mu) are all rewritten by complete_stage */
+                double d_old = b[j] - ubar, d_new = d_old + scale * delta[i * NU + j];
                 /* fraction to the boundary: an explicit step may close at most 90 % of the gap */
                 double lim = fabs(d_old) + 0.9 * (half - fabs(d_old));
                 if (damp && fabs(d_new) > lim) d_new = d_new > 0.0 ? lim : -lim;
@@ -207,7 +215,7 @@ static void gather(const ftc_nmpc* s, const double* full, double* g) {
 /* ------------------------------------------------------------------ recursions */
 
 /* Residuals of the current (U, X, L) at horizon T, state x0, parameters P. */
-static void residual(ftc_nmpc* s, double T, const double* x0, const double* P, const double* U, const double* X,
+FTC_FLATTEN static void residual(ftc_nmpc* s, double T, const double* x0, const double* P, const double* U, const double* X,
                      const double* L, double* Fu, double* Fx, double* Fl) {
     const int n = s->n;
     const double dtau = T / n;
@@ -225,7 +233,7 @@ static void residual(ftc_nmpc* s, double T, const double* x0, const double* P, c
 }
 
 /* States and costates that give residuals rx, rl (NULL: zero) for inputs U, and F_u there. */
-static void rollout(ftc_nmpc* s, double T, const double* x0, const double* P, const double* U, const double* rx,
+FTC_FLATTEN static void rollout(ftc_nmpc* s, double T, const double* x0, const double* P, const double* U, const double* rx,
                     const double* rl, double* X, double* L, double* Fu) {
     const int n = s->n;
     const double dtau = T / n;
