@@ -79,7 +79,7 @@ from companion import model
 from companion.config import Controller, Solver, Vehicle, load_controller, load_solver, load_vehicle
 
 from .codegen import Build, BuildError, CompilerNotFoundError, build_solver_library
-from .problem import PARAMETER_SIZE, STAGE_SIZE
+from .problem import STAGE_SIZE
 from .reference import ReferenceShaper
 from .solver import INFO_FIELDS, RECOVERY_TEXT, STATUS_TEXT, CgmresSolver, solver_settings
 
