@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import subprocess
 import sys
 import tempfile
@@ -33,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_bridge.link import free_udp_port
 from companion.app import AppSettings, CompanionApp, load_factory
 from companion.config import load_vehicle
 
@@ -66,10 +66,6 @@ def _ftc_factory(variant: str):
     return factory
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _scenario(folder: Path, seconds: float, noise: bool) -> Path:
@@ -86,7 +82,7 @@ def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int 
     """Fly ``seconds`` of real time with the controller from ``factory``; returns figures."""
     vehicle = load_vehicle()
     controller = factory(vehicle)  # before the autopilot's clock starts: building may take a while
-    port = _free_udp_port()
+    port = free_udp_port()
     summary_path = folder / f"{label}_autopilot.json"
     autopilot = subprocess.Popen(
         [sys.executable, "-m", "sim", "run", "--realtime", "--scenario", str(_scenario(folder, seconds, noise)),

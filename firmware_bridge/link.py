@@ -22,6 +22,7 @@ MAVProxy and QGroundControl telemetry logs that pymavlink's ``mavlogdump.py`` re
 from __future__ import annotations
 
 import logging
+import socket
 import struct
 import time
 from collections.abc import Callable, Mapping
@@ -32,6 +33,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 __all__ = [
+    "free_udp_port",
     "LinkError",
     "Endpoint",
     "parse_url",
@@ -403,3 +405,10 @@ class MavlinkLink:
     def pending_requests(self) -> tuple[int, ...]:
         """Message ids whose interval request has not been acknowledged yet."""
         return tuple(self._pending)
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port on ``host`` that nothing is bound to right now (for loopback SITL and tests)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]

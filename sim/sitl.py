@@ -15,7 +15,6 @@ Nothing but MAVLink crosses between the two processes during the flight.
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import time
@@ -25,20 +24,16 @@ import numpy as np
 
 from companion.diagnosis import FaultEvent
 from companion.ftc import FaultTolerantController
+from firmware_bridge.link import free_udp_port
 
 from .metrics import diagnosis_table, run_metrics, summary_table
 from .plots import plot_run
 from .runner import Run
 from .scenario import load_scenario
 
-__all__ = ["fly_sitl", "free_udp_port"]
+__all__ = ["fly_sitl"]
 
 
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that nothing is bound to right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _merge(scenario, variant, truth_path: Path, cycles_path: Path) -> Run:

@@ -15,7 +15,6 @@ import io
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -31,7 +30,7 @@ from companion.config import load_vehicle
 from companion.measurements import AttitudeSample, ImuSample, PositionSample
 from companion.rotations import rotation_matrix
 from firmware_bridge import telemetry
-from firmware_bridge.link import MavlinkLink, px4_custom_mode
+from firmware_bridge.link import MavlinkLink, px4_custom_mode, free_udp_port
 from firmware_bridge.logs import read_tlog
 from firmware_bridge.motors import ThrustModel, actuator_message, decode_actuator_message
 from sim.autopilot import AutopilotCore, AutopilotSettings, FailsafeSettings
@@ -84,10 +83,6 @@ def make_hover_controller(vehicle):
 
 
 # ----------------------------------------------------------------------------- helpers
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def write_scenario(folder: Path, duration_s=2.0, noise=True, faults="[]", z=1.0) -> Path:

@@ -17,7 +17,7 @@ from companion.config import load_vehicle
 from companion.measurements import AttitudeSample, ImuSample, PositionSample
 from companion.rotations import quaternion_from_euler, rotation_matrix
 from firmware_bridge import frames, telemetry
-from firmware_bridge.link import LinkError, MavlinkLink, PeerState, parse_url, px4_custom_mode
+from firmware_bridge.link import LinkError, MavlinkLink, PeerState, parse_url, px4_custom_mode, free_udp_port
 from firmware_bridge.motors import MotorCommandError, ThrustModel, actuator_message, decode_actuator_message
 from firmware_bridge.scheduling import set_realtime_priority
 
@@ -26,10 +26,6 @@ G = VEHICLE.gravity_mps2
 F32 = 1e-6  # MAVLink carries float32: relative round-off ~6e-8, absolute tolerance for O(1) values
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wire(msg, system=1, component=1):
