@@ -32,9 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_bridge.link import free_udp_port
 from companion.app import AppSettings, CompanionApp, load_factory
 from companion.config import load_vehicle
+from firmware_bridge.link import free_udp_port
 
 TARGET_MEDIAN_MS = 1.0
 TARGET_P99_MS = 2.5
