@@ -189,8 +189,8 @@ VEHICLE = load_vehicle()
 def fly(ctrl, x0, duration_s, params_at, faults=(), timed=False, on_update=None):
     """Closed loop with ``sim.plant.Plant``; returns per-update arrays."""
     plant = Plant(ctrl.vehicle, rate_hz=1000.0, faults=faults)
-    plant.reset(x0)
-    u = ctrl.reset(plant.state, 0.0, params_at(0.0))
+    plant.reset(0.0, x0)
+    u = ctrl.reset(0.0, plant.state, params_at(0.0))
     n = int(round(duration_s / PERIOD_S))
     out = {k: np.zeros(n) for k in ("t", "us", "residual", "constraint", "gmres", "fallback")}
     out["x"] = np.zeros((n, 13))

@@ -1,6 +1,6 @@
 """Wall time of the paper's 20 s Fig. 4 scenario in one process (target: >= 10x real time).
 
-    python benchmarks/scenario.py [--scenario fig4] [--controller proposed]
+    python benchmarks/scenario.py [--scenario fig4] [--variant proposed]
 
 Baseline measured in the same run: the same loop with the plant and sensors only (a
 constant hover command instead of the controller), i.e. the simulator's own share.
@@ -25,7 +25,7 @@ from sim.sensors import SensorModel
 
 def plant_only_seconds(scenario) -> float:
     plant = Plant(scenario.vehicle, scenario.plant.rate_hz, 0.0, ())
-    plant.reset(scenario.initial_state)
+    plant.reset(0.0, scenario.initial_state)
     sensors = SensorModel(scenario.sensors, scenario.seed)
     u = np.full(4, scenario.vehicle.hover_thrust_n)
     dt = scenario.control_period_s
@@ -40,11 +40,11 @@ def plant_only_seconds(scenario) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenario", default="fig4")
-    parser.add_argument("--controller", choices=VARIANTS, default="proposed")
+    parser.add_argument("--variant", choices=VARIANTS, default="proposed")
     parser.add_argument("--repeats", type=int, default=2, help="runs; the fastest counts")
     args = parser.parse_args()
     scenario = load_scenario(args.scenario)
-    controller = FaultTolerantController.build(args.controller, vehicle=scenario.vehicle, progress=False)
+    controller = FaultTolerantController.build(args.variant, vehicle=scenario.vehicle, progress=False)
     walls = []
     for _ in range(args.repeats):
         start = time.perf_counter()
@@ -57,7 +57,7 @@ def main() -> None:
     per_cycle_us = wall / cycles * 1e6
     rows = [
         ("scenario", f"{scenario.name} ({scenario.duration_s:.0f} s simulated, {cycles} cycles)"),
-        ("controller", args.controller),
+        ("controller", args.variant),
         ("wall time, full loop", f"{wall:.2f} s"),
         ("real-time factor", f"{scenario.duration_s / wall:.1f}x (target >= 10x)"),
         ("per control cycle", f"{per_cycle_us:.0f} us"),
@@ -71,7 +71,7 @@ def main() -> None:
         print(f"{k:<{width}}  {v}")
     print(json.dumps({
         "scenario": scenario.name,
-        "controller": args.controller,
+        "controller": args.variant,
         "wall_s": round(wall, 3),
         "realtime_factor": round(scenario.duration_s / wall, 2),
         "cycle_mean_us": round(per_cycle_us, 1),

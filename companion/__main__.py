@@ -232,7 +232,7 @@ def add_replay(sub) -> None:
                        description="Writes DIR/replay.csv and DIR/replay.png; prints a summary.")
     p.add_argument("log", type=Path, help=".tlog (MAVLink) or .ulg (PX4) file")
     p.add_argument("--out", type=Path, default=Path("out/replay"))
-    p.add_argument("--config", type=Path, default=None, help="vehicle YAML of the logged vehicle (default Clover 4.2)")
+    _add_vehicle_option(p)
     p.add_argument("--nmpc", action="store_true", help="also compute the commands the NMPC would have sent")
     p.set_defaults(handler=run_replay)
 
@@ -244,7 +244,7 @@ def run_replay(args) -> int:
     from .replay import replay, write_outputs
 
     try:
-        result = replay(args.log, load_vehicle(args.config), with_nmpc=args.nmpc)
+        result = replay(args.log, load_vehicle(args.vehicle), with_nmpc=args.nmpc)
     except LogError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -392,7 +392,7 @@ def load_factory(spec: str) -> ControllerFactory:
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``python -m companion run`` (added by companion/__main__.py)."""
     parser.add_argument("--connect", default=DEFAULT_COMPANION_URL, help=f"link URL (default {DEFAULT_COMPANION_URL}); udpin:/udpout:/tcp:/tcpin:HOST:PORT or serial:DEVICE[:BAUD]")
-    parser.add_argument("--config", type=Path, default=None, help="vehicle YAML (default: the packaged Clover 4.2)")
+    parser.add_argument("--vehicle", metavar="YAML", type=Path, default=None, help="vehicle configuration file (default: the packaged Clover 4.2)")
     parser.add_argument("--controller", default=DEFAULT_CONTROLLER_FACTORY,
                         help=f"controller factory 'module:callable' taking the Vehicle (default {DEFAULT_CONTROLLER_FACTORY})")
     parser.add_argument("--log-dir", type=Path, default=DEFAULT_LOG_DIR,
@@ -417,7 +417,7 @@ def tlog_path(args: argparse.Namespace, now_s: float | None = None) -> Path | No
 
 def run_from_args(args: argparse.Namespace, factory: ControllerFactory | None = None) -> int:
     """Run the companion from parsed :func:`add_run_arguments` options; returns the exit code."""
-    vehicle = load_vehicle(args.config)
+    vehicle = load_vehicle(args.vehicle)
     if factory is None:
         if not args.controller:
             raise SystemExit("no controller: pass --controller module:callable")

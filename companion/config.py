@@ -31,9 +31,9 @@ __all__ = [
     "Vehicle",
     "CostWeights",
     "RatePenalty",
-    "Diagnosis",
-    "Controller",
-    "Solver",
+    "DiagnosisSettings",
+    "ControllerSettings",
+    "SolverSettings",
     "load_vehicle",
     "load_controller",
     "load_solver",
@@ -201,7 +201,7 @@ class RatePenalty:
 
 
 @dataclass(frozen=True)
-class Diagnosis:
+class DiagnosisSettings:
     """Thrust estimation and fault-event settings (Sec. III-B)."""
 
     filter_cutoff_hz: float  # low-pass on specific force and angular acceleration (Fig. 2 LPF)
@@ -232,20 +232,20 @@ class Diagnosis:
 
 
 @dataclass(frozen=True)
-class Controller:
+class ControllerSettings:
     """The fault-tolerant controller: sampling period, cost weights, penalty, diagnosis."""
 
     sampling_period_s: float
     weights: CostWeights
     rate_penalty: RatePenalty
-    diagnosis: Diagnosis
+    diagnosis: DiagnosisSettings
 
     def _check(self, err):
         _positive(err, "sampling_period_s", self.sampling_period_s)
 
 
 @dataclass(frozen=True)
-class Solver:
+class SolverSettings:
     """C/GMRES settings (Table III) and the numerical safeguards of this implementation."""
 
     horizon_final_s: float  # T_f
@@ -300,13 +300,13 @@ class Solver:
 
 # --------------------------------------------------------------------------- loading
 
-_SCHEMAS = {"vehicle": (Vehicle, 1), "controller": (Controller, 1), "nmpc_solver": (Solver, 1)}
+_SCHEMAS = {"vehicle": (Vehicle, 1), "controller": (ControllerSettings, 1), "nmpc_solver": (SolverSettings, 1)}
 _DEFAULT_FILES = {"vehicle": "clover42.yaml", "controller": "controller.yaml", "nmpc_solver": "solver.yaml"}
 
 
 def default_path(schema: str) -> Path:
     """Path of the packaged default file for ``schema`` ('vehicle', 'controller', 'nmpc_solver')."""
-    return Path(str(resources.files("companion") / "config" / _DEFAULT_FILES[schema]))
+    return Path(str(resources.files("companion") / "defaults" / _DEFAULT_FILES[schema]))
 
 
 def load_vehicle(path: str | Path | None = None) -> Vehicle:
@@ -314,12 +314,12 @@ def load_vehicle(path: str | Path | None = None) -> Vehicle:
     return _load(path, "vehicle")
 
 
-def load_controller(path: str | Path | None = None) -> Controller:
+def load_controller(path: str | Path | None = None) -> ControllerSettings:
     """Load and validate a controller file; the paper's Table II weights when ``path`` is None."""
     return _load(path, "controller")
 
 
-def load_solver(path: str | Path | None = None) -> Solver:
+def load_solver(path: str | Path | None = None) -> SolverSettings:
     """Load and validate an NMPC solver file; the paper's Table III when ``path`` is None."""
     return _load(path, "nmpc_solver")
 

@@ -47,7 +47,7 @@ import numpy as np
 
 from firmware_bridge.samples import ImuSample, check_finite
 
-from .config import Diagnosis, Vehicle
+from .config import DiagnosisSettings, Vehicle
 
 __all__ = ["FaultEvent", "ThrustEstimator", "FaultDiagnosis"]
 
@@ -105,7 +105,7 @@ class _LowPass:
 class FaultDiagnosis:
     """Online effectiveness m_hat (>= 0, may exceed 1) and fault events, one update per IMU sample."""
 
-    def __init__(self, vehicle: Vehicle, settings: Diagnosis):
+    def __init__(self, vehicle: Vehicle, settings: DiagnosisSettings):
         self.vehicle = vehicle
         self.settings = settings
         self._estimator = ThrustEstimator(vehicle)

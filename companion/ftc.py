@@ -33,7 +33,7 @@ import numpy as np
 from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample, check_finite
 
 from . import model
-from .config import Controller, Solver, Vehicle, load_controller, load_solver, load_vehicle
+from .config import ControllerSettings, SolverSettings, Vehicle, load_controller, load_solver, load_vehicle
 from .diagnosis import FaultDiagnosis
 from .equilibrium import Reference, ReferenceTable, load_table
 from .nmpc import NmpcController, NmpcParameters
@@ -58,7 +58,7 @@ class CycleRecord:
     solve_time_s: float
 
 
-def rate_penalty_gain(settings: Controller, variant: str = "proposed") -> float:
+def rate_penalty_gain(settings: ControllerSettings, variant: str = "proposed") -> float:
     """gamma of eq. (11) for ``variant``: the configured gain, 0 when disabled or for ``no-des-no-penalty``."""
     penalty = settings.rate_penalty
     return penalty.gain if penalty.enabled and variant != "no-des-no-penalty" else 0.0
@@ -108,7 +108,7 @@ class FaultTolerantController:
         self.table = table
         self.variant = variant
         self.vehicle: Vehicle = nmpc.vehicle
-        self.settings: Controller = nmpc.controller
+        self.settings: ControllerSettings = nmpc.controller
         self.diagnosis = FaultDiagnosis(self.vehicle, self.settings.diagnosis)
         self._gain = rate_penalty_gain(self.settings, variant)
         self._hover = NmpcParameters.hover(self.vehicle, self.settings).replace(rate_penalty_gain=self._gain)
@@ -126,8 +126,8 @@ class FaultTolerantController:
         cls,
         variant: str = "proposed",
         vehicle: Vehicle | None = None,
-        controller: Controller | None = None,
-        solver: Solver | None = None,
+        controller: ControllerSettings | None = None,
+        solver: SolverSettings | None = None,
         progress: bool = True,
     ) -> FaultTolerantController:
         """Compile (or load) the NMPC and load (or build) the equilibrium table for the vehicle."""
@@ -174,7 +174,7 @@ class FaultTolerantController:
         params, class_letter = self._parameters(m_hat)
         start = time.perf_counter()
         if self._needs_reset:
-            u = self.nmpc.reset(x, t, params)
+            u = self.nmpc.reset(t, x, params)
             self._needs_reset = False
         else:
             u = self.nmpc.update(t, x, params)

@@ -1,6 +1,6 @@
 """Replay a recorded flight through the pipeline: diagnosis, equilibrium lookup, optional NMPC.
 
-    python -m companion replay LOG --out DIR [--config VEHICLE.yaml] [--nmpc]
+    python -m companion replay LOG --out DIR [--vehicle VEHICLE.yaml] [--nmpc]
 
 The log (.tlog of the companion or autopilot, or a PX4 .ulg) is read by
 :mod:`firmware_bridge.logs` into the same typed samples the companion receives live.
@@ -29,7 +29,7 @@ from firmware_bridge.logs import FlightLog, MotorCommandSample, read_log
 from firmware_bridge.motors import ThrustModel
 from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample
 
-from .config import Controller, Vehicle, load_controller
+from .config import ControllerSettings, Vehicle, load_controller
 from .diagnosis import FaultDiagnosis
 from .equilibrium import load_table
 from .ftc import equilibrium_parameters, rate_penalty_gain
@@ -60,7 +60,7 @@ class ReplayResult:
     fault_events: tuple
 
 
-def replay(log_path, vehicle: Vehicle, controller: Controller | None = None, with_nmpc: bool = False) -> ReplayResult:
+def replay(log_path, vehicle: Vehicle, controller: ControllerSettings | None = None, with_nmpc: bool = False) -> ReplayResult:
     """Run the pipeline over the log at ``log_path`` (see the module docstring)."""
     log = read_log(log_path)
     controller = controller or load_controller()
@@ -101,7 +101,7 @@ def replay(log_path, vehicle: Vehicle, controller: Controller | None = None, wit
                     m_hat, ref, tuple(position.position_m), (0.0, 0.0, 0.0), gain, diagnosis.mass_kg
                 )
                 if not engaged:
-                    u_nmpc = nmpc.reset(x, sample.time_s, params)
+                    u_nmpc = nmpc.reset(sample.time_s, x, params)
                     engaged = True
                 else:
                     u_nmpc = nmpc.update(sample.time_s, x, params)

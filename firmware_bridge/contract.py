@@ -4,7 +4,7 @@ Both ends read it: the companion (:mod:`companion.app`) and the mock autopilot
 (:mod:`sim.autopilot`); ``docs/mavlink-contract.md`` describes it in full. It holds the
 identities, the default endpoints, the message set, the stream rates and PX4's mode
 numbers. The control period is not part of it: both ends take it from the controller
-settings (``companion/config/controller.yaml``, ``sampling_period_s``) and the scenario,
+settings (``companion/defaults/controller.yaml``, ``sampling_period_s``) and the scenario,
 and the IMU rate below is one sample per 5 ms period of those settings.
 """
 

@@ -1,6 +1,6 @@
 """Command line of the simulator.
 
-    python -m sim scenario FILE --controller proposed|no-des|no-des-no-penalty --out DIR [--compare]
+    python -m sim scenario FILE --variant proposed|no-des|no-des-no-penalty --out DIR [--compare]
     python -m sim run --scenario FILE [--lockstep | --realtime]      (the mock autopilot, over MAVLink)
 """
 
@@ -55,7 +55,7 @@ def fly(scenario, variant: str, out: Path, progress: bool = True):
 def cmd_scenario(args) -> int:
     scenario = load_scenario(args.file)
     args.out.mkdir(parents=True, exist_ok=True)
-    variants = list(VARIANTS) if args.compare else [args.controller]
+    variants = list(VARIANTS) if args.compare else [args.variant]
     runs, metrics = [], []
     for variant in variants:
         run, m = fly(scenario, variant, args.out, progress=not args.quiet)
@@ -76,7 +76,7 @@ def cmd_scenario(args) -> int:
 def cmd_sitl(args) -> int:
     from .sitl import fly_sitl
 
-    metrics = fly_sitl(args.scenario, args.out, args.controller, args.port)
+    metrics = fly_sitl(args.scenario, args.out, args.variant, args.port)
     return 1 if metrics["diverged"] else 0
 
 
@@ -86,14 +86,14 @@ def main(argv=None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("scenario", help="fly a scenario in one process (plant + controller)")
     p.add_argument("file", help="scenario YAML file or packaged name (fig4, fig4_noisy, ...)")
-    p.add_argument("--controller", choices=VARIANTS, default="proposed")
+    p.add_argument("--variant", choices=VARIANTS, default="proposed", help="fault-tolerant controller variant")
     p.add_argument("--compare", action="store_true", help="fly all three controllers; adds Fig. 5 and Table IV")
     p.add_argument("--out", type=Path, default=Path("out/scenario"))
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_scenario)
     p = sub.add_parser("sitl", help="the main job: mock autopilot + companion as two processes over MAVLink (lockstep)")
     p.add_argument("scenario", nargs="?", default="fig4", help="scenario YAML file or packaged name (default fig4)")
-    p.add_argument("--controller", choices=VARIANTS, default="proposed")
+    p.add_argument("--variant", choices=VARIANTS, default="proposed", help="fault-tolerant controller variant")
     p.add_argument("--out", type=Path, default=Path("out/sitl"))
     p.add_argument("--port", type=int, default=None, help="UDP port on 127.0.0.1 (default: a free one)")
     p.set_defaults(func=cmd_sitl)

@@ -135,7 +135,7 @@ class AutopilotCore:
             self.vehicle, rate_hz=scenario.plant.rate_hz,
             motor_time_constant_s=self.vehicle.motor_time_constant_s, faults=scenario.faults,
         )
-        self.plant.reset(scenario.initial_state, 0.0)
+        self.plant.reset(0.0, scenario.initial_state)
         self.sensors = SensorModel(scenario.sensors, seed=scenario.seed)
         self.history = []  # (time_s, true state, true effectiveness, applied thrust N) after each engaged step
         self.armed = False
@@ -326,7 +326,7 @@ class AutopilotCore:
     def warm_up(self) -> None:
         """Make the plant load (or build) its integrator now rather than at the first engaged period."""
         self.plant.step(self._hover, self.period_s)
-        self.plant.reset(self.scenario.initial_state, 0.0)
+        self.plant.reset(0.0, self.scenario.initial_state)
 
     def applied_thrust_n(self) -> np.ndarray:
         """Motor thrusts (N) the autopilot applies now; runs the offboard-loss failsafe."""
@@ -360,7 +360,7 @@ class AutopilotCore:
         thrust = self.applied_thrust_n()
         if self.engaged_at_s is None:
             # on the launch stand: the scenario clock runs, the vehicle does not move
-            self.plant.reset(self.scenario.initial_state, self.time_s + self.period_s)
+            self.plant.reset(self.time_s + self.period_s, self.scenario.initial_state)
             return
         self.plant.step(thrust, self.period_s)
         x = self.plant.state

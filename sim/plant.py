@@ -69,11 +69,11 @@ class Plant:
         self.motor_time_constant_s = float(motor_time_constant_s)
         self.faults = tuple(sorted(faults, key=lambda f: f.time_s))
         self._steppers = {}  # n sub-steps -> compiled n chained RK4 steps, built on first step
-        self.reset(model.hover_state())
+        self.reset(0.0, model.hover_state())
 
     # ------------------------------------------------------------------ state
-    def reset(self, x0, t0: float = 0.0) -> None:
-        """Start from state ``x0`` (13) at time ``t0``; motors at hover thrust."""
+    def reset(self, t0: float, x0) -> None:
+        """Start at time ``t0`` (s) from state ``x0`` (13); motors at hover thrust."""
         x0 = np.array(x0, dtype=float)
         if x0.shape != (model.STATE_SIZE,) or not np.all(np.isfinite(x0)):
             raise ValueError(f"initial state must be 13 finite numbers, got {x0}")

@@ -69,7 +69,7 @@ def run_scenario(scenario: Scenario, controller, progress=None) -> Run:
     steps = int(round(scenario.duration_s / dt))
     flying = scenario.plant_vehicle
     plant = Plant(flying, scenario.plant.rate_hz, flying.motor_time_constant_s, scenario.faults)
-    plant.reset(scenario.initial_state)
+    plant.reset(0.0, scenario.initial_state)
     sensors = SensorModel(scenario.sensors, scenario.seed)
     target = scenario.initial_state[model.POSITION].copy()
     controller.engage(target)

@@ -94,7 +94,7 @@ def fly_sitl(scenario_name: str, out: Path, variant: str = "proposed", port: int
     # the companion flies the scenario's vehicle (with its overrides) as a user would: from a file
     vehicle_file = out / "vehicle.yaml"
     vehicle_file.write_text(vehicle_yaml(scenario.vehicle))
-    vehicle_args = ["--config", str(vehicle_file)]
+    vehicle_args = ["--vehicle", str(vehicle_file)]
     companion_cmd = [
         sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{port}",
         "--tlog", str(files["companion.tlog"]), "--record", str(files["companion_cycles.npz"]),

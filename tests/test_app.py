@@ -44,7 +44,7 @@ def test_slow_position_stream_does_not_destabilise_the_controller():
 
     sc = load_scenario("single_fault")
     plant = Plant(sc.vehicle, faults=sc.faults)
-    plant.reset(sc.initial_state)
+    plant.reset(0.0, sc.initial_state)
     sensors = SensorModel(dataclasses.replace(sc.sensors, enabled=False))
     ctrl = FaultTolerantController.build("proposed", vehicle=sc.vehicle, progress=False)
     ctrl.engage(sc.initial_state[:3])

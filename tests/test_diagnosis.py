@@ -35,7 +35,7 @@ DIFFERENCING_TOL = 1e-4
 def _open_loop(faults, command, seconds, imu_period_s=0.005):
     """Feed the diagnosis noise-free IMU samples of a plant held at constant commands."""
     plant = Plant(VEHICLE, faults=faults)
-    plant.reset(model.hover_state((0, 0, 1)))
+    plant.reset(0.0, model.hover_state((0, 0, 1)))
     diag = FaultDiagnosis(VEHICLE, SETTINGS)
     history = []
     for k in range(int(round(seconds / imu_period_s)) + 1):
@@ -97,7 +97,7 @@ def test_short_departures_below_the_confirmation_time_raise_no_event():
     diag = FaultDiagnosis(VEHICLE, settings)
     command = np.full(4, VEHICLE.hover_thrust_n)
     plant = Plant(VEHICLE, faults=(Fault(0.1, 1, 0.5),))
-    plant.reset(model.hover_state())
+    plant.reset(0.0, model.hover_state())
     for k in range(100):
         diag.update(ImuSample(k * 0.005, plant.specific_force_mps2, plant.state[model.RATE]), command)
         plant.step(command, 0.005)

@@ -34,7 +34,7 @@ def test_compiled_plant_step_equals_numpy_rk4():
     rng = np.random.default_rng(1)
     plant = Plant(VEHICLE, rate_hz=1000.0)
     x, u = random_state(rng), rng.uniform(1, 5, 4)
-    plant.reset(x)
+    plant.reset(0.0, x)
     got = plant.step(u, 0.005)
     want = x.copy()
     for _ in range(5):
@@ -46,7 +46,7 @@ def test_compiled_plant_step_equals_numpy_rk4():
 def test_hover_thrust_mg_over_4_holds_a_level_hover_still():
     plant = Plant(VEHICLE)
     x0 = model.hover_state((0.0, 0.0, 1.0))
-    plant.reset(x0)
+    plant.reset(0.0, x0)
     u = np.full(4, VEHICLE.mass_kg * VEHICLE.gravity_mps2 / 4)
     assert VEHICLE.hover_thrust_n == pytest.approx(0.817 * 9.81 / 4, rel=1e-15)
     for _ in range(1000):  # 5 s
@@ -91,7 +91,7 @@ def test_torque_free_tumble_conserves_inertial_angular_momentum_and_energy():
     plant = Plant(vehicle, rate_hz=2000.0)
     x0 = model.hover_state()
     x0[model.RATE] = [3.0, -2.0, 4.0]  # a tumble about no principal axis: gyroscopic terms matter
-    plant.reset(x0)
+    plant.reset(0.0, x0)
     u = np.full(4, 2.0)  # equal thrusts: zero net torque for quad-X
 
     def momentum(x):
@@ -123,7 +123,7 @@ def test_free_yaw_spin_decays_exponentially_with_drag():
     plant = Plant(VEHICLE)
     x0 = model.hover_state()
     x0[8] = 5.0
-    plant.reset(x0)
+    plant.reset(0.0, x0)
     for _ in range(400):  # 2 s
         plant.step(np.full(4, 1.0), 0.005)
     expected = 5.0 * np.exp(-VEHICLE.rotational_drag_nms.z / VEHICLE.inertia_kgm2.zz * 2.0)
@@ -135,7 +135,7 @@ def test_quaternion_norm_stays_one_and_rk4_drift_is_tiny():
     plant = Plant(_drag_free(), rate_hz=1000.0)
     x0 = model.hover_state()
     x0[model.RATE] = [2.0, -3.0, 4.0]
-    plant.reset(x0)
+    plant.reset(0.0, x0)
     for _ in range(12000):  # 60 s of tumbling
         plant.step(np.full(4, 2.0), 0.005)
     assert abs(np.linalg.norm(plant.state[model.QUATERNION]) - 1.0) < 1e-14

@@ -72,7 +72,7 @@ def test_compiled_residual_agrees_with_symbolic(nmpc, vehicle, controller_config
     x0, _, _, p = _random_point(vehicle)
     params = np.tile(p, (n + 1, 1))
     params[n, 4] += 0.05  # a distinct terminal row: the compiled code must use it for phi_x
-    nmpc.reset(model.hover_state(), 0.0, NmpcParameters.hover(vehicle, controller_config))
+    nmpc.reset(0.0, model.hover_state(), NmpcParameters.hover(vehicle, controller_config))
     U = np.column_stack([RNG.uniform(1, 9, (n, 4)), RNG.uniform(0.5, 4, (n, 4)), RNG.uniform(0, 1, (n, 4))])
     X = x0 + RNG.normal(0, 0.01, (n, 13))
     L = RNG.normal(0, 10, (n, 13))
@@ -103,8 +103,8 @@ def _fly(ctrl, vehicle, x0, duration_s, params, period_s=0.005):
     from sim.plant import Plant
 
     plant = Plant(vehicle, rate_hz=1000.0)
-    plant.reset(x0)
-    u = ctrl.reset(plant.state, 0.0, params)
+    plant.reset(0.0, x0)
+    u = ctrl.reset(0.0, plant.state, params)
     log = []
     for _ in range(int(round(duration_s / period_s))):
         assert np.all(np.isfinite(u)) and np.all(u >= vehicle.thrust_min_n) and np.all(u <= vehicle.thrust_max_n)
@@ -133,7 +133,7 @@ def test_continuation_agrees_with_a_direct_solve_by_ipopt(nmpc, vehicle, control
     params = NmpcParameters.hover(vehicle, controller_config).replace(effectiveness=(0.8, 1.0, 1.0, 1.0))
     x = model.hover_state((0.01, -0.01, 0.005))
     x[9:13] = quaternion_from_euler(0.02, -0.01, 0.0)
-    nmpc.reset(x, 0.0, params)
+    nmpc.reset(0.0, x, params)
     t = 0.0
     for _ in range(400):  # 2 s of continuation at a frozen state: T -> 0.98 T_f, F -> 0
         t += 0.005
@@ -168,7 +168,7 @@ def test_commands_are_finite_and_within_bounds_far_from_hover(nmpc, vehicle, con
     x = model.hover_state((1.0, -1.0, 2.0))
     x[6:9] = (6.0, -6.0, 3.0)
     x[9:13] = quaternion_from_euler(0.8, -0.6, 1.0)
-    u = nmpc.reset(x, 0.0, params)
+    u = nmpc.reset(0.0, x, params)
     t = 0.0
     for _ in range(40):
         assert np.all(np.isfinite(u)) and np.all(u >= vehicle.thrust_min_n) and np.all(u <= vehicle.thrust_max_n)
@@ -184,7 +184,7 @@ def test_commands_are_finite_and_within_bounds_far_from_hover(nmpc, vehicle, con
 def test_parameter_changes_do_not_rebuild_and_are_validated(nmpc, vehicle, controller_config):
     params = NmpcParameters.hover(vehicle, controller_config)
     x = model.hover_state()
-    nmpc.reset(x, 0.0, params)
+    nmpc.reset(0.0, x, params)
     library = nmpc.build_info.library
     u = nmpc.update(0.005, x, params.replace(effectiveness=(0.6, 1, 1, 1), rate_penalty_gain=0.0))
     assert np.all(np.isfinite(u)) and nmpc.build_info.library == library
@@ -225,7 +225,7 @@ def test_position_reference_enters_as_a_critically_damped_filter(nmpc, vehicle, 
     """r(t) = p + (r0 - p)(1 + w t) e^{-w t} from a start at rest 0.2 m from the command."""
     params = NmpcParameters.hover(vehicle, controller_config)
     x = model.hover_state((0.2, -0.1, 0.3))
-    nmpc.reset(x, 0.0, params)
+    nmpc.reset(0.0, x, params)
     w = solver_config.reference_bandwidth_radps
     rows = nmpc._shaper.rows
     np.testing.assert_allclose(rows[0, 4:7], x[0:3], atol=1e-15)  # stage 0 at the measured position
@@ -254,8 +254,8 @@ def test_other_solver_forms_hold_hover_with_a_fault(nmpc_build, vehicle, control
     from sim.plant import Plant
 
     plant = Plant(vehicle, faults=plant_faults)
-    plant.reset(x0)
-    u = ctrl.reset(plant.state, 0.0, params)
+    plant.reset(0.0, x0)
+    u = ctrl.reset(0.0, plant.state, params)
     for _ in range(300):
         plant.step(u, 0.005)
         u = ctrl.update(plant.time_s, plant.state, params)
@@ -266,7 +266,7 @@ def test_other_solver_forms_hold_hover_with_a_fault(nmpc_build, vehicle, control
 def test_time_going_backwards_and_long_gaps_are_handled(nmpc, vehicle, controller_config):
     params = NmpcParameters.hover(vehicle, controller_config)
     x = model.hover_state()
-    nmpc.reset(x, 1.0, params)
+    nmpc.reset(1.0, x, params)
     nmpc.update(1.005, x, params)
     u = nmpc.update(1.0, x, params)  # earlier than the previous update
     assert nmpc.last.fallback and nmpc.last.status == "time went backwards"

@@ -27,7 +27,7 @@ def test_reset_at_a_body_rate_off_the_reference_converges_inside_the_bounds(
     params = NmpcParameters.hover(vehicle, controller_config, (0.0, 0.0, reference_z_m))
     x = model.hover_state((0.0, 0.0, 1.0))
     x[6:9] = rate_radps * np.array([1.0, -1.0, 0.5])
-    u = nmpc.reset(x, 0.0, params)
+    u = nmpc.reset(0.0, x, params)
     assert not nmpc.last.fallback
     assert nmpc.last.residual < 1e-6
     # small rates need small corrections: well inside (u_min, u_max), none saturated
@@ -39,12 +39,12 @@ def test_hover_with_realistic_gyro_noise_keeps_the_residual_bounded(nmpc, vehicl
     rng = np.random.default_rng(3)
     params = NmpcParameters.hover(vehicle, controller_config, (0.0, 0.0, 1.0))
     plant = Plant(vehicle, 1000.0)
-    plant.reset(model.hover_state((0.0, 0.0, 1.0)))
+    plant.reset(0.0, model.hover_state((0.0, 0.0, 1.0)))
     residuals = []
     for k in range(200):  # 1 s
         x = plant.state.copy()
         x[6:9] += rng.normal(0.0, GYRO_SIGMA_RADPS, 3)
-        u = nmpc.reset(x, 0.0, params) if k == 0 else nmpc.update(k * PERIOD_S, x, params)
+        u = nmpc.reset(0.0, x, params) if k == 0 else nmpc.update(k * PERIOD_S, x, params)
         assert np.all(np.isfinite(u)) and np.all(u >= vehicle.thrust_min_n) and np.all(u <= vehicle.thrust_max_n)
         assert not nmpc.last.fallback and nmpc.last.recovery == ""
         residuals.append(nmpc.last.residual)
@@ -73,7 +73,7 @@ def test_an_update_far_from_the_solution_is_rejected_and_replaced(
     nmpc = NmpcController(nmpc_build, vehicle, controller_config, solver)
     params = NmpcParameters.hover(vehicle, controller_config)
     x = model.hover_state()
-    nmpc.reset(x, 0.0, params)
+    nmpc.reset(0.0, x, params)
     for t in (0.005, 0.01):
         nmpc.update(t, x, params)
     horizon_before = nmpc.last.horizon_s

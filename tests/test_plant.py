@@ -21,7 +21,7 @@ def test_fault_schedule_applies_at_its_time_and_allows_values_above_one():
 
 def test_faulty_rotor_loses_thrust_in_the_plant_from_the_fault_time():
     plant = Plant(VEHICLE, faults=(Fault(0.5, 2, 0.0),))
-    plant.reset(model.hover_state((0, 0, 1)))
+    plant.reset(0.0, model.hover_state((0, 0, 1)))
     u = np.full(4, VEHICLE.hover_thrust_n)
     plant.step(u, 0.5)
     np.testing.assert_allclose(plant.specific_force_mps2, [0, 0, VEHICLE.gravity_mps2], rtol=1e-12)
@@ -35,7 +35,7 @@ def test_fault_in_the_middle_of_a_step_is_applied_at_its_sub_step():
     a = Plant(VEHICLE, faults=(Fault(0.0025, 1, 0.0),))
     b = Plant(VEHICLE, faults=(Fault(0.0025, 1, 0.0),))
     for p in (a, b):
-        p.reset(model.hover_state())
+        p.reset(0.0, model.hover_state())
     u = np.full(4, 3.0)
     a.step(u, 0.005)
     for _ in range(5):
@@ -53,7 +53,7 @@ def test_commands_are_clipped_to_what_motors_can_do():
 
 def test_first_order_motor_lag_reaches_63_percent_after_one_time_constant():
     plant = Plant(VEHICLE, rate_hz=10000.0, motor_time_constant_s=0.02)
-    plant.reset(model.hover_state())
+    plant.reset(0.0, model.hover_state())
     start = VEHICLE.hover_thrust_n
     plant.step(np.full(4, start + 1.0), 0.02)
     assert plant.thrust_n[0] - start == pytest.approx(1 - np.exp(-1), rel=1e-9)

@@ -4,7 +4,7 @@ Usage::
 
     ctrl = NmpcController.build()                 # generate + compile once (cached)
     params = NmpcParameters.hover(ctrl.vehicle, ctrl.controller)
-    ctrl.reset(x0, t0=0.0, params=params)
+    ctrl.reset(0.0, x0, params=params)
     u = ctrl.update(t, x, params)                 # every control period; u in [u_min, u_max]
     ctrl.last.residual                            # ||F|| after the update
 
@@ -75,10 +75,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from companion.config import Controller, Solver, Vehicle, load_controller, load_solver, load_vehicle
+from companion.config import ControllerSettings, SolverSettings, Vehicle, load_controller, load_solver, load_vehicle
 
 from .codegen import Build, BuildError, CompilerNotFoundError, build_solver_library
-from .problem import STAGE_SIZE
 from .reference import ReferenceShaper
 from .solver import RECOVERY_TEXT, STATUS_TEXT, CgmresSolver, solver_settings
 
@@ -155,7 +154,7 @@ class NmpcParameters:
         d["_vector"] = self._pack()
 
     @classmethod
-    def hover(cls, vehicle: Vehicle, controller: Controller, position_m=(0.0, 0.0, 0.0)) -> NmpcParameters:
+    def hover(cls, vehicle: Vehicle, controller: ControllerSettings, position_m=(0.0, 0.0, 0.0)) -> NmpcParameters:
         """Healthy rotors, level hover at ``position_m``: the paper's "W/O DES" references."""
         return cls(
             effectiveness=(1.0, 1.0, 1.0, 1.0),
@@ -219,7 +218,7 @@ class NmpcController:
         vehicle, controller, solver: the configurations it was built for.
     """
 
-    def __init__(self, build: Build, vehicle: Vehicle, controller: Controller, solver: Solver):
+    def __init__(self, build: Build, vehicle: Vehicle, controller: ControllerSettings, solver: SolverSettings):
         self.vehicle = vehicle
         self.controller = controller
         self.solver = solver
@@ -244,7 +243,7 @@ class NmpcController:
 
     @classmethod
     def build(
-        cls, vehicle: Vehicle | None = None, controller: Controller | None = None, solver: Solver | None = None
+        cls, vehicle: Vehicle | None = None, controller: ControllerSettings | None = None, solver: SolverSettings | None = None
     ) -> NmpcController:
         """Generate and compile (or load from the cache) the solver for these configurations.
 
@@ -345,8 +344,8 @@ class NmpcController:
         return u
 
     # ------------------------------------------------------------------ API
-    def reset(self, x0, t0: float = 0.0, params: NmpcParameters | None = None, reference_trajectory=None) -> np.ndarray:
-        """Initialise at the measured state ``x0`` (:attr:`state_size`) and time ``t0`` (s).
+    def reset(self, t0: float, x0, params: NmpcParameters | None = None, reference_trajectory=None) -> np.ndarray:
+        """Initialise at time ``t0`` (s) and the measured state ``x0`` (:attr:`state_size`).
 
         The horizon starts at T(t0) = ``solver.horizon_initial_s`` (0 by default) and grows
         as T(t) = T0 + (T_f - T0)(1 - exp(-alpha (t - t0))). If T0 > 0 the initial solution
@@ -409,7 +408,3 @@ class NmpcController:
         """KKT residual (F_u, F_x, F_lambda) of the current solution at (t, x) and the last parameters."""
         self._state(x)
         return self._c.residual(float(t), self._x, self._shaper.rows)
-
-    @property
-    def stage_size(self) -> int:
-        return STAGE_SIZE

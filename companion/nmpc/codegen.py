@@ -19,7 +19,7 @@ import casadi as ca
 
 from companion.build import Build, BuildError, CompilerNotFoundError, build_library
 from companion.compiled import generate_c
-from companion.config import Controller, Vehicle, config_hash
+from companion.config import ControllerSettings, Vehicle, config_hash
 
 from .problem import PARAMETER_LAYOUT, PARAMETER_SIZE, STAGE_SIZE, Problem, build_problem
 
@@ -72,7 +72,7 @@ def _generate(problem: Problem, weights) -> dict[str, str]:
     return files
 
 
-def build_solver_library(vehicle: Vehicle, controller: Controller, *, cache_root: Path | None = None) -> Build:
+def build_solver_library(vehicle: Vehicle, controller: ControllerSettings, *, cache_root: Path | None = None) -> Build:
     """Generate, compile (if not cached) and return the NMPC solver library.
 
     Args:

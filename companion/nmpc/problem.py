@@ -41,7 +41,7 @@ import casadi as ca
 import numpy as np
 
 from companion import model
-from companion.config import Controller, Vehicle
+from companion.config import ControllerSettings, Vehicle
 
 __all__ = [
     "THRUST_SIZE",
@@ -112,7 +112,7 @@ def _rate_penalty(omega, gamma, slope, limit):
     return gamma * total
 
 
-def _tracking_cost(x, p, controller: Controller, vehicle: Vehicle):
+def _tracking_cost(x, p, controller: ControllerSettings, vehicle: Vehicle):
     """The terms eqs. (12) and (13) share: state tracking, tilt and the rate penalty."""
     w = controller.weights
     pos_ref = p[PARAMETER_LAYOUT["position_ref_m"]]
@@ -138,7 +138,7 @@ def _constraint(v, vehicle: Vehicle):
     return ca.vertcat(*[(u[i] - u_bar) ** 2 + ud[i] ** 2 - half_range**2 for i in range(4)])
 
 
-def build_problem(vehicle: Vehicle, controller: Controller) -> Problem:
+def build_problem(vehicle: Vehicle, controller: ControllerSettings) -> Problem:
     """The optimal control problem for ``vehicle`` with the weights of ``controller``."""
     nx = model.ACTUATED_STATE_SIZE if vehicle.motor_time_constant_s > 0.0 else model.STATE_SIZE
     x = ca.SX.sym("x", nx)

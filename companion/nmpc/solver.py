@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.config import Solver, Vehicle
+from companion.config import SolverSettings, Vehicle
 
 from .problem import PARAMETER_SIZE, STAGE_SIZE
 
@@ -70,7 +70,7 @@ class _Settings(ctypes.Structure):
     ]
 
 
-def solver_settings(solver: Solver, vehicle: Vehicle, sampling_period_s: float) -> _Settings:
+def solver_settings(solver: SolverSettings, vehicle: Vehicle, sampling_period_s: float) -> _Settings:
     """The C settings for ``solver`` at the control period ``sampling_period_s``."""
     return _Settings(
         horizon_final_s=solver.horizon_final_s,
