@@ -267,6 +267,7 @@ class SolverSettings:
     dummy_inputs: str = "continued"  # "continued": (u, u', mu) all in GMRES; "eliminated": (u', mu) closed form
     residual_bound: float = 100.0  # an update with ||F|| above this (or not finite) is rejected
     corrector_iterations: int = 10  # Newton-GMRES iterations that replace a rejected update (0: re-initialise)
+    cycle_budget_fraction: float = 0.6  # of the sampling period: the wall-clock time one update may take (0: unbounded)
 
     def _check(self, err):
         _positive(err, "horizon_final_s", self.horizon_final_s)
@@ -292,6 +293,8 @@ class SolverSettings:
         _positive(err, "residual_bound", self.residual_bound)
         if self.corrector_iterations < 0:
             raise err("corrector_iterations", f"must be >= 0, got {self.corrector_iterations}")
+        if not 0.0 <= self.cycle_budget_fraction <= 1.0:
+            raise err("cycle_budget_fraction", f"must be in [0, 1] (0: unbounded), got {self.cycle_budget_fraction}")
         if self.dummy_inputs not in ("continued", "eliminated"):
             raise err("dummy_inputs", f"must be 'continued' or 'eliminated', got {self.dummy_inputs!r}")
         if self.shooting not in ("multiple", "single"):

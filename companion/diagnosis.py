@@ -175,7 +175,8 @@ class FaultDiagnosis:
         The common mode is the median: at the onset of a single rotor's fault, before the
         spread exceeds the gate, it stays 1 and the fault does not leak into the mass."""
         s = self.settings
-        mean = float(np.median(m_hat))
+        lo_mid, hi_mid = sorted(m_hat.tolist())[1:3]  # the median of four; np.median imports numpy.ma on first use (13 ms)
+        mean = 0.5 * (lo_mid + hi_mid)
         if not mean > 0.0:
             return
         tau = s.calibration_time_constant_s if t - self._engaged_at < s.calibration_s else s.tracking_time_constant_s

@@ -25,6 +25,7 @@ references), ``no-des`` (fixed hover references, penalty on) and ``no-des-no-pen
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -111,6 +112,7 @@ class FaultTolerantController:
         self.settings: ControllerSettings = nmpc.controller
         self.diagnosis = FaultDiagnosis(self.vehicle, self.settings.diagnosis)
         self._gain = rate_penalty_gain(self.settings, variant)
+        self._budget_s = nmpc.cycle_budget_s
         self._hover = NmpcParameters.hover(self.vehicle, self.settings).replace(rate_penalty_gain=self._gain)
         self._target = None
         self._needs_reset = True
@@ -136,6 +138,21 @@ class FaultTolerantController:
         table = load_table(vehicle, progress=progress) if variant == "proposed" else None
         return cls(nmpc, table, variant)
 
+    @property
+    def cycle_budget_s(self) -> float:
+        """Wall-clock time (s) one :meth:`update` may take, NMPC included; 0: unbounded.
+
+        Defaults to the solver's ``cycle_budget_fraction`` of the sampling period. A simulation
+        that must be reproducible whatever the machine's load sets 0 (see ``sim.runner``)."""
+        return self._budget_s
+
+    @cycle_budget_s.setter
+    def cycle_budget_s(self, seconds: float) -> None:
+        if not (math.isfinite(seconds) and seconds >= 0.0):
+            raise ValueError(f"cycle_budget_s must be finite and >= 0, got {seconds}")
+        self._budget_s = float(seconds)
+        self.nmpc.set_cycle_budget(self._budget_s)
+
     # ------------------------------------------------------------------ life cycle
     def engage(self, position_m, velocity_mps=(0.0, 0.0, 0.0)) -> None:
         """Hold ``position_m`` (inertial, z up) from the next update on; restarts the solver and diagnosis."""
@@ -151,6 +168,7 @@ class FaultTolerantController:
 
         Raises MeasurementError on non-finite telemetry (the caller keeps the previous command).
         """
+        cycle_start = time.perf_counter()
         if self._target is None:
             raise RuntimeError("FaultTolerantController.update before engage()")
         x = np.concatenate(
@@ -173,6 +191,8 @@ class FaultTolerantController:
         self._t_prev = t
         params, class_letter = self._parameters(m_hat)
         start = time.perf_counter()
+        if self._budget_s > 0.0:  # the NMPC gets what the cycle's budget has left (0.1 ms at least)
+            self.nmpc.set_cycle_budget(max(self._budget_s - (start - cycle_start), 1e-4))
         if self._needs_reset:
             u = self.nmpc.reset(t, x, params)
             self._needs_reset = False

@@ -59,12 +59,25 @@ class Run:
         RUN_TIMESERIES.write(path, **{name: getattr(self, name) for name in RUN_TIMESERIES.names})
 
 
-def run_scenario(scenario: Scenario, controller, progress=None) -> Run:
+def run_scenario(scenario: Scenario, controller, progress=None, wall_clock_budget: bool = False) -> Run:
     """Fly ``scenario`` with ``controller`` (a :class:`companion.ftc.FaultTolerantController`).
 
     ``progress``: optional callable(fraction) for long runs. A run stops early, with
     ``diverged`` set, at the first cycle :func:`sim.divergence.diverged` (a 10 m box, a 90 degree tilt).
+    The flight is seeded and reproducible: the controller's wall-clock cycle budget is off
+    (the load of the machine must not change it) unless ``wall_clock_budget``; SITL and the
+    companion on a vehicle run with it.
     """
+    budget_s = controller.cycle_budget_s
+    if not wall_clock_budget:
+        controller.cycle_budget_s = 0.0
+    try:
+        return _fly(scenario, controller, progress)
+    finally:
+        controller.cycle_budget_s = budget_s
+
+
+def _fly(scenario: Scenario, controller, progress) -> Run:
     dt = scenario.control_period_s
     steps = int(round(scenario.duration_s / dt))
     flying = scenario.plant_vehicle

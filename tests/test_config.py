@@ -127,6 +127,10 @@ def test_controller_and_solver_validation(tmp_path):
     data["grid_points"] = 50.5
     with pytest.raises(ConfigError, match="sol.yaml: key 'grid_points': must be an integer"):
         load_solver(write(tmp_path, data, "sol.yaml"))
+    data["grid_points"] = 50
+    data["cycle_budget_fraction"] = 1.2
+    with pytest.raises(ConfigError, match=re.escape("sol.yaml: key 'cycle_budget_fraction': must be in [0, 1]")):
+        load_solver(write(tmp_path, data, "sol.yaml"))
 
 
 def test_another_vehicle_from_user_yaml_changes_the_hash(tmp_path):

@@ -109,3 +109,18 @@ def test_no_false_alarm_in_a_minute_of_noisy_healthy_hover():
     for axis in "xyz":
         assert m["rmse_m"][axis] < 2e-3
     assert np.all(np.isfinite(run.residual))
+
+
+def test_cycle_budget_defaults_to_the_solver_fraction_and_the_simulator_turns_it_off(scenario):
+    ctrl = FaultTolerantController.build("no-des", progress=False)
+    assert ctrl.cycle_budget_s == pytest.approx(0.6 * load_controller().sampling_period_s)
+    with pytest.raises(ValueError, match="cycle_budget_s"):
+        ctrl.cycle_budget_s = float("nan")
+    short = dataclasses.replace(scenario, duration_s=0.05, faults=())
+    seen = []
+    update = ctrl.update
+    ctrl.update = lambda *a: (seen.append(ctrl.cycle_budget_s), update(*a))[1]
+    run_scenario(short, ctrl)
+    run_scenario(short, ctrl, wall_clock_budget=True)
+    assert set(seen[: len(seen) // 2]) == {0.0} and set(seen[len(seen) // 2 :]) == {ctrl.cycle_budget_s}
+    assert ctrl.cycle_budget_s == pytest.approx(0.003)  # restored

@@ -177,8 +177,9 @@ def test_commands_are_finite_and_within_bounds_far_from_hover(nmpc, vehicle, con
     bad = x.copy()
     bad[2] = np.nan
     u = nmpc.update(t + 0.005, bad, params)
-    assert nmpc.last.fallback and "state not finite" in caplog.text
-    np.testing.assert_allclose(u, vehicle.hover_thrust_n)
+    assert nmpc.last.fallback and nmpc.last.status == "state not finite"
+    assert "NMPC at t=" in caplog.text  # the fallback episode is logged (once)
+    np.testing.assert_allclose(u, vehicle.hover_thrust_n)  # no plan was ever accepted: the thrust reference
 
 
 def test_parameter_changes_do_not_rebuild_and_are_validated(nmpc, vehicle, controller_config):
@@ -270,8 +271,39 @@ def test_time_going_backwards_and_long_gaps_are_handled(nmpc, vehicle, controlle
     nmpc.update(1.005, x, params)
     u = nmpc.update(1.0, x, params)  # earlier than the previous update
     assert nmpc.last.fallback and nmpc.last.status == "time went backwards"
-    np.testing.assert_allclose(u, vehicle.hover_thrust_n)
+    np.testing.assert_allclose(u, vehicle.hover_thrust_n, rtol=1e-4)  # the last accepted plan, at hover
     u = nmpc.update(2.0, x, params)  # 1 s gap > max_update_gap_s: fresh start at (t, x)
     assert nmpc.last.status.startswith("update after a long gap") and not nmpc.last.fallback
     assert nmpc.last.horizon_s == pytest.approx(nmpc.solver.horizon_initial_s)
     assert np.all(np.isfinite(u))
+
+
+def test_a_spent_cycle_budget_sends_the_plan_and_keeps_the_work(vehicle, controller_config):
+    """A budget of a quarter of what a re-initialisation needs here: the updates stop early,
+    the command is the last accepted solution's plan, and the partial work carries over from
+    update to update until a solution is accepted."""
+    import time
+
+    nmpc = NmpcController.build(vehicle, controller_config)
+    params = NmpcParameters.hover(vehicle, controller_config)
+    x = model.hover_state()
+    x_off = x.copy()
+    x_off[6:9] = (0.5, -0.5, 0.2)  # a start Newton needs ~100 GMRES iterations for
+    start = time.perf_counter()
+    nmpc.reset(0.0, x_off, params)
+    needed_s = time.perf_counter() - start
+    assert not nmpc.last.fallback and nmpc.budget_count == 0  # the packaged budget: 3 ms
+
+    nmpc.reset(0.0, x, params)
+    planned = nmpc.update(0.005, x, params)
+    assert not nmpc.last.fallback
+    nmpc.set_cycle_budget(needed_s / 4)
+    u, t, cut = nmpc.reset(0.01, x_off, params), 0.01, 0
+    while nmpc.last.fallback and t < 0.5:
+        cut += 1
+        assert nmpc.last.budget_spent and nmpc.last.status.startswith("cycle budget spent")
+        np.testing.assert_allclose(u, planned, rtol=1e-3)  # the hover solution accepted at 0.005 s, planned ahead
+        t += 0.005
+        u = nmpc.update(t, x_off, params)
+    assert cut >= 1 and nmpc.budget_count >= cut and nmpc.fallback_count == cut
+    assert not nmpc.last.fallback, "the work of the cut updates must add up to an accepted solution"

@@ -27,3 +27,6 @@ residual_bound: 100.0           # an update whose ||F|| exceeds this (or is not 
                                 # 33 (benchmarks/nmpc.py --offsets, 20 cm / 0.3 rad start)
 corrector_iterations: 10        # Newton-GMRES iterations from the previous solution replacing a rejected
                                 # update; if they miss the bound too, the solver is re-initialised at (t, x)
+cycle_budget_fraction: 0.6      # of sampling_period_s: the wall-clock time one update may take (0: unbounded). The solver
+                                # checks the clock before each continuation step and Newton iteration; when
+                                # the budget runs out the last accepted solution's plan is sent

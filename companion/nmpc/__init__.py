@@ -59,10 +59,17 @@ Safeguard: an update whose result is not finite or whose ||F|| at (t, x) exceeds
 (``corrector_iterations``) from the previous solution replaces it, and if that misses the
 bound too the solver is re-initialised at (t, x). ``last.recovery`` says which.
 
-Failure handling: a non-finite solution (or state), or one above ``residual_bound`` even
-after re-initialisation, never reaches the motors. The update then returns the thrust
-reference clipped to the bounds, sets ``last.fallback``, logs a warning and (unless the C
-side just did) re-initialises the solver at the measured state (for a finite state).
+Bounded cycle: one reset or update takes at most ``cycle_budget_fraction`` of the sampling
+period (0.6) of wall-clock time, checked in C before every continuation step and Newton
+iteration (each estimated from the slowest recent one). A corrector or re-initialisation cut
+short keeps its work as the next update's warm start, so a hard recovery is spread over
+several cycles instead of overrunning one; ``last.budget_spent`` says so.
+
+Failure handling: a non-finite solution (or state), one above ``residual_bound`` even after
+re-initialisation, or one the budget left unfinished never reaches the motors. The update then
+returns the thrusts the last accepted solution planned for this time (its stage at t; the
+thrust reference if there was none), sets ``last.fallback``, and logs once per episode.
+``fallback_count`` and ``budget_count`` count those updates.
 """
 
 from __future__ import annotations
@@ -203,8 +210,9 @@ class UpdateInfo(NamedTuple):
     horizon_s: float
     steps: int
     status: str
-    fallback: bool  # True: the thrust reference was sent, the solver re-initialised
+    fallback: bool  # True: no solution accepted; the last accepted plan (else the thrust reference) was sent
     recovery: str = ""  # "corrector" / "re-initialised": the continuation result was rejected (safeguard)
+    budget_spent: bool = False  # the cycle budget ended the solver's work early
 
 
 class NmpcController:
@@ -239,6 +247,10 @@ class NmpcController:
         self._params: NmpcParameters | None = None
         self._traj: np.ndarray | None = None
         self._x = self._c.state_buffer  # the measured state, normalised, as the C solver reads it
+        self._needs_reset = False
+        self._fallback_run = 0  # consecutive updates without an accepted solution
+        self.fallback_count = 0  # updates that sent the plan instead of a solution
+        self.budget_count = 0  # updates the cycle budget cut short
         self.last: UpdateInfo | None = None
 
     @classmethod
@@ -289,6 +301,16 @@ class NmpcController:
         return rows
 
     @property
+    def cycle_budget_s(self) -> float:
+        """The configured wall-clock time (s) one update may take: ``cycle_budget_fraction`` of the period (0: unbounded)."""
+        return self._settings.cycle_budget_s
+
+    def set_cycle_budget(self, seconds: float) -> None:
+        """Bound each following reset and update to ``seconds`` of wall-clock time (0: unbounded),
+        e.g. what the caller's cycle has left of :attr:`cycle_budget_s` after its own work."""
+        self._c.set_budget(seconds)
+
+    @property
     def state_size(self) -> int:
         """13 (eq. 10), or 17 when the model carries the lagging rotor thrusts (N) at x[13:17]."""
         return self._c.state_size
@@ -313,35 +335,33 @@ class NmpcController:
         recovery = RECOVERY_TEXT.get(int(v[9]), "") if finite_state else ""
         if recovery == "re-initialised":  # the C side restarted the horizon at (t, x)
             self._t0 = float(t)
-        fallback = rc not in (0, -4) or not finite_state
-        if recovery and not fallback:
-            log.warning(
-                "NMPC at t=%.4f s: continuation update rejected (||F|| not finite or above %g); %s",
-                t, self.solver.residual_bound,
-                "Newton corrector used" if recovery == "corrector" else "solver re-initialised at the measured state",
-            )
+        status = STATUS_TEXT.get(rc, f"status {rc}") if finite_state else "state not finite"
+        u = self._c.thrust_n
+        fallback = rc not in (0, -4) or not finite_state or not all(map(math.isfinite, u.tolist()))
         if fallback:
-            reason = "state not finite" if not finite_state else STATUS_TEXT.get(rc, f"status {rc}")
-            log.warning("NMPC at t=%.4f s: %s; sending the thrust reference and re-initialising", t, reason)
-            u = np.clip(np.asarray(self._params.thrust_ref_n), self._lo, self._hi)
-            if finite_state and rc not in (-2, -5):  # -5: the C side has just re-initialised
-                self._t0 = float(t)
-                rows = self._shaper.reset(t, self._x[0:3], self._x[3:6], self._params.vector, self._horizon(t))
-                self._c.reset(t, self._x, self._rows(rows, self._traj))
+            u = self._c.plan_n if self._c.plan(float(t)) >= 0 else np.clip(np.asarray(self._params.thrust_ref_n), self._lo, self._hi)
+            if finite_state and rc == -1:  # no finite solution left in C: start again at the next update
+                self._needs_reset = True
+            self.fallback_count += 1
+            self._fallback_run += 1
+            if self._fallback_run == 1:  # once per episode: nothing that logs on every cycle
+                log.warning("NMPC at t=%.4f s: %s; sending the last accepted plan until a solution is accepted", t, status)
         else:
-            u = self._c.thrust_n.copy()  # clipped to the bounds in C
-            if not all(map(math.isfinite, u.tolist())):  # defensive: the C side already checks the solution
-                u = np.clip(np.asarray(self._params.thrust_ref_n), self._lo, self._hi)
-                fallback = True
-        if fallback:  # the re-initialisation above rewrote the figures
-            v = self._c.info.tolist()
+            if self._fallback_run:
+                log.warning("NMPC at t=%.4f s: solution accepted again after %d cycles on the plan", t, self._fallback_run)
+                self._fallback_run = 0
+            elif recovery:
+                log.warning(
+                    "NMPC at t=%.4f s: continuation update rejected (||F|| not finite or above %g); %s",
+                    t, self.solver.residual_bound,
+                    "Newton corrector used" if recovery == "corrector" else "solver re-initialised at the measured state",
+                )
+        budget_spent = bool(v[10]) if finite_state else False
+        self.budget_count += budget_spent
         self.last = UpdateInfo(
-            float(t), v[0], v[1], v[2], v[3], v[4], int(v[5]), v[6], v[7], int(v[8]),
-            STATUS_TEXT.get(rc, f"status {rc}") if finite_state else "state not finite",
-            fallback,
-            recovery,
+            float(t), v[0], v[1], v[2], v[3], v[4], int(v[5]), v[6], v[7], int(v[8]), status, fallback, recovery, budget_spent,
         )
-        return u
+        return u.copy()
 
     # ------------------------------------------------------------------ API
     def reset(self, t0: float, x0, params: NmpcParameters | None = None, reference_trajectory=None) -> np.ndarray:
@@ -382,6 +402,11 @@ class NmpcController:
         finite = self._state(x)
         if not finite:
             return self._finish(t, -1, False)
+        if self._needs_reset:
+            self._needs_reset = False
+            self._t0 = float(t)
+            rows = self._shaper.reset(t, self._x[0:3], self._x[3:6], params.vector, self._horizon(t))
+            return self._finish(t, self._c.reset(float(t), self._x, self._rows(rows, self._traj)), True)
         rows = self._shaper.advance(t, params.vector, self._horizon(t))
         rc = self._c.update(float(t), self._x, self._rows(rows, self._traj))
         if rc == -4:  # long gap: the C side re-initialised at (t, x); restart the horizon too

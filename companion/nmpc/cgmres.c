@@ -18,9 +18,13 @@
  *
  * Single shooting: X and L are recomputed from U by the recursions with zero residual.
  */
+#ifndef _POSIX_C_SOURCE
+#define _POSIX_C_SOURCE 199309L /* clock_gettime under -std=c99 */
+#endif
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
+#include <time.h>
 
 #include "cgmres.h"
 #include "ftc_nmpc_dims.h"
@@ -52,6 +56,14 @@ struct ftc_nmpc {
     double *V, *Hm, *cs, *sn, *g, *y, *b, *r;  /* GMRES */
     double *Minv, *z;               /* diagonal right preconditioner and its product */
     double *Ub, *Xb, *Lb;           /* the solution before the update, for the safeguard */
+    double *Ug;                     /* the last accepted solution (its U): the plan */
+    double t_good, T_good;          /* its time and horizon */
+    int have_plan;
+
+    /* the cycle budget (cycle_budget_s) */
+    double deadline_s;              /* CLOCK_MONOTONIC time the current call ends by; INFINITY: none */
+    double step_s, newton_s;        /* duration estimates of one continuation step, one Newton iteration */
+    int budget_spent;
 
     /* casadi work */
     const double* arg[16];
@@ -60,6 +72,36 @@ struct ftc_nmpc {
     double* w;
     long long int sz_arg, sz_res;
 };
+
+/* ------------------------------------------------------------------ cycle budget */
+
+static double now_s(void) {
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+static void start_clock(ftc_nmpc* s) {
+    s->deadline_s = s->s.cycle_budget_s > 0.0 ? now_s() + s->s.cycle_budget_s : INFINITY;
+    s->budget_spent = 0;
+}
+
+/* 1 (and the budget marked spent) if work estimated at estimate_s would end past the deadline.
+ * The reserve is 1.5 estimates: a Newton iteration's line search takes 1 to 20 rollouts. */
+static int out_of_time(ftc_nmpc* s, double estimate_s) {
+    if (isinf(s->deadline_s) || now_s() + 1.5 * estimate_s <= s->deadline_s) return 0;
+    s->budget_spent = 1;
+    return 1;
+}
+
+static double started_s(const ftc_nmpc* s) { return isinf(s->deadline_s) ? 0.0 : now_s(); }
+
+/* The estimate follows the slowest recent duration: a jump up at once, down by 2 % per sample. */
+static void learn_duration(const ftc_nmpc* s, double* estimate_s, double start_s) {
+    if (isinf(s->deadline_s)) return;
+    const double d = now_s() - start_s;
+    *estimate_s = d > 0.98 * *estimate_s ? d : 0.98 * *estimate_s;
+}
 
 /* ------------------------------------------------------------------ casadi glue */
 
@@ -503,6 +545,8 @@ static double horizon_newton(ftc_nmpc* s, double T, const double* x0, int iterat
     double fn = norm(s->Fu1, dim);
     op_ctx c = {T, x0, s->Pa, NULL, NULL};
     for (int it = 0; it < iterations && fn > tol; ++it) {
+        if (out_of_time(s, s->newton_s)) break;
+        const double start = started_s(s);
         gather(s, s->Fu1, s->Fu1g);
         for (int i = 0; i < s->gdim; ++i) {
             s->b[i] = -s->Fu1g[i];
@@ -519,6 +563,7 @@ static double horizon_newton(ftc_nmpc* s, double T, const double* x0, int iterat
             fn_t = norm(s->Fut, dim);
             if (isfinite(fn_t) && fn_t < (1.0 - 1e-4 * alpha) * fn) break;
         }
+        learn_duration(s, &s->newton_s, start);
         if (!(fn_t < fn)) break;
         memcpy(s->U, s->Ut, sizeof(double) * (size_t)dim);
         memcpy(s->Fu1, s->Fut, sizeof(double) * (size_t)dim);
@@ -588,7 +633,8 @@ ftc_nmpc* ftc_nmpc_create(const ftc_nmpc_settings* settings) {
     s->dim = n * NV;
     s->gdim = settings->eliminate_dummy ? n * NU : n * NV;
     const size_t dim = (size_t)s->dim, nxa = (size_t)n * NX, npa = (size_t)(n + 1) * NP;
-    double** bufs[] = {&s->U, &s->Udot, &s->Fu, &s->Fu1, &s->Fut, &s->Ut, &s->b, &s->r, &s->Fu1g, &s->Fg, &s->Minv, &s->z, &s->Ub};
+    double** bufs[] = {&s->U, &s->Udot, &s->Fu, &s->Fu1, &s->Fut, &s->Ut, &s->b, &s->r, &s->Fu1g, &s->Fg, &s->Minv, &s->z, &s->Ub,
+                        &s->Ug};
     for (size_t k = 0; k < sizeof bufs / sizeof bufs[0]; ++k) *bufs[k] = (double*)calloc(dim, sizeof(double));
     double** sbufs[] = {&s->X, &s->L, &s->Fx, &s->Fl, &s->Xr, &s->Lr, &s->Xb, &s->Lb};
     for (size_t k = 0; k < sizeof sbufs / sizeof sbufs[0]; ++k) *sbufs[k] = (double*)calloc(nxa, sizeof(double));
@@ -608,6 +654,7 @@ ftc_nmpc* ftc_nmpc_create(const ftc_nmpc_settings* settings) {
         if (si > mi) mi = si;
         if (sw > mw) mw = sw;
     }
+    s->deadline_s = INFINITY;
     s->iw = (long long int*)calloc((size_t)mi, sizeof(long long int));
     s->w = (double*)calloc((size_t)mw, sizeof(double));
     int ok = ma <= 16 && mr <= 16 && s->iw && s->w && s->V && s->Hm && s->cs && s->sn && s->g && s->y;
@@ -625,13 +672,28 @@ void ftc_nmpc_destroy(ftc_nmpc* s) {
     if (!s) return;
     double* all[] = {s->U, s->Udot, s->Fu, s->Fu1, s->Fut, s->Ut, s->b, s->r, s->Fu1g, s->Fg, s->Minv, s->z, s->X, s->L, s->Fx, s->Fl,
                      s->Xr, s->Lr, s->P0, s->P1, s->Pa, s->Pb, s->V, s->Hm, s->cs, s->sn, s->g, s->y, s->w,
-                     s->Ub, s->Xb, s->Lb};
+                     s->Ub, s->Xb, s->Lb, s->Ug};
     for (size_t k = 0; k < sizeof all / sizeof all[0]; ++k) free(all[k]);
     free(s->iw);
     free(s);
 }
 
-int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* params, double* u_out, double* info) {
+/* A solution within residual_bound at time t: keep it as the plan. */
+static int accept(ftc_nmpc* s, double t) {
+    memcpy(s->Ug, s->U, sizeof(double) * (size_t)s->dim);
+    s->t_good = t;
+    s->T_good = horizon(s, t);
+    s->have_plan = 1;
+    return FTC_OK;
+}
+
+/* Rejected, and the budget cut the work short: keep it as the next warm start. */
+static int out_of_budget(ftc_nmpc* s, double* info) {
+    info[FTC_INFO_BUDGET_SPENT] = 1.0;
+    return FTC_BUDGET;
+}
+
+static int reinitialise(ftc_nmpc* s, double t0, const double* x0, const double* params, double* u_out, double* info) {
     const int n = s->n;
     memset(info, 0, sizeof(double) * FTC_INFO_SIZE);
     s->t0 = t0;
@@ -669,15 +731,23 @@ int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* param
     info[FTC_INFO_GMRES_ITERATIONS] = it;
     s->initialised = solution_finite(s);
     report(s, t0, x0, u_out, info);
+    info[FTC_INFO_BUDGET_SPENT] = s->budget_spent;
     if (!s->initialised) return FTC_NONFINITE;
+    if (info[FTC_INFO_RESIDUAL] <= s->s.residual_bound) return accept(s, t0);
     /* finite but not a solution (e.g. a start far from hover whose optimum is saturated):
      * usable as the next warm start, not as a command */
-    return info[FTC_INFO_RESIDUAL] <= s->s.residual_bound ? FTC_OK : FTC_DIVERGED;
+    return s->budget_spent ? out_of_budget(s, info) : FTC_DIVERGED;
+}
+
+int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* params, double* u_out, double* info) {
+    start_clock(s);
+    return reinitialise(s, t0, x0, params, u_out, info);
 }
 
 int ftc_nmpc_newton(ftc_nmpc* s, double t, const double* x, int iterations, double tolerance, double* info) {
     double u[NU];
     memset(info, 0, sizeof(double) * FTC_INFO_SIZE);
+    s->deadline_s = INFINITY; /* not a per-cycle call */
     fill_params(s->Pa, s->P1, s->n + 1);
     int it = 0;
     horizon_newton(s, horizon(s, t), x, iterations, tolerance, &it);
@@ -708,10 +778,18 @@ static int recover(ftc_nmpc* s, double t, const double* x, const double* params,
             info[FTC_INFO_GMRES_ITERATIONS] = gmres_it + it;
             info[FTC_INFO_STEPS] = steps;
             info[FTC_INFO_RECOVERY] = FTC_RECOVERY_CORRECTOR;
-            if (all_finite(info, FTC_INFO_SIZE) && info[FTC_INFO_RESIDUAL] <= s->s.residual_bound) return FTC_OK;
+            if (all_finite(info, FTC_INFO_SIZE) && info[FTC_INFO_RESIDUAL] <= s->s.residual_bound) return accept(s, t);
+            if (s->budget_spent) return out_of_budget(s, info);
         }
     }
-    int rc = ftc_nmpc_reset(s, t, x, params, u_out, info);
+    if (out_of_time(s, s->newton_s)) { /* not even one Newton iteration of a re-initialisation fits */
+        report(s, t, x, u_out, info);
+        info[FTC_INFO_GMRES_ITERATIONS] = gmres_it;
+        info[FTC_INFO_STEPS] = steps;
+        info[FTC_INFO_RECOVERY] = FTC_RECOVERY_CORRECTOR;
+        return out_of_budget(s, info);
+    }
+    int rc = reinitialise(s, t, x, params, u_out, info);
     info[FTC_INFO_GMRES_ITERATIONS] += gmres_it;
     info[FTC_INFO_STEPS] = steps;
     info[FTC_INFO_RECOVERY] = FTC_RECOVERY_RESET;
@@ -724,8 +802,9 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
     if (!s->initialised) return FTC_NONFINITE;
     const double elapsed = t - s->t_prev;
     if (elapsed < 0.0) return FTC_BAD_TIME;
+    start_clock(s);
     if (elapsed > s->s.max_gap_s) {
-        int rc = ftc_nmpc_reset(s, t, x, params, u_out, info);
+        int rc = reinitialise(s, t, x, params, u_out, info);
         return rc == FTC_OK ? FTC_GAP : rc;
     }
     fill_params(s->P1, params, n + 1);
@@ -734,7 +813,7 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
         int need = (int)ceil(elapsed / s->s.nominal_step_s - 1e-9);
         if (need > steps) steps = need;
     }
-    int total = 0;
+    int total = 0, done = 0;
     double rel = 0.0;
     memcpy(s->Ub, s->U, sizeof(double) * (size_t)s->dim);
     memcpy(s->Xb, s->X, sizeof(double) * (size_t)n * NX);
@@ -744,6 +823,8 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
         double xs[NX], xsdot[NX];
         for (int j = 0; j < NX; ++j) xsdot[j] = (x[j] - s->x_prev[j]) / elapsed;
         for (int k = 0; k < steps; ++k) {
+            if (k > 0 && out_of_time(s, s->step_s)) break;
+            const double start = started_s(s);
             const double wa = (double)k / steps, wb = wa + h / elapsed;
             for (int j = 0; j < NX; ++j) xs[j] = s->x_prev[j] + wa * (x[j] - s->x_prev[j]);
             for (int i = 0; i < npa; ++i) {
@@ -752,6 +833,8 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
                 s->Pb[i] = s->P0[i] + wb * d;
             }
             total += continuation_step(s, s->t_prev + k * dt, xs, xsdot, dt, &rel);
+            learn_duration(s, &s->step_s, start);
+            ++done;
         }
     }
     s->t_prev = t;
@@ -759,12 +842,32 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
     fill_params(s->P0, s->P1, n + 1);
     info[FTC_INFO_GMRES_ITERATIONS] = total;
     info[FTC_INFO_GMRES_RESIDUAL] = rel;
-    info[FTC_INFO_STEPS] = elapsed > 0.0 ? steps : 0;
+    info[FTC_INFO_STEPS] = done;
     if (solution_finite(s)) {
         report(s, t, x, u_out, info);
-        if (all_finite(info, FTC_INFO_SIZE) && info[FTC_INFO_RESIDUAL] <= s->s.residual_bound) return FTC_OK;
+        info[FTC_INFO_BUDGET_SPENT] = s->budget_spent;
+        if (all_finite(info, FTC_INFO_SIZE) && info[FTC_INFO_RESIDUAL] <= s->s.residual_bound) return accept(s, t);
     }
-    return recover(s, t, x, params, u_out, info);
+    int rc = recover(s, t, x, params, u_out, info);
+    info[FTC_INFO_BUDGET_SPENT] = s->budget_spent;
+    return rc;
+}
+
+void ftc_nmpc_set_budget(ftc_nmpc* s, double budget_s) { s->s.cycle_budget_s = budget_s > 0.0 ? budget_s : 0.0; }
+
+int ftc_nmpc_plan(const ftc_nmpc* s, double t, double* u_out) {
+    if (!s->have_plan) return -1;
+    const double stage_s = s->T_good / s->n;
+    double k = stage_s > 0.0 ? floor((t - s->t_good) / stage_s) : 0.0;
+    int past = 0;
+    if (!(k >= 0.0)) k = 0.0;
+    if (k > s->n - 1) {
+        k = s->n - 1;
+        past = 1;
+    }
+    const double* v = s->Ug + (int)k * NV;
+    for (int j = 0; j < NU; ++j) u_out[j] = v[j] < s->s.thrust_min_n ? s->s.thrust_min_n : v[j] > s->s.thrust_max_n ? s->s.thrust_max_n : v[j];
+    return past;
 }
 
 void ftc_nmpc_get_solution(const ftc_nmpc* s, double* U, double* X, double* L) {

@@ -42,6 +42,7 @@ typedef struct {
     int eliminate_dummy;          /* 1: (u', mu) solved per stage in closed form, GMRES over u only */
     double residual_bound;        /* an update whose ||F|| exceeds this (or is not finite) is rejected */
     int corrector_iterations;     /* Newton-GMRES iterations of the corrector after a rejected update */
+    double cycle_budget_s;        /* wall-clock time one reset/update may take (0: unbounded) */
 } ftc_nmpc_settings;
 
 /* Figures of the last update, mirrored in solver.py. */
@@ -56,6 +57,7 @@ enum {
     FTC_INFO_HORIZON_S,          /* T(t) */
     FTC_INFO_STEPS,              /* continuation steps taken */
     FTC_INFO_RECOVERY,           /* FTC_RECOVERY_*: what replaced a rejected continuation update */
+    FTC_INFO_BUDGET_SPENT,       /* 1: the cycle budget ended the work early */
     FTC_INFO_SIZE
 };
 
@@ -67,6 +69,8 @@ enum {
 #define FTC_GAP (-4)             /* update after more than max_gap_s: re-initialised */
 #define FTC_DIVERGED (-5)        /* finite, but ||F|| above residual_bound after a reset (or after the
                                   * corrector and a re-initialisation): do not use the command */
+#define FTC_BUDGET (-6)          /* the cycle budget ran out before a solution within residual_bound:
+                                  * do not use the command; the partial solution is the next warm start */
 
 /* Safeguard of ftc_nmpc_update (FTC_INFO_RECOVERY) */
 #define FTC_RECOVERY_NONE 0      /* the continuation update was accepted */
@@ -91,6 +95,19 @@ int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* param
  * runs at (t, x), and if that also fails the bound the solver is re-initialised there
  * (FTC_INFO_RECOVERY says which). FTC_DIVERGED if even that exceeds the bound. */
 int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params, double* u_out, double* info);
+
+/* Bounded time: with cycle_budget_s > 0, reset and update check the wall clock before every
+ * continuation step and every Newton iteration (each estimated from the last one measured)
+ * and stop when the next would end past the budget. The work done is kept: a corrector cut
+ * short continues at the next update instead of re-initialising (FTC_BUDGET). */
+
+/* The thrusts the last accepted solution planned for time t (its stage at t, held at the
+ * last stage past the horizon): the command while no new solution is accepted.
+ * Returns 0, 1 if t is past that solution's horizon, -1 if there is none. */
+int ftc_nmpc_plan(const ftc_nmpc* s, double t, double* u_out);
+
+/* Set cycle_budget_s for the following calls (e.g. what is left of the caller's cycle). */
+void ftc_nmpc_set_budget(ftc_nmpc* s, double budget_s);
 
 /* Newton-GMRES on the whole horizon at (t, x) with the current parameters (no continuation). */
 int ftc_nmpc_newton(ftc_nmpc* s, double t, const double* x, int iterations, double tolerance, double* info);

@@ -30,6 +30,7 @@ INFO_FIELDS = (
     "horizon_s",
     "steps",
     "recovery",
+    "budget_spent",
 )
 #: FTC_INFO_RECOVERY codes (cgmres.h FTC_RECOVERY_*): what replaced a rejected continuation update
 RECOVERY_TEXT = {0: "", 1: "corrector", 2: "re-initialised"}
@@ -40,6 +41,7 @@ STATUS_TEXT = {
     -3: "out of memory",
     -4: "update after a long gap: solver re-initialised",
     -5: "no solution: ||F|| above residual_bound after (re-)initialisation",
+    -6: "cycle budget spent before a solution within residual_bound",
 }
 
 
@@ -67,6 +69,7 @@ class _Settings(ctypes.Structure):
         ("eliminate_dummy", ctypes.c_int),
         ("residual_bound", ctypes.c_double),
         ("corrector_iterations", ctypes.c_int),
+        ("cycle_budget_s", ctypes.c_double),
     ]
 
 
@@ -93,6 +96,7 @@ def solver_settings(solver: SolverSettings, vehicle: Vehicle, sampling_period_s:
         eliminate_dummy=1 if solver.dummy_inputs == "eliminated" else 0,
         residual_bound=solver.residual_bound,
         corrector_iterations=solver.corrector_iterations,
+        cycle_budget_s=solver.cycle_budget_fraction * sampling_period_s,
     )
 
 
@@ -107,6 +111,8 @@ _SIGNATURES = {
     "ftc_nmpc_reset": (_I, [_P, _D, _P, _P, _P, _P]),
     "ftc_nmpc_update": (_I, [_P, _D, _P, _P, _P, _P]),
     "ftc_nmpc_newton": (_I, [_P, _D, _P, _I, _D, _P]),
+    "ftc_nmpc_plan": (_I, [_P, _D, _P]),
+    "ftc_nmpc_set_budget": (None, [_P, _D]),
     "ftc_nmpc_get_solution": (None, [_P, _P, _P, _P]),
     "ftc_nmpc_get_rate": (None, [_P, _P]),
     "ftc_nmpc_set_solution": (None, [_P, _P, _P, _P]),
@@ -152,7 +158,8 @@ class CgmresSolver:
         self._params = np.zeros((n + 1, PARAMETER_SIZE))
         self._u = np.zeros(4)
         self._info = np.zeros(len(INFO_FIELDS))
-        self._ptr = {k: getattr(self, k).ctypes.data for k in ("_x", "_params", "_u", "_info")}
+        self._plan = np.zeros(4)
+        self._ptr = {k: getattr(self, k).ctypes.data for k in ("_x", "_params", "_u", "_info", "_plan")}
         p = self._ptr
         self._update_fn = self._lib.ftc_nmpc_update
         self._update_args = (p["_x"], p["_params"], p["_u"], p["_info"])
@@ -190,6 +197,22 @@ class CgmresSolver:
             self._x[:] = x
         p = self._ptr
         return self._lib.ftc_nmpc_newton(self._handle, t, p["_x"], int(iterations), float(tolerance), p["_info"])
+
+    def plan(self, t: float) -> int:
+        """Into :attr:`plan_n`: the thrusts (N) the last accepted solution planned for time ``t``.
+
+        Returns 0, 1 if ``t`` is past that solution's horizon (its last stage is held), -1 if
+        no solution was accepted yet."""
+        return self._lib.ftc_nmpc_plan(self._handle, t, self._ptr["_plan"])
+
+    def set_budget(self, budget_s: float) -> None:
+        """Wall-clock time (s) each following reset/update may take; 0: unbounded."""
+        self._lib.ftc_nmpc_set_budget(self._handle, budget_s)
+
+    @property
+    def plan_n(self) -> np.ndarray:
+        """The thrusts of the last :meth:`plan` call, within [u_min, u_max] (a view)."""
+        return self._plan
 
     @property
     def state_buffer(self) -> np.ndarray:
