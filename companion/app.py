@@ -18,7 +18,10 @@ in a hover.
 The companion never assumes a sample rate: PX4 streams HIGHRES_IMU at 50 Hz unless asked
 for more, and a 921600-baud serial link carries at most about 160-180 Hz of the three
 streams; the controller gets time-stamped samples and the status line reports the
-measured IMU interval.
+measured IMU interval. Before engaging it measures the HIGHRES_IMU rate from the sample
+time stamps of the last second; below ``min_imu_rate_hz`` it refuses to engage, keeps
+streaming the hover thrust, and says (at most once per second) why and how to raise the
+rate. Once engaged it keeps flying whatever the rate does.
 
 Plug a controller in through :class:`Controller` (``engage``, ``update``, ``status``).
 ``status()`` keys shown when present: ``solver_time_us``, ``residual_norm`` (the NMPC
@@ -71,6 +74,8 @@ log = logging.getLogger(__name__)
 
 DEFAULT_CONTROLLER_FACTORY = "companion.app:fault_tolerant_controller"
 DEFAULT_LOG_DIR = Path("logs")
+DEFAULT_MIN_IMU_RATE_HZ = 50.0  # PX4's default HIGHRES_IMU rate on an Onboard link
+IMU_RATE_WINDOW_S = 1.0  # the HIGHRES_IMU rate is measured over the sample time stamps of this last span
 
 
 @runtime_checkable
@@ -105,6 +110,11 @@ class AppSettings:
     max_duration_s: float | None = None  # stop after this wall time (tests, benchmarks)
     exit_when_peer_lost: bool = False  # stop once a heard autopilot falls silent (tests)
     realtime_priority: int | None = None  # SCHED_FIFO priority (1..99) for the loop; None: normal scheduling
+    min_imu_rate_hz: float = DEFAULT_MIN_IMU_RATE_HZ  # refuse to engage below this measured HIGHRES_IMU rate
+
+    def __post_init__(self):
+        if not self.min_imu_rate_hz >= 0.0:
+            raise ValueError(f"AppSettings.min_imu_rate_hz must be >= 0 Hz, got {self.min_imu_rate_hz}")
 
 
 @dataclass
@@ -120,6 +130,8 @@ class AppSummary:
     cycles_over_period: int = 0  # engaged cycles whose latency exceeded the control period
     imu_skipped: int = 0  # stale HIGHRES_IMU samples skipped because a newer one was already queued
     imu_interval_median_ms: float | None = None
+    imu_rate_hz: float | None = None  # the last measured HIGHRES_IMU rate (over IMU_RATE_WINDOW_S)
+    engage_refusals: int = 0  # cycles on which engagement was wanted but the HIGHRES_IMU rate was below the minimum
     wall_time_s: float = 0.0
 
     def table(self) -> str:
@@ -151,6 +163,8 @@ class CompanionApp:
         self._window_cycles = 0
         self._window_start = time.monotonic()
         self._heard_peer = False
+        self._imu_stamps_s: deque[float] = deque()  # HIGHRES_IMU time stamps of the last IMU_RATE_WINDOW_S
+        self._refusal_printed_at: float | None = None
 
     def stop(self, *_args) -> None:
         """Ask the loop to finish after the current message (signal-handler safe)."""
@@ -199,6 +213,7 @@ class CompanionApp:
         while msg is not None:
             received = self.link.last_receive_perf_s  # when the link had the parsed frame
             if msg.get_type() == "HIGHRES_IMU":
+                self._note_imu_stamp(msg.time_usec * 1e-6)
                 if pending is not None:
                     self.summary.imu_skipped += 1
                 pending = (msg, received)
@@ -231,6 +246,49 @@ class CompanionApp:
         else:
             self._cycle(sample, msg.time_usec, received)
 
+    def _note_imu_stamp(self, time_s: float) -> None:
+        stamps = self._imu_stamps_s
+        if stamps and time_s <= stamps[-1]:
+            if time_s == stamps[-1]:
+                return  # the same sample again
+            stamps.clear()  # the autopilot's clock restarted
+        stamps.append(time_s)
+        while time_s - stamps[0] > IMU_RATE_WINDOW_S:
+            stamps.popleft()
+
+    def imu_rate_hz(self) -> float | None:
+        """The HIGHRES_IMU rate (Hz) over the sample time stamps of the last IMU_RATE_WINDOW_S; None before two samples."""
+        stamps = self._imu_stamps_s
+        if len(stamps) < 2:
+            return None
+        return (len(stamps) - 1) / (stamps[-1] - stamps[0])
+
+    def _rate_allows_engaging(self) -> bool:
+        """False (and, at most once per second, the reason and the remedy) while the IMU rate is too low."""
+        rate = self.imu_rate_hz()
+        if rate is None:
+            return False  # not measured yet: the next sample decides
+        self.summary.imu_rate_hz = rate
+        minimum = self.settings.min_imu_rate_hz
+        if rate >= minimum:
+            return True
+        self.summary.engage_refusals += 1
+        now = time.monotonic()
+        if self._refusal_printed_at is None or now - self._refusal_printed_at >= 1.0:
+            self._refusal_printed_at = now
+            requested = self.settings.stream_rates_hz.get("HIGHRES_IMU")
+            message = (
+                f"refusing to engage: HIGHRES_IMU arrives at {rate:.1f} Hz (sample time stamps of the last "
+                f"{IMU_RATE_WINDOW_S:g} s), below the minimum {minimum:g} Hz (--min-imu-rate). The companion has asked for "
+                f"{requested:g} Hz with MAV_CMD_SET_MESSAGE_INTERVAL; on PX4 raise it in the nsh (MAVLink console) with "
+                "'mavlink stream -d /dev/ttyS1 -s HIGHRES_IMU -r 200' (the serial device of the companion's port; "
+                "/etc/extras.txt makes it the default), raise MAV_x_RATE (that instance's budget in bytes/s; "
+                "0 = half the link's capacity) and the link's baud SER_TELx_BAUD (921600)"
+            )
+            log.warning("%s", message)
+            print(message, file=self.out, flush=True)
+        return False
+
     def _update_engagement(self) -> None:
         peer = self.link.peer
         wanted = self.settings.engage_immediately or (peer.armed and peer.offboard)
@@ -246,7 +304,8 @@ class CompanionApp:
         if self._attitude is None or self._position is None:
             return  # no complete telemetry yet: nothing to stream
         peer = self.link.peer
-        if not self.engaged and (self.settings.engage_immediately or (peer.armed and peer.offboard)):
+        wanted = self.settings.engage_immediately or (peer.armed and peer.offboard)
+        if not self.engaged and wanted and self._rate_allows_engaging():
             self.controller.engage(np.array(self._position.position_m))
             self.engaged = True
             self.summary.engagements += 1
@@ -303,6 +362,9 @@ class CompanionApp:
             self.summary.latency_p99_ms = float(np.percentile(lat, 99))
         if self.imu_intervals_s:
             self.summary.imu_interval_median_ms = float(np.median(self.imu_intervals_s)) * 1e3
+        rate = self.imu_rate_hz()
+        if rate is not None:
+            self.summary.imu_rate_hz = rate
 
 
 MAX_PROPAGATION_S = 0.1  # older attitude/position samples are passed on as they are
@@ -404,6 +466,8 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--exit-when-autopilot-lost", action="store_true", help="stop when the autopilot stops sending heartbeats")
     parser.add_argument("--status-period", type=float, default=1.0, help="seconds between status lines (0: none)")
     parser.add_argument("--rt-priority", type=int, default=None, help="run the loop under SCHED_FIFO at this priority (1..99; Linux, root)")
+    parser.add_argument("--min-imu-rate", type=float, default=DEFAULT_MIN_IMU_RATE_HZ, metavar="HZ",
+                        help=f"refuse to engage while HIGHRES_IMU arrives slower than this (default {DEFAULT_MIN_IMU_RATE_HZ:g} Hz)")
 
 
 def tlog_path(args: argparse.Namespace, now_s: float | None = None) -> Path | None:
@@ -432,6 +496,7 @@ def run_from_args(args: argparse.Namespace, factory: ControllerFactory | None = 
         max_duration_s=args.duration,
         exit_when_peer_lost=args.exit_when_autopilot_lost,
         realtime_priority=args.rt_priority,
+        min_imu_rate_hz=args.min_imu_rate,
     )
     summary = CompanionApp(settings, controller).run()
     print(summary.table())

@@ -8,16 +8,21 @@ commands a companion or a ground station sends (SET_MESSAGE_INTERVAL, ARM_DISARM
 DO_SET_MODE offboard, REQUEST_MESSAGE / AUTOPILOT_VERSION, a minimal parameter set), so
 MAVSDK discovers it and reads its telemetry.
 
+Telemetry is sampled at the times of a :class:`~sim.streams.TelemetrySchedule`: each
+stream at its rate with the scenario's jitter (``telemetry`` in the scenario; by default
+all three once per control period). Between samples the plant integrates at its own rate
+and holds the last command (zero-order hold, as an ESC does).
+
 Two clocks:
-- lockstep: for time t it sends LOCAL_POSITION_NED, ATTITUDE_QUATERNION, then
-  HIGHRES_IMU, waits for the SET_ACTUATOR_CONTROL_TARGET that answers it, applies it and
-  advances the plant one control period. A companion that stops answering does not hang
-  the run: after ``lockstep_timeout_s`` without an answer the plant advances at wall-clock
-  pace, holding the last command, until answers come back.
+- lockstep: the plant advances to the next sample time; there it sends the messages due
+  (LOCAL_POSITION_NED, ATTITUDE_QUATERNION, HIGHRES_IMU, in that order) and, after a
+  HIGHRES_IMU, waits for the SET_ACTUATOR_CONTROL_TARGET that answers it and applies it.
+  A companion that stops answering does not hang the run: after ``lockstep_timeout_s``
+  without an answer the plant advances at wall-clock pace, holding the last command,
+  until answers come back. Interval requests are acknowledged, but the scenario's rates stay.
 - real time: the plant advances with the wall clock, telemetry goes out at the requested
-  rates (MAV_CMD_SET_MESSAGE_INTERVAL; the contract's STREAM_RATES_HZ until asked) and
-  the latest command is held. In lockstep, interval requests are acknowledged but the
-  contract's one sample of each per period stays.
+  rates (MAV_CMD_SET_MESSAGE_INTERVAL; the contract's STREAM_RATES_HZ until asked), at
+  most the scenario's rates (what the link carries), and each command acts from its arrival.
 
 Like PX4 it applies commands only while armed and in offboard mode, and it accepts
 offboard only once a setpoint stream is running. ``auto_engage`` plays the pilot who
@@ -68,6 +73,7 @@ from firmware_bridge.scheduling import set_realtime_priority
 from .plant import Plant
 from .scenario import Scenario, load_scenario
 from .sensors import SensorModel
+from .streams import TelemetrySchedule
 
 __all__ = [
     "FailsafeSettings",
@@ -146,7 +152,10 @@ class AutopilotCore:
         self.stream_started_s: float | None = None
         self.engaged_at_s: float | None = None
         self.failsafe_at_s: float | None = None
-        self.rates_hz = dict(settings.rates_hz)
+        self.rates_hz = dict(settings.rates_hz)  # requested (real time)
+        self._now_us = 0  # the autopilot's clock, integer microseconds (the plant's time, without rounding drift)
+        rates = scenario.stream_rates_hz if settings.lockstep else {n: self.streamed_rate_hz(n) for n in TELEMETRY_MESSAGES}
+        self.schedule = TelemetrySchedule.for_scenario(scenario, rates)
         self.counts = {"commands": 0, "commands_rejected": 0, "commands_stale": 0}
         self.state_changed = False  # set when armed/mode changed; the runner sends a heartbeat at once
         self.max_position_error_m = 0.0
@@ -199,17 +208,28 @@ class AutopilotCore:
         return self.last_command_time_s is not None and self.time_s - self.last_command_time_s < self.settings.failsafe.loss_timeout_s
 
     # ------------------------------------------------------------------ telemetry
-    def telemetry(self):
-        """LOCAL_POSITION_NED, ATTITUDE_QUATERNION, HIGHRES_IMU for the current time (in that order)."""
-        t, x = self.time_s, self.plant.state
-        imu = self.sensors.imu(t, x, self.plant.specific_force_mps2)
-        att = self.sensors.attitude(t, x)
-        pos = self.sensors.position(t, x)
-        return {
-            "LOCAL_POSITION_NED": telemetry.encode_local_position_ned(pos),
-            "ATTITUDE_QUATERNION": telemetry.encode_attitude_quaternion(att),
-            "HIGHRES_IMU": telemetry.encode_highres_imu(imu),
-        }
+    @property
+    def now_us(self) -> int:
+        """The autopilot's clock (integer microseconds): the time of the plant's state."""
+        return self._now_us
+
+    def streamed_rate_hz(self, name: str) -> float:
+        """Real time: the rate ``name`` goes out at, the requested one up to what the scenario's link carries (Hz)."""
+        requested = self.rates_hz.get(name, 0.0)
+        cap = self.scenario.link_rates_hz.get(name)
+        return requested if cap is None else min(requested, cap)
+
+    def telemetry(self, names=TELEMETRY_MESSAGES) -> dict:
+        """The messages ``names`` (default all three) sampled now, by name; send them in TELEMETRY_MESSAGES order."""
+        t, x = self._now_us / 1e6, self.plant.state
+        out = {}
+        if "HIGHRES_IMU" in names:  # noise drawn in this order (the runner's): the seeded sequence
+            out["HIGHRES_IMU"] = telemetry.encode_highres_imu(self.sensors.imu(t, x, self.plant.specific_force_mps2))
+        if "ATTITUDE_QUATERNION" in names:
+            out["ATTITUDE_QUATERNION"] = telemetry.encode_attitude_quaternion(self.sensors.attitude(t, x))
+        if "LOCAL_POSITION_NED" in names:
+            out["LOCAL_POSITION_NED"] = telemetry.encode_local_position_ned(self.sensors.position(t, x))
+        return out
 
     # ------------------------------------------------------------------ messages
     def handle(self, msg) -> list:
@@ -282,6 +302,8 @@ class AutopilotCore:
                     self.rates_hz[name] = STREAM_RATES_HZ[name]
                 else:
                     self.rates_hz[name] = 1e6 / interval_us
+                if not self.settings.lockstep:
+                    self.schedule.set_rate(name, self.streamed_rate_hz(name), self._now_us)
             return [self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED)]
         if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             arm = msg.param1 >= 0.5
@@ -354,15 +376,23 @@ class AutopilotCore:
         ):
             self._set_state(armed=True, main_mode=PX4_MAIN_MODE_OFFBOARD)
 
-    def step(self) -> None:
-        """Advance the plant one control period with the applied thrust."""
+    def advance_to_us(self, t_us: int) -> None:
+        """Advance the plant to ``t_us`` (integer microseconds) holding the applied thrust; no-op if not later."""
+        if t_us > self._now_us:
+            self.step((t_us - self._now_us) / 1e6)
+            self._now_us = t_us
+
+    def step(self, duration_s: float | None = None) -> None:
+        """Advance the plant ``duration_s`` (default one control period) with the applied thrust."""
+        duration_s = self.period_s if duration_s is None else duration_s
+        self._now_us += round(duration_s * 1e6)
         self.maybe_auto_engage()
         thrust = self.applied_thrust_n()
         if self.engaged_at_s is None:
             # on the launch stand: the scenario clock runs, the vehicle does not move
-            self.plant.reset(self.time_s + self.period_s, self.scenario.initial_state)
+            self.plant.reset(self.time_s + duration_s, self.scenario.initial_state)
             return
-        self.plant.step(thrust, self.period_s)
+        self.plant.step(thrust, duration_s)
         x = self.plant.state
         self.history.append((self.plant.time_s, x, self.plant.effectiveness, thrust))
         self.max_position_error_m = max(self.max_position_error_m, float(np.linalg.norm(x[model.POSITION] - self._reference_m)))
@@ -462,12 +492,14 @@ class MockAutopilot:
             self.link.send(self.core.heartbeat())
 
     def _send_telemetry(self, names=TELEMETRY_MESSAGES):
-        msgs = self.core.telemetry()
+        """Sample and send ``names`` now; returns the time (us) of the HIGHRES_IMU sent, or None."""
+        msgs = self.core.telemetry(names)
         for name in TELEMETRY_MESSAGES:
-            if name in names:
+            if name in msgs:
                 self.link.send(msgs[name])
-        usec = msgs["HIGHRES_IMU"].time_usec
-        if "HIGHRES_IMU" in names:
+        usec = None
+        if "HIGHRES_IMU" in msgs:
+            usec = msgs["HIGHRES_IMU"].time_usec
             if len(self._imu_sent) > 64:  # unanswered samples: forget the oldest
                 for k in sorted(self._imu_sent)[:-32]:
                     del self._imu_sent[k]
@@ -506,7 +538,9 @@ class MockAutopilot:
         )
 
     def _run_lockstep(self):
-        core, period = self.core, self.core.period_s
+        core = self.core
+        imu_period_s = 1.0 / core.schedule.rate_hz("HIGHRES_IMU")
+        end_us = round(core.scenario.duration_s * 1e6)
         waiting_since = time.monotonic()
         # until the companion's first command: re-send the t = 0 telemetry (it may not be listening yet)
         while not self._stop and core.last_command is None:
@@ -517,16 +551,23 @@ class MockAutopilot:
             self._wait_for_answer(usec, 0.2)
         lost = False
         while not self._stop and not core.finished:
-            usec = self._send_telemetry()
+            t_us = core.schedule.next_us()
+            if t_us is None or t_us >= end_us:
+                core.advance_to_us(end_us)
+                self._flush_state_change()
+                break
+            core.advance_to_us(t_us)
+            self._flush_state_change()
+            usec = self._send_telemetry(core.schedule.pop_due(t_us))
+            if usec is None:
+                continue
             self._cycles += 1
-            answered = self._wait_for_answer(usec, period if lost else self.settings.lockstep_timeout_s)
+            answered = self._wait_for_answer(usec, imu_period_s if lost else self.settings.lockstep_timeout_s)
             if not answered:
                 self._lockstep_timeouts += 1
                 if not lost:
                     log.warning("t=%.3f s: no answer within %.3f s: advancing at wall-clock pace", core.time_s, self.settings.lockstep_timeout_s)
             lost = not answered
-            core.step()
-            self._flush_state_change()
 
     def _wait_for_answer(self, usec, timeout_s) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -543,41 +584,38 @@ class MockAutopilot:
 
     def _run_realtime(self):
         core, period = self.core, self.core.period_s
-        next_due = {name: 0.0 for name in TELEMETRY_MESSAGES}
-        t_wall0 = time.perf_counter()
-        tick = 0
+        end_us = round(core.scenario.duration_s * 1e6)
+        t_wall0 = time.perf_counter() - core.now_us / 1e6
         last_imu_usec = None
+
+        def wall_us():
+            return round((time.perf_counter() - t_wall0) * 1e6)
+
         while not self._stop and not core.finished:
-            while (msg := self.link.recv(0.0)) is not None:  # answers that came in while the plant stepped
-                self._dispatch(msg)
-            due = [n for n in TELEMETRY_MESSAGES if core.rates_hz.get(n, 0) > 0 and core.time_s >= next_due[n] - 1e-9]
-            for n in due:
-                next_due[n] = max(next_due[n] + 1.0 / core.rates_hz[n], core.time_s)
-            if "HIGHRES_IMU" in due:
-                if last_imu_usec is not None and last_imu_usec in self._imu_sent:
-                    self._imu_sent.pop(last_imu_usec)
-                    self._unanswered_usec.append(last_imu_usec)  # not answered before the next sample
-            if due:
-                usec = self._send_telemetry(due)
-                if "HIGHRES_IMU" in due:
-                    last_imu_usec = usec
-            self._cycles += 1
-            tick += 1
-            deadline = t_wall0 + tick * period
+            # the plant advances at least once per control period (the failsafe runs there)
+            target_us = min(core.now_us + round(period * 1e6), end_us)
+            t_due = core.schedule.next_us()
+            if t_due is not None:
+                target_us = min(target_us, max(t_due, core.now_us))
             while not self._stop:
-                remaining = deadline - time.perf_counter()
+                remaining = t_wall0 + target_us / 1e6 - time.perf_counter()
                 if remaining <= 0:
                     break
                 msg = self.link.recv(remaining)
                 if msg is not None:
+                    core.advance_to_us(min(wall_us(), target_us))  # the previous command acted until now
                     self._dispatch(msg)
-            behind = int((time.perf_counter() - deadline) / period)
-            core.step()
-            for _ in range(behind):  # the wall clock ran ahead: the plant follows it
-                if core.finished:
-                    break
-                core.step()
-                tick += 1
+            # behind the wall clock: the plant follows it in one step
+            core.advance_to_us(max(target_us, min(wall_us(), end_us)))
+            due = core.schedule.pop_due(core.now_us)
+            if "HIGHRES_IMU" in due and last_imu_usec is not None and last_imu_usec in self._imu_sent:
+                self._imu_sent.pop(last_imu_usec)
+                self._unanswered_usec.append(last_imu_usec)  # not answered before the next sample
+            if due:
+                usec = self._send_telemetry(due)
+                if usec is not None:
+                    last_imu_usec = usec
+                    self._cycles += 1
             self._flush_state_change()
 
     def _summary(self, wall_s) -> AutopilotSummary:

@@ -37,7 +37,7 @@ def run_metrics(run: Run) -> dict:
     omega = x[:, model.RATE]
     vehicle = run.scenario.vehicle
     wmax = vehicle.gyro_limit_radps
-    dt = run.scenario.control_period_s
+    dt = run.scenario.imu_period_s
     above = np.any(np.abs(omega) > wmax, axis=1)
     first_fault = min((f.time_s for f in run.scenario.faults), default=np.inf)
     faulty = {f.rotor for f in run.scenario.faults}

@@ -1,8 +1,12 @@
 """Run a scenario through plant + sensors + controller in one process (fast, deterministic).
 
 The controller sees only what a flight controller would report (``sim.sensors``); the
-plant alone knows the true faults. One control cycle per control period: sensors sample
-the plant at t, the controller answers, the plant integrates the command over [t, t + dt].
+plant alone knows the true faults. The telemetry streams sample the plant at the times of
+the scenario's :class:`~sim.streams.TelemetrySchedule` (by default all three once per
+control period), as the mock autopilot does; one control cycle per IMU sample, with the
+latest attitude and position carried to the IMU time as the companion carries them
+(:func:`companion.app.propagated`). The plant integrates at its own rate, holding the last
+command between cycles (zero-order hold).
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion import model
+from companion.app import propagated
 from companion.records import RUN_TIMESERIES
 from firmware_bridge.samples import MeasurementError
 
@@ -20,6 +25,7 @@ from .divergence import diverged
 from .plant import Plant
 from .scenario import Scenario
 from .sensors import SensorModel
+from .streams import TelemetrySchedule
 
 __all__ = ["Run", "run_scenario"]
 
@@ -28,7 +34,7 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class Run:
-    """Time series of one run, sampled at each control cycle (paper frames, SI units).
+    """Time series of one run, sampled at each control cycle (each IMU sample; paper frames, SI units).
 
     Arrays have one row per cycle: ``state`` (n, 13) true plant state at ``time_s``;
     ``effectiveness`` true m; ``effectiveness_hat`` diagnosed m_hat; ``thrust_n`` command;
@@ -65,8 +71,8 @@ def run_scenario(scenario: Scenario, controller, progress=None) -> Run:
     ``progress``: optional callable(fraction) for long runs. A run stops early, with
     ``diverged`` set, at the first cycle :func:`sim.divergence.diverged` (a 10 m box, a 90 degree tilt).
     """
-    dt = scenario.control_period_s
-    steps = int(round(scenario.duration_s / dt))
+    schedule = TelemetrySchedule.for_scenario(scenario)
+    end_us = round(scenario.duration_s * 1e6)
     flying = scenario.plant_vehicle
     plant = Plant(flying, scenario.plant.rate_hz, flying.motor_time_constant_s, scenario.faults)
     plant.reset(0.0, scenario.initial_state)
@@ -76,13 +82,23 @@ def run_scenario(scenario: Scenario, controller, progress=None) -> Run:
     rec = {k: [] for k in ("t", "x", "m", "mh", "u", "w", "ur", "tilt", "cls", "res", "cpu")}
     has_diverged = False
     command = np.full(4, scenario.vehicle.hover_thrust_n)
-    for k in range(steps + 1):
-        t = k * dt
-        x = plant.state
+    attitude = position = None
+    now_us = 0
+    while (t_us := schedule.next_us()) is not None and t_us <= end_us:
+        if t_us > now_us:
+            plant.step(command, (t_us - now_us) / 1e6)
+            now_us = t_us
+        due = schedule.pop_due(t_us)
+        t, x = t_us / 1e6, plant.state
+        imu = sensors.imu(t, x, plant.specific_force_mps2) if "HIGHRES_IMU" in due else None
+        if "ATTITUDE_QUATERNION" in due:
+            attitude = sensors.attitude(t, x)
+        if "LOCAL_POSITION_NED" in due:
+            position = sensors.position(t, x)
+        if imu is None or attitude is None or position is None:
+            continue
         try:
-            command = controller.update(
-                sensors.imu(t, x, plant.specific_force_mps2), sensors.attitude(t, x), sensors.position(t, x)
-            )
+            command = controller.update(imu, *propagated(attitude, position, imu, scenario.vehicle.gravity_mps2))
         except MeasurementError as exc:  # keep the previous command, as the companion does
             log.warning("t=%.3f s: %s; previous command held", t, exc)
         r = controller.last
@@ -96,11 +112,8 @@ def run_scenario(scenario: Scenario, controller, progress=None) -> Run:
             has_diverged = True
             log.warning("t=%.3f s: vehicle diverged (left the 10 m box or tilted past 90 deg)", t)
             break
-        if k == steps:
-            break
-        plant.step(command, dt)
-        if progress is not None and k % 200 == 0:
-            progress(k / steps)
+        if progress is not None and len(rec["t"]) % 200 == 0:
+            progress(t_us / end_us)
     return Run(
         scenario=scenario,
         variant=controller.variant,

@@ -1,4 +1,4 @@
-"""Scenario files: initial state, duration, fault schedule, sensor noise, seed.
+"""Scenario files: initial state, duration, fault schedule, sensor noise, telemetry rates, seed.
 
 A scenario is a versioned YAML file (``schema: scenario``, ``version: 1``) validated by
 the same loader as the companion's configuration, so errors name the file and the key.
@@ -8,7 +8,7 @@ path or the name of a packaged one (``fig4``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 
@@ -21,7 +21,7 @@ from companion.rotations import quaternion_from_euler
 from .plant import Fault
 from .sensors import SensorNoise
 
-__all__ = ["PlantSettings", "InitialState", "Scenario", "load_scenario", "packaged_scenarios"]
+__all__ = ["PlantSettings", "TelemetrySettings", "InitialState", "Scenario", "load_scenario", "packaged_scenarios"]
 
 
 @dataclass(frozen=True)
@@ -44,6 +44,33 @@ class PlantSettings:
             raise err("rate_hz", f"must be >= 200 Hz (the control rate), got {self.rate_hz}")
         if self.motor_time_constant_s is not None and self.motor_time_constant_s < 0:
             raise err("motor_time_constant_s", f"must be >= 0, got {self.motor_time_constant_s}")
+
+
+@dataclass(frozen=True)
+class TelemetrySettings:
+    """The rates (Hz) at which the autopilot samples and streams each message, as a real link carries them.
+
+    None: one sample per control period (the contract's lockstep; in real time, the rate the
+    companion requests). A rate set here is what the link carries: in real time the
+    autopilot streams min(requested, this). ``jitter_s``: each sample time is its nominal
+    time plus a uniform offset in [-jitter_s, +jitter_s] (seeded from the scenario seed).
+    """
+
+    imu_rate_hz: float | None = None
+    attitude_rate_hz: float | None = None
+    position_rate_hz: float | None = None
+    jitter_s: float = 0.0
+
+    def _check(self, err):
+        for key in ("imu_rate_hz", "attitude_rate_hz", "position_rate_hz"):
+            rate = getattr(self, key)
+            if rate is not None and not 0.0 < rate <= 1000.0:
+                raise err(key, f"must be in (0, 1000] Hz, got {rate}")
+        fastest = max((r for r in (self.imu_rate_hz, self.attitude_rate_hz, self.position_rate_hz) if r is not None), default=None)
+        if not self.jitter_s >= 0.0:
+            raise err("jitter_s", f"must be >= 0, got {self.jitter_s}")
+        if fastest is not None and self.jitter_s >= 0.5 / fastest:
+            raise err("jitter_s", f"must be below half the shortest interval ({0.5 / fastest:g} s), got {self.jitter_s}")
 
 
 @dataclass(frozen=True)
@@ -77,6 +104,7 @@ class _ScenarioFile:
     initial: InitialState = field(default_factory=InitialState)
     faults: tuple[Fault, ...] = ()
     sensors: SensorNoise = field(default_factory=lambda: SensorNoise(enabled=False))
+    telemetry: TelemetrySettings = field(default_factory=TelemetrySettings)
 
     def _check(self, err):
         if not self.duration_s > 0:
@@ -103,8 +131,32 @@ class Scenario:
     initial_state: np.ndarray
     faults: tuple[Fault, ...]
     sensors: SensorNoise
+    telemetry: TelemetrySettings
     path: Path
     vehicle_path: Path | None  # None: the packaged Clover 4.2
+
+    @property
+    def stream_rates_hz(self) -> dict[str, float]:
+        """Message name -> the rate (Hz) it is sampled at in lockstep and in the one-process runner."""
+        control_rate_hz = 1.0 / self.control_period_s
+        t = self.telemetry
+        return {
+            "LOCAL_POSITION_NED": t.position_rate_hz or control_rate_hz,
+            "ATTITUDE_QUATERNION": t.attitude_rate_hz or control_rate_hz,
+            "HIGHRES_IMU": t.imu_rate_hz or control_rate_hz,
+        }
+
+    @property
+    def link_rates_hz(self) -> dict[str, float]:
+        """Message name -> the most the link carries (Hz) in real time; only the streams the scenario limits."""
+        t = self.telemetry
+        rates = {"LOCAL_POSITION_NED": t.position_rate_hz, "ATTITUDE_QUATERNION": t.attitude_rate_hz, "HIGHRES_IMU": t.imu_rate_hz}
+        return {name: rate for name, rate in rates.items() if rate is not None}
+
+    @property
+    def imu_period_s(self) -> float:
+        """Nominal interval between HIGHRES_IMU samples (s): one control cycle of the companion."""
+        return 1.0 / self.stream_rates_hz["HIGHRES_IMU"]
 
 
 def packaged_scenarios() -> dict[str, Path]:
@@ -126,6 +178,10 @@ def load_scenario(path_or_name) -> Scenario:
     if spec.plant.motor_time_constant_s is not None:
         plant_overrides["motor_time_constant_s"] = spec.plant.motor_time_constant_s
     plant_vehicle = override_vehicle(vehicle, plant_overrides, f"{path.name}: plant.vehicle_overrides")
+    sensors = spec.sensors
+    if spec.telemetry.imu_rate_hz is not None and "imu_rate_hz" not in (data.get("sensors") or {}):
+        # the discrete IMU noise is density * sqrt(rate): one sample per HIGHRES_IMU
+        sensors = replace(sensors, imu_rate_hz=spec.telemetry.imu_rate_hz)
     return Scenario(
         name=spec.name,
         description=spec.description,
@@ -137,7 +193,8 @@ def load_scenario(path_or_name) -> Scenario:
         plant=spec.plant,
         initial_state=spec.initial.state(),
         faults=spec.faults,
-        sensors=spec.sensors,
+        sensors=sensors,
+        telemetry=spec.telemetry,
         path=path,
         vehicle_path=vehicle_path,
     )

@@ -108,10 +108,12 @@ def fly_sitl(scenario_name: str, out: Path, variant: str = "proposed", port: int
     timeout_s = timeout_s or 120.0 + 10.0 * scenario.duration_s
     echo(f"[sitl] companion: {' '.join(companion_cmd[1:])}")
     echo(f"[sitl] autopilot: {' '.join(autopilot_cmd[1:])}")
+    rates = scenario.stream_rates_hz
     echo(
         f"[sitl] motors lag {1e3 * scenario.plant_vehicle.motor_time_constant_s:g} ms "
-        f"(the companion's model: {1e3 * scenario.vehicle.motor_time_constant_s:g} ms); lockstep telemetry: "
-        f"every message once per {1e3 * scenario.control_period_s:g} ms period"
+        f"(the companion's model: {1e3 * scenario.vehicle.motor_time_constant_s:g} ms); telemetry: "
+        f"HIGHRES_IMU {rates['HIGHRES_IMU']:g} Hz, ATTITUDE_QUATERNION {rates['ATTITUDE_QUATERNION']:g} Hz, "
+        f"LOCAL_POSITION_NED {rates['LOCAL_POSITION_NED']:g} Hz, jitter +-{1e3 * scenario.telemetry.jitter_s:g} ms"
     )
     start = time.monotonic()
     with open(files["companion.log"], "w") as clog, open(files["autopilot.log"], "w") as alog:
