@@ -22,7 +22,7 @@ DIAGNOSIS_HOLD_S = 0.1  # ... when held for this long
 
 def _segments(run: Run):
     """(start, end, effectiveness) of each constant-fault segment after a fault."""
-    times = sorted({f.time_s for f in run.scenario.faults})
+    times = sorted({f.time_s for f in run.scenario.faults if f.time_s < run.time_s[-1]})  # a diverged run may end first
     ends = times[1:] + [run.time_s[-1]]
     for start, end in zip(times, ends):
         idx = np.searchsorted(run.time_s, start + 1e-9)
