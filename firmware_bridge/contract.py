@@ -51,8 +51,8 @@ STREAM_RATES_HZ = {"HIGHRES_IMU": 200.0, "ATTITUDE_QUATERNION": 50.0, "LOCAL_POS
 """What the companion requests and the autopilot streams until asked otherwise (real time).
 
 HIGHRES_IMU: one per 5 ms control period. Attitude and position: at least 50 Hz; the
-companion carries them forward to each IMU time. In lockstep the autopilot sends one of
-each per period whatever the rates.
+companion carries them forward to each IMU time. In lockstep the autopilot samples at the
+scenario's telemetry rates (default one of each per period) whatever is requested.
 """
 
 PX4_MAIN_MODE_POSCTL = 3
