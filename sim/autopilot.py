@@ -220,7 +220,7 @@ class AutopilotCore:
         return requested if cap is None else min(requested, cap)
 
     def telemetry(self, names=TELEMETRY_MESSAGES) -> dict:
-        """The messages ``names`` (default all three) sampled now, by name; send them in TELEMETRY_MESSAGES order."""
+        """The messages ``names`` (default all three) sampled now, by name, in TELEMETRY_MESSAGES (sending) order."""
         t, x = self._now_us / 1e6, self.plant.state
         out = {}
         if "HIGHRES_IMU" in names:  # noise drawn in this order (the runner's): the seeded sequence
@@ -229,7 +229,7 @@ class AutopilotCore:
             out["ATTITUDE_QUATERNION"] = telemetry.encode_attitude_quaternion(self.sensors.attitude(t, x))
         if "LOCAL_POSITION_NED" in names:
             out["LOCAL_POSITION_NED"] = telemetry.encode_local_position_ned(self.sensors.position(t, x))
-        return out
+        return {name: out[name] for name in TELEMETRY_MESSAGES if name in out}
 
     # ------------------------------------------------------------------ messages
     def handle(self, msg) -> list:
