@@ -15,6 +15,14 @@ the autopilot applies in the short time (at most one heartbeat period) between
 switching to offboard and the companion seeing it, and the least harmful thing to apply
 in a hover.
 
+Bad input never reaches the controller: the link hears only the autopilot (its ids, at the
+address its first HEARTBEAT came from; :class:`firmware_bridge.link.MavlinkLink`), the
+decoders refuse what is not a measurement and :class:`firmware_bridge.validation.TelemetryValidator`
+what is not one of this vehicle or out of time order. A refused sample leaves the state the
+controller sees as it was; a refused HIGHRES_IMU is answered with the previous command. Every
+refusal is counted by kind (:data:`firmware_bridge.telemetry.REJECTION_KINDS`) in the status
+line and the summary.
+
 The companion never assumes a sample rate: PX4 streams HIGHRES_IMU at 50 Hz unless asked
 for more, and a 921600-baud serial link carries at most about 160-180 Hz of the three
 streams; the controller gets time-stamped samples and the status line reports the
@@ -36,7 +44,7 @@ import signal
 import sys
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -50,6 +58,7 @@ from firmware_bridge.link import MavlinkLink
 from firmware_bridge.motors import MotorCommandError, ThrustModel, actuator_message
 from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample
 from firmware_bridge.scheduling import set_realtime_priority
+from firmware_bridge.validation import TelemetryLimits, TelemetryValidator
 
 from .config import Vehicle, load_controller, load_vehicle
 from .rotations import normalized, quaternion_multiply, rotation_matrix
@@ -64,6 +73,7 @@ __all__ = [
     "fault_tolerant_controller",
     "add_run_arguments",
     "tlog_path",
+    "telemetry_limits",
     "run_from_args",
 ]
 
@@ -105,6 +115,9 @@ class AppSettings:
     max_duration_s: float | None = None  # stop after this wall time (tests, benchmarks)
     exit_when_peer_lost: bool = False  # stop once a heard autopilot falls silent (tests)
     realtime_priority: int | None = None  # SCHED_FIFO priority (1..99) for the loop; None: normal scheduling
+    autopilot_system: int = contract.AUTOPILOT_SYSTEM_ID  # the only MAVLink source heard
+    autopilot_component: int = contract.AUTOPILOT_COMPONENT_ID
+    telemetry_limits: TelemetryLimits = field(default_factory=TelemetryLimits)
 
 
 @dataclass
@@ -113,7 +126,10 @@ class AppSummary:
 
     cycles: int = 0
     engagements: int = 0
-    telemetry_rejected: int = 0
+    telemetry_rejected: int = 0  # decoded telemetry refused (rejected_by_kind without wrong_source and bad_frame)
+    rejected_by_kind: dict[str, int] = field(default_factory=dict)  # every kind of REJECTION_KINDS, link's included
+    imu_rejected_held: int = 0  # refused HIGHRES_IMU samples answered with the previous command
+    time_resyncs: int = 0  # telemetry streams restarted after their time stamps were refused for a while
     commands_held: int = 0  # cycles where the controller's output was unusable and the last command was re-sent
     latency_median_ms: float | None = None
     latency_p99_ms: float | None = None
@@ -125,7 +141,15 @@ class AppSummary:
     def table(self) -> str:
         rows = asdict(self)
         width = max(map(len, rows))
-        return "\n".join(f"{k:<{width}}  {v:.4g}" if isinstance(v, float) else f"{k:<{width}}  {v}" for k, v in rows.items())
+        return "\n".join(f"{k:<{width}}  {_summary_value(v)}" for k, v in rows.items())
+
+
+def _summary_value(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, dict):
+        return " ".join(f"{k}={n}" for k, n in v.items())
+    return str(v)
 
 
 class CompanionApp:
@@ -136,7 +160,10 @@ class CompanionApp:
         self.controller = controller
         self.out = out if out is not None else sys.stdout
         self.thrust_model = ThrustModel(settings.vehicle.thrust_max_n, settings.vehicle.thrust_model_factor)
-        self.link = MavlinkLink(settings.connect_url, tlog_path=settings.tlog_path)
+        self.link = MavlinkLink(settings.connect_url, tlog_path=settings.tlog_path,
+                                peer_system=settings.autopilot_system, peer_component=settings.autopilot_component)
+        self.validator = TelemetryValidator(settings.telemetry_limits)
+        self.rejected: Counter[str] = Counter()  # what this loop refused after decoding (the link counts its own)
         self.engaged = False
         self.latencies_s: deque[float] = deque(maxlen=200_000)  # engaged cycles: HIGHRES_IMU received -> command sent
         self.imu_intervals_s: deque[float] = deque(maxlen=200_000)
@@ -147,7 +174,6 @@ class CompanionApp:
         self._last_imu_time_s: float | None = None
         self._standby = self.thrust_model.command(np.full(4, settings.vehicle.hover_thrust_n))
         self._last_command = self._standby.copy()
-        self._rejects_logged = 0
         self._window_cycles = 0
         self._window_start = time.monotonic()
         self._heard_peer = False
@@ -218,11 +244,9 @@ class CompanionApp:
             return
         try:
             sample = telemetry.decode(msg)
+            self.validator.check(sample)
         except telemetry.TelemetryError as exc:
-            self.summary.telemetry_rejected += 1
-            self._rejects_logged += 1
-            if self._rejects_logged <= 10 or self._rejects_logged % 1000 == 0:
-                log.warning("dropped telemetry (%d so far): %s", self._rejects_logged, exc)
+            self._refuse(msg, exc)
             return
         if isinstance(sample, AttitudeSample):
             self._attitude = sample
@@ -230,6 +254,24 @@ class CompanionApp:
             self._position = sample
         else:
             self._cycle(sample, msg.time_usec, received)
+
+    def _refuse(self, msg, exc: telemetry.TelemetryError) -> None:
+        """Count and log a refused telemetry message; a refused HIGHRES_IMU gets the previous command."""
+        self.rejected[exc.kind] += 1
+        self.summary.telemetry_rejected += 1
+        n = self.summary.telemetry_rejected
+        if n <= 10 or n % 1000 == 0:
+            log.warning("dropped telemetry (%d so far): %s", n, exc)
+        if msg.get_type() == "HIGHRES_IMU" and self._attitude is not None and self._position is not None:
+            self.link.send(actuator_message(self._last_command, msg.time_usec))
+            self.summary.imu_rejected_held += 1
+
+    def rejections(self) -> dict[str, int]:
+        """Refusals so far by kind (:data:`firmware_bridge.telemetry.REJECTION_KINDS`), the link's included."""
+        counts = Counter(self.rejected)
+        counts["wrong_source"] += self.link.stats.wrong_source
+        counts["bad_frame"] += self.link.stats.bad_frame
+        return {kind: counts[kind] for kind in telemetry.REJECTION_KINDS}
 
     def _update_engagement(self) -> None:
         peer = self.link.peer
@@ -292,11 +334,14 @@ class CompanionApp:
             parts.append(f"latency {np.median(recent):.2f}/{recent.max():.2f} ms")
         if self.engaged:
             parts.extend(format_status(self.controller.status()))
-        if self.summary.telemetry_rejected:
-            parts.append(f"rejected {self.summary.telemetry_rejected}")
+        refused = {k: n for k, n in self.rejections().items() if n}
+        if refused:
+            parts.append("rejected " + " ".join(f"{k}={n}" for k, n in refused.items()))
         print(" | ".join(parts), file=self.out, flush=True)
 
     def _finish_summary(self) -> None:
+        self.summary.rejected_by_kind = self.rejections()
+        self.summary.time_resyncs = self.validator.resyncs
         if self.latencies_s:
             lat = np.array(self.latencies_s) * 1e3
             self.summary.latency_median_ms = float(np.median(lat))
@@ -404,6 +449,15 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--exit-when-autopilot-lost", action="store_true", help="stop when the autopilot stops sending heartbeats")
     parser.add_argument("--status-period", type=float, default=1.0, help="seconds between status lines (0: none)")
     parser.add_argument("--rt-priority", type=int, default=None, help="run the loop under SCHED_FIFO at this priority (1..99; Linux, root)")
+    parser.add_argument("--autopilot-id", type=int, nargs=2, metavar=("SYSTEM", "COMPONENT"),
+                        default=(contract.AUTOPILOT_SYSTEM_ID, contract.AUTOPILOT_COMPONENT_ID),
+                        help="the MAVLink ids of the only source heard (default %(default)s)")
+    limits = TelemetryLimits()
+    parser.add_argument("--position-box", type=float, nargs=6, metavar=("XMIN", "XMAX", "YMIN", "YMAX", "ZMIN", "ZMAX"),
+                        default=None, help="positions accepted, m, x north, y west, z up (default "
+                        + " ".join(f"{lo:g} {hi:g}" for lo, hi in zip(limits.position_min_m, limits.position_max_m)) + ")")
+    parser.add_argument("--gyro-range", type=float, default=limits.gyro_range_radps, metavar="RADPS",
+                        help="body rates accepted per axis, rad/s (default %(default).4g: 2000 deg/s)")
 
 
 def tlog_path(args: argparse.Namespace, now_s: float | None = None) -> Path | None:
@@ -413,6 +467,18 @@ def tlog_path(args: argparse.Namespace, now_s: float | None = None) -> Path | No
     if args.tlog is not None:
         return args.tlog
     return args.log_dir / time.strftime("companion-%Y%m%dT%H%M%SZ.tlog", time.gmtime(now_s))
+
+
+def telemetry_limits(args: argparse.Namespace) -> TelemetryLimits:
+    """The :class:`TelemetryLimits` of ``--position-box`` and ``--gyro-range``; ValueError naming the option."""
+    box = {}
+    if args.position_box is not None:
+        b = args.position_box
+        box = {"position_min_m": (b[0], b[2], b[4]), "position_max_m": (b[1], b[3], b[5])}
+    try:
+        return TelemetryLimits(gyro_range_radps=args.gyro_range, **box)
+    except ValueError as exc:
+        raise ValueError(f"--position-box/--gyro-range: {exc}") from None
 
 
 def run_from_args(args: argparse.Namespace, factory: ControllerFactory | None = None) -> int:
@@ -432,6 +498,9 @@ def run_from_args(args: argparse.Namespace, factory: ControllerFactory | None = 
         max_duration_s=args.duration,
         exit_when_peer_lost=args.exit_when_autopilot_lost,
         realtime_priority=args.rt_priority,
+        autopilot_system=args.autopilot_id[0],
+        autopilot_component=args.autopilot_id[1],
+        telemetry_limits=telemetry_limits(args),
     )
     summary = CompanionApp(settings, controller).run()
     print(summary.table())

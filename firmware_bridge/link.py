@@ -9,7 +9,10 @@ URLs (pymavlink's device strings; ``scheme://`` is accepted as well as ``scheme:
     serial:DEVICE[:BAUD]  a serial port, default 921600 baud (e.g. serial:/dev/ttyAMA0:921600)
 
 Constructing a :class:`MavlinkLink` does no I/O; :meth:`MavlinkLink.connect` opens the
-port and the tlog. Everything is single-threaded: the owner calls :meth:`MavlinkLink.recv`
+port and the tlog. UDP uses sockets of its own (not pymavlink's ``udpin``, which answers every
+address it has ever heard from); tcp and serial use pymavlink's ports as byte pipes. Frames
+are parsed and packed with pymavlink's MAVLink 2 codec. Only the peer is heard and only the
+peer is sent to (:class:`MavlinkLink`). Everything is single-threaded: the owner calls :meth:`MavlinkLink.recv`
 in its loop, which also sends the 1 Hz heartbeat, (re)sends pending
 MAV_CMD_SET_MESSAGE_INTERVAL requests until acknowledged and tracks the peer's state
 (armed, offboard) from its HEARTBEATs.
@@ -22,9 +25,11 @@ MAVProxy and QGroundControl telemetry logs that pymavlink's ``mavlogdump.py`` re
 from __future__ import annotations
 
 import logging
+import select
 import socket
 import struct
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -154,11 +159,19 @@ def companion_heartbeat():
 
 @dataclass
 class LinkStats:
-    """Counters of the link since connect()."""
+    """Counters of the link since connect().
+
+    ``received``: messages delivered to the owner; ``wrong_source``: frames (or, from an
+    address other than the pinned peer's, whole datagrams) not from the peer's ids and
+    transport address; ``bad_frame``: bad CRC, unknown message, truncated or unparsable
+    bytes; ``unsent``: frames with nowhere to go (no peer pinned yet) or refused by the OS.
+    """
 
     sent: int = 0
     received: int = 0
-    bad_data: int = 0
+    bad_frame: int = 0
+    wrong_source: int = 0
+    unsent: int = 0
     heartbeats_sent: int = 0
 
 
@@ -170,9 +183,105 @@ class _PendingRequest:
     attempts: int = 0
 
 
+# ----------------------------------------------------------------------------- transports
+class _UdpTransport:
+    """A UDP socket of our own. ``udpin`` binds and sends to the pinned peer alone (none until
+    :meth:`pin`); ``udpout`` is a connected socket: the kernel delivers only its destination's
+    datagrams, and that destination is its peer from the start."""
+
+    datagrams = True
+
+    def __init__(self, kind: str, host: str, port: int):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            if kind == "udpin":
+                self.sock.bind((host, port))  # no SO_REUSEADDR: nobody else may bind the port too
+                self.peer_address = None
+            else:
+                self.sock.connect((host, port))
+                self.peer_address = self.sock.getpeername()
+        except OSError:
+            self.sock.close()
+            raise
+        self.sock.setblocking(False)
+        self._connected = kind == "udpout"
+
+    def pin(self, address) -> None:
+        self.peer_address = address
+
+    def recv(self, timeout_s: float):
+        """(datagram, source address) or None."""
+        try:
+            if timeout_s > 0 and not select.select([self.sock], [], [], timeout_s)[0]:
+                return None
+            return self.sock.recvfrom(65535)
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            return None  # ConnectionRefused: an ICMP reply to an earlier send, before the peer listened
+
+    def send(self, buf) -> bool:
+        if self.peer_address is None:
+            return False
+        try:
+            if self._connected:
+                self.sock.send(buf)
+            else:
+                self.sock.sendto(buf, self.peer_address)
+        except OSError:
+            return False
+        return True
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class _StreamTransport:
+    """tcp, tcpin and serial through pymavlink's port classes, as byte pipes only: one peer by construction."""
+
+    datagrams = False
+
+    def __init__(self, endpoint: Endpoint, url: str):
+        self.conn = mavutil.mavlink_connection(endpoint.device, baud=endpoint.baud)
+        self.peer_address = url
+
+    def pin(self, address) -> None:
+        pass
+
+    def recv(self, timeout_s: float):
+        if timeout_s > 0:
+            self.conn.select(timeout_s)
+        data = self.conn.recv(4096)
+        return (bytes(data), self.peer_address) if data else None
+
+    def send(self, buf) -> bool:
+        self.conn.write(buf)
+        return True
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+class _Writer:
+    """The file object of the encoder: MAVLink.send() packs into it, the link sends the bytes."""
+
+    def __init__(self):
+        self.frame = b""
+
+    def write(self, buf) -> None:
+        self.frame = bytes(buf)
+
+
 # ----------------------------------------------------------------------------- the link
 class MavlinkLink:
     """One MAVLink 2 endpoint.
+
+    Only the peer is heard (``source_filter``, the default): nothing is delivered before the
+    peer's first HEARTBEAT from ``peer_system``/``peer_component``; that HEARTBEAT pins the
+    peer's transport address (on ``udpin``; the other kinds have one peer by construction),
+    and from then on only frames from those ids at that address are delivered; everything
+    else is counted in :attr:`stats` and dropped. Frames go to the pinned peer alone. The pin
+    holds for the life of the connection: an autopilot that comes back from another address
+    needs the link reconnected. Without ``source_filter`` (the mock autopilot, which serves
+    ground stations too) every well-formed frame is delivered.
 
     Args:
         url: where to connect (module docstring).
@@ -182,7 +291,9 @@ class MavlinkLink:
             commands go (default: the autopilot's, 1 and 1).
         heartbeat: callable returning this end's HEARTBEAT message, sent every
             ``heartbeat_period_s``; the companion's by default.
-        tlog_path: if given, all traffic both ways is recorded there.
+        tlog_path: if given, all traffic both ways is recorded there (received: what is
+            delivered).
+        source_filter: deliver only the peer's frames (above).
     """
 
     def __init__(
@@ -196,6 +307,7 @@ class MavlinkLink:
         heartbeat: Callable[[], object] | None = companion_heartbeat,
         heartbeat_period_s: float = 1.0,
         tlog_path: str | Path | None = None,
+        source_filter: bool = True,
     ):
         self.endpoint = parse_url(url)
         self.url = url
@@ -206,41 +318,57 @@ class MavlinkLink:
         self._heartbeat = heartbeat
         self.heartbeat_period_s = float(heartbeat_period_s)
         self.tlog_path = Path(tlog_path) if tlog_path is not None else None
+        self.source_filter = bool(source_filter)
         self.peer = PeerState()
         self.stats = LinkStats()
         self.stream_results: dict[int, int] = {}  # message id -> MAV_RESULT of its interval request
-        self._conn = None
-        self._mav = None
+        self._transport = None
+        self._encoder = None
+        self._writer = _Writer()
+        self._stream_parser = None
+        self._pinned = False
+        self._inbox: deque = deque()
         self._tlog = None
         self._last_heartbeat_sent_s = -1e9
         self._last_flush_s = 0.0
         self._pending: dict[int, _PendingRequest] = {}
-        self.last_receive_perf_s = 0.0  # time.perf_counter() when recv() last had a parsed message
+        self.last_receive_perf_s = 0.0  # time.perf_counter() when the bytes of the last delivered message arrived
 
     # ------------------------------------------------------------------ life cycle
     @property
     def is_open(self) -> bool:
-        return self._conn is not None
+        return self._transport is not None
 
-    def connect(self) -> MavlinkLink:
-        """Open the port (and the tlog). Raises LinkError naming the URL on failure."""
-        if self._conn is not None:
+    @property
+    def peer_address(self):
+        """The pinned peer's transport address ((host, port) on UDP, the URL otherwise), or None."""
+        return self._transport.peer_address if self._transport is not None and self._pinned else None
+
+    def connect(self, transport=None) -> MavlinkLink:
+        """Open the port (and the tlog). Raises LinkError naming the URL on failure.
+
+        ``transport``: an already open one instead of the URL's (tests and fuzzing): an
+        object with ``datagrams``, ``peer_address``, ``pin(address)``, ``recv(timeout_s) ->
+        (bytes, address) | None``, ``send(bytes) -> bool`` and ``close()``.
+        """
+        if self._transport is not None:
             return self
         ep = self.endpoint
-        try:
-            conn = mavutil.mavlink_connection(
-                ep.device, baud=ep.baud, source_system=self.system_id, source_component=self.component_id
-            )
-        except (OSError, ValueError) as exc:
-            raise LinkError(f"cannot open link {self.url!r}: {exc}") from exc
-        # A MAVLink 2 codec of the common dialect for this connection only (pymavlink's
-        # module-level dialect is global state chosen by environment variables).
-        mav = mavlink.MAVLink(conn, srcSystem=self.system_id, srcComponent=self.component_id)
-        mav.robust_parsing = True
-        conn.mav = mav
-        conn.WIRE_PROTOCOL_VERSION = "2.0"
-        conn.first_byte = False
-        self._conn, self._mav = conn, mav
+        if transport is None:
+            try:
+                if ep.kind in ("udpin", "udpout"):
+                    _, host, port = ep.device.split(":")
+                    transport = _UdpTransport(ep.kind, host, int(port))
+                else:
+                    transport = _StreamTransport(ep, self.url)
+            except (OSError, ValueError) as exc:
+                raise LinkError(f"cannot open link {self.url!r}: {exc}") from exc
+        # MAVLink 2 codecs of the common dialect for this link only (pymavlink's module-level
+        # dialect is global state chosen by environment variables)
+        self._encoder = mavlink.MAVLink(self._writer, srcSystem=self.system_id, srcComponent=self.component_id)
+        self._stream_parser = None if transport.datagrams else self._new_parser()
+        self._transport = transport
+        self._pinned = not self.source_filter and transport.peer_address is not None
         if self.tlog_path is not None:
             try:
                 self.tlog_path.parent.mkdir(parents=True, exist_ok=True)
@@ -255,13 +383,15 @@ class MavlinkLink:
         if self._tlog is not None:
             self._tlog.close()
             self._tlog = None
-        if self._conn is not None:
+        if self._transport is not None:
             try:
-                self._conn.close()
+                self._transport.close()
             except OSError as exc:
                 log.warning("closing %s: %s", self.url, exc)
-            self._conn = None
-            self._mav = None
+            self._transport = None
+            self._encoder = None
+            self._pinned = False
+            self._inbox.clear()
 
     def __enter__(self):
         return self.connect()
@@ -270,40 +400,93 @@ class MavlinkLink:
         self.close()
 
     def _require_open(self):
-        if self._conn is None:
+        if self._transport is None:
             raise LinkError(f"link {self.url!r} is not connected: call connect() first")
 
     # ------------------------------------------------------------------ traffic
     def send(self, msg) -> None:
-        """Pack ``msg`` (a pymavlink message object) with this end's identity, send, record."""
+        """Pack ``msg`` (a pymavlink message object) with this end's identity, send to the peer, record."""
         self._require_open()
-        self._mav.send(msg)
-        self.stats.sent += 1
-        self._record(msg.get_msgbuf())
+        self._encoder.send(msg)
+        frame = self._writer.frame
+        if self._transport.send(frame):
+            self.stats.sent += 1
+            self._record(frame)
+        else:
+            self.stats.unsent += 1
 
     def recv(self, timeout_s: float = 0.0):
-        """The next message (pymavlink object), or None after ``timeout_s`` without one.
+        """The next message from the peer (pymavlink object), or None after ``timeout_s`` without one.
 
-        Also sends the heartbeat and pending stream requests when due. Corrupt frames
-        (bad CRC, truncated) are counted in ``stats.bad_data`` and skipped.
+        Also sends the heartbeat and pending stream requests when due. Whatever is not
+        from the peer, and corrupt or unparsable bytes, are counted in :attr:`stats` and skipped.
         """
         self._require_open()
         deadline = time.monotonic() + max(0.0, timeout_s)
         while True:
             self.service()
-            msg = self._conn.recv_msg()
-            if msg is not None:
+            if self._inbox:
+                return self._deliver(self._inbox.popleft())
+            got = self._transport.recv(0.0)
+            if got is not None:
                 self.last_receive_perf_s = time.perf_counter()
-                if msg.get_type() == "BAD_DATA":
-                    self.stats.bad_data += 1
-                    continue
-                self._on_message(msg)
-                return msg
+                self._ingest(*got)
+                continue
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return None
             wait = min(remaining, max(0.0, self._next_service_s() - time.monotonic()))
-            self._conn.select(wait)
+            got = self._transport.recv(wait)
+            if got is not None:
+                self.last_receive_perf_s = time.perf_counter()
+                self._ingest(*got)
+
+    def _new_parser(self):
+        parser = mavlink.MAVLink(None)
+        parser.robust_parsing = True  # bad bytes come back as BAD_DATA instead of raising
+        return parser
+
+    def _parse(self, parser, data: bytes) -> list:
+        try:
+            msgs = parser.parse_buffer(data) or []
+        except Exception as exc:  # noqa: BLE001 - no byte string may stop the link; pymavlink raises more than MAVError
+            log.debug("unparsable bytes on %s: %s", self.url, exc)
+            self.stats.bad_frame += 1
+            if parser is self._stream_parser:
+                self._stream_parser = self._new_parser()
+            return []
+        good = []
+        for msg in msgs:
+            if msg.get_type() == "BAD_DATA":
+                self.stats.bad_frame += 1
+            else:
+                good.append(msg)
+        if parser is not self._stream_parser and parser.buf_len() > 0:
+            self.stats.bad_frame += 1  # a datagram ending inside a frame: truncated
+        return good
+
+    def _ingest(self, data: bytes, address) -> None:
+        """Parse received bytes and queue what the peer sent (counting the rest)."""
+        transport = self._transport
+        if self._pinned and self.source_filter and address != transport.peer_address:
+            self.stats.wrong_source += 1  # not even parsed: the peer is known and this is not it
+            return
+        parser = self._stream_parser if self._stream_parser is not None else self._new_parser()
+        for msg in self._parse(parser, data):
+            from_peer_ids = msg.get_srcSystem() == self.peer_system and msg.get_srcComponent() == self.peer_component
+            if not self._pinned and from_peer_ids and msg.get_type() == "HEARTBEAT":
+                transport.pin(address)
+                self._pinned = True
+                self._last_heartbeat_sent_s = -1e9  # answer with ours at once
+                log.info("link %s: peer %d/%d pinned at %s", self.url, self.peer_system, self.peer_component, address)
+            if self.source_filter and not (self._pinned and from_peer_ids):
+                self.stats.wrong_source += 1
+                continue
+            self._inbox.append(msg)
+
+    def _deliver(self, msg):
+        self._on_message(msg)
+        return msg
 
     def service(self, now_s: float | None = None) -> None:
         """Send the heartbeat and retry unacknowledged stream requests when due."""

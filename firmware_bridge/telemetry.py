@@ -2,10 +2,11 @@
 <-> :mod:`firmware_bridge.samples` in the paper's frames.
 
 Decoding converts PX4's NED/FRD into the paper's frames (:mod:`firmware_bridge.frames`)
-and checks every field: a NaN, an infinity, a quaternion that is not a rotation or a
-HIGHRES_IMU whose accelerometer/gyro bits are missing raises :class:`TelemetryError`
-naming the message and the field. The error concerns one message only; callers drop it
-and go on reading the stream.
+and checks every field: a NaN, an infinity, a quaternion whose norm is off 1 by more than
+1 % or a HIGHRES_IMU whose accelerometer/gyro bits are missing raises :class:`TelemetryError`
+naming the message and the field, with its ``kind`` (one of :data:`REJECTION_KINDS`). The
+error concerns one message only; callers drop it and go on reading the stream. Ranges and
+time stamps are checked next, by :class:`firmware_bridge.validation.TelemetryValidator`.
 
 Encoding is the autopilot's side (the mock autopilot and tests): samples in the paper's
 frames into MAVLink message objects, which a link packs and sends.
@@ -25,8 +26,10 @@ from . import frames
 from .samples import AttitudeSample, ImuSample, MeasurementError, PositionSample
 
 __all__ = [
+    "REJECTION_KINDS",
     "TelemetryError",
     "HIGHRES_IMU_ACCEL_GYRO_BITS",
+    "QUATERNION_NORM_TOLERANCE",
     "decode_highres_imu",
     "decode_attitude_quaternion",
     "decode_local_position_ned",
@@ -39,11 +42,29 @@ __all__ = [
 HIGHRES_IMU_ACCEL_GYRO_BITS = 0b111111
 """fields_updated bits 0-5: xacc, yacc, zacc, xgyro, ygyro, zgyro."""
 
-_QUATERNION_NORM_TOLERANCE = 0.05  # |q| outside 1 +/- this is corrupt, not float round-off
+QUATERNION_NORM_TOLERANCE = 0.01
+"""|q| outside 1 +/- this is corrupt: an estimator's float32 quaternion is unit to ~1e-7."""
+
+REJECTION_KINDS = (
+    "wrong_source",  # not the autopilot's ids, or not from its pinned address (the link)
+    "bad_frame",  # bad CRC, unknown message, truncated or unparsable bytes (the link)
+    "non_finite",  # a NaN or an infinity in a field
+    "out_of_range",  # a value outside the physical limits (validation.TelemetryLimits)
+    "quaternion_norm",  # |q| off 1 by more than 1 %
+    "incomplete",  # HIGHRES_IMU without its accelerometer/gyro bits
+    "time_backwards",  # older than the last accepted sample of its stream
+    "time_future",  # too far ahead of the last accepted sample of its stream
+    "duplicate",  # the same time stamp as the last accepted sample of its stream
+)
+"""Every reason an input is refused, in the order the companion reports them."""
 
 
 class TelemetryError(MeasurementError):
-    """A telemetry message has a corrupt field; the message names message and field."""
+    """A telemetry message has a corrupt field; the message names message and field, ``kind`` the reason."""
+
+    def __init__(self, message: str, kind: str = "out_of_range"):
+        super().__init__(message)
+        self.kind = kind
 
 
 def _fields(msg, names) -> np.ndarray:
@@ -53,16 +74,16 @@ def _fields(msg, names) -> np.ndarray:
         try:
             value = float(value)
         except (TypeError, ValueError):
-            raise TelemetryError(f"{msg.get_type()}.{name} is not a number: {value!r}") from None
+            raise TelemetryError(f"{msg.get_type()}.{name} is not a number: {value!r}", "non_finite") from None
         if not math.isfinite(value):
-            raise TelemetryError(f"{msg.get_type()}.{name} is not finite: {value}")
+            raise TelemetryError(f"{msg.get_type()}.{name} is not finite: {value}", "non_finite")
         out[i] = value
     return out
 
 
 def _check_type(msg, expected):
     if msg.get_type() != expected:
-        raise TelemetryError(f"expected {expected}, got {msg.get_type()}")
+        raise TelemetryError(f"expected {expected}, got {msg.get_type()}", "bad_frame")
 
 
 # ----------------------------------------------------------------------------- decode
@@ -71,7 +92,8 @@ def decode_highres_imu(msg) -> ImuSample:
     _check_type(msg, "HIGHRES_IMU")
     if (msg.fields_updated & HIGHRES_IMU_ACCEL_GYRO_BITS) != HIGHRES_IMU_ACCEL_GYRO_BITS:
         raise TelemetryError(
-            f"HIGHRES_IMU.fields_updated = {msg.fields_updated:#06x}: accelerometer/gyro bits 0-5 not all set (stale sample)"
+            f"HIGHRES_IMU.fields_updated = {msg.fields_updated:#06x}: accelerometer/gyro bits 0-5 not all set (stale sample)",
+            "incomplete",
         )
     acc = _fields(msg, ("xacc", "yacc", "zacc"))
     gyro = _fields(msg, ("xgyro", "ygyro", "zgyro"))
@@ -87,8 +109,11 @@ def decode_attitude_quaternion(msg) -> AttitudeSample:
     _check_type(msg, "ATTITUDE_QUATERNION")
     q = _fields(msg, ("q1", "q2", "q3", "q4"))
     norm = float(np.linalg.norm(q))
-    if abs(norm - 1.0) > _QUATERNION_NORM_TOLERANCE:
-        raise TelemetryError(f"ATTITUDE_QUATERNION.q1..q4 has norm {norm:.6g}, not a rotation (expected 1)")
+    if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+        raise TelemetryError(
+            f"ATTITUDE_QUATERNION.q1..q4 has norm {norm:.6g}, not a rotation (expected 1 +/- {QUATERNION_NORM_TOLERANCE:g})",
+            "quaternion_norm",
+        )
     rates = _fields(msg, ("rollspeed", "pitchspeed", "yawspeed"))
     return AttitudeSample(
         time_s=msg.time_boot_ms * 1e-3,

@@ -422,6 +422,7 @@ class MockAutopilot:
             settings.url, system_id=contract.AUTOPILOT_SYSTEM_ID, component_id=contract.AUTOPILOT_COMPONENT_ID,
             peer_system=contract.COMPANION_SYSTEM_ID, peer_component=contract.COMPANION_COMPONENT_ID,
             heartbeat=self.core.heartbeat, tlog_path=settings.tlog_path,
+            source_filter=False,  # like PX4, it serves any ground station as well as the companion
         )
         self._stop = False
         self._cycles = 0

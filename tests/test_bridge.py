@@ -326,19 +326,22 @@ def test_corrupt_frames_and_fields_do_not_lose_the_rest_of_the_stream():
     nan_imu = mavlink.MAVLink_highres_imu_message(7000, float("nan"), 0, -G, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 63, 0).pack(sender)
     with MavlinkLink(f"udpin:127.0.0.1:{port}", heartbeat=None) as link:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            raw.sendto(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(sender), ("127.0.0.1", port))  # pins the peer
             raw.sendto(frame_ok_1 + bytes(corrupt) + b"\x00junk" + nan_imu + frame_ok_2, ("127.0.0.1", port))
         decoded, rejected = [], []
         for _ in range(20):
             msg = link.recv(0.05)
             if msg is None:
                 break
+            if msg.get_type() == "HEARTBEAT":
+                continue
             try:
                 decoded.append(telemetry.decode(msg).time_s)
             except telemetry.TelemetryError as exc:
                 rejected.append(str(exc))
         assert decoded == pytest.approx([0.005, 0.010])
         assert len(rejected) == 1 and "HIGHRES_IMU.xacc" in rejected[0]
-        assert link.stats.bad_data >= 1
+        assert link.stats.bad_frame >= 1
 
 
 def test_realtime_priority_outside_1_to_99_is_refused():
