@@ -6,6 +6,11 @@ identities, the default endpoints, the message set, the stream rates and PX4's m
 numbers. The control period is not part of it: both ends take it from the controller
 settings (``companion/defaults/controller.yaml``, ``sampling_period_s``) and the scenario,
 and the IMU rate below is one sample per 5 ms period of those settings.
+
+The companion is an onboard computer, never a ground station: HEARTBEAT type
+MAV_TYPE_ONBOARD_CONTROLLER from component 191 (MAV_COMP_ID_ONBOARD_COMPUTER). It hears
+only the autopilot's ids (AUTOPILOT_SYSTEM_ID / AUTOPILOT_COMPONENT_ID unless configured),
+at the address their first HEARTBEAT came from (:class:`firmware_bridge.link.MavlinkLink`).
 """
 
 from __future__ import annotations

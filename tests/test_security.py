@@ -13,13 +13,13 @@ import random
 import socket
 import time
 
+import hostile
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
-import hostile
 from companion.app import AppSettings, CompanionApp
 from companion.config import load_vehicle
 from firmware_bridge import contract, telemetry
