@@ -247,9 +247,13 @@ class _StreamTransport:
         pass
 
     def recv(self, timeout_s: float):
-        if timeout_s > 0:
-            self.conn.select(timeout_s)
-        data = self.conn.recv(4096)
+        try:
+            if timeout_s > 0:
+                self.conn.select(timeout_s)
+            data = self.conn.recv(4096)
+        except OSError as exc:  # a reset TCP connection: pymavlink reconnects on the next call
+            log.warning("%s: %s", self.peer_address, exc)
+            return None
         return (bytes(data), self.peer_address) if data else None
 
     def send(self, buf) -> bool:
@@ -428,18 +432,17 @@ class MavlinkLink:
             if self._inbox:
                 return self._deliver(self._inbox.popleft())
             got = self._transport.recv(0.0)
-            if got is not None:
-                self.last_receive_perf_s = time.perf_counter()
-                self._ingest(*got)
-                continue
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return None
-            wait = min(remaining, max(0.0, self._next_service_s() - time.monotonic()))
-            got = self._transport.recv(wait)
-            if got is not None:
-                self.last_receive_perf_s = time.perf_counter()
-                self._ingest(*got)
+            if got is None:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                got = self._transport.recv(min(remaining, max(0.0, self._next_service_s() - time.monotonic())))
+                if got is None:
+                    continue
+            self.last_receive_perf_s = time.perf_counter()
+            self._ingest(*got)
+            if not self._inbox and time.monotonic() >= deadline:
+                return None  # a stream of refused datagrams must not hold the caller past its timeout
 
     def _new_parser(self):
         parser = mavlink.MAVLink(None)

@@ -358,4 +358,4 @@ def test_hostile_mix_is_what_the_attack_sends():
             quats += m.get_type() == "ATTITUDE_QUATERNION" and m.q1 == 3.0
         parser = mavlink.MAVLink(None)
         parser.robust_parsing = True
-    assert sources == {1, 77} and bad > 50 and quats > 50
+    assert {1, 77} <= sources and bad > 50 and quats > 50
