@@ -268,6 +268,7 @@ class SolverSettings:
     residual_bound: float = 100.0  # an update with ||F|| above this (or not finite) is rejected
     corrector_iterations: int = 10  # Newton-GMRES iterations that replace a rejected update (0: re-initialise)
     cycle_budget_fraction: float = 0.6  # of the sampling period: the wall-clock time one update may take (0: unbounded)
+    hold_first_stage_above_periods: float = 1.5  # a mean update interval above this many periods is the first stage (0: never)
 
     def _check(self, err):
         _positive(err, "horizon_final_s", self.horizon_final_s)
@@ -293,6 +294,8 @@ class SolverSettings:
         _positive(err, "residual_bound", self.residual_bound)
         if self.corrector_iterations < 0:
             raise err("corrector_iterations", f"must be >= 0, got {self.corrector_iterations}")
+        if self.hold_first_stage_above_periods != 0.0 and not self.hold_first_stage_above_periods >= 1.0:
+            raise err("hold_first_stage_above_periods", f"must be 0 (never) or >= 1, got {self.hold_first_stage_above_periods}")
         if not 0.0 <= self.cycle_budget_fraction <= 1.0:
             raise err("cycle_budget_fraction", f"must be in [0, 1] (0: unbounded), got {self.cycle_budget_fraction}")
         if self.dummy_inputs not in ("continued", "eliminated"):

@@ -30,3 +30,8 @@ corrector_iterations: 10        # Newton-GMRES iterations from the previous solu
 cycle_budget_fraction: 0.6      # of sampling_period_s: the wall-clock time one update may take (0: unbounded). The solver
                                 # checks the clock before each continuation step and Newton iteration; when
                                 # the budget runs out the last accepted solution's plan is sent
+hold_first_stage_above_periods: 1.5  # when telemetry (and so the command) comes slower than every 1.5
+                                # periods (below 133 Hz at 5 ms), the first stage of the horizon lasts the
+                                # mean interval: the command is held that long (zero-order hold), and the
+                                # uniform T/N = 3.3 ms grid would plan a faster loop than the vehicle gets.
+                                # 0: always the uniform grid (the paper's)

@@ -64,6 +64,8 @@ struct ftc_nmpc {
     double deadline_s;              /* CLOCK_MONOTONIC time the current call ends by; INFINITY: none */
     double step_s, newton_s;        /* duration estimates of one continuation step, one Newton iteration */
     int budget_spent;
+    double hold_s;                  /* length of the first stage (the command's hold); 0: uniform grid */
+    double interval_s;              /* mean update interval (0: none yet) */
 
     /* casadi work */
     const double* arg[16];
@@ -256,14 +258,22 @@ static void gather(const ftc_nmpc* s, const double* full, double* g) {
 
 /* ------------------------------------------------------------------ recursions */
 
+/* Length of stage i of the horizon T: uniform T / N, or, with a hold longer than T / N
+ * (and shorter than half the horizon), the hold first and the rest of T spread evenly. */
+static inline double stage_s(const ftc_nmpc* s, double T, int i) {
+    const double hold = s->hold_s;
+    if (hold * s->n > T && hold < 0.5 * T) return i == 0 ? hold : (T - hold) / (s->n - 1);
+    return T / s->n;
+}
+
 /* Residuals of the current (U, X, L) at horizon T, state x0, parameters P. */
 FTC_FLATTEN static void residual(ftc_nmpc* s, double T, const double* x0, const double* P, const double* U, const double* X,
                      const double* L, double* Fu, double* Fx, double* Fl) {
     const int n = s->n;
-    const double dtau = T / n;
     double xdot[NX], hx[NX];
     for (int i = 0; i < n; ++i) {
         const double* xi = i == 0 ? x0 : X + (i - 1) * NX;
+        const double dtau = stage_s(s, T, i);
         eval_f(s, xi, U + i * NV, P + i * NP, xdot);
         for (int j = 0; j < NX; ++j) Fx[i * NX + j] = xi[j] + dtau * xdot[j] - X[i * NX + j];
         eval_hxu(s, xi, U + i * NV, L + i * NX, P + i * NP, hx, Fu + i * NV);
@@ -278,10 +288,10 @@ FTC_FLATTEN static void residual(ftc_nmpc* s, double T, const double* x0, const 
 FTC_FLATTEN static void rollout(ftc_nmpc* s, double T, const double* x0, const double* P, const double* U, const double* rx,
                     const double* rl, double* X, double* L, double* Fu) {
     const int n = s->n;
-    const double dtau = T / n;
     double xdot[NX], hx[NX];
     for (int i = 0; i < n; ++i) {
         const double* xi = i == 0 ? x0 : X + (i - 1) * NX;
+        const double dtau = stage_s(s, T, i);
         eval_f(s, xi, U + i * NV, P + i * NP, xdot);
         double* xn = X + i * NX;
         for (int j = 0; j < NX; ++j) xn[j] = xi[j] + dtau * xdot[j];
@@ -297,6 +307,7 @@ FTC_FLATTEN static void rollout(ftc_nmpc* s, double T, const double* x0, const d
         eval_hxu(s, xi, U + i * NV, L + i * NX, P + i * NP, hx, Fu + i * NV);
         if (i > 0) {
             double* lp = L + (i - 1) * NX;
+            const double dtau = stage_s(s, T, i); /* lambda_i = lambda_{i+1} + dtau_i H_x(stage i) */
             for (int j = 0; j < NX; ++j) lp[j] = L[i * NX + j] + dtau * hx[j];
             if (rl)
                 for (int j = 0; j < NX; ++j) lp[j] -= rl[(i - 1) * NX + j];
@@ -808,6 +819,13 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
         return rc == FTC_OK ? FTC_GAP : rc;
     }
     fill_params(s->P1, params, n + 1);
+    if (s->s.hold_above_s > 0.0 && elapsed > 0.0) {
+        /* slow telemetry (the mean interval decides): the next command is held about as long as
+         * the last interval, so the first stage lasts that (measured: the last interval flies the
+         * 100 Hz Fig. 4 on four noise seeds of four, the mean interval on three of four) */
+        s->interval_s = s->interval_s > 0.0 ? 0.9 * s->interval_s + 0.1 * elapsed : elapsed;
+        s->hold_s = s->interval_s > s->s.hold_above_s ? elapsed : 0.0;
+    }
     int steps = s->s.steps_per_period;
     if (elapsed > 0.0 && s->s.nominal_step_s > 0.0) {
         int need = (int)ceil(elapsed / s->s.nominal_step_s - 1e-9);
@@ -857,8 +875,8 @@ void ftc_nmpc_set_budget(ftc_nmpc* s, double budget_s) { s->s.cycle_budget_s = b
 
 int ftc_nmpc_plan(const ftc_nmpc* s, double t, double* u_out) {
     if (!s->have_plan) return -1;
-    const double stage_s = s->T_good / s->n;
-    double k = stage_s > 0.0 ? floor((t - s->t_good) / stage_s) : 0.0;
+    const double step = s->T_good / s->n;
+    double k = step > 0.0 ? floor((t - s->t_good) / step) : 0.0;
     int past = 0;
     if (!(k >= 0.0)) k = 0.0;
     if (k > s->n - 1) {

@@ -43,6 +43,7 @@ typedef struct {
     double residual_bound;        /* an update whose ||F|| exceeds this (or is not finite) is rejected */
     int corrector_iterations;     /* Newton-GMRES iterations of the corrector after a rejected update */
     double cycle_budget_s;        /* wall-clock time one reset/update may take (0: unbounded) */
+    double hold_above_s;          /* mean update interval above which the first stage lasts it (0: never) */
 } ftc_nmpc_settings;
 
 /* Figures of the last update, mirrored in solver.py. */

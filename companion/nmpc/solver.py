@@ -70,6 +70,7 @@ class _Settings(ctypes.Structure):
         ("residual_bound", ctypes.c_double),
         ("corrector_iterations", ctypes.c_int),
         ("cycle_budget_s", ctypes.c_double),
+        ("hold_above_s", ctypes.c_double),
     ]
 
 
@@ -97,6 +98,7 @@ def solver_settings(solver: SolverSettings, vehicle: Vehicle, sampling_period_s:
         residual_bound=solver.residual_bound,
         corrector_iterations=solver.corrector_iterations,
         cycle_budget_s=solver.cycle_budget_fraction * sampling_period_s,
+        hold_above_s=solver.hold_first_stage_above_periods * sampling_period_s,
     )
 
 
