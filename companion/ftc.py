@@ -25,6 +25,7 @@ references), ``no-des`` (fixed hover references, penalty on) and ``no-des-no-pen
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass
@@ -37,12 +38,15 @@ from . import model
 from .config import ControllerSettings, SolverSettings, Vehicle, load_controller, load_solver, load_vehicle
 from .diagnosis import FaultDiagnosis
 from .equilibrium import Reference, ReferenceTable, load_table
+from .fallback import EquilibriumLqr
 from .nmpc import NmpcController, NmpcParameters
 from .records import CONTROLLER_RECORDS
 
 __all__ = ["VARIANTS", "CycleRecord", "FaultTolerantController", "equilibrium_parameters", "rate_penalty_gain"]
 
 VARIANTS = ("proposed", "no-des", "no-des-no-penalty")
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -113,6 +117,10 @@ class FaultTolerantController:
         self.diagnosis = FaultDiagnosis(self.vehicle, self.settings.diagnosis)
         self._gain = rate_penalty_gain(self.settings, variant)
         self._budget_s = nmpc.cycle_budget_s
+        self._lqr = EquilibriumLqr(self.vehicle)
+        self.degraded = False  # flying the LQR fallback (the NMPC has no accepted solution)
+        self.degraded_cycles = 0
+        self.degraded_episodes = 0
         self._hover = NmpcParameters.hover(self.vehicle, self.settings).replace(rate_penalty_gain=self._gain)
         self._target = None
         self._needs_reset = True
@@ -198,6 +206,11 @@ class FaultTolerantController:
             self._needs_reset = False
         else:
             u = self.nmpc.update(t, x, params)
+        if self.nmpc.last.fallback:
+            u = self._degraded_command(x[: model.STATE_SIZE], params, u)
+        elif self.degraded:
+            self.degraded = False
+            log.warning("t=%.3f s: NMPC solution accepted again after %d cycles: degraded mode ended", t, self.degraded_cycles)
         elapsed = time.perf_counter() - start
         u = self._safe_command(u)
         self._command = u
@@ -206,6 +219,26 @@ class FaultTolerantController:
         if self.recording:
             self.records.append(self.last)
         return u.copy()
+
+    def _degraded_command(self, x, params: NmpcParameters, plan) -> np.ndarray:
+        """The LQR about the current equilibrium (designed on entry, again when m_hat moves by 0.05);
+        the NMPC's plan if it has no stabilising gain there."""
+        point = self._lqr.design_point
+        stale = (
+            point is None
+            or np.max(np.abs(point[0] - params.effectiveness)) > 0.05
+            or np.max(np.abs(point[1] - params.rate_ref_radps)) > 0.2
+        )
+        if not self.degraded:
+            self.degraded = True
+            self.degraded_episodes += 1
+            log.warning("t=%.3f s: no NMPC solution: degraded mode, LQR about the equilibrium", self._t_prev)
+        if stale:
+            self._lqr.design(params.effectiveness, params.rate_ref_radps, params.thrust_ref_n, params.mass_kg)
+        self.degraded_cycles += 1
+        if self._lqr.gain is None:
+            return plan
+        return self._lqr.command(x, params.position_ref_m, params.velocity_ref_mps)
 
     def _safe_command(self, u) -> np.ndarray:
         """u with NaN -> hover thrust, clipped to [u_min, u_max] (plain Python on four numbers:
@@ -255,6 +288,8 @@ class FaultTolerantController:
             "effectiveness": r.effectiveness.round(3).tolist(),
             "equilibrium": r.class_letter,
             "mass_kg": round(self.diagnosis.mass_kg, 4),
+            "degraded": self.degraded,
+            "degraded_cycles": self.degraded_cycles,
             "flagged": r.class_letter in ("c", "d"),
             "faults": [(e.time_s, e.rotor, round(e.effectiveness, 3)) for e in self.diagnosis.events],
         }

@@ -96,3 +96,35 @@ def test_fig4_with_a_30ms_lag_known_to_the_controller_is_flown():
     assert max(m["rmse_m"].values()) < 6e-3, m["rmse_m"]  # measured 3.5 / 1.5 / 0.6 mm
     assert math.isclose(second["steady_yaw_rate_radps"], -3.53, rel_tol=0.05)  # Table IV's -3.53
     assert m["false_alarms"] == []
+
+
+def _fly_mismatched(name, plant_lag_s=None):
+    scenario = load_scenario(name)
+    if plant_lag_s is not None:
+        from companion.config import override_vehicle
+
+        plant = override_vehicle(scenario.plant_vehicle, {"motor_time_constant_s": plant_lag_s}, "test")
+        scenario = dataclasses.replace(scenario, plant_vehicle=plant)
+    controller = FaultTolerantController.build("proposed", vehicle=scenario.vehicle, progress=False)
+    run = run_scenario(scenario, controller)
+    return run_metrics(run), controller
+
+
+@pytest.mark.slow
+def test_fig4_with_a_50ms_lag_is_flown_through_the_degraded_mode():
+    """The second fault's transient defeats the NMPC for a few dozen cycles; the LQR holds the vehicle meanwhile."""
+    m, controller = _fly_mismatched("fig4_lag50")
+    assert not m["diverged"]
+    assert 0 < controller.degraded_cycles < 200 and not controller.degraded  # measured 37, and handed back
+    first, second = m["faults"]
+    assert first["max_position_error_m"] < 0.005  # measured 1.4 mm
+    assert second["max_position_error_m"] < 0.15  # measured 84 mm
+    assert math.isclose(second["steady_yaw_rate_radps"], -3.53, rel_tol=0.05)  # Table IV's -3.53
+
+
+@pytest.mark.slow
+def test_a_lag_50_percent_slower_than_believed_is_flown():
+    m, _ = _fly_mismatched("fig4_lag30", plant_lag_s=0.045)
+    assert not m["diverged"]
+    assert max(f["max_position_error_m"] for f in m["faults"]) < 0.1  # measured 1.0 / 57 mm
+    assert math.isclose(m["faults"][1]["steady_yaw_rate_radps"], -3.53, rel_tol=0.05)

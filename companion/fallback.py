@@ -1,0 +1,147 @@
+"""The degraded mode: a linear-quadratic regulator about the current dynamic equilibrium.
+
+When the NMPC has no accepted solution (its Newton-GMRES re-initialisation does not reach
+``residual_bound``, or the cycle budget runs out), :class:`companion.ftc.FaultTolerantController`
+flies this controller instead of an open-loop plan, until the NMPC accepts a solution again.
+
+The equilibrium (eqs. 7-9: body rates omega_de, thrusts u_de) is a relaxed hover in the sense
+of Mueller and D'Andrea: a body-fixed axis n stays vertical while the body turns about it at
+omega_de (n = omega_de / |omega_de|; the body z axis when there is no spin). The regulated
+state is time-invariant in the body frame:
+
+* body rates omega (3, rad/s);
+* the inertial up axis seen in the body frame, g = R^T e_z, in the plane orthogonal to n
+  (2 coordinates; zero when n is vertical): d g / dt = -omega x g;
+* altitude z (m) and vertical speed (m/s): d^2 z / dt^2 = sum(m u) g_z / mass - gravity.
+
+A continuous-time LQR on the linearisation at (omega_de, n, u_de) gives the gain
+(``scipy.linalg.solve_continuous_are``). Horizontal position has a slow outer loop: the
+wanted acceleration k_p e_p + k_d e_v (bounded) tilts the target of g, since the mean thrust
+over a turn follows n. Yaw is free. The gains are for robustness rather than precision
+(bandwidths of a few rad/s), so that they tolerate motor lag and slow telemetry.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.linalg import solve_continuous_are
+
+from . import model
+from .config import Vehicle
+
+__all__ = ["EquilibriumLqr"]
+
+_SPIN_AXIS_MIN_RADPS = 0.5  # below this |omega_de| the spin axis is the body z axis
+_POSITION_GAIN_PER_S2 = 1.0
+_VELOCITY_GAIN_PER_S = 1.5
+_MAX_HORIZONTAL_ACCEL_MPS2 = 2.0
+_EQUILIBRIUM_TOLERANCE = 0.5  # rad/s^2 and m/s^2: what the design point's derivative may leave
+
+
+def _body_from_inertial(q, v) -> np.ndarray:
+    """R(q)^T v for an inertial vector v."""
+    q0, q1, q2, q3 = q
+    r = np.array([
+        [1 - 2 * (q2 * q2 + q3 * q3), 2 * (q1 * q2 - q0 * q3), 2 * (q1 * q3 + q0 * q2)],
+        [2 * (q1 * q2 + q0 * q3), 1 - 2 * (q1 * q1 + q3 * q3), 2 * (q2 * q3 - q0 * q1)],
+        [2 * (q1 * q3 - q0 * q2), 2 * (q2 * q3 + q0 * q1), 1 - 2 * (q1 * q1 + q2 * q2)],
+    ])
+    return r.T @ np.asarray(v, dtype=float)
+
+
+class EquilibriumLqr:
+    """LQR about one equilibrium; build with :meth:`design`, then :meth:`command` every cycle.
+
+    Args:
+        vehicle: the model (thrust bounds, inertia, drag, mass).
+        rate_scale_radps, axis_scale, altitude_scale_m, climb_scale_mps, thrust_scale_n:
+            Bryson scales of the LQR weights (the error of each that costs as much as the others).
+    """
+
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        rate_scale_radps: float = 1.0,
+        axis_scale: float = 0.05,
+        altitude_scale_m: float = 0.1,
+        climb_scale_mps: float = 0.3,
+        thrust_scale_n: float = 1.0,
+    ):
+        self.vehicle = vehicle
+        self._q = np.diag([rate_scale_radps ** -2] * 3 + [axis_scale ** -2] * 2 + [altitude_scale_m ** -2, climb_scale_mps ** -2])
+        self._r = np.eye(4) * thrust_scale_n ** -2
+        self.gain = None  # (4, 7) once designed
+        self.design_point = None  # (m_hat, omega_de, u_de, mass) of the gain
+
+    def design(self, effectiveness, rate_ref_radps, thrust_ref_n, mass_kg: float) -> bool:
+        """Linearise at the equilibrium and solve the Riccati equation; False if it has no stabilising gain."""
+        m = np.asarray(effectiveness, dtype=float)
+        w0 = np.asarray(rate_ref_radps, dtype=float)
+        u0 = np.asarray(thrust_ref_n, dtype=float)
+        spin = float(np.linalg.norm(w0))
+        n = w0 / spin if spin > _SPIN_AXIS_MIN_RADPS else np.array([0.0, 0.0, 1.0])
+        if n[2] < 0.0:
+            n = -n
+        e1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+        basis = np.stack([e1, e2])
+
+        def derivative(r, u):
+            w, g = r[0:3], n + r[3] * e1 + r[4] * e2
+            g = g / np.linalg.norm(g)
+            wdot = np.asarray(model.angular_acceleration(w, u, m, self.vehicle), dtype=float)
+            gdot = -np.cross(w, g)
+            zddot = float(np.dot(m, u)) * g[2] / mass_kg - self.vehicle.gravity_mps2
+            return np.concatenate([wdot, basis @ gdot, [r[6], zddot]])
+
+        r0 = np.concatenate([w0, [0.0, 0.0, 0.0, 0.0]])
+        if np.max(np.abs(derivative(r0, u0))) > _EQUILIBRIUM_TOLERANCE:
+            self.gain = None  # not an equilibrium (e.g. class d's placeholder): nothing to linearise about
+            return False
+        a, b = np.zeros((7, 7)), np.zeros((7, 4))
+        for j in range(7):
+            h = 1e-6 * max(1.0, abs(r0[j]))
+            dr = np.zeros(7)
+            dr[j] = h
+            a[:, j] = (derivative(r0 + dr, u0) - derivative(r0 - dr, u0)) / (2 * h)
+        for j in range(4):
+            h = 1e-6 * max(1.0, abs(u0[j]))
+            du = np.zeros(4)
+            du[j] = h
+            b[:, j] = (derivative(r0, u0 + du) - derivative(r0, u0 - du)) / (2 * h)
+        try:
+            p = solve_continuous_are(a, b, self._q, self._r)
+        except (np.linalg.LinAlgError, ValueError):
+            self.gain = None
+            return False
+        k = np.linalg.solve(self._r, b.T @ p)
+        if not np.all(np.isfinite(k)) or np.max(np.linalg.eigvals(a - b @ k).real) >= 0.0:
+            self.gain = None
+            return False
+        self.gain, self._n, self._basis = k, n, basis
+        self._w0, self._u0 = w0, u0
+        self.design_point = (m.copy(), w0, u0, float(mass_kg))
+        return True
+
+    def command(self, x, position_ref_m, velocity_ref_mps) -> np.ndarray:
+        """Rotor thrusts (4, N, within the bounds) for the measured state ``x`` (13, paper frames)."""
+        if self.gain is None:
+            raise RuntimeError("EquilibriumLqr.command before a successful design()")
+        x = np.asarray(x, dtype=float)
+        q = x[model.QUATERNION]
+        ep = np.asarray(position_ref_m, dtype=float) - x[model.POSITION]
+        ev = np.asarray(velocity_ref_mps, dtype=float) - x[model.VELOCITY]
+        a_h = _POSITION_GAIN_PER_S2 * ep[:2] + _VELOCITY_GAIN_PER_S * ev[:2]
+        norm = math.hypot(a_h[0], a_h[1])
+        if norm > _MAX_HORIZONTAL_ACCEL_MPS2:
+            a_h *= _MAX_HORIZONTAL_ACCEL_MPS2 / norm
+        wanted_up = np.array([a_h[0], a_h[1], self.vehicle.gravity_mps2])
+        target = _body_from_inertial(q, wanted_up / np.linalg.norm(wanted_up))
+        # the wanted up axis in the body frame is n at the equilibrium (for d = e_z it is g itself)
+        axis_error = self._basis @ (target - self._n)
+        error = np.concatenate([x[model.RATE] - self._w0, axis_error, [-ep[2], -ev[2]]])
+        u = self._u0 - self.gain @ error
+        return np.clip(u, self.vehicle.thrust_min_n, self.vehicle.thrust_max_n)
