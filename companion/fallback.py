@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 
+import casadi as ca
 import numpy as np
 from scipy.linalg import solve_continuous_are
 
@@ -51,6 +52,21 @@ def _body_from_inertial(q, v) -> np.ndarray:
     return r.T @ np.asarray(v, dtype=float)
 
 
+def _linearisation(vehicle: Vehicle) -> ca.Function:
+    """casadi (r, u, m, n, e1, e2, mass) -> (dr/dt, A, B) of the regulated state r (7):
+    body rates, the up axis g = normalise(n + r3 e1 + r4 e2) in the basis (e1, e2), altitude, climb rate."""
+    r, u, m = ca.SX.sym("r", 7), ca.SX.sym("u", 4), ca.SX.sym("m", 4)
+    n, e1, e2, mass = ca.SX.sym("n", 3), ca.SX.sym("e1", 3), ca.SX.sym("e2", 3), ca.SX.sym("mass")
+    w = r[0:3]
+    g = n + r[3] * e1 + r[4] * e2
+    g = g / ca.norm_2(g)
+    wdot = model.angular_acceleration(w, u, m, vehicle)
+    gdot = -ca.cross(w, g)
+    zddot = ca.dot(m, u) * g[2] / mass - vehicle.gravity_mps2
+    f = ca.vertcat(wdot, ca.dot(e1, gdot), ca.dot(e2, gdot), r[6], zddot)
+    return ca.Function("lqr_linearisation", [r, u, m, n, e1, e2, mass], [f, ca.jacobian(f, r), ca.jacobian(f, u)])
+
+
 class EquilibriumLqr:
     """LQR about one equilibrium; build with :meth:`design`, then :meth:`command` every cycle.
 
@@ -73,10 +89,13 @@ class EquilibriumLqr:
         self._q = np.diag([rate_scale_radps ** -2] * 3 + [axis_scale ** -2] * 2 + [altitude_scale_m ** -2, climb_scale_mps ** -2])
         self._r = np.eye(4) * thrust_scale_n ** -2
         self.gain = None  # (4, 7) once designed
-        self.design_point = None  # (m_hat, omega_de, u_de, mass) of the gain
+        self.design_point = None  # (m_hat, omega_de, u_de, mass) of the last design, successful or not
+        self._linearised = _linearisation(vehicle)
+
 
     def design(self, effectiveness, rate_ref_radps, thrust_ref_n, mass_kg: float) -> bool:
-        """Linearise at the equilibrium and solve the Riccati equation; False if it has no stabilising gain."""
+        """Linearise at the equilibrium and solve the Riccati equation (~1 ms); False if the point is
+        not an equilibrium or has no stabilising gain."""
         m = np.asarray(effectiveness, dtype=float)
         w0 = np.asarray(rate_ref_radps, dtype=float)
         u0 = np.asarray(thrust_ref_n, dtype=float)
@@ -87,43 +106,21 @@ class EquilibriumLqr:
         e1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
         e1 /= np.linalg.norm(e1)
         e2 = np.cross(n, e1)
-        basis = np.stack([e1, e2])
-
-        def derivative(r, u):
-            w, g = r[0:3], n + r[3] * e1 + r[4] * e2
-            g = g / np.linalg.norm(g)
-            wdot = np.asarray(model.angular_acceleration(w, u, m, self.vehicle), dtype=float)
-            gdot = -np.cross(w, g)
-            zddot = float(np.dot(m, u)) * g[2] / mass_kg - self.vehicle.gravity_mps2
-            return np.concatenate([wdot, basis @ gdot, [r[6], zddot]])
-
         r0 = np.concatenate([w0, [0.0, 0.0, 0.0, 0.0]])
-        if np.max(np.abs(derivative(r0, u0))) > _EQUILIBRIUM_TOLERANCE:
-            self.gain = None  # not an equilibrium (e.g. class d's placeholder): nothing to linearise about
-            return False
-        a, b = np.zeros((7, 7)), np.zeros((7, 4))
-        for j in range(7):
-            h = 1e-6 * max(1.0, abs(r0[j]))
-            dr = np.zeros(7)
-            dr[j] = h
-            a[:, j] = (derivative(r0 + dr, u0) - derivative(r0 - dr, u0)) / (2 * h)
-        for j in range(4):
-            h = 1e-6 * max(1.0, abs(u0[j]))
-            du = np.zeros(4)
-            du[j] = h
-            b[:, j] = (derivative(r0, u0 + du) - derivative(r0, u0 - du)) / (2 * h)
+        self.design_point = (m.copy(), w0, u0, float(mass_kg))
+        f, a, b = (np.asarray(v) for v in self._linearised(r0, u0, m, n, e1, e2, float(mass_kg)))
+        self.gain = None
+        if not np.all(np.isfinite(f)) or np.max(np.abs(f)) > _EQUILIBRIUM_TOLERANCE:
+            return False  # not an equilibrium (e.g. class d's placeholder): nothing to linearise about
         try:
             p = solve_continuous_are(a, b, self._q, self._r)
         except (np.linalg.LinAlgError, ValueError):
-            self.gain = None
             return False
         k = np.linalg.solve(self._r, b.T @ p)
         if not np.all(np.isfinite(k)) or np.max(np.linalg.eigvals(a - b @ k).real) >= 0.0:
-            self.gain = None
             return False
-        self.gain, self._n, self._basis = k, n, basis
+        self.gain, self._n, self._basis = k, n, np.stack([e1, e2])
         self._w0, self._u0 = w0, u0
-        self.design_point = (m.copy(), w0, u0, float(mass_kg))
         return True
 
     def command(self, x, position_ref_m, velocity_ref_mps) -> np.ndarray:

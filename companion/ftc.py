@@ -198,6 +198,7 @@ class FaultTolerantController:
             x = np.concatenate([x, self._rotor_thrust])
         self._t_prev = t
         params, class_letter = self._parameters(m_hat)
+        self._prepare_fallback(params)
         start = time.perf_counter()
         if self._budget_s > 0.0:  # the NMPC gets what the cycle's budget has left (0.1 ms at least)
             self.nmpc.set_cycle_budget(max(self._budget_s - (start - cycle_start), 1e-4))
@@ -220,21 +221,24 @@ class FaultTolerantController:
             self.records.append(self.last)
         return u.copy()
 
-    def _degraded_command(self, x, params: NmpcParameters, plan) -> np.ndarray:
-        """The LQR about the current equilibrium (designed on entry, again when m_hat moves by 0.05);
-        the NMPC's plan if it has no stabilising gain there."""
+    def _prepare_fallback(self, params: NmpcParameters) -> None:
+        """Keep the degraded mode's LQR designed for the current equilibrium, before it is needed:
+        a design (~1 ms) when m_hat has moved by 0.1 or omega_de by 0.2 rad/s from its point,
+        inside the cycle's budget (the NMPC gets what is left)."""
         point = self._lqr.design_point
-        stale = (
+        if (
             point is None
-            or np.max(np.abs(point[0] - params.effectiveness)) > 0.05
+            or np.max(np.abs(point[0] - params.effectiveness)) > 0.1
             or np.max(np.abs(point[1] - params.rate_ref_radps)) > 0.2
-        )
+        ):
+            self._lqr.design(params.effectiveness, params.rate_ref_radps, params.thrust_ref_n, params.mass_kg)
+
+    def _degraded_command(self, x, params: NmpcParameters, plan) -> np.ndarray:
+        """The LQR about the current equilibrium; the NMPC's plan if there is no stabilising gain there."""
         if not self.degraded:
             self.degraded = True
             self.degraded_episodes += 1
             log.warning("t=%.3f s: no NMPC solution: degraded mode, LQR about the equilibrium", self._t_prev)
-        if stale:
-            self._lqr.design(params.effectiveness, params.rate_ref_radps, params.thrust_ref_n, params.mass_kg)
         self.degraded_cycles += 1
         if self._lqr.gain is None:
             return plan

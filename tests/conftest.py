@@ -38,4 +38,8 @@ def nmpc(nmpc_build, vehicle, controller_config, solver_config):
     """A fresh NMPC controller on the session's library (construction does not compile)."""
     from companion.nmpc import NmpcController
 
-    return NmpcController(nmpc_build, vehicle, controller_config, solver_config)
+    controller = NmpcController(nmpc_build, vehicle, controller_config, solver_config)
+    # the solver's figures must not depend on how loaded the test machine is: no wall-clock
+    # budget here (tests/test_nmpc.py tests the budget on its own controller)
+    controller.set_cycle_budget(0.0)
+    return controller

@@ -204,19 +204,19 @@ def test_companion_refuses_to_engage_below_the_minimum_imu_rate(rate_hz, engages
 
 # ----------------------------------------------------------------------------- flights at link rates
 @pytest.mark.slow
-def test_fig4_with_a_100hz_imu_and_jitter_is_flown_noise_free():
-    """fig4_imu100's telemetry (IMU 100 Hz, attitude 50 Hz, position 50 Hz, +-1 ms) without sensor noise."""
-    scenario = load_scenario("fig4_imu100")
-    scenario = dataclasses.replace(
-        scenario, sensors=dataclasses.replace(scenario.sensors, enabled=False),
-        telemetry=dataclasses.replace(scenario.telemetry, position_rate_hz=50.0),
-    )
+@pytest.mark.parametrize("seed", [7, 8])
+def test_fig4_with_a_100hz_imu_jitter_and_noise_is_flown(seed):
+    """fig4_imu100 as packaged (noise, IMU 100 Hz, attitude 50 Hz, position 30 Hz, +-1 ms), two noise seeds.
+
+    On the paper's uniform 3.3 ms grid it diverged at 2.4 s, before any fault; the first stage
+    lasting the measured interval (the command's hold) flies it."""
+    scenario = dataclasses.replace(load_scenario("fig4_imu100"), seed=seed)
     run = run_scenario(scenario, FaultTolerantController.build("proposed", vehicle=scenario.vehicle, progress=False))
     m = run_metrics(run)
     assert not m["diverged"]
     assert len(run.time_s) == pytest.approx(2000, abs=2)  # one cycle per IMU sample
     first, second = m["faults"]
-    assert first["max_position_error_m"] < 0.01 and second["max_position_error_m"] < 0.02
-    assert max(m["rmse_m"].values()) < 5e-3, m["rmse_m"]
+    assert first["max_position_error_m"] < 0.01 and second["max_position_error_m"] < 0.03  # measured 2 / 15-17 mm
+    assert max(m["rmse_m"].values()) < 6e-3, m["rmse_m"]  # measured 3.9 mm
     assert second["steady_yaw_rate_radps"] == pytest.approx(-3.53, rel=0.03)
     assert m["false_alarms"] == []

@@ -68,7 +68,9 @@ several cycles instead of overrunning one; ``last.budget_spent`` says so.
 Failure handling: a non-finite solution (or state), one above ``residual_bound`` even after
 re-initialisation, or one the budget left unfinished never reaches the motors. The update then
 returns the thrusts the last accepted solution planned for this time (its stage at t; the
-thrust reference if there was none), sets ``last.fallback``, and logs once per episode.
+thrust reference if there was none), sets ``last.fallback``, and logs once per episode. Every
+fourth such update in a row re-initialises at the measured state instead of continuing from
+the stale warm start.
 ``fallback_count`` and ``budget_count`` count those updates.
 """
 
@@ -97,6 +99,8 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+_RESTART_AFTER_FALLBACKS = 4  # consecutive updates without an accepted solution before a fresh start
 
 
 def _vec(name, value, size, nonneg=False):
@@ -340,10 +344,12 @@ class NmpcController:
         fallback = rc not in (0, -4) or not finite_state or not all(map(math.isfinite, u.tolist()))
         if fallback:
             u = self._c.plan_n if self._c.plan(float(t)) >= 0 else np.clip(np.asarray(self._params.thrust_ref_n), self._lo, self._hi)
-            if finite_state and rc == -1:  # no finite solution left in C: start again at the next update
-                self._needs_reset = True
             self.fallback_count += 1
             self._fallback_run += 1
+            # no finite solution left in C, or the warm start has not converged in a few updates
+            # (the state has moved on from it): start again from the measured state next update
+            if finite_state and (rc == -1 or self._fallback_run % _RESTART_AFTER_FALLBACKS == 0):
+                self._needs_reset = True
             if self._fallback_run == 1:  # once per episode: nothing that logs on every cycle
                 log.warning("NMPC at t=%.4f s: %s; sending the last accepted plan until a solution is accepted", t, status)
         else:
