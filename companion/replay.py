@@ -1,6 +1,6 @@
 """Replay a recorded flight through the pipeline: diagnosis, equilibrium lookup, optional NMPC.
 
-    python -m companion replay LOG --out DIR [--vehicle VEHICLE.yaml] [--nmpc]
+    python -m companion replay LOG --out DIR [--vehicle VEHICLE.yaml] [--nmpc] [--motor-channels A,B,C,D] [--allow-ground]
 
 The log (.tlog of the companion or autopilot, or a PX4 .ulg) is read by
 :mod:`firmware_bridge.logs` into the same typed samples the companion receives live.
@@ -11,10 +11,17 @@ For each IMU sample, as fast as it can:
 * the equilibrium table gives the class and references for m_hat;
 * with ``--nmpc`` the compiled NMPC computes the command it would have sent.
 
-Diagnosis runs only while the vehicle flies (every recorded motor thrust at or above
-u_min and their sum at least half the weight): on the ground the IMU measures the
-ground's reaction, not thrust, and m_hat would be meaningless. Results go
-to ``DIR/replay.csv`` and ``DIR/replay.png``.
+Diagnosis runs only while the vehicle flies (:class:`companion.identify.AirborneDetector`:
+every recorded motor thrust at or above u_min and their sum at least half the weight, not
+landed by the log's land detector when it has one, and lifted off): on the ground the IMU measures the ground's reaction, not thrust, and
+m_hat would be meaningless. A log in which the vehicle never flies raises
+:class:`NotAirborneError` (unless ``allow_ground``): its rows would all read m_hat = 1.
+
+The summary says what the replay can and cannot say: the motor mapping and its source,
+parameter fall-backs, airborne time, samples used, and how well the vehicle explains the
+log (:func:`companion.identify.model_fit`, residuals of the force and torque equations);
+when that says the vehicle is not the one that flew, ``warnings`` says why. Results go to
+``DIR/replay.csv`` and ``DIR/replay.png``.
 """
 
 from __future__ import annotations
@@ -33,11 +40,14 @@ from .config import ControllerSettings, Vehicle, load_controller
 from .diagnosis import FaultDiagnosis
 from .equilibrium import load_table
 from .ftc import equilibrium_parameters, rate_penalty_gain
+from .identify import AIRBORNE_THRUST_FRACTION, LIFTOFF_HEIGHT_M, AirborneDetector, ModelFit, model_fit
 from .nmpc import NmpcController
 
-__all__ = ["ReplayResult", "replay", "write_outputs"]
+__all__ = ["NotAirborneError", "ReplayResult", "replay", "write_outputs"]
 
-AIRBORNE_THRUST_FRACTION = 0.5  # of the weight: below it the vehicle rests on the ground (or falls)
+
+class NotAirborneError(ValueError):
+    """The vehicle never counts as airborne in the log: a diagnosis of it would say nothing."""
 
 CSV_FIELDS = (
     "time_s", "flying", "m1", "m2", "m3", "m4", "class", "omega3_ref",
@@ -58,14 +68,16 @@ class ReplayResult:
     recorded_thrust_n: np.ndarray  # (n, 4) from the recorded commands
     nmpc_thrust_n: np.ndarray  # (n, 4), NaN without --nmpc
     fault_events: tuple
+    fit: ModelFit  # how well the vehicle explains the log's airborne part
 
 
-def replay(log_path, vehicle: Vehicle, controller: ControllerSettings | None = None, with_nmpc: bool = False) -> ReplayResult:
-    """Run the pipeline over the log at ``log_path`` (see the module docstring)."""
-    log = read_log(log_path)
+def replay(log_path, vehicle: Vehicle, controller: ControllerSettings | None = None, with_nmpc: bool = False,
+           motor_channels=None, allow_ground: bool = False) -> ReplayResult:
+    """Run the pipeline over the log at ``log_path`` (see the module docstring); ``motor_channels``:
+    the .ulg outputs (1-based) of rotors 1..4 (see :func:`firmware_bridge.logs.read_ulog`)."""
+    log = read_log(log_path, motor_channels=motor_channels)
     controller = controller or load_controller()
     thrust_model = ThrustModel(vehicle.thrust_max_n, 0.0 if log.motors_linear_in_thrust else vehicle.thrust_model_factor)
-    weight_n = vehicle.mass_kg * vehicle.gravity_mps2
     diagnosis = FaultDiagnosis(vehicle, controller.diagnosis)
     table = load_table(vehicle)
     gain = rate_penalty_gain(controller)
@@ -76,6 +88,7 @@ def replay(log_path, vehicle: Vehicle, controller: ControllerSettings | None = N
     position: PositionSample | None = None
     motor: MotorCommandSample | None = None
     rows = []
+    detector = AirborneDetector(vehicle)
     was_flying, engaged = False, False
     for sample in log.events():
         if isinstance(sample, AttitudeSample):
@@ -86,14 +99,14 @@ def replay(log_path, vehicle: Vehicle, controller: ControllerSettings | None = N
             motor = sample
         elif isinstance(sample, ImuSample) and attitude and position and motor:
             thrust = thrust_model.thrust_n(motor.command)
-            flying = bool(np.all(thrust >= vehicle.thrust_min_n) and thrust.sum() >= AIRBORNE_THRUST_FRACTION * weight_n)
-            if flying and not was_flying:
+            airborne = detector.update(thrust, position.position_m[2], log.landed_at(sample.time_s))
+            if airborne and not was_flying:
                 diagnosis.reset()
-            was_flying = flying
-            m_hat = diagnosis.update(sample, thrust) if flying else np.ones(4)
+            was_flying = airborne
+            m_hat = diagnosis.update(sample, thrust) if airborne else np.ones(4)
             ref = table.query(m_hat / diagnosis.mass_scale)
             u_nmpc = np.full(4, np.nan)
-            if nmpc is not None and flying:
+            if nmpc is not None and airborne:
                 x = np.concatenate([position.position_m, position.velocity_mps, sample.rate_radps, attitude.quaternion])
                 if nmpc.state_size > x.size:  # a lagging vehicle: the logged command stands for the rotor thrust
                     x = np.concatenate([x, thrust])
@@ -105,9 +118,18 @@ def replay(log_path, vehicle: Vehicle, controller: ControllerSettings | None = N
                     engaged = True
                 else:
                     u_nmpc = nmpc.update(sample.time_s, x, params)
-            rows.append((sample.time_s, flying, m_hat, ref.class_letter, ref.rate_radps[2], thrust, u_nmpc))
+            rows.append((sample.time_s, airborne, m_hat, ref.class_letter, ref.rate_radps[2], thrust, u_nmpc))
     if not rows:
         raise ValueError(f"{log_path}: no IMU sample follows an attitude, a position and a motor command; nothing to replay")
+    if not allow_ground and not any(r[1] for r in rows):
+        thrust = np.array([r[5] for r in rows])
+        raise NotAirborneError(
+            f"{Path(log_path).name}: the vehicle never counts as airborne (every rotor >= u_min = {vehicle.thrust_min_n} N, "
+            f"sum >= {AIRBORNE_THRUST_FRACTION:g} x the weight, land detector not 'landed', {LIFTOFF_HEIGHT_M} m climbed): the largest total thrust from "
+            f"the recorded commands is {thrust.sum(axis=1).max():.2f} N for a weight of "
+            f"{vehicle.mass_kg * vehicle.gravity_mps2:.2f} N ({log.motor_map}); check the vehicle and the motor "
+            f"mapping, or pass --allow-ground to replay anyway"
+        )
     return ReplayResult(
         log=log,
         time_s=np.array([r[0] for r in rows]),
@@ -118,6 +140,7 @@ def replay(log_path, vehicle: Vehicle, controller: ControllerSettings | None = N
         recorded_thrust_n=np.array([r[5] for r in rows]),
         nmpc_thrust_n=np.array([r[6] for r in rows]),
         fault_events=tuple(diagnosis.events),
+        fit=model_fit(log, vehicle),
     )
 
 
@@ -135,19 +158,44 @@ def write_outputs(result: ReplayResult, out: Path) -> dict:
             ])
     _plot(result, out / "replay.png")
     flying = result.flying
+    fit = result.fit
     return {
         "log": str(result.log.path),
+        "airframe": result.log.airframe or "not logged",
         "sources": result.log.sources,
+        "motor_map": result.log.motor_map,
+        "fallbacks": list(result.log.fallbacks),
         "dropped": result.log.dropped,
         "samples": int(len(result.time_s)),
+        "samples_flying": int(np.sum(flying)),
         "duration_s": float(result.time_s[-1] - result.time_s[0]),
         "flying_s": float(np.sum(np.diff(result.time_s)[flying[1:]])) if len(flying) > 1 else 0.0,
+        "model_fit": {
+            "samples": fit.samples,
+            "thrust_per_mass_vs_log": round(fit.thrust_to_mass_ratio, 3),
+            "residual_vs_best_fit": {k: round(v, 2) for k, v in fit.residual_ratio.items()},
+            "relative_residual": {k: round(v, 3) for k, v in fit.relative_residual.items()},
+            "not_resolved_by_the_log": fit.unresolved(),
+        },
+        "warnings": _warnings(result),
         "final_effectiveness": [round(float(v), 3) for v in result.effectiveness_hat[-1]],
         "classes": {c: int(np.sum(result.class_letter == c)) for c in "abcd"},
         "fault_events": [
             (round(float(e.time_s - result.time_s[0]), 3), e.rotor, round(e.effectiveness, 3)) for e in result.fault_events
         ],
     }
+
+
+def _warnings(result: ReplayResult) -> list[str]:
+    fit = result.fit
+    if not np.any(result.flying):
+        return ["the vehicle never counts as airborne: no m_hat was estimated (--allow-ground)"]
+    if fit.samples == 0:
+        return ["too little steady flight to check the vehicle against the log"]
+    why = fit.mismatch()
+    if why:
+        return ["the vehicle is not the one that flew: " + "; ".join(why) + "; identify it: python -m companion identify"]
+    return []
 
 
 def _plot(result: ReplayResult, path: Path) -> None:

@@ -19,11 +19,29 @@ from the messages' own fields (the autopilot's clock; the companion echoes the I
   ``vehicle_angular_velocity`` when logged, else the latest IMU gyro sample;
 - position: ``vehicle_local_position`` (x, y, z, vx, vy, vz; NED);
 - motors: ``actuator_motors`` (control[0..3], normalised thrust: linear in thrust, see
-  ``FlightLog.motors_linear_in_thrust``) or
-  ``actuator_outputs`` (output[0..3] PWM, normalised with PWM_MAIN_MIN/MAX parameters,
-  1000/2000 us when the log has none).
+  ``FlightLog.motors_linear_in_thrust``) or ``actuator_outputs`` (PWM, see below);
+- land detector: ``vehicle_land_detected.landed`` when logged (``FlightLog.landed``).
 ulog times are the log's own microsecond timestamps in seconds (boot time on hardware;
 PX4 SITL logs may carry UNIX time).
+
+Which outputs are the rotors. ``actuator_motors`` is indexed by motor (control[i] is motor
+i + 1): used when the log's airframe has four rotors (``CA_ROTOR_COUNT``, when logged, is 4
+and MAV_TYPE is a quadrotor). ``actuator_outputs`` is indexed by output channel; motor k
+(PX4 order, = the paper's rotor k) is, first available:
+- the channel given by the caller (``motor_channels``, the ``--motor-channels`` option);
+- the channel n whose ``PWM_MAIN_FUNCn`` is PX4's output function "Motor k" (100 + k),
+  when the log has those parameters (PX4 >= 1.13) and they name exactly motors 1..4;
+- channels 1..4 of a quadrotor (MAV_TYPE 2) on which no other output moves.
+Anything else (a VTOL, another MAV_TYPE, more than four moving outputs) raises LogError
+naming the airframe and the outputs that follow the thrust command (correlation with
+``vehicle_thrust_setpoint`` or ``actuator_controls_0[3]``): the reader never guesses.
+The mapping and where it came from are in ``FlightLog.motor_map``.
+
+PWM range of channel n: ``PWM_MAIN_MINn`` / ``PWM_MAIN_MAXn`` / ``PWM_MAIN_DISn``; a missing
+one or -1 (PX4 <= 1.12: "use the global value") falls back to ``PWM_MIN`` / ``PWM_MAX`` /
+``PWM_DISARMED``, then to 1000 / 2000 / 900 us. Every fall-back taken is listed in
+``FlightLog.fallbacks``. c = (pwm - min) / (max - min) clipped to [0, 1]; the disarmed value
+(a stopped motor) and anything below min give 0.
 
 A log lacking a required message or topic raises :class:`LogError` naming it. Corrupt
 samples (NaN, a non-unit quaternion, ...) are dropped and counted in
@@ -32,6 +50,8 @@ samples (NaN, a non-unit quaternion, ...) are dropped and counted in
 
 from __future__ import annotations
 
+import bisect
+import functools
 import heapq
 import struct
 from collections.abc import Iterator, Sequence
@@ -51,7 +71,14 @@ IMU_TOPICS = ("sensor_combined", "vehicle_imu")
 ATTITUDE_TOPICS = ("vehicle_attitude",)
 POSITION_TOPICS = ("vehicle_local_position",)
 MOTOR_TOPICS = ("actuator_motors", "actuator_outputs")
-PWM_DEFAULT_US = (1000.0, 2000.0)
+THRUST_COMMAND_TOPICS = ("vehicle_thrust_setpoint", "actuator_controls_0")
+LAND_TOPIC = "vehicle_land_detected"
+# PWM limit kind -> (global PX4 parameter, default us) when PWM_MAIN_<kind>n is missing or -1
+PWM_FALLBACKS = {"MIN": ("PWM_MIN", 1000.0), "MAX": ("PWM_MAX", 2000.0), "DIS": ("PWM_DISARMED", 900.0)}
+MOTOR_FUNCTION_OFFSET = 100  # PX4 output function "Motor k" is 100 + k (PWM_MAIN_FUNCn)
+MAV_TYPE_QUADROTOR = 2
+MOVING_OUTPUT_US = 5.0  # an output whose PWM spans more than this over the log moves
+FOLLOWS_THRUST_CORRELATION = 0.7  # correlation with the thrust command above which an output follows it
 
 
 class LogError(ValueError):
@@ -81,6 +108,19 @@ class FlightLog:
     # allocation; the THR_MDL_FAC curve is applied later, at the output), False when they
     # are the contract's commands c or PWM outputs, to which the thrust curve applies.
     motors_linear_in_thrust: bool = False
+    motor_map: str = ""  # which log outputs are rotors 1..4 and why
+    fallbacks: tuple[str, ...] = ()  # parameter fall-backs taken while reading (PWM limits, ...)
+    airframe: str = ""  # e.g. "MAV_TYPE 2 (QUADROTOR), SYS_AUTOSTART 10017"; "" when the log does not say
+    landed: tuple[tuple[float, bool], ...] = ()  # land detector (time s, landed); empty when not logged
+
+    def landed_at(self, time_s: float) -> bool | None:
+        """The land detector's latest state at ``time_s``; None before its first sample or when not logged."""
+        i = bisect.bisect_right(self._landed_times, time_s) - 1
+        return None if i < 0 else self.landed[i][1]
+
+    @functools.cached_property
+    def _landed_times(self) -> list[float]:
+        return [t for t, _ in self.landed]
 
     @property
     def duration_s(self) -> float:
@@ -97,14 +137,17 @@ class FlightLog:
         return (item[2] for item in heapq.merge(*tagged, key=lambda item: (item[0], item[1])))
 
 
-def read_log(path) -> FlightLog:
-    """Read a .tlog or .ulg by its suffix."""
+def read_log(path, motor_channels: Sequence[int] | None = None) -> FlightLog:
+    """Read a .tlog or .ulg by its suffix; ``motor_channels``: the ulog outputs (1-based) of rotors 1..4."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".tlog":
+        if motor_channels is not None:
+            raise LogError(f"{path.name}: motor channels apply to PX4 .ulg outputs; a .tlog carries the "
+                           "SET_ACTUATOR_CONTROL_TARGET controls of motors 1..4")
         return read_tlog(path)
     if suffix == ".ulg":
-        return read_ulog(path)
+        return read_ulog(path, motor_channels=motor_channels)
     raise LogError(f"{path}: unknown log type {suffix!r} (expected .tlog or .ulg)")
 
 
@@ -171,7 +214,7 @@ def read_tlog(path) -> FlightLog:
         path=path, imu=_by_time(imu), attitude=_by_time(att), position=_by_time(pos), motors=_by_time(motors),
         sources={"imu": "HIGHRES_IMU", "attitude": "ATTITUDE_QUATERNION", "position": "LOCAL_POSITION_NED",
                  "motors": "SET_ACTUATOR_CONTROL_TARGET"},
-        dropped=dropped,
+        dropped=dropped, motor_map="SET_ACTUATOR_CONTROL_TARGET controls[0..3] = motors 1..4 (the contract)",
     )
 
 
@@ -276,20 +319,158 @@ def _position_samples(dataset, dropped) -> tuple[PositionSample, ...]:
     )
 
 
-def _motor_commands(dataset, parameters, dropped, sources) -> tuple[MotorCommandSample, ...]:
-    """``actuator_motors`` controls, or ``actuator_outputs`` PWM normalised with PWM_MAIN_MIN/MAX, in [0, 1]."""
+def _airframe(parameters) -> tuple[str, int | None]:
+    """Text naming the logged airframe (MAV_TYPE and its name, SYS_AUTOSTART) and the MAV_TYPE."""
+    mav_type = parameters.get("MAV_TYPE")
+    parts = []
+    if mav_type is not None:
+        entry = mavlink.enums["MAV_TYPE"].get(int(mav_type))
+        name = entry.name.removeprefix("MAV_TYPE_") if entry is not None else "unknown"
+        parts.append(f"MAV_TYPE {int(mav_type)} ({name})")
+    if "SYS_AUTOSTART" in parameters:
+        parts.append(f"SYS_AUTOSTART {int(parameters['SYS_AUTOSTART'])}")
+    return ", ".join(parts), None if mav_type is None else int(mav_type)
+
+
+def _pwm_limits(parameters, channels, fallbacks) -> dict[str, np.ndarray]:
+    """PWM_MAIN_MIN/MAX/DIS of each channel (us), falling back as the module docstring says."""
+    limits = {}
+    for kind, (global_name, default_us) in PWM_FALLBACKS.items():
+        values, reasons = [], {}
+        for n in channels:
+            own = parameters.get(f"PWM_MAIN_{kind}{n}")
+            if own is not None and own >= 0:
+                values.append(float(own))
+                continue
+            why = "-1" if own is not None else "not logged"
+            glob = parameters.get(global_name)
+            if glob is not None and glob >= 0:
+                values.append(float(glob))
+                reasons.setdefault(f"{why}: {global_name} = {glob:g} us used", []).append(n)
+            else:
+                values.append(default_us)
+                reasons.setdefault(f"{why}, {global_name} not logged: {default_us:g} us assumed", []).append(n)
+        for reason, ns in reasons.items():
+            fallbacks.append(f"PWM_MAIN_{kind}{','.join(str(n) for n in ns)} {reason}")
+        limits[kind] = np.array(values)
+    for n, lo, hi in zip(channels, limits["MIN"], limits["MAX"]):
+        if not hi > lo:
+            raise LogError(f"PWM range of output {n}: max {hi:g} us must exceed min {lo:g} us (PWM_MAIN_MIN{n}/MAX{n})")
+    return limits
+
+
+def _thrust_command(ulog):
+    """(name, time s, collective thrust command) of the first logged thrust command topic, or None."""
+    for name in THRUST_COMMAND_TOPICS:
+        d = next((x for x in ulog.data_list if x.name == name and x.multi_id == 0), None)
+        if d is None or not len(d.data["timestamp"]):
+            continue
+        if name == "vehicle_thrust_setpoint":
+            values = -np.asarray(d.data["xyz[2]"], dtype=float)  # FRD: up is -z
+        else:
+            values = np.asarray(d.data["control[3]"], dtype=float)
+        return name, _times_s(d), values
+    return None
+
+
+def _outputs_following_thrust(ulog, outputs, moving) -> str:
+    """Which moving outputs correlate with the thrust command, as text for an error message."""
+    thrust = _thrust_command(ulog)
+    if thrust is None:
+        return (f"no thrust command is logged ({' or '.join(THRUST_COMMAND_TOPICS)}); "
+                f"outputs that move: {', '.join(str(n) for n in moving) or 'none'}")
+    name, t_cmd, cmd = thrust
+    t_out = _times_s(outputs)
+    inside = (t_out >= t_cmd[0]) & (t_out <= t_cmd[-1])
+    reference = np.interp(t_out[inside], t_cmd, cmd)
+    scores = []
+    for n in moving:
+        pwm = np.asarray(outputs.data[f"output[{n - 1}]"], dtype=float)[inside]
+        if len(pwm) > 2 and np.std(pwm) > 0 and np.std(reference) > 0:
+            scores.append((float(np.corrcoef(pwm, reference)[0, 1]), n))
+    following = sorted(((r, n) for r, n in scores if r >= FOLLOWS_THRUST_CORRELATION), reverse=True)
+    listed = ", ".join(f"{n} (r = {r:.2f})" for r, n in following) or "none"
+    return f"outputs following the thrust command ({name}): {listed}"
+
+
+def _motor_channels(ulog, outputs, parameters, requested, path) -> tuple[list[int], str]:
+    """Output channels (1-based) of rotors 1..4 in ``actuator_outputs`` and where the mapping came from."""
+    count = max(int(np.max(outputs.data["noutputs"])) if "noutputs" in outputs.data else 0,
+                sum(1 for k in outputs.data if k.startswith("output[")))
+    if requested is not None:
+        channels = [int(n) for n in requested]
+        if len(channels) != 4 or len(set(channels)) != 4 or not all(1 <= n <= count for n in channels):
+            raise LogError(f"{path.name}: motor channels must be four distinct outputs in 1..{count}, got {list(requested)}")
+        return channels, f"outputs {','.join(map(str, channels))} = rotors 1-4 (--motor-channels)"
+    functions = {n: int(parameters[f"PWM_MAIN_FUNC{n}"]) for n in range(1, count + 1) if f"PWM_MAIN_FUNC{n}" in parameters}
+    motors = {f - MOTOR_FUNCTION_OFFSET: n for n, f in functions.items() if MOTOR_FUNCTION_OFFSET < f <= MOTOR_FUNCTION_OFFSET + 12}
+    airframe, mav_type = _airframe(parameters)
+    if functions and sorted(motors) == [1, 2, 3, 4]:
+        channels = [motors[k] for k in (1, 2, 3, 4)]
+        return channels, f"outputs {','.join(map(str, channels))} = rotors 1-4 (PWM_MAIN_FUNCn = Motor 1-4)"
+    moving = [n for n in range(1, count + 1)
+              if np.ptp(np.asarray(outputs.data[f"output[{n - 1}]"], dtype=float)) > MOVING_OUTPUT_US]
+    if not functions and mav_type == MAV_TYPE_QUADROTOR and set(moving) <= {1, 2, 3, 4}:
+        return [1, 2, 3, 4], "outputs 1,2,3,4 = rotors 1-4 (quadrotor, no PWM_MAIN_FUNCn, no other output moves)"
+    if functions:
+        why = f"PWM_MAIN_FUNCn assign motors {sorted(motors) or 'none'}, not exactly 1-4"
+    else:
+        why = f"no PWM_MAIN_FUNCn, {len(moving)} outputs move"
+    raise LogError(
+        f"{path.name}: which outputs are rotors 1-4 is not in the log: airframe {airframe or 'not logged'}; {why}; "
+        f"{_outputs_following_thrust(ulog, outputs, moving)}; pass them in PX4 motor order 1-4 as "
+        f"--motor-channels A,B,C,D (the lift motors of a VTOL; see the airframe's mixer or geometry)"
+    )
+
+
+def _check_four_rotor_airframe(ulog, parameters, path) -> None:
+    """LogError unless ``actuator_motors`` is known to carry four rotors (motor i = rotor i)."""
+    airframe, mav_type = _airframe(parameters)
+    rotors = parameters.get("CA_ROTOR_COUNT")
+    if (rotors is None or int(rotors) == 4) and mav_type in (None, MAV_TYPE_QUADROTOR):
+        return
+    outputs = next((x for x in ulog.data_list if x.name == "actuator_outputs" and x.multi_id == 0), None)
+    listed = ""
+    if outputs is not None and len(outputs.data["timestamp"]):
+        count = sum(1 for k in outputs.data if k.startswith("output["))
+        moving = [n for n in range(1, count + 1)
+                  if np.ptp(np.asarray(outputs.data[f"output[{n - 1}]"], dtype=float)) > MOVING_OUTPUT_US]
+        listed = f"{_outputs_following_thrust(ulog, outputs, moving)}; "
+    raise LogError(
+        f"{path.name}: actuator_motors of airframe {airframe or 'not logged'} with CA_ROTOR_COUNT "
+        f"{'not logged' if rotors is None else int(rotors)} is not a quadrotor's; {listed}pass the actuator_outputs "
+        f"channels of rotors 1-4 in PX4 motor order as --motor-channels A,B,C,D"
+    )
+
+
+def _motor_commands(ulog, dataset, parameters, dropped, sources, requested, path, fallbacks) -> tuple[tuple, str]:
+    """Commands of rotors 1..4 in [0, 1] and the mapping's description (see the module docstring)."""
     t = _times_s(dataset)
     if dataset.name == "actuator_outputs":
-        pwm = _fields(dataset, _indexed("output", 4))
-        lo = np.array([parameters.get(f"PWM_MAIN_MIN{i + 1}", parameters.get("PWM_MAIN_MIN", PWM_DEFAULT_US[0])) for i in range(4)], dtype=float)
-        hi = np.array([parameters.get(f"PWM_MAIN_MAX{i + 1}", parameters.get("PWM_MAIN_MAX", PWM_DEFAULT_US[1])) for i in range(4)], dtype=float)
+        channels, motor_map = _motor_channels(ulog, dataset, parameters, requested, path)
+        pwm = _fields(dataset, [f"output[{n - 1}]" for n in channels])
+        limits = _pwm_limits(parameters, channels, fallbacks)
+        lo, hi = limits["MIN"], limits["MAX"]
         sources["motors_pwm_range_us"] = (lo.tolist(), hi.tolist())
-        cmd = np.clip((pwm - lo) / (hi - lo), 0.0, 1.0)  # below PWM min (disarmed, e.g. 900 us): 0
+        cmd = np.clip((pwm - lo) / (hi - lo), 0.0, 1.0)
+        cmd[np.isclose(pwm, limits["DIS"])] = 0.0  # a stopped motor
     else:
+        _check_four_rotor_airframe(ulog, parameters, path)
+        motor_map = "actuator_motors control[0..3] = rotors 1-4 (motor order)"
         cmd = _fields(dataset, _indexed("control", 4))
     ok = _finite_rows(cmd)
     _count(dropped, f"{dataset.name}: non-finite command", (~ok).sum())
-    return tuple(MotorCommandSample(float(ti), np.clip(c, 0.0, 1.0)) for ti, c in zip(t[ok], cmd[ok]))
+    return tuple(MotorCommandSample(float(ti), np.clip(c, 0.0, 1.0)) for ti, c in zip(t[ok], cmd[ok])), motor_map
+
+
+def _land_detector(ulog) -> tuple[tuple[float, bool], ...]:
+    d = next((x for x in ulog.data_list if x.name == LAND_TOPIC and x.multi_id == 0), None)
+    if d is None or "landed" not in d.data:
+        return ()
+    t = _times_s(d)
+    # PX4 can publish its first sample with an unset (wrapped) timestamp: keep those inside the log
+    inside = (t >= ulog.start_timestamp * 1e-6) & (t <= ulog.last_timestamp * 1e-6)
+    return tuple(sorted((float(ti), bool(v)) for ti, v in zip(t[inside], np.asarray(d.data["landed"])[inside])))
 
 
 def read_ulog(
@@ -298,12 +479,19 @@ def read_ulog(
     attitude_topics: Sequence[str] = ATTITUDE_TOPICS,
     position_topics: Sequence[str] = POSITION_TOPICS,
     motor_topics: Sequence[str] = MOTOR_TOPICS,
+    motor_channels: Sequence[int] | None = None,
 ) -> FlightLog:
-    """Read a PX4 ulog (see the module docstring); the topic lists give the preference order."""
+    """Read a PX4 ulog (see the module docstring); the topic lists give the preference order.
+
+    ``motor_channels``: the ``actuator_outputs`` channels (1-based) of rotors 1..4; given,
+    ``actuator_outputs`` is read whatever ``motor_topics`` prefers."""
     from pyulog import ULog
 
     path = Path(path)
-    wanted = list(imu_topics) + list(attitude_topics) + list(position_topics) + list(motor_topics) + ["vehicle_angular_velocity"]
+    if motor_channels is not None:
+        motor_topics = ("actuator_outputs",)
+    wanted = (list(imu_topics) + list(attitude_topics) + list(position_topics) + list(motor_topics)
+              + ["vehicle_angular_velocity", "actuator_outputs", LAND_TOPIC, *THRUST_COMMAND_TOPICS])
     try:
         ulog = ULog(str(path), wanted)
     except (OSError, ValueError, IndexError, struct.error) as exc:
@@ -322,7 +510,13 @@ def read_ulog(
     position = _position_samples(position_topic, dropped)
     motor_topic = _first_topic(ulog, path, "motor command", motor_topics)
     sources["motors"] = motor_topic.name
-    motors = _motor_commands(motor_topic, ulog.initial_parameters, dropped, sources)
+    fallbacks: list[str] = []
+    try:
+        motors, motor_map = _motor_commands(
+            ulog, motor_topic, ulog.initial_parameters, dropped, sources, motor_channels, path, fallbacks
+        )
+    except LogError as exc:
+        raise LogError(str(exc) if str(exc).startswith(path.name) else f"{path.name}: {exc}") from None
 
     for kind, key, samples in (("IMU", "imu", imu), ("attitude", "attitude", attitude),
                                ("position", "position", position), ("motor command", "motors", motors)):
@@ -330,5 +524,6 @@ def read_ulog(
             raise LogError(f"{path.name}: topic '{sources[key]}' has no usable {kind} sample")
     return FlightLog(
         path=path, imu=imu, attitude=attitude, position=position, motors=motors, sources=sources, dropped=dropped,
-        motors_linear_in_thrust=sources["motors"] == "actuator_motors",
+        motors_linear_in_thrust=sources["motors"] == "actuator_motors", motor_map=motor_map,
+        fallbacks=tuple(fallbacks), airframe=_airframe(ulog.initial_parameters)[0], landed=_land_detector(ulog),
     )
