@@ -234,30 +234,79 @@ def add_replay(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("out/replay"))
     _add_vehicle_option(p)
     p.add_argument("--nmpc", action="store_true", help="also compute the commands the NMPC would have sent")
+    _add_motor_channels_option(p)
+    p.add_argument("--allow-ground", action="store_true",
+                   help="replay even if the vehicle never counts as airborne (otherwise an error, exit 2)")
     p.set_defaults(handler=run_replay)
 
 
-def run_replay(args) -> int:
-    from firmware_bridge.logs import LogError
+def _motor_channels(text: str) -> tuple[int, ...]:
+    try:
+        channels = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected four output numbers A,B,C,D, got {text!r}") from None
+    if len(channels) != 4:
+        raise argparse.ArgumentTypeError(f"expected four output numbers A,B,C,D, got {text!r}")
+    return channels
 
+
+def _add_motor_channels_option(p):
+    p.add_argument("--motor-channels", type=_motor_channels, default=None, metavar="A,B,C,D",
+                   help="the .ulg actuator_outputs channels (1-based) of rotors 1-4 in PX4 order, e.g. 5,6,7,8 "
+                        "for the lift motors of a VTOL (default: from PWM_MAIN_FUNCn or actuator_motors)")
+
+
+def run_replay(args) -> int:
     from .config import load_vehicle
     from .replay import replay, write_outputs
 
-    try:
-        result = replay(args.log, load_vehicle(args.vehicle), with_nmpc=args.nmpc)
-    except LogError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    result = replay(args.log, load_vehicle(args.vehicle), with_nmpc=args.nmpc, motor_channels=args.motor_channels,
+                    allow_ground=args.allow_ground)
     summary = write_outputs(result, args.out)
     for key, value in summary.items():
         print(f"{key:<20} {value}")
     print(f"wrote {args.out}/replay.csv and replay.png")
+    for warning in summary["warnings"]:
+        print(f"warning: {warning}", file=sys.stderr)
+    return 0
+
+
+# ------------------------------------------------------------------ identify
+
+
+def add_identify(sub) -> None:
+    p = sub.add_parser("identify", help="identify the vehicle's parameters from a log of healthy flight",
+                       description="Least squares on the force and torque equations over the airborne part of LOG; "
+                                   "writes a vehicle YAML (parameters the log does not determine are kept from the "
+                                   "start vehicle, each line says which).")
+    p.add_argument("log", type=Path, help=".tlog (MAVLink) or .ulg (PX4) file of a healthy flight")
+    p.add_argument("--out", type=Path, required=True, metavar="VEHICLE.yaml", help="the identified vehicle file")
+    p.add_argument("--vehicle", metavar="YAML", default=None,
+                   help="start vehicle: geometry, held and undetermined parameters (default: the packaged Clover 4.2)")
+    p.add_argument("--hold", choices=("mass", "inertia"), default="mass",
+                   help="the absolute reference the log cannot give: the start's mass (default) or its inertia")
+    _add_motor_channels_option(p)
+    p.set_defaults(handler=run_identify)
+
+
+def run_identify(args) -> int:
+    from firmware_bridge.logs import read_log
+
+    from .config import default_path, load_vehicle
+    from .identify import identify, write_vehicle
+
+    start = load_vehicle(args.vehicle)
+    result = identify(read_log(args.log, motor_channels=args.motor_channels), start, hold=args.hold)
+    for key, value in result.summary().items():
+        print(f"{key:<28} {value}")
+    write_vehicle(result, args.out, Path(args.vehicle).name if args.vehicle else default_path("vehicle").name)
+    print(f"wrote {args.out}")
     return 0
 
 
 # ------------------------------------------------------------------ entry point
 
-COMMANDS = [add_equilibrium, add_feasibility, add_table, add_run, add_replay]
+COMMANDS = [add_equilibrium, add_feasibility, add_table, add_run, add_replay, add_identify]
 
 
 def build_parser() -> argparse.ArgumentParser:

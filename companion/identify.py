@@ -31,7 +31,8 @@ c^2) and kept from the start when the log's command range does not determine it.
 
 Confidence intervals (95 %) come from each row's residual variance, with the sample count
 reduced to the independent samples of the filtered signals (2 f_c T); derived parameters
-by first-order propagation. A parameter counts as determined when its interval is
+by first-order propagation. They are statistical: model error (the plant's own motor
+discretisation, an accelerometer off the centre of gravity) is not in them. A parameter counts as determined when its interval is
 within ``RELATIVE_TOLERANCE`` of its value (drag: ``DRAG_TOLERANCE``); one that is not
 keeps the start's value and its line in the written YAML says so.
 
@@ -372,7 +373,9 @@ def identify(log: FlightLog, start: Vehicle, hold: str = "mass") -> Identificati
     if not tau_ok:
         why = (f"95 % interval {1e3 * lo:.1f}-{1e3 * hi:.1f} ms reaches the end of the grid "
                f"(0-{1e3 * TAU_GRID_S[-1]:.0f} ms); commands logged every {1e3 * data.command_interval_s:.1f} ms")
-    estimates["motor_time_constant_s"] = Estimate("motor_time_constant_s", tau_hat, 0.5 * (hi - lo), tau_ok, why)
+    step = float(np.max(np.diff(TAU_GRID_S)[max(best - 1, 0):best + 1]))  # the grid resolves no finer
+    half = max(0.5 * (hi - lo), step)
+    estimates["motor_time_constant_s"] = Estimate("motor_time_constant_s", tau_hat, half, tau_ok, why)
     tau = tau_hat if tau_ok else start.motor_time_constant_s
 
     rows, _ = _rows(data, start, factor, tau, linear)

@@ -342,7 +342,7 @@ def _pwm_limits(parameters, channels, fallbacks) -> dict[str, np.ndarray]:
             if own is not None and own >= 0:
                 values.append(float(own))
                 continue
-            why = "-1" if own is not None else "not logged"
+            why = "= -1" if own is not None else "not logged"
             glob = parameters.get(global_name)
             if glob is not None and glob >= 0:
                 values.append(float(glob))
@@ -388,7 +388,7 @@ def _outputs_following_thrust(ulog, outputs, moving) -> str:
         pwm = np.asarray(outputs.data[f"output[{n - 1}]"], dtype=float)[inside]
         if len(pwm) > 2 and np.std(pwm) > 0 and np.std(reference) > 0:
             scores.append((float(np.corrcoef(pwm, reference)[0, 1]), n))
-    following = sorted(((r, n) for r, n in scores if r >= FOLLOWS_THRUST_CORRELATION), reverse=True)
+    following = sorted(((r, n) for r, n in scores if r >= FOLLOWS_THRUST_CORRELATION), key=lambda rn: rn[1])
     listed = ", ".join(f"{n} (r = {r:.2f})" for r, n in following) or "none"
     return f"outputs following the thrust command ({name}): {listed}"
 
