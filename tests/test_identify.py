@@ -12,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from ulog_builder import hover_log
 
 from companion.config import default_path, load_vehicle, override_vehicle
 from companion.identify import identify, model_fit, write_vehicle
 from companion.replay import NotAirborneError, replay, write_outputs
 from firmware_bridge.logs import FlightLog, LogError, MotorCommandSample, read_ulog
 from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample
-from ulog_builder import hover_log
 
 SAMPLE_ULOG = Path(__file__).resolve().parent / "data" / "sample_px4_events.ulg"
 IRIS = default_path("vehicle").parent / "iris_sitl.yaml"
