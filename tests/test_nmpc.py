@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import casadi as ca
 import numpy as np
@@ -279,7 +280,7 @@ def test_time_going_backwards_and_long_gaps_are_handled(nmpc, vehicle, controlle
 
 
 def test_a_spent_cycle_budget_sends_the_plan_and_keeps_the_work(vehicle, controller_config):
-    """A budget of a quarter of what a re-initialisation needs here: the updates stop early,
+    """A budget of a tenth of what a re-initialisation needs here: the updates stop early,
     the command is the last accepted solution's plan, and the partial work carries over from
     update to update until a solution is accepted."""
     import time
@@ -289,17 +290,20 @@ def test_a_spent_cycle_budget_sends_the_plan_and_keeps_the_work(vehicle, control
     x = model.hover_state()
     x_off = x.copy()
     x_off[6:9] = (0.5, -0.5, 0.2)  # a start Newton needs ~100 GMRES iterations for
-    start = time.perf_counter()
-    nmpc.reset(0.0, x_off, params)
-    needed_s = time.perf_counter() - start
-    assert not nmpc.last.fallback and nmpc.budget_count == 0  # the packaged budget: 3 ms
+    nmpc.set_cycle_budget(0.0)
+    needed_s = math.inf
+    for _ in range(3):  # the fastest of three: this machine may be loaded
+        start = time.perf_counter()
+        nmpc.reset(0.0, x_off, params)
+        needed_s = min(needed_s, time.perf_counter() - start)
+        assert not nmpc.last.fallback
 
     nmpc.reset(0.0, x, params)
     planned = nmpc.update(0.005, x, params)
     assert not nmpc.last.fallback
-    nmpc.set_cycle_budget(needed_s / 4)
+    nmpc.set_cycle_budget(needed_s / 10)
     u, t, cut = nmpc.reset(0.01, x_off, params), 0.01, 0
-    while nmpc.last.fallback and t < 0.5:
+    while nmpc.last.fallback and t < 1.0:
         cut += 1
         assert nmpc.last.budget_spent and nmpc.last.status.startswith("cycle budget spent")
         np.testing.assert_allclose(u, planned, rtol=1e-3)  # the hover solution accepted at 0.005 s, planned ahead
