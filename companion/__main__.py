@@ -28,6 +28,12 @@ def _add_vehicle_option(p):
                    help="vehicle configuration file (default: the packaged Clover 4.2)")
 
 
+def _add_scheduler_option(p):
+    p.add_argument("--scheduler", metavar="tcp://HOST:8786", default=None,
+                   help="solve on this dask.distributed scheduler's workers instead of --workers local processes "
+                        "(needs the 'campaign' extra)")
+
+
 def _effectiveness(text: str) -> float:
     try:
         value = float(text)
@@ -89,6 +95,7 @@ def add_feasibility(sub) -> None:
     p.add_argument("--grid", type=int, default=101, help="grid points per axis from 0 to 1 (default 101)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    _add_scheduler_option(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_vehicle_option(p)
     p.set_defaults(handler=run_feasibility)
@@ -114,7 +121,7 @@ def run_feasibility(args) -> int:
     else:
         name, patterns = "patterns", np.array(args.pattern, dtype=float)
     results = batch.solve_patterns(patterns, vehicle, workers=args.workers, progress=not args.no_progress,
-                                   description=f"feasibility {name}")
+                                   description=f"feasibility {name}", scheduler=args.scheduler)
     csv_path = fz.write_csv(results, out / f"feasibility_{name}.csv")
     written = [csv_path]
     if name in fz.PAIRS:
@@ -136,6 +143,7 @@ def add_table(sub) -> None:
     tsub = p.add_subparsers(dest="table_command", required=True)
     b = tsub.add_parser("build", help="build the table for the vehicle (reuses the cached one if current)")
     b.add_argument("--workers", type=int, default=2)
+    _add_scheduler_option(b)
     b.add_argument("--force", action="store_true", help="rebuild even if a current table exists")
     b.add_argument("--no-progress", action="store_true")
     _add_vehicle_option(b)
@@ -153,6 +161,7 @@ def add_table(sub) -> None:
 def run_table_build(args) -> int:
     import time
 
+    from .equilibrium import batch
     from .equilibrium import table as rt
 
     vehicle = _vehicle(args)
@@ -160,7 +169,8 @@ def run_table_build(args) -> int:
     if args.force and path.exists():
         path.unlink()
     start = time.perf_counter()
-    table = rt.load_table(vehicle, build=True, workers=args.workers, progress=not args.no_progress)
+    with batch.on_cluster(args.scheduler):
+        table = rt.load_table(vehicle, build=True, workers=args.workers, progress=not args.no_progress)
     elapsed = time.perf_counter() - start
     counts = table.class_counts()
     print(f"table {path} ({table.axis.size}^4 nodes, {elapsed:.1f} s): "

@@ -2,6 +2,8 @@
 
     python -m sim scenario FILE --variant proposed|no-des|no-des-no-penalty --out DIR [--compare]
     python -m sim run --scenario FILE [--lockstep | --realtime]      (the mock autopilot, over MAVLink)
+    python -m sim campaign SPEC.yaml --out DIR [--scheduler tcp://HOST:8786 | --workers N] [--csv]
+    python -m sim campaign-report DIR
 """
 
 from __future__ import annotations
@@ -80,6 +82,34 @@ def cmd_sitl(args) -> int:
     return 1 if metrics["diverged"] else 0
 
 
+def cmd_campaign(args) -> int:
+    from .campaign import load_campaign
+    from .campaign.engine import run_campaign
+    from .campaign.report import write_report
+
+    campaign = load_campaign(args.spec)
+    try:
+        rows = run_campaign(campaign, args.out, scheduler=args.scheduler, workers=args.workers, csv=args.csv,
+                            progress=not args.quiet)
+    except KeyboardInterrupt:
+        print(f"interrupted: the finished cases are in {args.out}; run the same command again to resume", file=sys.stderr)
+        return 130
+    table, written = write_report(rows, args.out)
+    print(table)
+    print(f"wrote {args.out}/{'results.csv' if args.csv else 'results.parquet'}, " + ", ".join(p.name for p in written))
+    return 0
+
+
+def cmd_campaign_report(args) -> int:
+    from .campaign.engine import read_results
+    from .campaign.report import write_report
+
+    table, written = write_report(read_results(args.dir), args.dir)
+    print(table)
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sim", description="Fault-tolerant quadcopter simulator")
     add_logging_options(parser)
@@ -97,6 +127,18 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=Path("out/sitl"))
     p.add_argument("--port", type=int, default=None, help="UDP port on 127.0.0.1 (default: a free one)")
     p.set_defaults(func=cmd_sitl)
+    p = sub.add_parser("campaign", help="a fault campaign: many in-process flights on dask.distributed, resumable")
+    p.add_argument("spec", help="campaign YAML file or packaged name (envelope)")
+    p.add_argument("--out", type=Path, required=True, help="results folder (rerun with the same folder to resume)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", metavar="tcp://HOST:8786", default=None, help="an existing dask scheduler")
+    where.add_argument("--workers", type=int, default=None, help="local worker processes (default: every core)")
+    p.add_argument("--csv", action="store_true", help="results.csv instead of results.parquet")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_campaign)
+    p = sub.add_parser("campaign-report", help="redraw a campaign's survival maps and summary from its stored results")
+    p.add_argument("dir", type=Path, help="the folder a campaign wrote")
+    p.set_defaults(func=cmd_campaign_report)
     p = sub.add_parser("run", help="the mock autopilot: the plant behind MAVLink (see the contract)")
     autopilot.add_run_arguments(p)
     p.set_defaults(func=autopilot.run_from_args)
