@@ -146,7 +146,7 @@ def fly_case(case: Case, timeout_s: float) -> dict:
         log.warning("case %s: %s", row["case_id"], exc)
         row.update(_failed("error", f"{type(exc).__name__}: {' '.join(str(exc).split())}"))
     row["wall_time_s"] = time.perf_counter() - start
-    return row
+    return {k: row[k] for k in COLUMNS}
 
 
 def run_batch(cases: list[Case], timeout_s: float) -> list[dict]:
@@ -214,8 +214,7 @@ def connect(scheduler: str | None = None, workers: int | None = None) -> Iterato
     n = workers or os.cpu_count() or 1
     if n < 1:
         raise ValueError(f"--workers must be >= 1, got {n}")
-    dashboard = ":0" if _has_bokeh() else None
-    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=dashboard,
+    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                       silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
         yield client
 
@@ -251,7 +250,7 @@ def read_finished(out: Path) -> dict[str, dict]:
 
 def _batches(cases: list[Case], threads: int) -> list[list[Case]]:
     """Cases grouped by controller, in chunks small enough to keep every thread busy to the end."""
-    size = max(1, min(16, math.ceil(len(cases) / (4 * max(threads, 1)))))
+    size = max(1, min(8, math.ceil(len(cases) / (4 * max(threads, 1)))))
     groups: dict[str, list[Case]] = {}
     for c in cases:
         groups.setdefault(c.controller_key, []).append(c)
@@ -292,14 +291,19 @@ def _dispatch(client, todo: list[Case], timeout_s: float, out: Path, done: dict,
     futures = {client.submit(run_batch, b, timeout_s, pure=False): b for b in batches}
     bar = tqdm(total=len(todo), desc="cases", unit="case", disable=not progress)
     try:
-        with (out / CASES_FILE).open("a") as fh:
+        path = out / CASES_FILE
+        torn = path.exists() and path.stat().st_size > 0 and not path.read_bytes().endswith(b"\n")
+        with path.open("a") as fh:
+            if torn:  # a killed write left half a line: end it, so that the next row stands alone
+                fh.write("\n")
             for future in as_completed(futures):
                 try:
                     rows = future.result()
                 except Exception as exc:  # the worker died (a crash in C, killed): the batch's cases fail
                     message = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
-                    rows = [{**c.row, "predicted_class": "", "predicted_yaw_rate_radps": math.nan,
+                    lost = [{**c.row, "predicted_class": "", "predicted_yaw_rate_radps": math.nan,
                              **_failed("error", message), "wall_time_s": math.nan} for c in futures[future]]
+                    rows = [{k: r[k] for k in COLUMNS} for r in lost]
                 for row in rows:
                     fh.write(json.dumps(row) + "\n")
                     done[row["case_id"]] = row

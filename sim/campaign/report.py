@@ -95,7 +95,7 @@ def plot_survival_maps(rows: list[dict], out: Path) -> list[Path]:
         if singles:
             ax = flat[len(pairs)]
             cells = _cells(singles, lambda r: (r[f"m{int(r['faulty_rotors'])}"], int(r["faulty_rotors"])))
-            _draw(ax, cells)
+            _draw(ax, cells, step_y=1.0)
             ax.set_yticks([1, 2, 3, 4])
             ax.set_xlabel("effectiveness of the faulty rotor")
             ax.set_ylabel("faulty rotor")
@@ -128,11 +128,11 @@ def _cells(rows, key) -> dict:
     return cells
 
 
-def _draw(ax, cells) -> None:
+def _draw(ax, cells, step_y=None) -> None:
     xs = np.array([k[0] for k in cells])
     ys = np.array([k[1] for k in cells])
     step_x = _spacing(xs)
-    step_y = _spacing(ys)
+    step_y = step_y or _spacing(ys)
     for (x, y), (cls, *_counts) in cells.items():
         ax.add_patch(_rect(x, y, step_x, step_y, CLASS_COLOURS.get(cls, "#ffffff")))
     for (x, y), (_cls, flown, div, failed) in cells.items():
@@ -149,8 +149,9 @@ def _draw(ax, cells) -> None:
 
 
 def _spacing(values) -> float:
+    """Cell width: the grid step, at most 0.1 (random draws have no grid)."""
     d = np.diff(np.unique(values))
-    return float(d.min()) if d.size else 0.1
+    return min(float(d.min()), 0.1) if d.size else 0.1
 
 
 def _rect(x, y, w, h, colour):
