@@ -250,7 +250,7 @@ def read_finished(out: Path) -> dict[str, dict]:
 
 def _batches(cases: list[Case], threads: int) -> list[list[Case]]:
     """Cases grouped by controller, in chunks small enough to keep every thread busy to the end."""
-    size = max(1, min(8, math.ceil(len(cases) / (4 * max(threads, 1)))))
+    size = max(1, min(8, math.ceil(len(cases) / (8 * max(threads, 1)))))
     groups: dict[str, list[Case]] = {}
     for c in cases:
         groups.setdefault(c.controller_key, []).append(c)
