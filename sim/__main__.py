@@ -94,6 +94,9 @@ def cmd_campaign(args) -> int:
     except KeyboardInterrupt:
         print(f"interrupted: the finished cases are in {args.out}; run the same command again to resume", file=sys.stderr)
         return 130
+    except ImportError as exc:  # the optional 'campaign' extra is not installed
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     table, written = write_report(rows, args.out)
     print(table)
     print(f"wrote {args.out}/{'results.csv' if args.csv else 'results.parquet'}, " + ", ".join(p.name for p in written))
