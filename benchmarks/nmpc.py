@@ -7,10 +7,14 @@
 Timing: a closed-loop hover of 3 s with the plant of ``sim.plant`` (RK4 at 1 kHz, thrust
 clipped to [u_min, u_max]); rotor 1 loses 40 % at t = 1 s and the NMPC is given the true
 m_hat from then on. Every ``update`` call is timed (Python wrapper included). The same
-run is repeated with another number of continuation steps per update (5 x 1 ms),
-and a few updates are evaluated by the same algorithm written in Python over uncompiled
-casadi functions (casadi's SX virtual machine), from the same solution and states; their
-thrusts must agree with the compiled ones.
+run is repeated with another number of continuation steps per update (5 x 1 ms).
+
+Baseline, measured in the same run on the same updates: the same algorithm written in
+Python over uncompiled casadi functions (casadi's SX virtual machine). From the compiled
+solver's solution at four points of the flight (0.5 s, at the fault, 1.5 s, 2.5 s) both
+take the same five updates (same states, same parameters, same starting solution); both
+are timed on those 20 updates and their thrusts must agree. The reference C++ figures
+(AutoGenU) are quoted from its authors' measurement, not measured here.
 """
 
 from __future__ import annotations
@@ -39,8 +43,11 @@ from companion.rotations import quaternion_from_euler
 from sim.plant import Fault, Plant
 
 PERIOD_S = 0.005
-AUTOGENU_MS_US = 120.0  # reference C++ (AutoGenU), multiple shooting, median per update, -O3
-AUTOGENU_SS_US = 156.0
+# quoted, not measured here: reference C++ (AutoGenU), median per update, -O3
+QUOTED_AUTOGENU_MS_US = 120.0  # multiple shooting
+QUOTED_AUTOGENU_SS_US = 156.0  # single shooting
+BASELINE_STARTS_S = (0.5, 1.0, 1.5, 2.5)  # where the two solvers take the same updates (the fault is at 1.0 s)
+BASELINE_UPDATES = 5  # consecutive updates from each start
 
 
 # --------------------------------------------------------------------------- baseline
@@ -242,12 +249,12 @@ def run_benchmark():
         fly(ctrl, x0, 0.3, params_at)  # warm-up (page faults, caches)
         runs[label] = (cfg, fly(ctrl, x0, 3.0, params_at, faults))
 
-    # uncompiled casadi, same algorithm, from the compiled solver's state at 0.5 s and 1.0 s
+    # uncompiled casadi, same algorithm, and the compiled solver on the same updates
     cfg, log = runs["default"]
     ref = CasadiPythonCgmres(vehicle, controller, cfg)
     ctrl = NmpcController(build, vehicle, controller, cfg)
-    py_us, agree = [], []
-    for start_s in (0.5, 1.0):
+    py_us, same_c_us, agree = [], [], []
+    for start_s in BASELINE_STARTS_S:
         k0 = int(round(start_s / PERIOD_S))
 
         def grab(k, t, x, p, k0=k0):
@@ -255,10 +262,12 @@ def run_benchmark():
                 ref.load(ctrl, t, x)
 
         fly(ctrl, x0, start_s, params_at, faults, on_update=grab)
-        for j in range(5):
+        for j in range(BASELINE_UPDATES):
             t, x = log["t"][k0 + j], log["x"][k0 + j]
             p = params_at(t)
+            start = time.perf_counter_ns()
             u_c = ctrl.update(t, x, p)
+            same_c_us.append((time.perf_counter_ns() - start) / 1e3)
             rows = ctrl._shaper.rows.copy()
             start = time.perf_counter_ns()
             u_py = ref.update(t, x, rows)
@@ -279,25 +288,29 @@ def run_benchmark():
             figures["gmres_iterations_per_update_median"] = float(np.median(out["gmres"]))
             figures["final_residual"] = float(out["residual"][-1])
             figures["max_position_error_m"] = float(np.abs(out["x"][:, 0:3]).max())
-    py_med = float(np.median(py_us))
-    figures["casadi_python_update_median_us"] = py_med
-    figures["speedup_vs_casadi_python"] = py_med / figures["update_median_us"]
-    figures["casadi_python_max_thrust_difference_n"] = max(agree)
+    py_med, same_med = float(np.median(py_us)), float(np.median(same_c_us))
+    figures["same_updates_count"] = len(py_us)
+    figures["same_updates_compiled_median_us"] = same_med
+    figures["same_updates_casadi_python_median_us"] = py_med
+    figures["ratio_casadi_python_over_compiled_same_updates"] = py_med / same_med
+    figures["same_updates_max_thrust_difference_n"] = max(agree)
     figures["first_compile_s"] = round(first.seconds, 3)
     figures["cached_load_s"] = round(cached.seconds, 4)
     figures["cache_hit"] = not cached.compiled
-    figures["ratio_vs_autogenu_ms"] = figures["update_median_us"] / AUTOGENU_MS_US
-    figures["ratio_vs_autogenu_ss"] = figures["update_median_us"] / AUTOGENU_SS_US
+    figures["quoted_reference_cpp_multiple_shooting_update_median_us"] = QUOTED_AUTOGENU_MS_US
+    figures["quoted_reference_cpp_single_shooting_update_median_us"] = QUOTED_AUTOGENU_SS_US
+    figures["ratio_update_median_over_quoted_reference_cpp_multiple_shooting"] = figures["update_median_us"] / QUOTED_AUTOGENU_MS_US
 
     print("C/GMRES NMPC, closed-loop hover 3 s with a 40 % loss of rotor 1 at 1 s (N = 50, k_max = 20, 5 ms period)")
     print(f"{'variant':<10} {'steps':>5} {'median us':>10} {'p99 us':>9} {'max us':>9} {'per step us':>12} {'GMRES it':>9} {'final ||F||':>12}")
     for label, steps, med, p99, mx, per, it, res in table:
         print(f"{label:<10} {steps:>5} {med:>10.1f} {p99:>9.1f} {mx:>9.1f} {per:>12.1f} {it:>9.0f} {res:>12.2e}")
-    print(f"uncompiled casadi + Python, same algorithm: median {py_med:.0f} us per update "
-          f"({figures['speedup_vs_casadi_python']:.0f}x slower); max thrust difference {max(agree):.2e} N")
+    print(f"same {len(py_us)} updates ({BASELINE_UPDATES} from each of {', '.join(f'{s:g}' for s in BASELINE_STARTS_S)} s), "
+          f"median per update: compiled {same_med:.0f} us, uncompiled casadi + Python (same algorithm) {py_med:.0f} us "
+          f"({py_med / same_med:.0f}x); max thrust difference {max(agree):.2e} N")
     print(f"first compile {first.seconds:.2f} s; cached load {cached.seconds * 1e3:.1f} ms")
-    print(f"reference C++ (AutoGenU) median per update, 1 step: {AUTOGENU_MS_US:.0f} us (multiple shooting), "
-          f"{AUTOGENU_SS_US:.0f} us (single shooting)")
+    print(f"quoted, not measured here: reference C++ (AutoGenU) median per update, 1 step: {QUOTED_AUTOGENU_MS_US:.0f} us "
+          f"(multiple shooting), {QUOTED_AUTOGENU_SS_US:.0f} us (single shooting)")
     print(json.dumps(figures))
 
 
