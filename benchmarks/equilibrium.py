@@ -3,8 +3,16 @@
 Run: ``python benchmarks/equilibrium.py [--quick] [--build-table]``. Prints a readable
 table and, as the last line, one JSON object of the figures (units in the keys).
 
-Measured in the same run as the baseline: the paper's method, scipy SLSQP over the seven
-unknowns (phi, theta, psidot, u1..u4) with 50 random starts per cell, on a few cells.
+Baseline, measured in the same run: the paper's method, scipy SLSQP over the seven unknowns
+(phi, theta, psidot, u1..u4) with 50 random starts per cell, on cells drawn at random from
+the adjacent-pair map, the same number from each class the map contains. Its time for a whole
+map is projected as sum over classes of (cells of that class in the map) x (mean SLSQP time
+per cell of that class), on one core, and compared with this solver's map on one core (one
+worker); both parallelise over cells, so the ratio holds for two workers too.
+
+Table queries are timed per class and path: (a) closed form, (b)/(c) interpolated, (d) the
+flagged fallback, each on its own set of queries.
+
 ``--quick`` uses 51 x 51 maps and fewer samples (for a smoke run); ``--build-table`` forces
 a fresh build of the reference table into a temporary cache to time it.
 """
@@ -28,6 +36,7 @@ from companion.config import load_vehicle
 from companion.equilibrium import DEFAULT_BETA, TILT_LIMIT_RAD, EquilibriumSolver, classify, pair_patterns, solve_patterns
 
 BASELINE_STARTS = 50
+BASELINE_CELLS_PER_CLASS = 3
 
 
 def paper_slsqp(m, vehicle, rng, starts=BASELINE_STARTS):
@@ -94,47 +103,65 @@ def main(argv=None) -> int:
     for k in "abcd":
         if per_class[k]:
             rows.append((f"solve, class ({k}) median [{len(per_class[k])} cells]", f"{1e3 * statistics.median(per_class[k]):.3f} ms"))
-    fast_mean_cell_s = float(np.mean(sum(per_class.values(), [])))
 
     # ---------------------------------------------------------------- maps
+    maps = {}
     for pair in ("diagonal", "adjacent"):
         t = time.perf_counter()
         res = solve_patterns(pair_patterns(pair, grid), vehicle, workers=2, progress=False)
         wall = time.perf_counter() - t
+        maps[pair] = res
         fig[f"map_{pair}_{grid}x{grid}_wall_s"] = wall
         c = Counter(r.class_letter for r in res)
         rows.append((f"map {pair} {grid}x{grid}, 2 workers", f"{wall:.2f} s  (a {c['a']}, b {c['b']}, c {c['c']}, d {c['d']})"))
+    t = time.perf_counter()
+    solve_patterns(pair_patterns("adjacent", grid), vehicle, workers=1, progress=False)
+    one_core_s = time.perf_counter() - t
+    fig[f"map_adjacent_{grid}x{grid}_one_core_s"] = one_core_s
+    rows.append((f"map adjacent {grid}x{grid}, 1 worker (one core)", f"{one_core_s:.2f} s"))
 
     # ---------------------------------------------------------------- baseline
-    cells = [(0.6, 1, 0.1, 1), (0.1, 1, 1, 1), (0.05, 0.3, 1, 1), (0.0, 0.0, 1, 1), (0.1, 1, 0.1, 1), (0.15, 1, 0.35, 1)]
-    if args.quick:
-        cells = cells[:3]
-    brng = np.random.default_rng(11)
-    start_times, agree_class, w3_diff, cost_gap, base_cell = [], 0, [], [], []
-    for m in cells:
+    adjacent = pair_patterns("adjacent", grid)
+    map_classes = np.array([r.class_letter for r in maps["adjacent"]])
+    crng = np.random.default_rng(11)
+    per_class_cells = 1 if args.quick else BASELINE_CELLS_PER_CLASS
+    cells = []
+    for k in "abcd":
+        idx = np.flatnonzero(map_classes == k)
+        cells += [(k, adjacent[i]) for i in crng.choice(idx, min(per_class_cells, idx.size), replace=False)]
+    brng = np.random.default_rng(12)
+    start_times, agree_class, w3_diff, cost_gap = [], 0, [], []
+    cell_s = {k: [] for k in "abcd"}
+    for k, m in cells:
         (bj, bw3, bcls), times = paper_slsqp(m, vehicle, brng)
         eq = solver.solve(m)
         start_times += times
-        base_cell.append(sum(times))
+        cell_s[k].append(sum(times))
         agree_class += bcls == eq.class_letter
         if eq.exists and bcls != "d":
             w3_diff.append(abs(bw3 - eq.rate_radps[2]))
             cost_gap.append(bj - eq.cost)
-        rows.append((f"baseline {m}", f"SLSQP x{BASELINE_STARTS}: ({bcls}) w3={bw3:+.5f}  fast: ({eq.class_letter}) "
-                                      f"w3={eq.rate_radps[2]:+.5f}  {sum(times):.2f} s"))
+        rows.append((f"baseline ({k}) {tuple(round(float(v), 2) for v in m)}",
+                     f"SLSQP x{BASELINE_STARTS}: ({bcls}) w3={bw3:+.5f}  fast: ({eq.class_letter}) "
+                     f"w3={eq.rate_radps[2]:+.5f}  {sum(times):.2f} s"))
+    counts = Counter(map_classes.tolist())
+    projected_s = sum(counts[k] * statistics.mean(v) for k, v in cell_s.items() if v)
     t_start = statistics.mean(start_times)
+    fig["baseline_cells"] = len(cells)
     fig["baseline_slsqp_start_ms"] = 1e3 * t_start
-    fig["baseline_cell_s"] = t_start * BASELINE_STARTS
+    for k, v in cell_s.items():
+        if v:
+            fig[f"baseline_cell_mean_s_class_{k}"] = statistics.mean(v)
     fig["baseline_class_agreement"] = agree_class / len(cells)
     fig["baseline_max_abs_omega3_diff_radps"] = max(w3_diff) if w3_diff else math.nan
     fig["baseline_min_cost_excess_over_fast"] = min(cost_gap) if cost_gap else math.nan
-    fig["baseline_map_projected_cpu_h"] = grid * grid * BASELINE_STARTS * t_start / 3600
-    fig["ratio_baseline_cell_over_fast_cell"] = fig["baseline_cell_s"] / fast_mean_cell_s
-    fig["ratio_baseline_map_cpu_over_fast_map_wall"] = (
-        fig["baseline_map_projected_cpu_h"] * 3600 / fig[f"map_adjacent_{grid}x{grid}_wall_s"])
-    fig["paper_start_ms"] = 12.7
-    rows.append(("baseline SLSQP per start (this machine; paper 12.7 ms)", f"{1e3 * t_start:.2f} ms"))
-    rows.append((f"baseline projected {grid}x{grid} map (1 core)", f"{fig['baseline_map_projected_cpu_h']:.2f} CPU-h"))
+    fig[f"baseline_map_adjacent_{grid}x{grid}_projected_one_core_h"] = projected_s / 3600
+    fig["ratio_baseline_map_over_fast_map_one_core"] = projected_s / one_core_s
+    fig["quoted_paper_slsqp_start_ms"] = 12.7
+    rows.append(("baseline SLSQP per start (this machine; the paper quotes 12.7 ms)", f"{1e3 * t_start:.2f} ms"))
+    rows.append((f"baseline projected adjacent {grid}x{grid} map, one core",
+                 f"{projected_s / 3600:.2f} h = {projected_s / one_core_s:.0f}x this solver's map on one core "
+                 f"(per-class means x the map's class counts)"))
 
     # ---------------------------------------------------------------- reference table
     from companion.equilibrium import table as rt
@@ -150,22 +177,42 @@ def main(argv=None) -> int:
     fig["table_build_s" if not existed else "table_load_s"] = load_s
     rows.append((f"table {'build' if not existed else 'load'} ({table.axis.size}^4 nodes)", f"{load_s:.2f} s"))
     table.query((0.6, 1, 0.1, 1))
-    qs = np.random.default_rng(9).uniform(0, 1.1, (1000, 4))
-    qs[:, 1:] = np.maximum(qs[:, 1:], 0.9)  # mostly one weak rotor: the interpolating path
-    per_call = []
-    for _ in range(50 if args.quick else 200):
-        t = time.perf_counter()
-        for m in qs:
-            table.query(m)
-        per_call.append((time.perf_counter() - t) / len(qs))
-    fig["table_query_median_us"] = 1e6 * statistics.median(per_call)
+    qrng = np.random.default_rng(9)
+    one_weak = qrng.uniform(0, 1.1, (2000, 4))
+    one_weak[:, 1:] = np.maximum(one_weak[:, 1:], 0.9)  # one weak rotor, the others near 1
+    two_weak = np.ones((2000, 4))
+    two_weak[:, 0] = qrng.uniform(0, 0.3, 2000)
+    two_weak[np.arange(2000), qrng.integers(1, 4, 2000)] = qrng.uniform(0, 1.0, 2000)
+    groups = {"a closed form": [], "b/c interpolated": [], "d fallback": []}
+    for m in np.concatenate((one_weak, two_weak)):
+        ref = table.query(m)
+        if ref.source == "exact" and ref.class_letter == "a":
+            groups["a closed form"].append(m)
+        elif ref.source == "interpolated":
+            groups["b/c interpolated"].append(m)
+        elif ref.source == "fallback":
+            groups["d fallback"].append(m)
+    repeats = 20 if args.quick else 100
+    for name, ms in groups.items():
+        if not ms:
+            continue
+        ms = ms[:1000]
+        per_call = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            for m in ms:
+                table.query(m)
+            per_call.append((time.perf_counter() - t) / len(ms))
+        key = name.split()[0].replace("/", "")
+        fig[f"table_query_median_us_class_{key}"] = 1e6 * statistics.median(per_call)
+        rows.append((f"table query (compiled), class {name} [{len(ms)} queries]", f"{1e6 * statistics.median(per_call):.2f} us"))
+    interp = groups["b/c interpolated"][:200]
     t = time.perf_counter()
-    for m in qs[:200]:
+    for m in interp:
         table.query_python(m)
-    fig["table_query_python_us"] = 1e6 * (time.perf_counter() - t) / 200
-    fig["ratio_query_python_over_compiled"] = fig["table_query_python_us"] / fig["table_query_median_us"]
-    rows.append(("table query (compiled), median per call", f"{fig['table_query_median_us']:.2f} us"))
-    rows.append(("table query (numpy reference)", f"{fig['table_query_python_us']:.1f} us"))
+    fig["table_query_python_us_class_bc"] = 1e6 * (time.perf_counter() - t) / len(interp)
+    fig["ratio_query_python_over_compiled_class_bc"] = fig["table_query_python_us_class_bc"] / fig["table_query_median_us_class_bc"]
+    rows.append(("table query (numpy reference), class b/c interpolated", f"{fig['table_query_python_us_class_bc']:.1f} us"))
     # interpolation error against the solver where both agree on a flyable class
     erng = np.random.default_rng(10)
     errs, same = [], 0
