@@ -160,7 +160,11 @@ class ArrivalClock:
 
 def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int | None = None, noise: bool = True,
             scenario: str | None = None) -> dict:
-    """Fly ``seconds`` of real time (or ``scenario`` to its end) with the controller from ``factory``; returns figures."""
+    """Fly ``seconds`` of real time (or ``scenario`` to its end) with the controller from ``factory``; returns figures.
+
+    A scenario ends when the autopilot does (the companion stops when its heartbeats do; the
+    30 s margin only bounds a hung autopilot).
+    """
     if scenario is None:
         scenario_path, vehicle = _hover_scenario(folder, seconds, noise), load_vehicle()
     else:
@@ -178,7 +182,7 @@ def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int 
     try:
         settings = AppSettings(
             vehicle=vehicle, connect_url=f"udpin:127.0.0.1:{port}", status_period_s=0.0,
-            max_duration_s=seconds + _STARTUP_S + (5.0 if scenario else 0.0), exit_when_peer_lost=True,
+            max_duration_s=seconds + _STARTUP_S + (30.0 if scenario else 0.0), exit_when_peer_lost=True,
             realtime_priority=rt_priority,
         )
         app = CompanionApp(settings, controller)

@@ -1,0 +1,242 @@
+"""Acceptance: the figures README.md states, produced the way the README says.
+
+The full 20 s Fig. 4 scenario (rotor 1 at 60 % from 3 s, rotor 3 at 10 % from 10 s) in one
+process for the three controllers ('python -m sim scenario fig4 --compare') and over MAVLink
+between two processes ('python -m sim sitl fig4', the main job), replay of the main job's
+.tlog, the noisy scenario in one process and in real time, and the shipped 12^4 reference
+table against the solver. Each band is centred on the README's figure: wide enough for
+floating-point and scheduling differences between machines, too narrow for a broken
+controller, diagnosis or solver (the variants differ from each other by more than the bands).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.config import load_vehicle
+from companion.equilibrium import AXIS, EquilibriumSolver, load_table
+from companion.ftc import VARIANTS, FaultTolerantController
+from companion.replay import replay, write_outputs
+from sim.metrics import run_metrics
+from sim.runner import run_scenario
+from sim.scenario import load_scenario
+from sim.sitl import fly_sitl
+
+pytestmark = pytest.mark.slow
+
+MM = 1e-3
+BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
+
+
+def fly_in_process(name, variant="proposed"):
+    scenario = load_scenario(name)
+    return run_metrics(run_scenario(scenario, FaultTolerantController.build(variant, vehicle=scenario.vehicle, progress=False)))
+
+
+@pytest.fixture(scope="module")
+def fig4():
+    """The three controllers of Table IV on the noise-free Fig. 4 scenario, in one process."""
+    return {variant: fly_in_process("fig4", variant) for variant in VARIANTS}
+
+
+@pytest.fixture(scope="module")
+def main_job(tmp_path_factory):
+    """The main job: 'python -m sim sitl fig4' (lockstep, two processes over UDP)."""
+    out = tmp_path_factory.mktemp("fig4_sitl")
+    return out, fly_sitl("fig4", out, echo=lambda *_: None, timeout_s=300.0)
+
+
+def assert_readme_fig4_figures(m, rmse_mm):
+    """The 'Results against the paper' rows for the proposed controller (and the main job's print)."""
+    assert not m["diverged"] and m["duration_s"] == pytest.approx(20.0, abs=0.01)
+    for axis, value in zip("xyz", rmse_mm):
+        assert m["rmse_m"][axis] == pytest.approx(value * MM, abs=0.03 * MM), (axis, m["rmse_m"])
+    first, second = m["faults"]
+    assert first["max_position_error_m"] == pytest.approx(0.30 * MM, abs=0.03 * MM)
+    assert second["max_position_error_m"] == pytest.approx(1.98 * MM, abs=0.1 * MM)
+    assert max(m["max_abs_rate_radps"]) == pytest.approx(3.529, abs=0.01)
+    assert m["time_above_rate_limit_s"] == 0.0
+    assert first["equilibrium_class"] == "a" and abs(first["steady_yaw_rate_radps"]) < 0.005
+    assert second["equilibrium_class"] == "b"
+    assert second["steady_yaw_rate_radps"] == pytest.approx(-3.529, abs=0.005)
+    assert second["equilibrium_yaw_rate_radps"] == pytest.approx(-3.479, abs=5e-4)
+    assert abs(second["steady_yaw_rate_radps"] / second["equilibrium_yaw_rate_radps"] - 1) < 0.015  # "within 1.4 %"
+    # diagnosis within +-0.05, held 0.1 s: 0.040 s and 0.050 s (one 5 ms sample of slack)
+    assert first["diagnosis_delay_s"] == pytest.approx(0.040, abs=0.0051)
+    assert second["diagnosis_delay_s"] == pytest.approx(0.050, abs=0.0051)
+    assert m["false_alarms"] == []
+    # the motion flown: the nearly level spin, not the optimum's 0.072 rad tilt
+    assert second["equilibrium_tilt_rad"] == pytest.approx(0.072, abs=1e-3)
+    assert second["steady_tilt_rad"] == pytest.approx(0.002, abs=0.001)
+    assert second["steady_circle_radius_m"] == pytest.approx(1.4 * MM, abs=0.3 * MM)
+
+
+def test_fig4_in_process_gives_the_readme_figures(fig4):
+    assert_readme_fig4_figures(fig4["proposed"], rmse_mm=(0.68, 0.68, 0.22))
+
+
+def test_fig4_without_des_yaws_after_the_first_fault_and_spins_faster(fig4):
+    m = fig4["no-des"]
+    assert not m["diverged"] and m["false_alarms"] == []
+    first, second = m["faults"]
+    assert first["steady_yaw_rate_radps"] == pytest.approx(0.335, abs=0.005)
+    assert second["steady_yaw_rate_radps"] == pytest.approx(-4.283, abs=0.005)
+    assert m["time_above_rate_limit_s"] == 0.0
+
+
+def test_fig4_without_des_and_penalty_exceeds_the_rate_limit_for_8_8_s(fig4):
+    m = fig4["no-des-no-penalty"]
+    assert not m["diverged"]
+    second = m["faults"][1]
+    assert second["steady_yaw_rate_radps"] == pytest.approx(-5.110, abs=0.005)
+    assert m["time_above_rate_limit_s"] == pytest.approx(8.785, abs=0.05)
+
+
+def test_main_job_over_mavlink_gives_the_in_process_figures(main_job, fig4):
+    out, m = main_job
+    assert_readme_fig4_figures(m, rmse_mm=(0.684, 0.682, 0.222))
+    a = m["sitl"]["autopilot"]
+    assert a["cycles"] == 4000 and a["commands"] >= 4000
+    assert a["lockstep_timeouts"] == 0 and a["commands_rejected"] == 0 and a["failsafe_at_s"] is None
+    # "same figures" as in-process: the two differ only in the lockstep's extra t = 0 samples
+    local = fig4["proposed"]
+    for axis in "xyz":
+        assert m["rmse_m"][axis] == pytest.approx(local["rmse_m"][axis], rel=0.02)
+    for remote, here in zip(m["faults"], local["faults"]):
+        assert remote["steady_yaw_rate_radps"] == pytest.approx(here["steady_yaw_rate_radps"], abs=0.002)
+        assert remote["max_position_error_m"] == pytest.approx(here["max_position_error_m"], rel=0.05)
+        assert remote["diagnosis_delay_s"] == pytest.approx(here["diagnosis_delay_s"], abs=0.0051)
+    for name in ("metrics.json", "flight.png", "companion.tlog", "autopilot.tlog"):
+        assert (out / name).stat().st_size > 0
+
+
+def test_replay_of_the_main_jobs_tlog_recovers_both_faults(main_job, tmp_path):
+    out, _ = main_job
+    result = replay(out / "companion.tlog", load_vehicle())
+    np.testing.assert_allclose(result.effectiveness_hat[-1], [0.6, 1.0, 0.1, 1.0], atol=0.01)
+    assert [e.rotor for e in result.fault_events] == [1, 3]
+    assert [e.time_s for e in result.fault_events] == pytest.approx([3.05, 10.05], abs=0.03)
+    summary = write_outputs(result, tmp_path)
+    assert set(summary["classes"]) >= {"a", "b"} and summary["classes"].get("c", 0) == summary["classes"].get("d", 0) == 0
+    assert summary["classes"]["a"] == pytest.approx(summary["classes"]["b"], rel=0.05)  # 10 s each: (a) until the second fault, then (b)
+
+
+def test_noisy_fig4_in_process_gives_the_readme_figures():
+    m = fly_in_process("fig4_noisy")
+    assert not m["diverged"] and m["false_alarms"] == []
+    for axis, value in zip("xyz", (0.77, 0.81, 0.29)):
+        assert m["rmse_m"][axis] == pytest.approx(value * MM, rel=0.1), (axis, m["rmse_m"])
+    assert max(m["max_abs_rate_radps"]) == pytest.approx(3.54, abs=0.02)
+    assert m["time_above_rate_limit_s"] == 0.0
+    first, second = m["faults"]
+    assert second["steady_yaw_rate_radps"] == pytest.approx(-3.521, abs=0.01)
+    # fault 1: diagnosed in 0.10 s, then in tolerance 99 % of the time, RMS error <= 0.018
+    assert first["diagnosis_delay_s"] == pytest.approx(0.10, abs=0.03)
+    assert first["diagnosis_in_tolerance_fraction"] >= 0.97
+    assert max(first["diagnosis_rms_error"]) <= 0.02
+    # fault 2: rotor 3 at once, healthy rotor 4 at ~1 N amplifies the noise (RMS 0.037): 1.36 s, then 79 %
+    assert second["diagnosis_rms_error"][2] <= 0.01
+    assert second["diagnosis_rms_error"][3] == pytest.approx(0.037, abs=0.008)
+    assert second["diagnosis_delay_s"] is not None and 0.9 <= second["diagnosis_delay_s"] <= 1.9
+    assert second["diagnosis_in_tolerance_fraction"] == pytest.approx(0.79, abs=0.08)
+
+
+# Flies in a child process: measure() may switch its thread to SCHED_FIFO, which must not outlive the test.
+_REAL_TIME_FLIGHT = """
+import importlib.util, json, os, sys, tempfile
+spec = importlib.util.spec_from_file_location("loop_latency", sys.argv[1])
+bench = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(bench)
+try:  # SCHED_FIFO where allowed: the flight's figures must not depend on the other work on the machine
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    priority = 50
+except (AttributeError, OSError):
+    priority = None
+with tempfile.TemporaryDirectory() as folder:
+    r = bench.measure(bench._ftc_factory("proposed"), 0.0, bench.Path(folder), "fault", priority, scenario="fig4_noisy")
+print(json.dumps({**r, "sched_fifo_priority": priority}))
+"""
+
+
+def test_noisy_fig4_in_real_time_over_mavlink_is_flown():
+    """README: flown to the end, max position error 2.8 mm, final m_hat (0.59, 0.98, 0.11, 1.06),
+    latency median 0.77 ms, 4 of 4000 periods held ('python benchmarks/loop_latency.py --ftc
+    proposed --scenario fig4_noisy' reports them). Real time on a shared machine: under SCHED_FIFO
+    where allowed, else normal scheduling (then a heavily loaded machine can lose the flight);
+    the timing bands are loose, the flight's are not."""
+    child = subprocess.run([sys.executable, "-c", _REAL_TIME_FLIGHT, str(BENCHMARKS / "loop_latency.py")],
+                           capture_output=True, text=True, timeout=300)
+    assert child.returncode == 0, child.stderr[-3000:]
+    r = json.loads(child.stdout.strip().splitlines()[-1])
+    assert r["failsafe_at_s"] is None, r
+    assert r["autopilot_cycles"] >= 4000, r  # flown to the end (20 s at 200 Hz)
+    assert 0.5 * MM <= r["max_position_error_m"] <= 6 * MM, r
+    m_hat = np.array(r["final_effectiveness_hat"])
+    np.testing.assert_allclose(m_hat[:3], [0.6, 1.0, 0.1], atol=0.05)
+    assert m_hat[3] == pytest.approx(1.0, abs=0.12)  # the noisiest estimate (1/u4 amplification)
+    assert r["autopilot_missed"] <= 40, r  # <= 1 % of the periods held (README: 4 of 4000)
+    assert r["median_ms"] <= 2.5 and r["parsed_median_ms"] <= r["median_ms"], r
+
+
+# ------------------------------------------------------------------ the shipped reference table
+
+
+@pytest.fixture(scope="module")
+def shipped_table():
+    return load_table(load_vehicle(), workers=2, progress=False)
+
+
+@pytest.fixture(scope="module")
+def solver():
+    return EquilibriumSolver(load_vehicle())
+
+
+def test_shipped_table_nodes_are_the_solver_on_non_a_cells(shipped_table, solver):
+    axis = np.array(AXIS)
+    rng = np.random.default_rng(21)
+    low = np.flatnonzero(axis < 0.2)  # at least one rotor below mg/(4 u_max): never class (a)
+    seen = {"b": 0, "c": 0, "d": 0}
+    for _ in range(60):
+        m = axis[rng.integers(0, axis.size, 4)]
+        m[rng.integers(0, 4)] = axis[rng.choice(low)]
+        eq, ref = solver.solve(m), shipped_table.query(m)
+        assert eq.class_letter != "a", m
+        seen[eq.class_letter] += 1
+        if not eq.exists:
+            assert ref.class_letter == "d" and ref.source == "fallback", m
+            continue
+        assert (ref.class_letter, ref.source) == (eq.class_letter, "exact"), m
+        assert ref.rate_radps == pytest.approx(eq.rate_radps, abs=1e-9)
+        assert ref.thrust_n == pytest.approx(eq.thrust_n, abs=1e-9)
+    assert min(seen.values()) >= 3, seen  # all three non-(a) classes sampled
+
+
+def test_shipped_table_interpolates_close_to_the_solver_between_nodes(shipped_table, solver):
+    """Random two-rotor faults, one rotor below the class-(a) boundary (benchmarks/equilibrium.py
+    measures on 400: class agrees 99 %, |d omega3| median 0.0007, p95 0.05 rad/s)."""
+    rng = np.random.default_rng(22)
+    errors, agree, interpolated = [], 0, 0
+    for _ in range(150):
+        m = np.ones(4)
+        pair = rng.choice(4, 2, replace=False)
+        m[pair] = rng.uniform(0, 1, 2)
+        m[pair[0]] = rng.uniform(0, 0.2)
+        eq, ref = solver.solve(m), shipped_table.query(m)
+        agree += ref.class_letter == eq.class_letter
+        if eq.exists and ref.class_letter == eq.class_letter and ref.source != "fallback":
+            interpolated += ref.source == "interpolated"  # the rest: class (a), exact in closed form
+            errors.append(abs(ref.rate_radps[2] - eq.rate_radps[2]))
+    assert agree / 150 >= 0.95
+    assert interpolated >= 80
+    assert np.median(errors) <= 0.005 and np.percentile(errors, 95) <= 0.1 and max(errors) <= 0.5
+    # the paper's second fault is a node: the optimum itself
+    # the paper's second fault (0.1 lies between the nodes 0.08 and 0.12): the optimum's -3.479 rad/s
+    ref = shipped_table.query((0.6, 1, 0.1, 1))
+    assert ref.class_letter == "b" and ref.rate_radps[2] == pytest.approx(-3.479, abs=0.005)
