@@ -155,10 +155,19 @@ def random_patterns(count, seed):
     return out
 
 
-@pytest.mark.parametrize("m", random_patterns(12, seed=1), ids=lambda m: "-".join(f"{v:.2f}" for v in m))
-def test_every_solution_is_an_equilibrium(vehicle, solver, m):
+# the classes of random_patterns(12, seed=1): every non-(a) class, three of them (d)
+PATTERN_CLASSES = ("b", "c", "b", "d", "b", "b", "d", "b", "b", "c", "b", "d")
+
+
+@pytest.mark.parametrize(("m", "expected"), list(zip(random_patterns(12, seed=1), PATTERN_CLASSES)),
+                         ids=lambda v: "-".join(f"{x:.2f}" for x in v) if isinstance(v, np.ndarray) else v)
+def test_every_solution_is_an_equilibrium(vehicle, solver, m, expected):
     eq = solver.solve(m)
-    if eq.exists:
+    assert eq.class_letter == expected
+    if expected == "d":
+        assert not eq.exists and eq.cost == math.inf
+        assert all(math.isnan(v) for v in (eq.roll_rad, eq.pitch_rad, eq.yaw_rate_radps, *eq.rate_radps, *eq.thrust_n))
+    else:
         assert_is_equilibrium(eq, vehicle, solver)
 
 
@@ -247,6 +256,14 @@ def exhaustive_search(m, vehicle):
                 if np.max(np.abs(eqs(x))) < 1e-7 and (best is None or cost(x) < best[0]):
                     best = (float(cost(x)), float(omega(x)[2]))
     return best
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("m", [m for m, c in zip(random_patterns(12, seed=1), PATTERN_CLASSES) if c == "d"],
+                         ids=lambda m: "-".join(f"{v:.2f}" for v in m))
+def test_class_d_patterns_have_no_equilibrium_by_exhaustive_search(vehicle, m):
+    """(d) means none within the thrust and tilt bounds: the paper's SLSQP from dense starts finds none either."""
+    assert exhaustive_search(m, vehicle) is None
 
 
 @pytest.mark.slow

@@ -110,6 +110,45 @@ def test_torque_free_tumble_conserves_inertial_angular_momentum_and_energy():
     assert energy(x) == pytest.approx(E0, rel=1e-7)
 
 
+def test_the_printed_sign_of_eq2_fails_the_tumble_test():
+    """Eq. (2) as printed, J w' = T(m u) - D w + w x J w, against Euler's equation (the model's):
+    the same torque-free tumble and RK4 integrator, the inertial angular momentum drifts by
+    more than a third with the printed sign and is conserved with Euler's. (Energy alone
+    cannot tell the two apart: w . (w x J w) = 0 either way.)"""
+    vehicle = _drag_free()
+    jdiag = np.array(vehicle.inertia_diag)
+    u, m = np.full(4, 2.0), np.ones(4)
+
+    def euler(x):
+        return model.state_derivative(x, u, m, vehicle)
+
+    def printed(x):
+        xdot = euler(x)
+        w = x[model.RATE]
+        xdot[model.RATE] += 2.0 * np.cross(w, jdiag * w) / jdiag  # flips - w x J w to + w x J w
+        return xdot
+
+    def momentum(x):
+        return rotation_matrix(x[model.QUATERNION]) @ (jdiag * x[model.RATE])
+
+    x0 = model.hover_state()
+    x0[model.RATE] = [3.0, -2.0, 4.0]
+    L0 = momentum(x0)
+    drift = {}
+    for name, f in (("euler", euler), ("printed", printed)):
+        x, dt = x0.copy(), 5e-4
+        for _ in range(4000):  # 2 s
+            k1 = f(x)
+            k2 = f(x + 0.5 * dt * k1)
+            k3 = f(x + 0.5 * dt * k2)
+            k4 = f(x + dt * k3)
+            x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+            x[model.QUATERNION] /= np.linalg.norm(x[model.QUATERNION])
+        drift[name] = np.linalg.norm(momentum(x) - L0) / np.linalg.norm(L0)
+    assert drift["euler"] < 1e-7
+    assert drift["printed"] > 0.3, drift
+
+
 def test_gyroscopic_term_has_the_euler_sign():
     # omega x J omega with J = diag: d/dt w1 = -(Jz - Jy) w2 w3 / Jx with zero torque and drag
     vehicle = _drag_free()
