@@ -240,3 +240,87 @@ def test_shipped_table_interpolates_close_to_the_solver_between_nodes(shipped_ta
     # the paper's second fault (0.1 lies between the nodes 0.08 and 0.12): the optimum's -3.479 rad/s
     ref = shipped_table.query((0.6, 1, 0.1, 1))
     assert ref.class_letter == "b" and ref.rate_radps[2] == pytest.approx(-3.479, abs=0.005)
+
+
+# ------------------------------------------------------------------ "Real actuators" and "Telemetry rates"
+
+
+def test_fig4_lag30_row():
+    m = fly_in_process("fig4_lag30")
+    assert not m["diverged"] and m["false_alarms"] == []
+    for axis, value in zip("xyz", (3.45, 1.45, 0.56)):
+        assert m["rmse_m"][axis] == pytest.approx(value * MM, rel=0.15), (axis, m["rmse_m"])
+    first, second = m["faults"]
+    assert first["max_position_error_m"] == pytest.approx(1.08 * MM, rel=0.2)
+    assert second["max_position_error_m"] == pytest.approx(22.3 * MM, rel=0.2)
+    assert second["steady_yaw_rate_radps"] == pytest.approx(-3.523, abs=0.01)
+
+
+def test_fig4_lag50_diverges_after_the_second_fault():
+    m = fly_in_process("fig4_lag50")
+    assert m["diverged"] and 10.0 < m["duration_s"] < 12.0
+    assert m["faults"][0]["max_position_error_m"] < 2 * MM  # the first fault is flown
+
+
+def test_fig4_imu160_row_in_process():
+    m = fly_in_process("fig4_imu160")
+    assert not m["diverged"] and m["false_alarms"] == []
+    for axis, value in zip("xyz", (0.93, 0.84, 0.52)):
+        assert m["rmse_m"][axis] == pytest.approx(value * MM, rel=0.1), (axis, m["rmse_m"])
+    first, second = m["faults"]
+    assert first["max_position_error_m"] == pytest.approx(1.37 * MM, rel=0.15)
+    assert second["max_position_error_m"] == pytest.approx(2.65 * MM, rel=0.15)
+    assert second["steady_yaw_rate_radps"] == pytest.approx(-3.527, abs=0.01)
+    assert first["diagnosis_delay_s"] == pytest.approx(0.038, abs=0.01)
+    assert second["diagnosis_delay_s"] == pytest.approx(0.94, abs=0.3)
+
+
+def test_fig4_imu100_diverges_before_any_fault_in_process():
+    m = fly_in_process("fig4_imu100")
+    assert m["diverged"] and 0.8 < m["duration_s"] < 3.0  # measured 1.3 s; the first fault is at 3 s
+
+
+@pytest.mark.parametrize(
+    ("tag", "overrides", "false_alarms", "yaw_rate_radps", "equilibrium_radps"),
+    [
+        ("mass+10", "{mass_kg: 0.8987}", 0, -4.210, -4.171),
+        ("mass-10", "{mass_kg: 0.7353}", 0, -2.852, -2.783),
+        ("inertia+20", "{inertia_kgm2: {xx: 0.00516, yy: 0.0054, zz: 0.00828}}", 2, -3.522, -3.473),
+        ("yaw-20", "{torque_coefficient_m: 0.00704}", 4, None, None),
+    ],
+)
+def test_fig4_noisy_with_a_mismatched_plant(tmp_path, tag, overrides, false_alarms, yaw_rate_radps, equilibrium_radps):
+    """The mismatch rows of "Real actuators": fig4_noisy with plant: {vehicle_overrides: ...}."""
+    text = load_scenario("fig4_noisy").path.read_text()
+    assert "plant: {rate_hz: 1000.0}" in text
+    path = tmp_path / f"fig4_noisy_{tag}.yaml"
+    path.write_text(text.replace("plant: {rate_hz: 1000.0}", f"plant: {{rate_hz: 1000.0, vehicle_overrides: {overrides}}}"))
+    scenario = load_scenario(path)
+    run = run_scenario(scenario, FaultTolerantController.build("proposed", vehicle=scenario.vehicle, progress=False))
+    m = run_metrics(run)
+    assert not m["diverged"]
+    assert len(m["false_alarms"]) == false_alarms
+    second = m["faults"][1]
+    if yaw_rate_radps is not None:
+        assert second["steady_yaw_rate_radps"] == pytest.approx(yaw_rate_radps, abs=0.01)
+        assert second["equilibrium_yaw_rate_radps"] == pytest.approx(equilibrium_radps, abs=0.002)
+    else:  # a torque-row error is not a common mode: m_hat_4 off by about 0.2 after the second fault
+        assert second["diagnosis_steady_error"][3] == pytest.approx(0.22, abs=0.05)
+
+
+def test_fig4_imu160_and_imu100_over_sitl(tmp_path):
+    """The 'sim sitl' column of the telemetry-rates table. SITL keeps the NMPC's wall-clock cycle
+    budget, so its figures move a little with the machine's load: wider bands than in-process."""
+    m = fly_sitl("fig4_imu160", tmp_path / "imu160", echo=lambda *_: None, timeout_s=300.0)
+    assert not m["diverged"] and m["false_alarms"] == []
+    for axis, value in zip("xyz", (0.99, 0.84, 0.82)):
+        assert m["rmse_m"][axis] == pytest.approx(value * MM, rel=0.15), (axis, m["rmse_m"])
+    first, second = m["faults"]
+    assert first["max_position_error_m"] == pytest.approx(1.74 * MM, rel=0.25)
+    assert second["max_position_error_m"] == pytest.approx(3.11 * MM, rel=0.25)
+    assert second["steady_yaw_rate_radps"] == pytest.approx(-3.527, abs=0.01)
+    a = m["sitl"]["autopilot"]
+    assert a["cycles"] == 3200 and a["lockstep_timeouts"] == 0
+    m = fly_sitl("fig4_imu100", tmp_path / "imu100", echo=lambda *_: None, timeout_s=300.0)
+    assert m["diverged"] and 0.8 < m["duration_s"] < 3.0  # measured 2.0 s, before the first fault
+    assert m["sitl"]["autopilot"]["lockstep_timeouts"] == 0
