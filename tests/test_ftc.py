@@ -4,6 +4,8 @@ A shortened Fig. 4 scenario keeps the suite fast: rotor 1 loses 40 % at 1 s, the
 rotor 3 loses 90 % at 4 s, 8 s in all (the paper: 3 s, 10 s, 20 s; the full run is
 'python -m sim scenario fig4 --compare' and benchmarks/scenario.py). Noise-free, the
 plant saturating thrust to [u_min, u_max], real diagnosis (no true effectiveness given).
+The bounds here are the paper's requirements on the short flight; the README's own figures
+of the full scenario are asserted in bands in tests/test_acceptance.py.
 """
 
 import dataclasses
