@@ -93,6 +93,10 @@ class EquilibriumLqr:
         self._linearised = _linearisation(vehicle)
 
 
+    def forget(self) -> None:
+        """Drop the design (a new flight)."""
+        self.gain = self.design_point = None
+
     def design(self, effectiveness, rate_ref_radps, thrust_ref_n, mass_kg: float) -> bool:
         """Linearise at the equilibrium and solve the Riccati equation (~1 ms); False if the point is
         not an equilibrium or has no stabilising gain."""

@@ -170,6 +170,8 @@ class FaultTolerantController:
         self._command = np.full(4, self.vehicle.hover_thrust_n)
         self._rotor_thrust = self._command.copy()
         self._t_prev = None
+        self._lqr.forget()  # designed afresh: a flight does not depend on the previous one
+        self.degraded = False
 
     def update(self, imu: ImuSample, attitude: AttitudeSample, position: PositionSample) -> np.ndarray:
         """One control cycle; returns the rotor thrusts (4, N, PX4 motor order) to command.

@@ -28,6 +28,7 @@ import logging
 import select
 import socket
 import struct
+import sys
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -54,6 +55,9 @@ log = logging.getLogger(__name__)
 DEFAULT_SERIAL_BAUD = 921600
 PEER_TIMEOUT_S = 3.0  # no heartbeat for this long: the peer is considered lost
 _REQUEST_RETRY_S = 1.0
+# the kernel's arrival time of each datagram; Python < 3.13 lacks the name of Linux's option 35
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+_TIMESPEC = struct.Struct("@ll")
 _TLOG_FLUSH_S = 1.0
 
 
@@ -205,18 +209,35 @@ class _UdpTransport:
             raise
         self.sock.setblocking(False)
         self._connected = kind == "udpout"
+        self._stamped = False
+        if _SO_TIMESTAMPNS is not None:
+            try:
+                self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self._stamped = True
+            except OSError:
+                pass
 
     def pin(self, address) -> None:
         self.peer_address = address
 
     def recv(self, timeout_s: float):
-        """(datagram, source address) or None."""
+        """(datagram, source address, arrival ns) or None; the arrival is the kernel's time stamp
+        (CLOCK_REALTIME) where the platform has one, else the time of this call."""
         try:
             if timeout_s > 0 and not select.select([self.sock], [], [], timeout_s)[0]:
                 return None
-            return self.sock.recvfrom(65535)
+            if not self._stamped:
+                data, address = self.sock.recvfrom(65535)
+                return data, address, time.time_ns()
+            data, ancillary, _flags, address = self.sock.recvmsg(65535, socket.CMSG_SPACE(_TIMESPEC.size))
         except (BlockingIOError, InterruptedError, ConnectionRefusedError):
             return None  # ConnectionRefused: an ICMP reply to an earlier send, before the peer listened
+        arrival_ns = time.time_ns()
+        for level, kind, payload in ancillary:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(payload) >= _TIMESPEC.size:
+                sec, nsec = _TIMESPEC.unpack(payload[: _TIMESPEC.size])
+                arrival_ns = sec * 1_000_000_000 + nsec
+        return data, address, arrival_ns
 
     def send(self, buf) -> bool:
         if self.peer_address is None:
@@ -254,7 +275,7 @@ class _StreamTransport:
         except OSError as exc:  # a reset TCP connection: pymavlink reconnects on the next call
             log.warning("%s: %s", self.peer_address, exc)
             return None
-        return (bytes(data), self.peer_address) if data else None
+        return (bytes(data), self.peer_address, time.time_ns()) if data else None
 
     def send(self, buf) -> bool:
         self.conn.write(buf)
@@ -336,7 +357,8 @@ class MavlinkLink:
         self._last_heartbeat_sent_s = -1e9
         self._last_flush_s = 0.0
         self._pending: dict[int, _PendingRequest] = {}
-        self.last_receive_perf_s = 0.0  # time.perf_counter() when the bytes of the last delivered message arrived
+        self.last_receive_perf_s = 0.0  # time.perf_counter() when the bytes of the last delivered message were read
+        self.last_arrival_ns = 0  # when its datagram arrived: the kernel's time stamp (time.time_ns() clock)
 
     # ------------------------------------------------------------------ life cycle
     @property
@@ -439,8 +461,7 @@ class MavlinkLink:
                 got = self._transport.recv(min(remaining, max(0.0, self._next_service_s() - time.monotonic())))
                 if got is None:
                     continue
-            self.last_receive_perf_s = time.perf_counter()
-            self._ingest(*got)
+            self._ingest(*got, time.perf_counter())
             if not self._inbox and time.monotonic() >= deadline:
                 return None  # a stream of refused datagrams must not hold the caller past its timeout
 
@@ -468,7 +489,7 @@ class MavlinkLink:
             self.stats.bad_frame += 1  # a datagram ending inside a frame: truncated
         return good
 
-    def _ingest(self, data: bytes, address) -> None:
+    def _ingest(self, data: bytes, address, arrival_ns: int, read_perf_s: float) -> None:
         """Parse received bytes and queue what the peer sent (counting the rest)."""
         transport = self._transport
         if self._pinned and self.source_filter and address != transport.peer_address:
@@ -485,9 +506,10 @@ class MavlinkLink:
             if self.source_filter and not (self._pinned and from_peer_ids):
                 self.stats.wrong_source += 1
                 continue
-            self._inbox.append(msg)
+            self._inbox.append((msg, arrival_ns, read_perf_s))
 
-    def _deliver(self, msg):
+    def _deliver(self, item):
+        msg, self.last_arrival_ns, self.last_receive_perf_s = item
         self._on_message(msg)
         return msg
 

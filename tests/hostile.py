@@ -146,7 +146,10 @@ class MemoryTransport:
         self.peer_address = address
 
     def recv(self, timeout_s):
-        return self.inbox.pop(0) if self.inbox else None
+        if not self.inbox:
+            return None
+        data, address = self.inbox.pop(0)
+        return data, address, time.time_ns()
 
     def send(self, buf):
         if self.peer_address is None:

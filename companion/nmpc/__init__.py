@@ -381,6 +381,7 @@ class NmpcController:
         """
         params = params or self._params or NmpcParameters.hover(self.vehicle, self.controller)
         traj = self._check(params, reference_trajectory)
+        self._needs_reset, self._fallback_run = False, 0
         finite = self._state(x0)
         if not finite:
             raise ValueError(f"reset: initial state must be finite with a non-zero quaternion, got {x0}")
