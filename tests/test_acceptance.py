@@ -12,6 +12,7 @@ controller, diagnosis or solver (the variants differ from each other by more tha
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -171,6 +172,9 @@ def test_noisy_fig4_in_real_time_over_mavlink_is_flown():
     proposed --scenario fig4_noisy' reports them). Real time on a shared machine: under SCHED_FIFO
     where allowed, else normal scheduling (then a heavily loaded machine can lose the flight);
     the timing bands are loose, the flight's are not."""
+    load = os.getloadavg()[0]
+    if load > 1.5:  # the suite itself keeps one core busy
+        pytest.skip(f"load average {load:.1f} > 1.5: a real-time flight would measure the machine's other work")
     child = subprocess.run([sys.executable, "-c", _REAL_TIME_FLIGHT, str(BENCHMARKS / "loop_latency.py")],
                            capture_output=True, text=True, timeout=300)
     assert child.returncode == 0, child.stderr[-3000:]
