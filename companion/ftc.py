@@ -48,6 +48,11 @@ VARIANTS = ("proposed", "no-des", "no-des-no-penalty")
 
 log = logging.getLogger(__name__)
 
+# the degraded mode's gain is designed again at most this often: after a fault (a large move)
+# and otherwise (m_hat's noise), so that a design (~1 ms) is not spent every few cycles
+_LQR_FOLLOW_S = 0.05
+_LQR_SETTLED_S = 0.2
+
 
 @dataclass(frozen=True)
 class CycleRecord:
@@ -121,6 +126,8 @@ class FaultTolerantController:
         self.degraded = False  # flying the LQR fallback (the NMPC has no accepted solution)
         self.degraded_cycles = 0
         self.degraded_episodes = 0
+        self.lqr_designs = 0
+        self._lqr_designed_at_s = -math.inf
         self._hover = NmpcParameters.hover(self.vehicle, self.settings).replace(rate_penalty_gain=self._gain)
         self._target = None
         self._needs_reset = True
@@ -171,6 +178,7 @@ class FaultTolerantController:
         self._rotor_thrust = self._command.copy()
         self._t_prev = None
         self._lqr.forget()  # designed afresh: a flight does not depend on the previous one
+        self._lqr_designed_at_s = -math.inf
         self.degraded = False
 
     def update(self, imu: ImuSample, attitude: AttitudeSample, position: PositionSample) -> np.ndarray:
@@ -225,15 +233,21 @@ class FaultTolerantController:
 
     def _prepare_fallback(self, params: NmpcParameters) -> None:
         """Keep the degraded mode's LQR designed for the current equilibrium, before it is needed:
-        a design (~1 ms) when m_hat has moved by 0.1 or omega_de by 0.2 rad/s from its point,
-        inside the cycle's budget (the NMPC gets what is left)."""
+        a design (~1 ms) when m_hat has moved by 0.3 or omega_de by 1 rad/s from its point (a fault;
+        at most every 0.05 s), or by 0.1 or 0.2 rad/s (at most every 0.2 s), inside the cycle's
+        budget (the NMPC gets what is left)."""
         point = self._lqr.design_point
-        if (
-            point is None
-            or np.max(np.abs(point[0] - params.effectiveness)) > 0.1
-            or np.max(np.abs(point[1] - params.rate_ref_radps)) > 0.2
-        ):
+        if point is None:
+            due = True
+        else:
+            dm = float(np.max(np.abs(point[0] - params.effectiveness)))
+            dw = float(np.max(np.abs(point[1] - params.rate_ref_radps)))
+            since = self._t_prev - self._lqr_designed_at_s
+            due = ((dm > 0.3 or dw > 1.0) and since >= _LQR_FOLLOW_S) or ((dm > 0.1 or dw > 0.2) and since >= _LQR_SETTLED_S)
+        if due:
             self._lqr.design(params.effectiveness, params.rate_ref_radps, params.thrust_ref_n, params.mass_kg)
+            self._lqr_designed_at_s = self._t_prev
+            self.lqr_designs += 1
 
     def _degraded_command(self, x, params: NmpcParameters, plan) -> np.ndarray:
         """The LQR about the current equilibrium; the NMPC's plan if there is no stabilising gain there."""
