@@ -57,10 +57,10 @@ import numpy as np
 
 from firmware_bridge import contract, telemetry
 from firmware_bridge.contract import DEFAULT_COMPANION_URL
-from firmware_bridge.link import MavlinkLink
 from firmware_bridge.motors import MotorCommandError, ThrustModel, actuator_message
 from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample
 from firmware_bridge.scheduling import set_realtime_priority
+from firmware_bridge.transport import open_link
 from firmware_bridge.validation import TelemetryLimits, TelemetryValidator
 
 from .config import Vehicle, load_controller, load_vehicle
@@ -172,7 +172,7 @@ class CompanionApp:
         self.controller = controller
         self.out = out if out is not None else sys.stdout
         self.thrust_model = ThrustModel(settings.vehicle.thrust_max_n, settings.vehicle.thrust_model_factor)
-        self.link = MavlinkLink(settings.connect_url, tlog_path=settings.tlog_path,
+        self.link = open_link(settings.connect_url, tlog_path=settings.tlog_path,
                                 peer_system=settings.autopilot_system, peer_component=settings.autopilot_component)
         self.validator = TelemetryValidator(settings.telemetry_limits)
         self.rejected: Counter[str] = Counter()  # what this loop refused after decoding (the link counts its own)
@@ -500,7 +500,8 @@ def load_factory(spec: str) -> ControllerFactory:
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``python -m companion run`` (added by companion/__main__.py)."""
-    parser.add_argument("--connect", default=DEFAULT_COMPANION_URL, help=f"link URL (default {DEFAULT_COMPANION_URL}); udpin:/udpout:/tcp:/tcpin:HOST:PORT or serial:DEVICE[:BAUD]")
+    parser.add_argument("--connect", default=DEFAULT_COMPANION_URL, help=f"link URL (default {DEFAULT_COMPANION_URL}); udpin:/udpout:/tcp:/tcpin:HOST:PORT or serial:DEVICE[:BAUD] (MAVLink), "
+                        "dds://?domain=0&namespace=&release=1.16 (PX4 v1.14+ through MicroXRCEAgent; the dds extra)")
     parser.add_argument("--vehicle", metavar="YAML", type=Path, default=None, help="vehicle configuration file (default: the packaged Clover 4.2)")
     parser.add_argument("--controller", default=DEFAULT_CONTROLLER_FACTORY,
                         help=f"controller factory 'module:callable' taking the Vehicle (default {DEFAULT_CONTROLLER_FACTORY})")

@@ -78,7 +78,7 @@ def cmd_scenario(args) -> int:
 def cmd_sitl(args) -> int:
     from .sitl import fly_sitl
 
-    metrics = fly_sitl(args.scenario, args.out, args.variant, args.port)
+    metrics = fly_sitl(args.scenario, args.out, args.variant, args.port, transport=args.transport)
     return 1 if metrics["diverged"] else 0
 
 
@@ -129,6 +129,8 @@ def main(argv=None) -> int:
     p.add_argument("--variant", choices=VARIANTS, default="proposed", help="fault-tolerant controller variant")
     p.add_argument("--out", type=Path, default=Path("out/sitl"))
     p.add_argument("--port", type=int, default=None, help="UDP port on 127.0.0.1 (default: a free one)")
+    p.add_argument("--transport", choices=("mavlink", "dds"), default="mavlink",
+                   help="MAVLink over UDP (default) or PX4 v1.14+'s DDS topics (the dds extra)")
     p.set_defaults(func=cmd_sitl)
     p = sub.add_parser("campaign", help="a fault campaign: many in-process flights on dask.distributed, resumable")
     p.add_argument("spec", help="campaign YAML file or packaged name (envelope)")

@@ -66,9 +66,9 @@ from firmware_bridge.contract import (
     TELEMETRY_MESSAGES,
     px4_custom_mode,
 )
-from firmware_bridge.link import MavlinkLink
 from firmware_bridge.motors import MotorCommandError, ThrustModel, decode_actuator_message
 from firmware_bridge.scheduling import set_realtime_priority
+from firmware_bridge.transport import open_link
 
 from .plant import Plant
 from .scenario import Scenario, load_scenario
@@ -443,13 +443,13 @@ def _fmt(v):
 
 # ----------------------------------------------------------------------------- runner
 class MockAutopilot:
-    """Runs an :class:`AutopilotCore` on a MAVLink link in lockstep or real time."""
+    """Runs an :class:`AutopilotCore` on a MAVLink (or DDS, ``dds:`` URL) link in lockstep or real time."""
 
     def __init__(self, scenario: Scenario, settings: AutopilotSettings):
         self.core = AutopilotCore(scenario, settings)
         self.settings = settings
-        self.link = MavlinkLink(
-            settings.url, system_id=contract.AUTOPILOT_SYSTEM_ID, component_id=contract.AUTOPILOT_COMPONENT_ID,
+        self.link = open_link(
+            settings.url, role="autopilot", system_id=contract.AUTOPILOT_SYSTEM_ID, component_id=contract.AUTOPILOT_COMPONENT_ID,
             peer_system=contract.COMPANION_SYSTEM_ID, peer_component=contract.COMPANION_COMPONENT_ID,
             heartbeat=self.core.heartbeat, tlog_path=settings.tlog_path,
             source_filter=False,  # like PX4, it serves any ground station as well as the companion
@@ -656,7 +656,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     clock = parser.add_mutually_exclusive_group()
     clock.add_argument("--lockstep", dest="lockstep", action="store_true", default=True, help="wait for each command (default)")
     clock.add_argument("--realtime", dest="lockstep", action="store_false", help="advance with the wall clock")
-    parser.add_argument("--connect", default=DEFAULT_AUTOPILOT_URL, help=f"link URL (default {DEFAULT_AUTOPILOT_URL})")
+    parser.add_argument("--connect", default=DEFAULT_AUTOPILOT_URL, help=f"link URL (default {DEFAULT_AUTOPILOT_URL}; dds://?domain=0&namespace= for PX4 v1.14+'s DDS topics)")
     parser.add_argument("--tlog", type=Path, default=None, help="record all traffic to this .tlog")
     parser.add_argument("--no-auto-engage", dest="auto_engage", action="store_false", help="wait for ARM and DO_SET_MODE commands")
     parser.add_argument("--loss-timeout", type=float, default=1.0, help="offboard loss timeout, s (PX4 COM_OF_LOSS_T)")

@@ -1,6 +1,11 @@
 """The main job: mock autopilot and companion as two processes over UDP loopback.
 
     python -m sim sitl fig4 --out out/fig4
+    python -m sim sitl fig4 --transport dds --out out/fig4-dds    # PX4 v1.14+'s DDS topics
+
+With ``--transport dds`` the two processes meet as DDS participants on the loopback
+(domain 0, a namespace of their own, PX4 v1.16's topic names) instead of MAVLink over UDP; the
+lockstep is the same: the autopilot waits for the ActuatorMotors answering each sensor_combined.
 
 1. builds (or loads from the cache) the compiled NMPC and the equilibrium table, so
    neither process spends its start-up compiling;
@@ -9,12 +14,13 @@
 3. waits for the flight to end, then merges the autopilot's true plant history with the
    companion's cycle records and writes metrics, Fig. 4-style plots and both .tlog files.
 
-Nothing but MAVLink crosses between the two processes during the flight.
+Nothing but MAVLink (or the DDS samples) crosses between the two processes during the flight.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -34,7 +40,7 @@ from .plots import plot_run
 from .runner import Run
 from .scenario import load_scenario
 
-__all__ = ["fly_sitl"]
+__all__ = ["fly_sitl", "TRANSPORTS"]
 
 
 
@@ -80,14 +86,23 @@ def _merge(scenario, variant, truth_path: Path, cycles_path: Path) -> Run:
     )
 
 
+TRANSPORTS = ("mavlink", "dds")
+
+
 def fly_sitl(scenario_name: str, out: Path, variant: str = "proposed", port: int | None = None,
-             timeout_s: float | None = None, echo=print) -> dict:
-    """Fly ``scenario_name`` in lockstep through two processes; returns the metrics dict."""
+             timeout_s: float | None = None, echo=print, transport: str = "mavlink") -> dict:
+    """Fly ``scenario_name`` in lockstep through two processes over ``transport``; returns the metrics dict."""
+    if transport not in TRANSPORTS:
+        raise ValueError(f"transport must be one of {', '.join(TRANSPORTS)}, got {transport!r}")
     scenario = load_scenario(scenario_name)
     out.mkdir(parents=True, exist_ok=True)
     echo("[sitl] preparing the controller (compiled NMPC, equilibrium table; cached after the first run)")
     FaultTolerantController.build(variant, vehicle=scenario.vehicle, progress=True)
-    port = port or free_udp_port()
+    if transport == "dds":
+        companion_url = autopilot_url = f"dds://?domain=0&namespace=sitl_{os.getpid()}_{port or free_udp_port()}"
+    else:
+        port = port or free_udp_port()
+        companion_url, autopilot_url = f"udpin:127.0.0.1:{port}", f"udpout:127.0.0.1:{port}"
     files = {name: out / name for name in (
         "companion.tlog", "autopilot.tlog", "truth.npz", "companion_cycles.npz", "autopilot.json",
         "companion.log", "autopilot.log")}
@@ -96,13 +111,13 @@ def fly_sitl(scenario_name: str, out: Path, variant: str = "proposed", port: int
     vehicle_file.write_text(vehicle_yaml(scenario.vehicle))
     vehicle_args = ["--vehicle", str(vehicle_file)]
     companion_cmd = [
-        sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{port}",
+        sys.executable, "-m", "companion", "run", "--connect", companion_url,
         "--tlog", str(files["companion.tlog"]), "--record", str(files["companion_cycles.npz"]),
         "--variant", variant, "--exit-when-autopilot-lost", "--status-period", "1", *vehicle_args,
     ]
     autopilot_cmd = [
         sys.executable, "-m", "sim", "run", "--scenario", str(scenario.path), "--lockstep",
-        "--connect", f"udpout:127.0.0.1:{port}", "--tlog", str(files["autopilot.tlog"]),
+        "--connect", autopilot_url, "--tlog", str(files["autopilot.tlog"]),
         "--truth", str(files["truth.npz"]), "--summary-json", str(files["autopilot.json"]),
     ]
     timeout_s = timeout_s or 120.0 + 10.0 * scenario.duration_s

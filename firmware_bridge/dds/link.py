@@ -1,0 +1,458 @@
+"""Links over PX4's uXRCE-DDS bridge that speak the contract's messages, like :class:`~firmware_bridge.link.MavlinkLink`.
+
+From v1.14 on, PX4 takes direct motor commands from a companion only as DDS samples (the
+MicroXRCEAgent puts the autopilot's uXRCE client on a DDS domain): ActuatorMotors, with
+OffboardControlMode (``direct_actuator``) as the proof of life, from the same cycle. These
+links are plain DDS participants (Cyclone DDS; no ROS 2) that translate between those topics
+and the contract's messages (:mod:`firmware_bridge.contract`), so that everything above them
+(decoding into typed samples, validation, the companion's loop, the mock autopilot's core)
+is the same whichever transport runs:
+
+=====================================  ==========================================
+PX4 topic (PX4's units and frames)     contract message (the same units and frames)
+=====================================  ==========================================
+fmu/out/sensor_combined                HIGHRES_IMU (time_usec = timestamp)
+fmu/out/vehicle_attitude               ATTITUDE_QUATERNION (time_boot_ms = timestamp_sample / 1000;
+                                       rates: the latest sensor_combined gyro)
+fmu/out/vehicle_local_position         LOCAL_POSITION_NED (time_boot_ms = timestamp_sample / 1000)
+fmu/out/vehicle_status                 HEARTBEAT (armed; nav_state offboard -> PX4 main mode offboard)
+fmu/in/offboard_control_mode +         SET_ACTUATOR_CONTROL_TARGET (controls[0..3]; time_usec is
+fmu/in/actuator_motors                 timestamp_sample, the sensor_combined it answers)
+fmu/in/vehicle_command                 COMMAND_LONG (arm, set mode)
+=====================================  ==========================================
+
+No frame conversion happens here: both sides are FRD/NED, and :mod:`firmware_bridge.frames`
+turns them into the paper's frames. :class:`DdsLink` is the companion's end,
+:class:`DdsAutopilotLink` the mock autopilot's. QoS as PX4's: its writers BEST_EFFORT,
+TRANSIENT_LOCAL, KEEP_LAST; its readers BEST_EFFORT, VOLATILE. ``.tlog`` recording writes the
+translated messages as MAVLink frames, so replay reads a DDS flight like a MAVLink one.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from .. import contract
+from ..link import LinkError, LinkStats, PeerState
+from .releases import DdsEndpoint, parse_dds_url, topic_name
+from .types import (
+    ARMING_STATE_ARMED,
+    ARMING_STATE_DISARMED,
+    MOTOR_CONTROLS,
+    NAVIGATION_STATE_AUTO_LOITER,
+    NAVIGATION_STATE_OFFBOARD,
+    NAVIGATION_STATE_POSCTL,
+)
+
+__all__ = ["DdsLink", "DdsAutopilotLink", "PROOF_OF_LIFE_S", "HIGHRES_IMU_ACCEL_GYRO_BITS"]
+
+log = logging.getLogger(__name__)
+
+PROOF_OF_LIFE_S = 0.5  # OffboardControlMode at >= 2 Hz: an older one no longer counts
+HIGHRES_IMU_ACCEL_GYRO_BITS = 0b111111
+_READER_DEPTH = 16  # samples kept per topic between two takes (a lockstep cycle has one of each)
+_MAIN_MODES = {  # nav_state -> (PX4 main mode, sub mode) in HEARTBEAT.custom_mode
+    NAVIGATION_STATE_OFFBOARD: (contract.PX4_MAIN_MODE_OFFBOARD, 0),
+    NAVIGATION_STATE_AUTO_LOITER: (contract.PX4_MAIN_MODE_AUTO, contract.PX4_AUTO_SUB_MODE_LOITER),
+    NAVIGATION_STATE_POSCTL: (contract.PX4_MAIN_MODE_POSCTL, 0),
+}
+
+
+def _cyclonedds():
+    try:
+        import cyclonedds.core
+        import cyclonedds.domain
+        import cyclonedds.pub
+        import cyclonedds.sub
+        import cyclonedds.topic
+        import cyclonedds.util
+    except ImportError as exc:
+        raise LinkError(
+            f"dds: URLs need Cyclone DDS's Python binding: pip install 'ftc-companion[dds]' ({exc}); "
+            "on aarch64 build Cyclone DDS from source first and set CYCLONEDDS_HOME"
+        ) from exc
+    return cyclonedds
+
+
+class _Participant:
+    """One DDS participant with PX4's QoS: readers of ``inputs``, writers of ``outputs`` (uORB topic names)."""
+
+    def __init__(self, endpoint: DdsEndpoint, inputs, outputs, px4_side: bool):
+        dds = _cyclonedds()
+        Policy, Qos = dds.core.Policy, dds.core.Qos
+        self.participant = dds.domain.DomainParticipant(endpoint.domain)
+        release, ns = endpoint.release, endpoint.namespace
+        reader_qos = Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile, Policy.History.KeepLast(_READER_DEPTH))
+        durability = Policy.Durability.TransientLocal if px4_side else Policy.Durability.Volatile
+        writer_qos = Qos(Policy.Reliability.BestEffort, durability, Policy.History.KeepLast(1))
+        self.types = {t: release.idl_type(t) for t in (*inputs, *outputs)}
+        topics = {t: dds.topic.Topic(self.participant, topic_name(release, t, ns), self.types[t]) for t in self.types}
+        self.readers = {t: dds.sub.DataReader(self.participant, topics[t], qos=reader_qos) for t in inputs}
+        self.writers = {t: dds.pub.DataWriter(self.participant, topics[t], qos=writer_qos) for t in outputs}
+        self.waitset = dds.core.WaitSet(self.participant)
+        for reader in self.readers.values():
+            self.waitset.attach(dds.core.ReadCondition(reader, dds.core.SampleState.NotRead | dds.core.ViewState.Any | dds.core.InstanceState.Any))
+        self._duration = dds.util.duration
+
+    def wait(self, timeout_s: float) -> None:
+        self.waitset.wait(self._duration(seconds=max(0.0, timeout_s)))
+
+    def take(self, topic: str) -> list:
+        return [s for s in self.readers[topic].take(N=_READER_DEPTH) if isinstance(s, self.types[topic])]
+
+    def write(self, topic: str, sample) -> None:
+        self.writers[topic].write(sample)
+
+    def close(self) -> None:
+        # Cyclone DDS deletes an entity with its last reference
+        self.readers.clear()
+        self.writers.clear()
+        self.waitset = None
+        self.participant = None
+
+
+class _DdsLinkBase:
+    """What both ends share: URL, life cycle, receive queue, statistics, .tlog of the translated messages."""
+
+    inputs: tuple = ()
+    outputs: tuple = ()
+    px4_side = False
+
+    def __init__(self, url: str, *, system_id: int, component_id: int, tlog_path: str | Path | None = None):
+        try:
+            self.endpoint = parse_dds_url(url)
+        except ValueError as exc:
+            raise LinkError(str(exc)) from None
+        self.url = url
+        self.system_id, self.component_id = int(system_id), int(component_id)
+        self.tlog_path = Path(tlog_path) if tlog_path is not None else None
+        self.peer = PeerState()
+        self.stats = LinkStats()
+        self.last_receive_perf_s = 0.0  # time.perf_counter() when the last delivered message was taken
+        self.last_arrival_ns = 0  # the same moment on the time.time_ns() clock (DDS gives no kernel stamp)
+        self._dds: _Participant | None = None
+        self._inbox: deque = deque()
+        self._tlog = None
+        self._encoders = {}
+
+    @property
+    def is_open(self) -> bool:
+        return self._dds is not None
+
+    def connect(self):
+        """Create the participant, its readers and writers (and open the tlog); LinkError naming the URL on failure."""
+        if self._dds is not None:
+            return self
+        try:
+            self._dds = _Participant(self.endpoint, self.inputs, self.outputs, self.px4_side)
+        except LinkError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - Cyclone DDS raises its own DDSException and others
+            raise LinkError(f"cannot open DDS link {self.url!r}: {exc}") from exc
+        if self.tlog_path is not None:
+            try:
+                self.tlog_path.parent.mkdir(parents=True, exist_ok=True)
+                self._tlog = open(self.tlog_path, "wb")
+            except OSError as exc:
+                self.close()
+                raise LinkError(f"cannot open tlog {self.tlog_path}: {exc}") from exc
+        log.info("DDS link %s open: domain %d, namespace %r, PX4 %s", self.url, self.endpoint.domain,
+                 self.endpoint.namespace, self.endpoint.release.name)
+        return self
+
+    def close(self) -> None:
+        if self._dds is not None:
+            self._before_close()
+            self._dds.close()
+            self._dds = None
+            self._inbox.clear()
+        if self._tlog is not None:
+            self._tlog.close()
+            self._tlog = None
+
+    def _before_close(self) -> None:
+        """Hook: the last samples to write while the participant still exists."""
+
+    def __enter__(self):
+        return self.connect()
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _require_open(self):
+        if self._dds is None:
+            raise LinkError(f"link {self.url!r} is not connected: call connect() first")
+
+    def recv(self, timeout_s: float = 0.0):
+        """The next translated message (pymavlink object), or None after ``timeout_s`` without one."""
+        self._require_open()
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        while True:
+            self._service(time.monotonic())
+            if self._inbox:
+                return self._deliver(self._inbox.popleft())
+            remaining = deadline - time.monotonic()
+            if remaining > 0:
+                self._dds.wait(min(remaining, self._service_interval_s()))
+            for topic in self.inputs:  # in the contract's order: a lockstep cycle's IMU comes last
+                for sample in self._dds.take(topic):
+                    self._ingest(topic, sample)
+            if not self._inbox and time.monotonic() >= deadline:
+                return None
+
+    def _deliver(self, msg):
+        self.last_receive_perf_s = time.perf_counter()
+        self.last_arrival_ns = time.time_ns()
+        self.stats.received += 1
+        self._record(msg, received=True)
+        return msg
+
+    def _service(self, now_s: float) -> None:
+        """Hook: periodic work (heartbeats)."""
+
+    def _service_interval_s(self) -> float:
+        return 0.5
+
+    def _record(self, msg, received: bool) -> None:
+        if self._tlog is None:
+            return
+        # frames carry the sender's ids, as on a MAVLink link
+        ids = self._peer_ids() if received else (self.system_id, self.component_id)
+        encoder = self._encoders.get(ids)
+        if encoder is None:
+            encoder = self._encoders[ids] = mavlink.MAVLink(None, srcSystem=ids[0], srcComponent=ids[1])
+        buf = msg.pack(encoder)
+        usec = int(time.time() * 1e6) & ~3
+        self._tlog.write(struct.pack(">Q", usec) + bytes(buf))
+
+    def _peer_ids(self) -> tuple[int, int]:
+        raise NotImplementedError
+
+
+class DdsLink(_DdsLinkBase):
+    """The companion's end: PX4's telemetry in, motor commands and vehicle commands out.
+
+    ``send`` takes the contract's SET_ACTUATOR_CONTROL_TARGET and writes, in this order and from
+    the same call, OffboardControlMode (direct_actuator; timestamp 0, stamped by PX4 on receipt)
+    and ActuatorMotors (controls[0..3], NaN for the 8 unused outputs; timestamp_sample = the
+    command's time_usec). COMMAND_LONG becomes VehicleCommand; other messages are counted in
+    ``stats.unsent``. :meth:`close` writes ActuatorMotors all NaN (motors stopped) first, as
+    PX4 asks of an offboard actuator client that stops.
+    """
+
+    inputs = ("vehicle_local_position", "vehicle_attitude", "sensor_combined", "vehicle_status")
+    outputs = ("offboard_control_mode", "actuator_motors", "vehicle_command")
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        system_id: int = contract.COMPANION_SYSTEM_ID,
+        component_id: int = contract.COMPANION_COMPONENT_ID,
+        peer_system: int = contract.AUTOPILOT_SYSTEM_ID,
+        peer_component: int = contract.AUTOPILOT_COMPONENT_ID,
+        tlog_path: str | Path | None = None,
+        **_mavlink_only,
+    ):
+        super().__init__(url, system_id=system_id, component_id=component_id, tlog_path=tlog_path)
+        self.peer_system, self.peer_component = int(peer_system), int(peer_component)
+        self._gyro_frd = (0.0, 0.0, 0.0)
+        self._streaming = False
+
+    def _peer_ids(self):
+        return self.peer_system, self.peer_component
+
+    def request_streams(self, rates_hz: Mapping[str, float]) -> None:
+        """Nothing to request: the rates of PX4's DDS topics are set in its dds_topics.yaml."""
+        log.info("DDS: telemetry rates are PX4's (dds_topics.yaml), not requested: %s",
+                 ", ".join(f"{k} {v:g} Hz" for k, v in rates_hz.items()))
+
+    def _ingest(self, topic: str, s) -> None:
+        if topic == "sensor_combined":
+            self._gyro_frd = tuple(s.gyro_rad)
+            self._inbox.append(mavlink.MAVLink_highres_imu_message(
+                int(s.timestamp), *s.accelerometer_m_s2, *s.gyro_rad, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                HIGHRES_IMU_ACCEL_GYRO_BITS, 0))
+        elif topic == "vehicle_attitude":
+            self._inbox.append(mavlink.MAVLink_attitude_quaternion_message(
+                _boot_ms(s.timestamp_sample), *s.q, *self._gyro_frd, [0.0, 0.0, 0.0, 0.0]))
+        elif topic == "vehicle_local_position":
+            if not (s.xy_valid and s.z_valid and s.v_xy_valid and s.v_z_valid):
+                self.stats.bad_frame += 1  # an estimate PX4 itself marks invalid is not a measurement
+                return
+            self._inbox.append(mavlink.MAVLink_local_position_ned_message(
+                _boot_ms(s.timestamp_sample), s.x, s.y, s.z, s.vx, s.vy, s.vz))
+        elif topic == "vehicle_status":
+            msg = _status_heartbeat(s)
+            self.peer.update(msg, time.monotonic())
+            self._inbox.append(msg)
+
+    def send(self, msg) -> None:
+        """Write the DDS samples of a contract message (see the class docstring)."""
+        self._require_open()
+        mtype = msg.get_type()
+        layout = self.endpoint.release.module("offboard_control_mode")
+        if mtype == contract.COMMAND_MESSAGE:
+            motors = self._dds.types["actuator_motors"](
+                timestamp=0, timestamp_sample=int(msg.time_usec), reversible_flags=0,
+                control=[float(v) for v in msg.controls[:4]] + [math.nan] * (MOTOR_CONTROLS - 4))
+            self._dds.write("offboard_control_mode", layout.offboard_direct_actuator())
+            self._dds.write("actuator_motors", motors)
+            self._streaming = True
+        elif mtype == "COMMAND_LONG":
+            self._dds.write("vehicle_command", self._dds.types["vehicle_command"](
+                timestamp=0, param1=msg.param1, param2=msg.param2, param3=msg.param3, param4=msg.param4,
+                param5=msg.param5, param6=msg.param6, param7=msg.param7, command=msg.command,
+                target_system=msg.target_system, target_component=msg.target_component,
+                source_system=self.system_id, source_component=self.component_id,
+                confirmation=msg.confirmation, from_external=True))
+        else:
+            self.stats.unsent += 1
+            return
+        self.stats.sent += 1
+        self._record(msg, received=False)
+
+    def command_long(self, command: int, params=(0, 0, 0, 0, 0, 0, 0), confirmation: int = 0) -> None:
+        """Send a VehicleCommand to the autopilot (arm: MAV_CMD_COMPONENT_ARM_DISARM, offboard: MAV_CMD_DO_SET_MODE)."""
+        p = list(params) + [0.0] * (7 - len(params))
+        self.send(mavlink.MAVLink_command_long_message(self.peer_system, self.peer_component, command, confirmation, *p[:7]))
+
+    def _before_close(self) -> None:
+        if self._streaming:
+            self._dds.write("actuator_motors", self._dds.types["actuator_motors"](timestamp=0, timestamp_sample=0))
+            self._streaming = False
+
+
+class DdsAutopilotLink(_DdsLinkBase):
+    """The autopilot's end (the mock autopilot): telemetry out, commands in, PX4's proof-of-life rule.
+
+    ``send`` takes the contract's telemetry and HEARTBEAT and writes sensor_combined,
+    vehicle_attitude, vehicle_local_position and vehicle_status; other messages (COMMAND_ACK,
+    PARAM_VALUE, ...) have no DDS topic here and are counted in ``stats.unsent``. ``recv``
+    delivers an ActuatorMotors as SET_ACTUATOR_CONTROL_TARGET only while the last
+    OffboardControlMode announcing direct_actuator is at most PROOF_OF_LIFE_S old (PX4 watches
+    that topic's rate, >= 2 Hz, not ActuatorMotors'); otherwise it is counted in
+    ``stats.wrong_source`` and dropped. A NaN in the first four controls (motors stopped) is
+    delivered as it is, for the receiver to refuse. ``heartbeat`` (a callable returning
+    HEARTBEAT) is written as vehicle_status every ``heartbeat_period_s``.
+    """
+
+    inputs = ("offboard_control_mode", "vehicle_command", "actuator_motors")
+    outputs = ("vehicle_local_position", "vehicle_attitude", "sensor_combined", "vehicle_status")
+    px4_side = True
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        system_id: int = contract.AUTOPILOT_SYSTEM_ID,
+        component_id: int = contract.AUTOPILOT_COMPONENT_ID,
+        peer_system: int = contract.COMPANION_SYSTEM_ID,
+        peer_component: int = contract.COMPANION_COMPONENT_ID,
+        heartbeat: Callable[[], object] | None = None,
+        heartbeat_period_s: float = 1.0,
+        tlog_path: str | Path | None = None,
+        **_mavlink_only,
+    ):
+        super().__init__(url, system_id=system_id, component_id=component_id, tlog_path=tlog_path)
+        self.peer_system, self.peer_component = int(peer_system), int(peer_component)
+        self._heartbeat = heartbeat
+        self.heartbeat_period_s = float(heartbeat_period_s)
+        self._last_heartbeat_s = -1e9
+        self._proof_of_life_s: float | None = None  # time.monotonic() of the last direct_actuator OffboardControlMode
+        self.boot_ns = time.monotonic_ns()
+
+    def _peer_ids(self):
+        return self.peer_system, self.peer_component
+
+    def _service(self, now_s: float) -> None:
+        if self._heartbeat is not None and now_s - self._last_heartbeat_s >= self.heartbeat_period_s:
+            self.send(self._heartbeat())
+
+    def _service_interval_s(self) -> float:
+        return max(0.0, min(0.5, self._last_heartbeat_s + self.heartbeat_period_s - time.monotonic()))
+
+    def proof_of_life(self, now_s: float | None = None) -> bool:
+        """An OffboardControlMode (direct_actuator) arrived within the last PROOF_OF_LIFE_S."""
+        now_s = time.monotonic() if now_s is None else now_s
+        return self._proof_of_life_s is not None and now_s - self._proof_of_life_s <= PROOF_OF_LIFE_S
+
+    def _ingest(self, topic: str, s) -> None:
+        if topic == "offboard_control_mode":
+            if self.endpoint.release.module(topic).direct_actuator_mode(s):
+                self._proof_of_life_s = time.monotonic()
+        elif topic == "actuator_motors":
+            if not self.proof_of_life():
+                self.stats.wrong_source += 1
+                return
+            self._inbox.append(mavlink.MAVLink_set_actuator_control_target_message(
+                int(s.timestamp_sample), 0, self.system_id, self.component_id, [float(v) for v in s.control[:4]] + [0.0] * 4))
+        elif topic == "vehicle_command":
+            self._inbox.append(mavlink.MAVLink_command_long_message(
+                s.target_system, s.target_component, s.command, s.confirmation,
+                s.param1, s.param2, s.param3, s.param4, s.param5, s.param6, s.param7))
+
+    def send(self, msg) -> None:
+        """Write the DDS sample of a contract message (see the class docstring)."""
+        self._require_open()
+        mtype = msg.get_type()
+        types = self._dds.types
+        now_us = (time.monotonic_ns() - self.boot_ns) // 1000
+        if mtype == "HIGHRES_IMU":
+            sample = types["sensor_combined"](
+                timestamp=int(msg.time_usec), gyro_rad=[msg.xgyro, msg.ygyro, msg.zgyro],
+                accelerometer_m_s2=[msg.xacc, msg.yacc, msg.zacc])
+            topic = "sensor_combined"
+        elif mtype == "ATTITUDE_QUATERNION":
+            t_us = int(msg.time_boot_ms) * 1000
+            sample = types["vehicle_attitude"](timestamp=t_us, timestamp_sample=t_us, q=[msg.q1, msg.q2, msg.q3, msg.q4])
+            topic = "vehicle_attitude"
+        elif mtype == "LOCAL_POSITION_NED":
+            t_us = int(msg.time_boot_ms) * 1000
+            sample = types["vehicle_local_position"](
+                timestamp=t_us, timestamp_sample=t_us, xy_valid=True, z_valid=True, v_xy_valid=True, v_z_valid=True,
+                x=msg.x, y=msg.y, z=msg.z, vx=msg.vx, vy=msg.vy, vz=msg.vz)
+            topic = "vehicle_local_position"
+        elif mtype == "HEARTBEAT":
+            sample = _heartbeat_status(msg, now_us)
+            topic = "vehicle_status"
+            self._last_heartbeat_s = time.monotonic()
+        else:
+            self.stats.unsent += 1
+            return
+        self._dds.write(topic, sample)
+        self.stats.sent += 1
+        self._record(msg, received=False)
+
+
+def _boot_ms(t_us: int) -> int:
+    return int(round(int(t_us) / 1000.0)) & 0xFFFFFFFF
+
+
+def _status_heartbeat(s):
+    """vehicle_status -> the HEARTBEAT a PX4 would send for it."""
+    armed = s.arming_state == ARMING_STATE_ARMED
+    main, sub = _MAIN_MODES.get(s.nav_state, (0, 0))
+    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+    return mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, contract.px4_custom_mode(main, sub),
+        mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY, 3)
+
+
+def _heartbeat_status(msg, now_us: int):
+    """HEARTBEAT -> vehicle_status (arming state, nav_state of the PX4 main mode)."""
+    from .types import VehicleStatus_
+
+    armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+    main, sub = (msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF
+    nav = next((n for n, mode in _MAIN_MODES.items() if mode == (main, sub)), NAVIGATION_STATE_POSCTL)
+    return VehicleStatus_(timestamp=now_us, arming_state=ARMING_STATE_ARMED if armed else ARMING_STATE_DISARMED,
+                          nav_state_timestamp=now_us, nav_state_user_intention=nav, nav_state=nav)
