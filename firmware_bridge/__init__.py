@@ -13,6 +13,9 @@ import-linter contract).
   SET_ACTUATOR_CONTROL_TARGET.
 - :mod:`firmware_bridge.link`: a MAVLink 2 link chosen by its URL, heartbeats, stream
   requests, peer (armed / offboard) state, .tlog recording.
+- :mod:`firmware_bridge.transport`: the link chosen by its URL, MAVLink or (``dds:``) PX4's
+  uXRCE-DDS topics; both deliver and take the contract's messages.
+- :mod:`firmware_bridge.dds`: PX4 v1.14+ over DDS: IDL types per release, topic names, links.
 - :mod:`firmware_bridge.logs`: .tlog and PX4 .ulg readers for replay.
 - ``firmware_bridge/px4/``: mixer, parameter and stream files for a real PX4 (docs/px4.md).
 """
