@@ -16,7 +16,7 @@ LOCAL_POSITION_NED, ...), ``send(msg)`` taking them (SET_ACTUATOR_CONTROL_TARGET
 from __future__ import annotations
 
 from .dds.releases import is_dds_url
-from .link import MavlinkLink
+from .link import LinkError, MavlinkLink
 
 __all__ = ["open_link", "is_dds_url"]
 
@@ -33,7 +33,13 @@ def open_link(url: str, role: str = "companion", **kwargs):
         raise ValueError(f"open_link: role must be 'companion' or 'autopilot', got {role!r}")
     if not is_dds_url(url):
         return MavlinkLink(url, **kwargs)
-    from .dds.link import DdsAutopilotLink, DdsLink
+    try:
+        from .dds.link import DdsAutopilotLink, DdsLink
+    except ImportError as exc:
+        raise LinkError(
+            f"link URL {url!r} needs Cyclone DDS's Python binding: pip install 'ftc-companion[dds]' ({exc}); "
+            "on aarch64 build Cyclone DDS from source first and set CYCLONEDDS_HOME"
+        ) from exc
 
     if role == "autopilot":
         return DdsAutopilotLink(url, **kwargs)

@@ -38,6 +38,13 @@ from collections import deque
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
+import cyclonedds as dds
+import cyclonedds.core
+import cyclonedds.domain
+import cyclonedds.pub
+import cyclonedds.sub
+import cyclonedds.topic
+import cyclonedds.util  # noqa: F401 - dds.util.duration
 from pymavlink.dialects.v20 import common as mavlink
 
 from .. import contract
@@ -66,27 +73,10 @@ _MAIN_MODES = {  # nav_state -> (PX4 main mode, sub mode) in HEARTBEAT.custom_mo
 }
 
 
-def _cyclonedds():
-    try:
-        import cyclonedds.core
-        import cyclonedds.domain
-        import cyclonedds.pub
-        import cyclonedds.sub
-        import cyclonedds.topic
-        import cyclonedds.util
-    except ImportError as exc:
-        raise LinkError(
-            f"dds: URLs need Cyclone DDS's Python binding: pip install 'ftc-companion[dds]' ({exc}); "
-            "on aarch64 build Cyclone DDS from source first and set CYCLONEDDS_HOME"
-        ) from exc
-    return cyclonedds
-
-
 class _Participant:
     """One DDS participant with PX4's QoS: readers of ``inputs``, writers of ``outputs`` (uORB topic names)."""
 
     def __init__(self, endpoint: DdsEndpoint, inputs, outputs, px4_side: bool):
-        dds = _cyclonedds()
         Policy, Qos = dds.core.Policy, dds.core.Qos
         self.participant = dds.domain.DomainParticipant(endpoint.domain)
         release, ns = endpoint.release, endpoint.namespace
@@ -153,8 +143,6 @@ class _DdsLinkBase:
             return self
         try:
             self._dds = _Participant(self.endpoint, self.inputs, self.outputs, self.px4_side)
-        except LinkError:
-            raise
         except Exception as exc:  # noqa: BLE001 - Cyclone DDS raises its own DDSException and others
             raise LinkError(f"cannot open DDS link {self.url!r}: {exc}") from exc
         if self.tlog_path is not None:
