@@ -142,7 +142,7 @@ class AutopilotCore:
             motor_time_constant_s=self.vehicle.motor_time_constant_s, faults=scenario.faults,
         )
         self.plant.reset(0.0, scenario.initial_state)
-        self.sensors = SensorModel(scenario.sensors, seed=scenario.seed)
+        self.sensors = SensorModel(scenario.sensors, seed=scenario.seed, gyro_range_radps=scenario.plant_vehicle.gyro_limit_radps)
         self.history = []  # (time_s, true state, true effectiveness, applied thrust N) after each engaged step
         self.armed = False
         self.main_mode = PX4_MAIN_MODE_POSCTL

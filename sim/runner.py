@@ -89,7 +89,7 @@ def _fly(scenario: Scenario, controller, progress) -> Run:
     flying = scenario.plant_vehicle
     plant = Plant(flying, scenario.plant.rate_hz, flying.motor_time_constant_s, scenario.faults)
     plant.reset(0.0, scenario.initial_state)
-    sensors = SensorModel(scenario.sensors, scenario.seed)
+    sensors = SensorModel(scenario.sensors, scenario.seed, gyro_range_radps=flying.gyro_limit_radps)
     target = scenario.initial_state[model.POSITION].copy()
     controller.engage(target)
     rec = {k: [] for k in ("t", "x", "m", "mh", "u", "w", "ur", "tilt", "cls", "res", "cpu")}

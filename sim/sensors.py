@@ -8,6 +8,7 @@ motion capture (indoor flight as in the paper): an assumption, stated as such.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,11 +52,25 @@ class SensorNoise:
             raise err("imu_rate_hz", f"must be > 0, got {self.imu_rate_hz}")
 
 
-class SensorModel:
-    """Turns plant truth into noisy samples (paper frames). Deterministic for a given seed."""
+ACCEL_RANGE_MPS2 = 16.0 * 9.80665  # +-16 g: the range PX4's IMUs (ICM-42688-P, BMI088) are flown with
 
-    def __init__(self, noise: SensorNoise, seed: int = 0):
+
+class SensorModel:
+    """Turns plant truth into noisy samples (paper frames). Deterministic for a given seed.
+
+    The IMU saturates as a real one does: each gyro axis at ``gyro_range_radps`` (the vehicle's
+    ``gyro_limit_radps``: the paper's omega_max is its gyro's range), each accelerometer axis at
+    +-16 g. :attr:`saturated_samples` counts the IMU samples that hit a range.
+    """
+
+    def __init__(self, noise: SensorNoise, seed: int = 0, gyro_range_radps: float = math.inf,
+                 accel_range_mps2: float = ACCEL_RANGE_MPS2):
+        if not (gyro_range_radps > 0 and accel_range_mps2 > 0):
+            raise ValueError(f"sensor ranges must be > 0, got gyro {gyro_range_radps} rad/s, accel {accel_range_mps2} m/s^2")
         self.noise = noise
+        self.gyro_range_radps = float(gyro_range_radps)
+        self.accel_range_mps2 = float(accel_range_mps2)
+        self.saturated_samples = 0
         self._rng = np.random.default_rng(seed)
 
     def _white(self, sigma, n=3):
@@ -70,6 +85,10 @@ class SensorModel:
         bias_a = np.array(self.noise.accel_bias_mps2) if self.noise.enabled else np.zeros(3)
         rate = np.asarray(state[model.RATE], dtype=float) + bias_g + self._white(self.noise.gyro_noise_density_radps_per_rthz * root_rate)
         force = np.asarray(specific_force_mps2, dtype=float) + bias_a + self._white(self.noise.accel_noise_density_mps2_per_rthz * root_rate)
+        if np.any(np.abs(rate) > self.gyro_range_radps) or np.any(np.abs(force) > self.accel_range_mps2):
+            self.saturated_samples += 1
+            rate = np.clip(rate, -self.gyro_range_radps, self.gyro_range_radps)
+            force = np.clip(force, -self.accel_range_mps2, self.accel_range_mps2)
         return ImuSample(time_s, force, rate)
 
     def attitude(self, time_s: float, state) -> AttitudeSample:
@@ -79,7 +98,7 @@ class SensorModel:
         if np.any(err):
             q = normalized(quaternion_multiply(q, np.concatenate(([1.0], 0.5 * err))))
         rate = np.asarray(state[model.RATE], dtype=float) + self._white(self.noise.gyro_noise_density_radps_per_rthz * np.sqrt(self.noise.imu_rate_hz))
-        return AttitudeSample(time_s, q, rate)
+        return AttitudeSample(time_s, q, np.clip(rate, -self.gyro_range_radps, self.gyro_range_radps))
 
     def position(self, time_s: float, state) -> PositionSample:
         """Position (m) and velocity (m/s) estimate, inertial z up."""

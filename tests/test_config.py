@@ -166,3 +166,12 @@ def test_scenario_validation(tmp_path, patch, message):
     data.update(patch)
     with pytest.raises(ConfigError, match=re.escape("scn.yaml: " + message)):
         load_scenario(write(tmp_path, data, "scn.yaml"))
+
+
+def test_the_2000dps_clover_differs_from_the_paper_s_only_in_its_gyro_range():
+    import dataclasses
+
+    paper = load_vehicle()
+    wide = load_vehicle(default_path("vehicle").parent / "clover42_2000dps.yaml")
+    assert wide.gyro_limit_radps == pytest.approx(34.9)
+    assert dataclasses.replace(wide, name=paper.name, gyro_limit_radps=paper.gyro_limit_radps) == paper

@@ -80,3 +80,19 @@ def test_sensor_noise_has_the_configured_discrete_sigma_and_is_seeded():
     assert rates.mean(axis=0) == pytest.approx([0.01, 0.0, 0.0], abs=4 * sigma / np.sqrt(20000))
     np.testing.assert_array_equal(SensorModel(noise, seed=4).imu(0, x, np.zeros(3)).rate_radps,
                                   b.imu(0, x, np.zeros(3)).rate_radps)
+
+
+def test_the_imu_saturates_at_its_ranges_and_counts_it():
+    import math
+
+    sensors = SensorModel(SensorNoise(enabled=False), gyro_range_radps=4.36)
+    x = model.hover_state()
+    x[model.RATE] = (1.0, -6.0, 5.0)
+    imu = sensors.imu(0.0, x, np.array([0.0, 200.0, 9.81]))
+    np.testing.assert_allclose(imu.rate_radps, (1.0, -4.36, 4.36))
+    np.testing.assert_allclose(imu.specific_force_mps2, (0.0, 16 * 9.80665, 9.81))
+    np.testing.assert_allclose(sensors.attitude(0.0, x).rate_radps, (1.0, -4.36, 4.36))
+    assert sensors.saturated_samples == 1
+    sensors.imu(0.0, model.hover_state(), np.array([0.0, 0.0, 9.81]))
+    assert sensors.saturated_samples == 1
+    assert SensorModel(SensorNoise()).gyro_range_radps == math.inf  # unbounded unless given
