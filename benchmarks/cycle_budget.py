@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import json
 import time
 
@@ -53,6 +54,8 @@ def fly(scenario, fraction: float) -> dict:
         return u
 
     ctrl.update = timed
+    gc.collect()
+    gc.freeze()  # as the companion does before its loop
     run = run_scenario(scenario, ctrl, wall_clock_budget=True)
     us = np.array(times) * 1e6
     return {

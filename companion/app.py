@@ -40,6 +40,7 @@ the equilibrium flown); any other keys are printed as ``key=value``.
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import logging
 import math
@@ -206,6 +207,11 @@ class CompanionApp:
             set_realtime_priority(self.settings.realtime_priority)
         start = time.monotonic()
         self.link.connect()
+        # everything built so far (controller, compiled solver, table) lives for the whole run:
+        # out of the collector's sight, a full collection no longer walks it in the middle of a
+        # cycle (measured: 46 ms stalls without)
+        gc.collect()
+        gc.freeze()
         try:
             self.link.request_streams(self.settings.stream_rates_hz)
             next_status = start + self.settings.status_period_s

@@ -48,10 +48,8 @@ VARIANTS = ("proposed", "no-des", "no-des-no-penalty")
 
 log = logging.getLogger(__name__)
 
-# the degraded mode's gain is designed again at most this often: after a fault (a large move)
-# and otherwise (m_hat's noise), so that a design (~1 ms) is not spent every few cycles
+# the degraded mode's gain is designed again at most this often while a fault develops
 _LQR_FOLLOW_S = 0.05
-_LQR_SETTLED_S = 0.2
 
 
 @dataclass(frozen=True)
@@ -233,17 +231,16 @@ class FaultTolerantController:
 
     def _prepare_fallback(self, params: NmpcParameters) -> None:
         """Keep the degraded mode's LQR designed for the current equilibrium, before it is needed:
-        a design (~1 ms) when m_hat has moved by 0.3 or omega_de by 1 rad/s from its point (a fault;
-        at most every 0.05 s), or by 0.1 or 0.2 rad/s (at most every 0.2 s), inside the cycle's
-        budget (the NMPC gets what is left)."""
+        a design (~1 ms) when m_hat has moved by 0.2 or omega_de by 0.5 rad/s from its point (a fault,
+        not m_hat's noise: the gain tolerates that), at most every 0.05 s, inside the cycle's budget
+        (the NMPC gets what is left)."""
         point = self._lqr.design_point
         if point is None:
             due = True
         else:
             dm = float(np.max(np.abs(point[0] - params.effectiveness)))
             dw = float(np.max(np.abs(point[1] - params.rate_ref_radps)))
-            since = self._t_prev - self._lqr_designed_at_s
-            due = ((dm > 0.3 or dw > 1.0) and since >= _LQR_FOLLOW_S) or ((dm > 0.1 or dw > 0.2) and since >= _LQR_SETTLED_S)
+            due = (dm > 0.2 or dw > 0.5) and self._t_prev - self._lqr_designed_at_s >= _LQR_FOLLOW_S
         if due:
             self._lqr.design(params.effectiveness, params.rate_ref_radps, params.thrust_ref_n, params.mass_kg)
             self._lqr_designed_at_s = self._t_prev
