@@ -115,10 +115,10 @@ def test_fig4_with_a_50ms_lag_is_flown_through_the_degraded_mode():
     """The second fault's transient defeats the NMPC for a few dozen cycles; the LQR holds the vehicle meanwhile."""
     m, controller = _fly_mismatched("fig4_lag50")
     assert not m["diverged"]
-    assert 0 < controller.degraded_cycles < 200 and not controller.degraded  # measured 24, and handed back
+    assert 0 < controller.degraded_cycles < 200 and not controller.degraded  # measured 22, and handed back
     first, second = m["faults"]
     assert first["max_position_error_m"] < 0.005  # measured 1.4 mm
-    assert second["max_position_error_m"] < 0.15  # measured 106 mm
+    assert second["max_position_error_m"] < 0.15  # measured 96 mm
     assert math.isclose(second["steady_yaw_rate_radps"], -3.53, rel_tol=0.05)  # Table IV's -3.53
 
 
