@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -124,7 +125,7 @@ class ArrivalClock:
 
 
 def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int | None = None, noise: bool = True,
-            scenario: str | None = None) -> dict:
+            scenario: str | None = None, transport: str = "mavlink") -> dict:
     """Fly ``seconds`` of real time (or ``scenario`` to its end) with the controller from ``factory``; returns figures.
 
     A scenario ends when the autopilot does (the companion stops when its heartbeats do; the
@@ -137,16 +138,20 @@ def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int 
         scenario_path, vehicle, seconds = loaded.path, loaded.vehicle, loaded.duration_s
     controller = factory(vehicle)  # before the autopilot's clock starts: building may take a while
     port = free_udp_port()
+    if transport == "dds":  # both ends on one DDS domain, a namespace of their own
+        autopilot_url = companion_url = f"dds://?domain=0&namespace=latency_{os.getpid()}_{port}"
+    else:
+        autopilot_url, companion_url = f"udpout:127.0.0.1:{port}", f"udpin:127.0.0.1:{port}"
     summary_path = folder / f"{label}_autopilot.json"
     autopilot = subprocess.Popen(
         [sys.executable, "-m", "sim", "run", "--realtime", "--scenario", str(scenario_path),
-         "--connect", f"udpout:127.0.0.1:{port}", "--summary-json", str(summary_path), "--wait-for-companion", "20"]
+         "--connect", autopilot_url, "--summary-json", str(summary_path), "--wait-for-companion", "20"]
         + (["--rt-priority", str(rt_priority)] if rt_priority is not None else []),
         stdout=subprocess.DEVNULL,
     )
     try:
         settings = AppSettings(
-            vehicle=vehicle, connect_url=f"udpin:127.0.0.1:{port}", status_period_s=0.0,
+            vehicle=vehicle, connect_url=companion_url, status_period_s=0.0,
             max_duration_s=seconds + _STARTUP_S + (30.0 if scenario else 0.0), exit_when_peer_lost=True,
             realtime_priority=rt_priority,
         )
@@ -164,6 +169,7 @@ def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int 
     status = controller.status()
     return {
         "flight": scenario or "healthy hover",
+        "transport": transport,
         "cycles": int(arrival_ms.size),
         "median_ms": float(np.median(arrival_ms)),
         "p99_ms": float(np.percentile(arrival_ms, 99)),
@@ -194,6 +200,8 @@ def main(argv=None) -> int:
     parser.add_argument("--scenario", default=None,
                         help="also fly this packaged or YAML scenario (its faults, noise and duration) with the controller")
     parser.add_argument("--no-noise", dest="noise", action="store_false", help="noise-free sensors in the hover (default: the sim's noise model)")
+    parser.add_argument("--transport", choices=("mavlink", "dds"), default="mavlink",
+                        help="dds: also fly the controller over PX4's DDS topics (the [dds] extra), beside MAVLink")
     parser.add_argument("--rt-priority", type=int, default=None,
                         help="run companion and autopilot under SCHED_FIFO at this priority (Linux, root)")
     args = parser.parse_args(argv)
@@ -208,6 +216,9 @@ def main(argv=None) -> int:
             results["controller"] = measure(factory, args.seconds, folder, "controller", args.rt_priority, args.noise)
         if args.scenario is not None:
             results["fault case"] = measure(factory, args.seconds, folder, "fault", args.rt_priority, args.noise, args.scenario)
+        if args.transport == "dds":
+            results["over DDS"] = measure(factory or HoverBaseline, args.seconds, folder, "dds", args.rt_priority, args.noise,
+                                          transport="dds")
     print("latency: HIGHRES_IMU datagram arrival (kernel stamp) -> command written; 'parsed': from the parsed frame")
     print(f"{'run':<11} {'flight':<14} {'cycles':>7} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'parsed med/p99':>15} "
           f"{'>5 ms':>6} {'AP held':>8} {'RTT med/p99 ms':>15} {'max |dp| m':>11}")
@@ -223,7 +234,7 @@ def main(argv=None) -> int:
         print(f"fault case: final m_hat {r['final_effectiveness_hat']} (true {r['final_effectiveness_true']}); failsafe {failsafe}")
     main_run = results.get("controller", results["baseline"])
     base = results["baseline"]
-    checked = [r for name, r in results.items() if name != "baseline"] or [base]
+    checked = [r for name, r in results.items() if name not in ("baseline", "over DDS")] or [base]
     ok = all(r["median_ms"] <= TARGET_MEDIAN_MS and r["p99_ms"] <= TARGET_P99_MS and r["autopilot_missed"] == 0 for r in checked)
     print(f"targets: median <= {TARGET_MEDIAN_MS} ms, p99 <= {TARGET_P99_MS} ms, no missed cycle -> {'met' if ok else 'NOT met'}")
     figures = {
@@ -244,6 +255,18 @@ def main(argv=None) -> int:
         "max_position_error_m": main_run["max_position_error_m"],
         "targets_met": ok,
     }
+    if "over DDS" in results:
+        r = results["over DDS"]
+        figures.update({
+            "dds_latency_median_us": round(r["median_ms"] * 1e3, 1),  # from the take (DDS gives no kernel stamp)
+            "dds_latency_p99_us": round(r["p99_ms"] * 1e3, 1),
+            "dds_cycles_over_5ms": r["over_5ms"],
+            "dds_autopilot_missed_cycles": r["autopilot_missed"],
+            "dds_max_position_error_m": r["max_position_error_m"],
+            "dds_latency_median_ratio_vs_mavlink": round(r["median_ms"] / main_run["median_ms"], 3),
+            "dds_round_trip_median_ms": r["round_trip_median_ms"],
+            "mavlink_round_trip_median_ms": main_run["round_trip_median_ms"],
+        })
     if "fault case" in results:
         r = results["fault case"]
         figures.update({
