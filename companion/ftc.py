@@ -219,7 +219,7 @@ class FaultTolerantController:
             u = self._degraded_command(x[: model.STATE_SIZE], params, u)
         elif self.degraded:
             self.degraded = False
-            log.warning("t=%.3f s: NMPC solution accepted again after %d cycles: degraded mode ended", t, self.degraded_cycles)
+            log.warning("t=%.3f s: NMPC solution accepted again: degraded mode ended (%d degraded cycles in all)", t, self.degraded_cycles)
         elapsed = time.perf_counter() - start
         u = self._safe_command(u)
         self._command = u
