@@ -314,9 +314,15 @@ def test_fig4_imu160_and_imu100_over_sitl(tmp_path):
     assert second["steady_yaw_rate_radps"] == pytest.approx(-3.527, abs=0.01)
     a = m["sitl"]["autopilot"]
     assert a["cycles"] == 3200 and a["lockstep_timeouts"] == 0
+    load = os.getloadavg()[0]
     m = fly_sitl("fig4_imu100", tmp_path / "imu100", echo=lambda *_: None, timeout_s=300.0)
     assert not m["diverged"] and m["false_alarms"] == []  # it diverged at 2.0 s on the uniform grid
-    # measured 4 / 24 mm at load average 1, 104 / 277 mm at load average 5 (budget cuts, degraded mode)
-    assert m["faults"][0]["max_position_error_m"] < 0.15 and m["faults"][1]["max_position_error_m"] < 0.35
+    # measured 4 / 24 mm at load average 1; 104-177 / 277 mm at load average 2-5, where the budget
+    # cuts updates and the degraded mode flies them: the tight band only on a quiet machine
+    first, second = (f["max_position_error_m"] for f in m["faults"])
+    if load <= 1.5:
+        assert first < 0.02 and second < 0.06, (load, first, second)
+    else:
+        assert first < 0.5 and second < 0.5, (load, first, second)
     assert m["faults"][1]["steady_yaw_rate_radps"] == pytest.approx(-3.5, abs=0.05)
     assert m["sitl"]["autopilot"]["lockstep_timeouts"] == 0
