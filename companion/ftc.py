@@ -153,7 +153,8 @@ class FaultTolerantController:
 
     @property
     def cycle_budget_s(self) -> float:
-        """Wall-clock time (s) one :meth:`update` may take, NMPC included; 0: unbounded.
+        """Wall-clock time (s) one :meth:`update` may take at the configured period, NMPC included;
+        0: unbounded. When samples come further apart it scales with the measured interval.
 
         Defaults to the solver's ``cycle_budget_fraction`` of the sampling period. A simulation
         that must be reproducible whatever the machine's load sets 0 (see ``sim.runner``)."""
@@ -208,8 +209,11 @@ class FaultTolerantController:
         params, class_letter = self._parameters(m_hat)
         self._prepare_fallback(params)
         start = time.perf_counter()
-        if self._budget_s > 0.0:  # the NMPC gets what the cycle's budget has left (0.1 ms at least)
-            self.nmpc.set_cycle_budget(max(self._budget_s - (start - cycle_start), 1e-4))
+        if self._budget_s > 0.0:
+            # the budget is a fraction of the period, and the period is the measured interval when
+            # telemetry comes slower than configured; the NMPC gets what is left (0.1 ms at least)
+            budget = self._budget_s * max(1.0, dt / self.settings.sampling_period_s)
+            self.nmpc.set_cycle_budget(max(budget - (start - cycle_start), 1e-4))
         if self._needs_reset:
             u = self.nmpc.reset(t, x, params)
             self._needs_reset = False

@@ -255,6 +255,8 @@ class NmpcController:
         self._fallback_run = 0  # consecutive updates without an accepted solution
         self.fallback_count = 0  # updates that sent the plan instead of a solution
         self.budget_count = 0  # updates the cycle budget cut short
+        self.recovery_count = 0  # updates whose continuation result was replaced (corrector, re-initialisation)
+        self._recovering = False
         self.last: UpdateInfo | None = None
 
     @classmethod
@@ -357,11 +359,14 @@ class NmpcController:
                 log.warning("NMPC at t=%.4f s: solution accepted again after %d cycles on the plan", t, self._fallback_run)
                 self._fallback_run = 0
             elif recovery:
-                log.warning(
-                    "NMPC at t=%.4f s: continuation update rejected (||F|| not finite or above %g); %s",
-                    t, self.solver.residual_bound,
-                    "Newton corrector used" if recovery == "corrector" else "solver re-initialised at the measured state",
-                )
+                self.recovery_count += 1
+                if not self._recovering:  # once per run of recovered updates: nothing that logs every cycle
+                    log.warning(
+                        "NMPC at t=%.4f s: continuation update rejected (||F|| not finite or above %g); %s",
+                        t, self.solver.residual_bound,
+                        "Newton corrector used" if recovery == "corrector" else "solver re-initialised at the measured state",
+                    )
+            self._recovering = bool(recovery)
         budget_spent = bool(v[10]) if finite_state else False
         self.budget_count += budget_spent
         self.last = UpdateInfo(
