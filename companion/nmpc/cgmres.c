@@ -699,7 +699,7 @@ static int accept(ftc_nmpc* s, double t) {
 }
 
 /* Rejected, and the budget cut the work short: keep it as the next warm start. */
-static int out_of_budget(ftc_nmpc* s, double* info) {
+static int out_of_budget(double* info) {
     info[FTC_INFO_BUDGET_SPENT] = 1.0;
     return FTC_BUDGET;
 }
@@ -747,7 +747,7 @@ static int reinitialise(ftc_nmpc* s, double t0, const double* x0, const double* 
     if (info[FTC_INFO_RESIDUAL] <= s->s.residual_bound) return accept(s, t0);
     /* finite but not a solution (e.g. a start far from hover whose optimum is saturated):
      * usable as the next warm start, not as a command */
-    return s->budget_spent ? out_of_budget(s, info) : FTC_DIVERGED;
+    return s->budget_spent ? out_of_budget(info) : FTC_DIVERGED;
 }
 
 int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* params, double* u_out, double* info) {
@@ -793,7 +793,7 @@ static int recover(ftc_nmpc* s, double t, const double* x, const double* params,
             info[FTC_INFO_STEPS] = steps;
             info[FTC_INFO_RECOVERY] = FTC_RECOVERY_CORRECTOR;
             if (all_finite(info, FTC_INFO_SIZE) && info[FTC_INFO_RESIDUAL] <= s->s.residual_bound) return accept(s, t);
-            if (s->budget_spent) return out_of_budget(s, info);
+            if (s->budget_spent) return out_of_budget(info);
         }
     }
     if (out_of_time(s, s->newton_s)) { /* not even one Newton iteration of a re-initialisation fits */
@@ -801,7 +801,7 @@ static int recover(ftc_nmpc* s, double t, const double* x, const double* params,
         info[FTC_INFO_GMRES_ITERATIONS] = gmres_it;
         info[FTC_INFO_STEPS] = steps;
         info[FTC_INFO_RECOVERY] = FTC_RECOVERY_CORRECTOR;
-        return out_of_budget(s, info);
+        return out_of_budget(info);
     }
     int rc = reinitialise(s, t, x, params, u_out, info);
     info[FTC_INFO_GMRES_ITERATIONS] += gmres_it;
