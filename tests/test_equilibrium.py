@@ -278,3 +278,20 @@ def test_fast_solver_matches_exhaustive_multistart(vehicle, solver, m):
     assert fast.cost <= slow[0] + 1e-6  # never worse than the exhaustive search
     assert fast.rate_radps[2] == pytest.approx(slow[1], abs=1e-4)
     assert fast.class_letter == classify(slow[1], vehicle.gyro_limit_radps)
+
+
+@pytest.mark.parametrize("m, sign", [((0.0, 0.0, 1.0, 1.0), 1.0), ((1.0, 1.0, 0.0, 0.0), -1.0)])
+def test_a_lost_diagonal_pair_spins_level_at_k_mg_over_d3(m, sign):
+    """Analytic check: with both rotors of a diagonal pair lost, the other two carry Mg/2 each, level;
+    their yaw torque k M g (cw rotors 3, 4: +k) is balanced by the rotational drag d3 omega_3 alone."""
+    from companion.config import default_path
+    from companion.equilibrium import solve_equilibrium
+
+    vehicle = load_vehicle(default_path("vehicle").parent / "clover42_2000dps.yaml")  # 7 rad/s is in its gyro's range
+    eq = solve_equilibrium(m, vehicle)
+    weight = vehicle.mass_kg * vehicle.gravity_mps2
+    assert eq.class_letter == "b"
+    assert eq.rate_radps[2] == pytest.approx(sign * vehicle.torque_coefficient_m * weight / vehicle.rotational_drag_nms.z, rel=1e-6)
+    assert abs(eq.roll_rad) < 1e-6 and abs(eq.pitch_rad) < 1e-6 and np.allclose(eq.rate_radps[:2], 0.0, atol=1e-6)
+    working = [u for u, mi in zip(eq.thrust_n, m) if mi > 0]
+    np.testing.assert_allclose(working, weight / 2, rtol=1e-6)
