@@ -61,21 +61,37 @@ def add_equilibrium(sub) -> None:
     p.set_defaults(handler=run_equilibrium)
 
 
-def run_equilibrium(args) -> int:
-    from .equilibrium import CLASSES, EquilibriumSolver
+def _print_state(eq) -> None:
+    print(f"roll, pitch    {eq.roll_rad:+.6f} {eq.pitch_rad:+.6f} rad")
+    print(f"yaw rate       {eq.yaw_rate_radps:+.6f} rad/s")
+    print(f"omega_de       {' '.join(f'{v:+.6f}' for v in eq.rate_radps)} rad/s (body)")
+    print(f"u_de           {' '.join(f'{v:.6f}' for v in eq.thrust_n)} N")
+    print(f"(q1^2+q2^2)_de {eq.tilt:.3e}")
 
-    eq = EquilibriumSolver(_vehicle(args)).solve(args.m)
+
+def run_equilibrium(args) -> int:
+    from .equilibrium import CLASSES, EquilibriumSolver, solve_descent
+
+    vehicle = _vehicle(args)
+    eq = EquilibriumSolver(vehicle).solve(args.m)
+    descent = solve_descent(args.m, vehicle) if eq.class_letter in ("c", "d") else None
     if args.json:
-        print(json.dumps({k: _json_value(v) for k, v in eq.as_dict().items()}))
+        out = {k: _json_value(v) for k, v in eq.as_dict().items()}
+        if eq.class_letter in ("c", "d"):
+            out["descent_acceleration_mps2"] = descent.acceleration_mps2 if descent else None
+        print(json.dumps(out))
         return 0
     print(f"m_hat          {' '.join(f'{v:g}' for v in eq.effectiveness)}")
     print(f"class          ({eq.class_letter}) {CLASSES[eq.class_letter]}")
     if eq.exists:
-        print(f"roll, pitch    {eq.roll_rad:+.6f} {eq.pitch_rad:+.6f} rad")
-        print(f"yaw rate       {eq.yaw_rate_radps:+.6f} rad/s")
-        print(f"omega_de       {' '.join(f'{v:+.6f}' for v in eq.rate_radps)} rad/s (body)")
-        print(f"u_de           {' '.join(f'{v:.6f}' for v in eq.thrust_n)} N")
-        print(f"(q1^2+q2^2)_de {eq.tilt:.3e}")
+        _print_state(eq)
+    if eq.class_letter in ("c", "d"):  # no hover within the gyro range: the gentlest constant descent
+        if descent is None:
+            print("descent        none: no constant descent either (thrust, tilt or gyro bounds)")
+        else:
+            print(f"descent        a = {descent.acceleration_mps2:.3f} m/s^2 downward "
+                  f"(from 5 m: touchdown at {descent.touchdown_speed_mps(5.0):.2f} m/s); its equilibrium:")
+            _print_state(descent.equilibrium)
     return 0
 
 

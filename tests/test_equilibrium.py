@@ -295,3 +295,30 @@ def test_a_lost_diagonal_pair_spins_level_at_k_mg_over_d3(m, sign):
     assert abs(eq.roll_rad) < 1e-6 and abs(eq.pitch_rad) < 1e-6 and np.allclose(eq.rate_radps[:2], 0.0, atol=1e-6)
     working = [u for u, mi in zip(eq.thrust_n, m) if mi > 0]
     np.testing.assert_allclose(working, weight / 2, rtol=1e-6)
+
+
+def test_the_level_descent_of_two_weak_diagonal_pairs_is_the_analytic_one(vehicle):
+    """(0.1, 1, 0.1, 1) has no hover. Level, the front pair at u_max balances the rear pair at
+    0.1 u_max: four effective thrusts of 0.1 u_max, a = g - 4 (0.1 u_max) / M, no spin."""
+    from companion.equilibrium import solve_descent, solve_equilibrium
+
+    assert solve_equilibrium((0.1, 1.0, 0.1, 1.0), vehicle).class_letter == "d"
+    d = solve_descent((0.1, 1.0, 0.1, 1.0), vehicle)
+    analytic = vehicle.gravity_mps2 - 4 * 0.1 * vehicle.thrust_max_n / vehicle.mass_kg
+    assert d.acceleration_mps2 == pytest.approx(analytic, abs=0.01)  # 4.865 m/s^2
+    assert abs(d.equilibrium.roll_rad) < 1e-6 and abs(d.equilibrium.pitch_rad) < 1e-6
+    assert np.allclose(d.equilibrium.rate_radps, 0.0, atol=1e-6)
+    assert d.touchdown_speed_mps(5.0) == pytest.approx(math.sqrt(2 * analytic * 5.0), rel=1e-3)  # 7.0 m/s
+
+
+def test_descents_where_the_hover_needs_more_spin_than_the_gyro_reads_or_none_exists(vehicle):
+    from companion.equilibrium import solve_descent
+
+    # rotor 1 lost: hovering needs |omega_3| 6.8 rad/s > 4.36; an independent solver finds a ~ 3.7
+    d = solve_descent((0.0, 1.0, 1.0, 1.0), vehicle)
+    assert d.acceleration_mps2 == pytest.approx(3.7, abs=0.05) and d.equilibrium.class_letter == "b"
+    assert abs(d.equilibrium.rate_radps[2]) <= vehicle.gyro_limit_radps + 1e-9
+    # a hover in range is a descent of a = 0
+    assert solve_descent((0.6, 1.0, 0.1, 1.0), vehicle).acceleration_mps2 == 0.0
+    # two adjacent rotors lost: their pair's torque cannot be balanced at any thrust
+    assert solve_descent((0.0, 1.0, 0.0, 1.0), vehicle) is None

@@ -2,12 +2,14 @@
 
 Modules: :mod:`.solver` (the optimal dynamic equilibrium of one fault pattern and its Fig. 3
 class), :mod:`.table` (the online reference table precomputed over the fault space and its
-compiled query), :mod:`.batch` (many patterns on a process pool), :mod:`.maps` (fault-pattern
+compiled query), :mod:`.descent` (the gentlest constant descent where no hover exists),
+:mod:`.batch` (many patterns on a process pool), :mod:`.maps` (fault-pattern
 grids, CSV files and plots of the feasibility maps), :mod:`.kernels` (the C kernels
 ``search.c`` and ``query.c`` and the array layouts they share with Python).
 """
 
 from .batch import solve_patterns
+from .descent import Descent, solve_descent
 from .maps import (
     CLASS_COLOURS,
     PAIRS,
@@ -44,6 +46,8 @@ __all__ = [
     "Equilibrium",
     "EquilibriumSolver",
     "solve_equilibrium",
+    "Descent",
+    "solve_descent",
     "classify",
     "rate_from_attitude",
     "tilt_from_attitude",
