@@ -139,7 +139,7 @@ class AutopilotCore:
         self.thrust_model = ThrustModel(self.vehicle.thrust_max_n, self.vehicle.thrust_model_factor)
         self.plant = Plant(
             self.vehicle, rate_hz=scenario.plant.rate_hz,
-            motor_time_constant_s=self.vehicle.motor_time_constant_s, faults=scenario.faults,
+            motor_time_constant_s=self.vehicle.motor_time_constant_s, faults=scenario.faults, ground_z_m=scenario.ground_z_m,
         )
         self.plant.reset(0.0, scenario.initial_state)
         self.sensors = SensorModel(scenario.sensors, seed=scenario.seed, gyro_range_radps=scenario.plant_vehicle.gyro_limit_radps)
@@ -423,6 +423,7 @@ class AutopilotSummary:
     final_effectiveness: list
     command_round_trip_median_ms: float | None
     command_round_trip_p99_ms: float | None
+    touchdown: dict | None = None  # the plant's first ground contact (scenario ground_z_m)
 
     def table(self) -> str:
         rows = [(k, v) for k, v in asdict(self).items()]
@@ -646,6 +647,7 @@ class MockAutopilot:
             final_effectiveness=[float(v) for v in core.plant.effectiveness],
             command_round_trip_median_ms=float(np.median(rt)) if rt.size else None,
             command_round_trip_p99_ms=float(np.percentile(rt, 99)) if rt.size else None,
+            touchdown=core.plant.touchdown,
         )
 
 

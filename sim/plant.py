@@ -57,9 +57,12 @@ class Plant:
         rate_hz: integration rate (>= 1 kHz recommended).
         motor_time_constant_s: first-order motor lag; 0 means thrust follows the command at once.
         faults: schedule of :class:`Fault`.
+        ground_z_m: height (m, inertial z up) of a ground plane, None for none. At the first
+            contact :attr:`touchdown` records the impact and the vehicle stays where it hit.
     """
 
-    def __init__(self, vehicle: Vehicle, rate_hz: float = 1000.0, motor_time_constant_s: float = 0.0, faults=()):
+    def __init__(self, vehicle: Vehicle, rate_hz: float = 1000.0, motor_time_constant_s: float = 0.0, faults=(),
+                 ground_z_m: float | None = None):
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         if motor_time_constant_s < 0:
@@ -68,6 +71,7 @@ class Plant:
         self.rate_hz = float(rate_hz)
         self.motor_time_constant_s = float(motor_time_constant_s)
         self.faults = tuple(sorted(faults, key=lambda f: f.time_s))
+        self.ground_z_m = None if ground_z_m is None else float(ground_z_m)
         self._steppers = {}  # n sub-steps -> compiled n chained RK4 steps, built on first step
         self.reset(0.0, model.hover_state())
 
@@ -82,6 +86,7 @@ class Plant:
         self._t = float(t0)
         self._thrust = np.full(4, self.vehicle.hover_thrust_n)
         self._last_thrust = self._thrust.copy()
+        self.touchdown: dict | None = None  # time_s, vertical/horizontal speed (m/s), tilt (rad) at contact
 
     @property
     def state(self) -> np.ndarray:
@@ -123,6 +128,10 @@ class Plant:
         if cmd.shape != (4,) or not np.all(np.isfinite(cmd)):
             raise ValueError(f"thrust command must be 4 finite numbers (N), got {cmd}")
         cmd = np.clip(cmd, self.vehicle.thrust_min_n, self.vehicle.thrust_max_n)
+        if self.touchdown is not None:  # on the ground: it stays there
+            self._t += duration_s
+            return self.state
+        x_before, t_before = self._x.copy(), self._t
         n = max(1, int(round(duration_s * self.rate_hz)))
         dt = duration_s / n
         t_end = self._t + duration_s
@@ -140,7 +149,25 @@ class Plant:
                 self._t += dt
             self._t = t_end
         self._last_thrust = self._thrust.copy()
+        if self.ground_z_m is not None and self._x[2] <= self.ground_z_m:
+            self._touch_down(x_before, t_before)
         return self.state
+
+    def _touch_down(self, x_before, t_before) -> None:
+        """Record the contact, interpolated inside the last step, and leave the vehicle on the ground."""
+        z0, z1 = x_before[2], self._x[2]
+        w = (z0 - self.ground_z_m) / (z0 - z1) if z0 > z1 else 1.0
+        v = x_before[model.VELOCITY] + w * (self._x[model.VELOCITY] - x_before[model.VELOCITY])
+        q = self._x[model.QUATERNION]
+        self.touchdown = {
+            "time_s": float(t_before + w * (self._t - t_before)),
+            "vertical_speed_mps": float(-v[2]),
+            "horizontal_speed_mps": float(np.hypot(v[0], v[1])),
+            "tilt_rad": float(np.arccos(np.clip(1.0 - 2.0 * model.tilt_measure(q), -1.0, 1.0))),
+        }
+        self._x[2] = self.ground_z_m
+        self._x[model.VELOCITY] = 0.0
+        self._x[model.RATE] = 0.0
 
     def _integrate(self, x, u, m, dt, n):
         if not self._steppers:

@@ -59,6 +59,7 @@ class Run:
     solve_time_s: np.ndarray
     fault_events: tuple
     diverged: bool
+    touchdown: dict | None = None  # the plant's record of the first ground contact (scenario ground_z_m)
 
     def save_npz(self, path) -> None:
         """Write the arrays to ``path`` as :data:`companion.records.RUN_TIMESERIES` (npz, no pickle)."""
@@ -69,7 +70,8 @@ def run_scenario(scenario: Scenario, controller, progress=None, wall_clock_budge
     """Fly ``scenario`` with ``controller`` (a :class:`companion.ftc.FaultTolerantController`).
 
     ``progress``: optional callable(fraction) for long runs. A run stops early, with
-    ``diverged`` set, at the first cycle :func:`sim.divergence.diverged` (a 10 m box, a 90 degree tilt).
+    ``diverged`` set, at the first cycle :func:`sim.divergence.diverged` (a 10 m box, a 90 degree tilt);
+    over a ground (``scenario.ground_z_m``) it goes on to the touchdown (``Run.touchdown``).
     The flight is seeded and reproducible: the controller's wall-clock cycle budget is off
     (the load of the machine must not change it) unless ``wall_clock_budget``; SITL and the
     companion on a vehicle run with it.
@@ -87,7 +89,7 @@ def _fly(scenario: Scenario, controller, progress) -> Run:
     schedule = TelemetrySchedule.for_scenario(scenario)
     end_us = round(scenario.duration_s * 1e6)
     flying = scenario.plant_vehicle
-    plant = Plant(flying, scenario.plant.rate_hz, flying.motor_time_constant_s, scenario.faults)
+    plant = Plant(flying, scenario.plant.rate_hz, flying.motor_time_constant_s, scenario.faults, scenario.ground_z_m)
     plant.reset(0.0, scenario.initial_state)
     sensors = SensorModel(scenario.sensors, scenario.seed, gyro_range_radps=flying.gyro_limit_radps)
     target = scenario.initial_state[model.POSITION].copy()
@@ -100,6 +102,9 @@ def _fly(scenario: Scenario, controller, progress) -> Run:
     while (t_us := schedule.next_us()) is not None and t_us <= end_us:
         if t_us > now_us:
             plant.step(command, (t_us - now_us) / 1e6)
+            if plant.touchdown is not None:
+                log.info("t=%.3f s: touchdown at %.2f m/s", plant.touchdown["time_s"], plant.touchdown["vertical_speed_mps"])
+                break
             now_us = t_us
         due = schedule.pop_due(t_us)
         t, x = t_us / 1e6, plant.state
@@ -121,10 +126,11 @@ def _fly(scenario: Scenario, controller, progress) -> Run:
             ("cls", r.class_letter), ("res", r.residual), ("cpu", r.solve_time_s),
         ):
             rec[key].append(value)
-        if diverged(x, target):
+        if not has_diverged and diverged(x, target):
             has_diverged = True
             log.warning("t=%.3f s: vehicle diverged (left the 10 m box or tilted past 90 deg)", t)
-            break
+            if scenario.ground_z_m is None:
+                break  # with a ground the flight goes on to its touchdown
         if progress is not None and len(rec["t"]) % 200 == 0:
             progress(t_us / end_us)
     return Run(
@@ -144,4 +150,5 @@ def _fly(scenario: Scenario, controller, progress) -> Run:
         solve_time_s=np.array(rec["cpu"]),
         fault_events=tuple(controller.diagnosis.events),
         diverged=has_diverged,
+        touchdown=plant.touchdown,
     )

@@ -105,8 +105,11 @@ class _ScenarioFile:
     faults: tuple[Fault, ...] = ()
     sensors: SensorNoise = field(default_factory=lambda: SensorNoise(enabled=False))
     telemetry: TelemetrySettings = field(default_factory=TelemetrySettings)
+    ground_z_m: float | None = None  # a ground plane at this height (inertial z up, m); None: none
 
     def _check(self, err):
+        if self.ground_z_m is not None and not self.ground_z_m < self.initial.position_m[2]:
+            raise err("ground_z_m", f"must be below the initial position ({self.initial.position_m[2]} m), got {self.ground_z_m}")
         if not self.duration_s > 0:
             raise err("duration_s", f"must be > 0, got {self.duration_s}")
         if not self.control_period_s > 0:
@@ -132,6 +135,7 @@ class Scenario:
     faults: tuple[Fault, ...]
     sensors: SensorNoise
     telemetry: TelemetrySettings
+    ground_z_m: float | None  # ground plane height (m, inertial z up); None: no ground
     path: Path
     vehicle_path: Path | None  # None: the packaged Clover 4.2
 
@@ -195,6 +199,7 @@ def load_scenario(path_or_name) -> Scenario:
         faults=spec.faults,
         sensors=sensors,
         telemetry=spec.telemetry,
+        ground_z_m=spec.ground_z_m,
         path=path,
         vehicle_path=vehicle_path,
     )

@@ -19,6 +19,7 @@ Nothing but MAVLink (or the DDS samples) crosses between the two processes durin
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -154,9 +155,10 @@ def fly_sitl(scenario_name: str, out: Path, variant: str = "proposed", port: int
             f"SITL flight failed (autopilot exit {autopilot_rc}, companion exit {companion.returncode}); "
             f"see {files['autopilot.log']} and {files['companion.log']}"
         )
-    run = _merge(scenario, variant, files["truth.npz"], files["companion_cycles.npz"])
-    metrics = run_metrics(run)
     autopilot_summary = json.loads(files["autopilot.json"].read_text())
+    run = dataclasses.replace(_merge(scenario, variant, files["truth.npz"], files["companion_cycles.npz"]),
+                              touchdown=autopilot_summary.get("touchdown"))
+    metrics = run_metrics(run)
     metrics["sitl"] = {
         "wall_time_s": wall,
         "realtime_factor": scenario.duration_s / autopilot_summary["wall_time_s"],

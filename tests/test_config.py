@@ -175,3 +175,13 @@ def test_the_2000dps_clover_differs_from_the_paper_s_only_in_its_gyro_range():
     wide = load_vehicle(default_path("vehicle").parent / "clover42_2000dps.yaml")
     assert wide.gyro_limit_radps == pytest.approx(34.9)
     assert dataclasses.replace(wide, name=paper.name, gyro_limit_radps=paper.gyro_limit_radps) == paper
+
+
+def test_a_ground_must_be_below_the_start(tmp_path):
+    text = (packaged_scenarios()["fig4"]).read_text()
+    path = tmp_path / "ground.yaml"
+    path.write_text(text + "ground_z_m: 2.0\n")
+    with pytest.raises(ConfigError, match="ground.yaml: key 'ground_z_m': must be below the initial position"):
+        load_scenario(path)
+    path.write_text(text + "ground_z_m: 0.0\n")
+    assert load_scenario(path).ground_z_m == 0.0

@@ -96,3 +96,20 @@ def test_the_imu_saturates_at_its_ranges_and_counts_it():
     sensors.imu(0.0, model.hover_state(), np.array([0.0, 0.0, 9.81]))
     assert sensors.saturated_samples == 1
     assert SensorModel(SensorNoise()).gyro_range_radps == math.inf  # unbounded unless given
+
+
+def test_a_ground_records_the_touchdown_of_a_free_fall_and_keeps_the_vehicle_there():
+    import math
+
+    vehicle = load_vehicle()
+    plant = Plant(vehicle, faults=tuple(Fault(0.0, i, 0.0) for i in (1, 2, 3, 4)), ground_z_m=0.0)  # no thrust at all
+    plant.reset(0.0, model.hover_state((0.0, 0.0, 2.0)))
+    while plant.touchdown is None and plant.time_s < 2.0:
+        plant.step(np.full(4, vehicle.thrust_min_n), 0.005)
+    g = vehicle.gravity_mps2
+    td = plant.touchdown
+    assert td["time_s"] == pytest.approx(math.sqrt(2 * 2.0 / g), abs=1e-3)
+    assert td["vertical_speed_mps"] == pytest.approx(math.sqrt(2 * g * 2.0), rel=1e-3)
+    assert td["horizontal_speed_mps"] == pytest.approx(0.0, abs=1e-9) and td["tilt_rad"] == pytest.approx(0.0, abs=1e-6)
+    x = plant.step(np.full(4, vehicle.thrust_max_n), 0.5)
+    assert x[2] == 0.0 and np.all(x[model.VELOCITY] == 0.0)
