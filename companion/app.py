@@ -31,6 +31,27 @@ time stamps of the last second; below ``min_imu_rate_hz`` it refuses to engage, 
 streaming the hover thrust, and says (at most once per second) why and how to raise the
 rate. Once engaged it keeps flying whatever the rate does.
 
+Link loss, autopilot to companion: every cycle is answered from the newest telemetry. When
+no HIGHRES_IMU has arrived for ``PREDICTION_START_PERIODS`` control periods, the companion
+predicts the state with the model (:mod:`companion.model`, the last command, the controller's
+m_hat and mass) and keeps commanding, one predicted cycle per period; once the newest
+telemetry is older than ``telemetry_timeout_s`` (0.1 s) it stops commanding altogether, so
+PX4's own offboard-loss failsafe takes over (COM_OF_LOSS_T, then COM_OBL_RC_ACT), and says
+so. When telemetry returns it re-engages (armed + offboard still) with a fresh reference
+and the diagnosis kept. Companion to autopilot: it cannot be seen from here; the autopilot's
+failsafe acts and the companion disengages on the HEARTBEAT that reports it. At start-up
+the companion reads COM_OF_LOSS_T and COM_OBL_RC_ACT (PARAM_REQUEST_READ) and warns when
+they are unsafe for direct motor control (action not Land or Hold, or timeout above 1 s).
+
+Solver health: a controller with an ``nmpc`` (:class:`companion.ftc.FaultTolerantController`)
+is watched after every cycle: each NMPC fallback episode (cycles on the last accepted plan
+instead of a solution) is counted, shown in the status line and sent as a STATUSTEXT of
+severity WARNING (so it is in the .tlog and reaches the ground station through PX4); so are
+cycles the budget cut short.
+
+Signing: with ``signing_key_path`` every frame is signed and only signed frames are heard
+(HEARTBEAT and RADIO_STATUS excepted, which change nothing): :mod:`firmware_bridge.link`.
+
 Plug a controller in through :class:`Controller` (``engage``, ``update``, ``status``).
 ``status()`` keys shown when present: ``solver_time_us``, ``residual_norm`` (the NMPC
 optimality residual ||F||), ``effectiveness`` (m_hat, 4), ``equilibrium`` (the class of
@@ -41,9 +62,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import logging
 import math
 import signal
+import struct
 import sys
 import threading
 import time
@@ -54,15 +77,17 @@ from pathlib import Path
 from typing import Protocol, TextIO, runtime_checkable
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_bridge import contract, telemetry
 from firmware_bridge.contract import DEFAULT_COMPANION_URL
-from firmware_bridge.link import MavlinkLink
+from firmware_bridge.link import SIGNING_REJECTION_KINDS, MavlinkLink, load_signing_key
 from firmware_bridge.motors import MotorCommandError, ThrustModel, actuator_message
 from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample
 from firmware_bridge.scheduling import set_realtime_priority
 from firmware_bridge.validation import TelemetryLimits, TelemetryValidator
 
+from . import model
 from .config import Vehicle, load_controller, load_vehicle
 from .rotations import normalized, quaternion_multiply, rotation_matrix
 
@@ -78,6 +103,7 @@ __all__ = [
     "tlog_path",
     "telemetry_limits",
     "run_from_args",
+    "failsafe_problems",
 ]
 
 log = logging.getLogger(__name__)
@@ -86,6 +112,14 @@ DEFAULT_CONTROLLER_FACTORY = "companion.app:fault_tolerant_controller"
 DEFAULT_LOG_DIR = Path("logs")
 DEFAULT_MIN_IMU_RATE_HZ = 50.0  # PX4's default HIGHRES_IMU rate on an Onboard link
 IMU_RATE_WINDOW_S = 1.0  # the HIGHRES_IMU rate is measured over the sample time stamps of this last span
+DEFAULT_TELEMETRY_TIMEOUT_S = 0.1  # newest telemetry older than this (wall time): stop commanding
+PREDICTION_START_PERIODS = 3.0  # no HIGHRES_IMU for this many control periods: predicted cycles
+PARAM_RETRY_S = 1.0
+PARAM_ATTEMPTS = 5
+FAILSAFE_PARAMS = ("COM_OF_LOSS_T", "COM_OBL_RC_ACT")
+SAFE_LOSS_ACTIONS = {4: "Land", 5: "Hold"}  # PX4 COM_OBL_RC_ACT values safe when the companion drives the motors
+MAX_SAFE_LOSS_TIMEOUT_S = 1.0
+HISTORY_SIZE = 200_000  # latencies and IMU intervals kept (about 17 minutes at 200 Hz)
 
 
 @runtime_checkable
@@ -93,7 +127,10 @@ class Controller(Protocol):
     """What the companion needs from a controller (paper frames, SI units)."""
 
     def engage(self, position_m: np.ndarray) -> None:
-        """Start controlling; hover at ``position_m`` (inertial, z up, m)."""
+        """Start controlling; hover at ``position_m`` (inertial, z up, m).
+
+        A controller whose ``engage`` also takes ``keep_diagnosis`` is re-engaged after a
+        telemetry loss with ``keep_diagnosis=True``: what it has learnt about the rotors stays."""
 
     def update(self, imu: ImuSample, attitude: AttitudeSample, position: PositionSample) -> np.ndarray:
         """One control cycle; returns the four motor thrusts (N, PX4 motor order)."""
@@ -124,10 +161,15 @@ class AppSettings:
     autopilot_system: int = contract.AUTOPILOT_SYSTEM_ID  # the only MAVLink source heard
     autopilot_component: int = contract.AUTOPILOT_COMPONENT_ID
     telemetry_limits: TelemetryLimits = field(default_factory=TelemetryLimits)
+    telemetry_timeout_s: float = DEFAULT_TELEMETRY_TIMEOUT_S  # stop commanding when the newest HIGHRES_IMU is older (wall s)
+    signing_key_path: Path | None = None  # MAVLink 2 signing key file (32 bytes); None: unsigned
+    read_failsafe_params: bool = True  # read COM_OF_LOSS_T and COM_OBL_RC_ACT at start-up and warn when unsafe
 
     def __post_init__(self):
         if not self.min_imu_rate_hz >= 0.0:
             raise ValueError(f"AppSettings.min_imu_rate_hz must be >= 0 Hz, got {self.min_imu_rate_hz}")
+        if not (math.isfinite(self.telemetry_timeout_s) and self.telemetry_timeout_s > 0.0):
+            raise ValueError(f"AppSettings.telemetry_timeout_s must be finite and > 0 s, got {self.telemetry_timeout_s}")
 
 
 @dataclass
@@ -148,6 +190,15 @@ class AppSummary:
     imu_interval_median_ms: float | None = None
     imu_rate_hz: float | None = None  # the last measured HIGHRES_IMU rate (over IMU_RATE_WINDOW_S)
     engage_refusals: int = 0  # cycles on which engagement was wanted but the HIGHRES_IMU rate was below the minimum
+    predicted_cycles: int = 0  # cycles run on the model's prediction during a telemetry gap
+    telemetry_losses: int = 0  # times the telemetry was older than telemetry_timeout_s and commanding stopped
+    telemetry_lost_s: float = 0.0  # wall time without telemetry in those losses, s
+    imu_held_after_prediction: int = 0  # returning HIGHRES_IMU samples not newer than the last prediction, answered with the last command
+    nmpc_fallback_episodes: int = 0  # runs of NMPC updates on the last accepted plan instead of a solution
+    nmpc_fallback_cycles: int = 0
+    nmpc_budget_cycles: int = 0  # NMPC updates the cycle budget cut short
+    autopilot_params: dict[str, float] = field(default_factory=dict)  # COM_OF_LOSS_T, COM_OBL_RC_ACT as read
+    failsafe_warnings: int = 0  # unsafe or unreadable offboard-loss failsafe parameters
     wall_time_s: float = 0.0
 
     def table(self) -> str:
@@ -164,6 +215,63 @@ def _summary_value(v) -> str:
     return str(v)
 
 
+class _History:
+    """The last ``size`` floats, preallocated and touched at once: a long flight's memory does not grow.
+
+    ``count`` is the number ever appended; :meth:`since` the values appended after a count."""
+
+    def __init__(self, size: int = HISTORY_SIZE):
+        self._buf = np.full(size, np.nan)
+        self.count = 0
+
+    def append(self, value: float) -> None:
+        self._buf[self.count % self._buf.size] = value
+        self.count += 1
+
+    def __len__(self) -> int:
+        return min(self.count, self._buf.size)
+
+    def since(self, count: int) -> np.ndarray:
+        """The values appended after the ``count``-th, oldest first (at most ``size``)."""
+        n = min(self.count - max(count, 0), self._buf.size)
+        if n <= 0:
+            return np.empty(0)
+        idx = np.arange(self.count - n, self.count) % self._buf.size
+        return self._buf[idx]
+
+    def values(self) -> np.ndarray:
+        return self.since(0)
+
+    def recent(self, n: int) -> np.ndarray:
+        return self.since(self.count - n)
+
+    def __array__(self, dtype=None, copy=None):
+        v = self.values()
+        return v if dtype is None else v.astype(dtype)
+
+
+def _accepts_keyword(func, name: str) -> bool:
+    try:
+        return name in inspect.signature(func).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def failsafe_problems(params: Mapping[str, float]) -> list[str]:
+    """What is unsafe for direct motor control in PX4's offboard-loss failsafe ``params``
+    (COM_OF_LOSS_T in s, COM_OBL_RC_ACT as PX4 numbers it); empty when both are safe."""
+    problems = []
+    timeout = params.get("COM_OF_LOSS_T")
+    if timeout is not None and not timeout <= MAX_SAFE_LOSS_TIMEOUT_S:
+        problems.append(f"COM_OF_LOSS_T = {timeout:g} s: the motors hold the last command that long "
+                        f"after the companion stops; set at most {MAX_SAFE_LOSS_TIMEOUT_S:g} s (0.5 s recommended)")
+    action = params.get("COM_OBL_RC_ACT")
+    if action is not None and int(action) not in SAFE_LOSS_ACTIONS:
+        problems.append(f"COM_OBL_RC_ACT = {int(action)}: after offboard loss PX4 must Land (4) or Hold (5) by itself; "
+                        "Position/Altitude/Manual hand an unattended vehicle to the RC sticks, Return flies away")
+    return problems
+
+
 class CompanionApp:
     """The companion loop (single-threaded). Construct, then :meth:`run`; :meth:`stop` from a signal."""
 
@@ -172,13 +280,14 @@ class CompanionApp:
         self.controller = controller
         self.out = out if out is not None else sys.stdout
         self.thrust_model = ThrustModel(settings.vehicle.thrust_max_n, settings.vehicle.thrust_model_factor)
-        self.link = MavlinkLink(settings.connect_url, tlog_path=settings.tlog_path,
+        key = load_signing_key(settings.signing_key_path) if settings.signing_key_path is not None else None
+        self.link = MavlinkLink(settings.connect_url, tlog_path=settings.tlog_path, signing_key=key,
                                 peer_system=settings.autopilot_system, peer_component=settings.autopilot_component)
         self.validator = TelemetryValidator(settings.telemetry_limits)
         self.rejected: Counter[str] = Counter()  # what this loop refused after decoding (the link counts its own)
         self.engaged = False
-        self.latencies_s: deque[float] = deque(maxlen=200_000)  # engaged cycles: HIGHRES_IMU received -> command sent
-        self.imu_intervals_s: deque[float] = deque(maxlen=200_000)
+        self.latencies_s = _History()  # engaged cycles: HIGHRES_IMU received -> command sent, s
+        self.imu_intervals_s = _History()
         self.summary = AppSummary()
         self._stop = False
         self._attitude: AttitudeSample | None = None
@@ -191,6 +300,17 @@ class CompanionApp:
         self._heard_peer = False
         self._imu_stamps_s: deque[float] = deque()  # HIGHRES_IMU time stamps of the last IMU_RATE_WINDOW_S
         self._refusal_printed_at: float | None = None
+        self._last_imu_wall_s: float | None = None  # monotonic time of the last HIGHRES_IMU cycle
+        self._last_imu: ImuSample | None = None
+        self._predicted_state: np.ndarray | None = None  # the model's state (13) at _predicted_time_s during a gap
+        self._predicted_time_s: float | None = None
+        self._lost_since_s: float | None = None  # monotonic time the telemetry was declared lost
+        self._keep_diagnosis = _accepts_keyword(controller.engage, "keep_diagnosis")
+        self._reengage_keeping_diagnosis = False
+        self._fallback_run = 0
+        self._budget_seen = 0
+        self._params_asked: dict[str, tuple[int, float]] = {}  # name -> (attempts, monotonic time of the last)
+        self._params_checked = not settings.read_failsafe_params
 
     def stop(self, *_args) -> None:
         """Ask the loop to finish after the current message (signal-handler safe)."""
@@ -219,7 +339,9 @@ class CompanionApp:
                 if self.settings.status_period_s > 0 and now >= next_status:
                     self._print_status()
                     next_status = now + self.settings.status_period_s
-                self._drain(self.link.recv(0.1))
+                self._service_params(now)
+                self._watch_telemetry(now)
+                self._drain(self.link.recv(self._receive_timeout_s(now)))
         finally:
             self.link.close()
             for s, h in handlers.items():
@@ -255,6 +377,9 @@ class CompanionApp:
             self._heard_peer = self._heard_peer or self.link.peer.heartbeats > 0
             self._update_engagement()
             return
+        if mtype == "PARAM_VALUE":
+            self._on_param_value(msg)
+            return
         if mtype not in contract.TELEMETRY_MESSAGES:
             return
         try:
@@ -269,6 +394,171 @@ class CompanionApp:
             self._position = sample
         else:
             self._cycle(sample, msg.time_usec, received)
+
+    # ------------------------------------------------------------------ link loss
+    def _receive_timeout_s(self, now: float) -> float:
+        """How long the next receive may wait: until the next predicted cycle or the loss limit while engaged."""
+        if not self.engaged or self._last_imu_wall_s is None:
+            return 0.1
+        period = self.settings.control_period_s
+        if self._predicted_time_s is None:
+            due = self._last_imu_wall_s + PREDICTION_START_PERIODS * period
+        else:
+            due = self._last_imu_wall_s + (self._predicted_time_s - self._last_imu.time_s) + period
+        due = min(due, self._last_imu_wall_s + self.settings.telemetry_timeout_s)
+        return min(0.1, max(0.0, due - now))
+
+    def _watch_telemetry(self, now: float) -> None:
+        """While engaged: predicted cycles over a short HIGHRES_IMU gap; past the limit, stop commanding."""
+        if not self.engaged or self._last_imu_wall_s is None:
+            return
+        age = now - self._last_imu_wall_s
+        if age > self.settings.telemetry_timeout_s:
+            self._telemetry_lost(age)
+            return
+        period = self.settings.control_period_s
+        if age < PREDICTION_START_PERIODS * period:
+            return
+        # one predicted cycle per period of wall time since the last sample, on the autopilot's time line
+        elapsed_periods = math.floor(age / period + 1e-9)
+        while not self._stop:
+            done = 0 if self._predicted_time_s is None else round((self._predicted_time_s - self._last_imu.time_s) / period)
+            if done >= elapsed_periods:
+                break
+            self._predicted_cycle(period)
+
+    def _telemetry_lost(self, age_s: float) -> None:
+        self.engaged = False
+        self._lost_since_s = time.monotonic() - age_s
+        self._reengage_keeping_diagnosis = self._keep_diagnosis
+        self.summary.telemetry_losses += 1
+        message = (f"telemetry lost: no HIGHRES_IMU for {age_s:.3f} s (limit {self.settings.telemetry_timeout_s:g} s); "
+                   f"stopped commanding after {self.summary.predicted_cycles} predicted cycles so far: "
+                   "the autopilot's offboard-loss failsafe (COM_OF_LOSS_T, COM_OBL_RC_ACT) takes over")
+        log.warning("%s", message)
+        print(message, file=self.out, flush=True)
+        self._status_text(mavlink.MAV_SEVERITY_WARNING, f"FTC telemetry lost {age_s:.2f}s: commands stopped")
+
+    def _telemetry_returned(self) -> None:
+        gap = time.monotonic() - self._lost_since_s
+        self.summary.telemetry_lost_s += gap
+        self._lost_since_s = None
+        message = f"telemetry back after {gap:.3f} s: re-engaging with a fresh reference when armed + offboard"
+        log.info("%s", message)
+        print(message, file=self.out, flush=True)
+        self._status_text(mavlink.MAV_SEVERITY_NOTICE, f"FTC telemetry back after {gap:.2f}s")
+
+    def _predicted_cycle(self, period_s: float) -> None:
+        """One cycle on the model's prediction, one period past the last (measured or predicted) state.
+
+        The model is eq. (10) (:mod:`companion.model`) driven by the last command, with the
+        controller's m_hat and mass when its status gives them (a prediction that agrees with
+        the diagnosis' own model, so the diagnosis learns nothing false from it)."""
+        vehicle = self.settings.vehicle
+        if self._predicted_state is None:
+            attitude, position = propagated(self._attitude, self._position, self._last_imu, vehicle.gravity_mps2)
+            x = np.concatenate([position.position_m, position.velocity_mps, self._last_imu.rate_radps, attitude.quaternion])
+            t = self._last_imu.time_s
+        else:
+            x, t = self._predicted_state, self._predicted_time_s
+        status = self.controller.status() if hasattr(self.controller, "status") else {}
+        m_hat = np.asarray(status.get("effectiveness", np.ones(4)), dtype=float)
+        mass_kg = float(status.get("mass_kg", vehicle.mass_kg))
+        thrust = self.thrust_model.thrust_n(self._last_command)
+        x = _rk4(x, thrust, m_hat, period_s, vehicle, mass_kg)
+        x[model.QUATERNION] = normalized(x[model.QUATERNION])
+        t += period_s
+        self._predicted_state, self._predicted_time_s = x, t
+        force = np.asarray(model.specific_force_body(thrust, m_hat, vehicle), dtype=float) * (vehicle.mass_kg / mass_kg)
+        imu = ImuSample(t, force, x[model.RATE].copy())
+        attitude = AttitudeSample(t, x[model.QUATERNION].copy(), x[model.RATE].copy())
+        position = PositionSample(t, x[model.POSITION].copy(), x[model.VELOCITY].copy())
+        command = self._controller_command(imu, attitude, position)
+        self.link.send(actuator_message(command, int(round(t * 1e6))))
+        self._last_command = command
+        self.summary.predicted_cycles += 1
+        self.summary.cycles += 1
+        self._window_cycles += 1
+        self._check_solver_health(t)
+
+    # ------------------------------------------------------------------ autopilot parameters
+    def _service_params(self, now: float) -> None:
+        """Ask for COM_OF_LOSS_T and COM_OBL_RC_ACT once the autopilot is heard; retry, then judge."""
+        if self._params_checked or self.link.peer.heartbeats == 0:
+            return
+        params = self.summary.autopilot_params
+        missing = [n for n in FAILSAFE_PARAMS if n not in params]
+        if not missing:
+            self._judge_failsafe()
+            return
+        for name in missing:
+            attempts, last = self._params_asked.get(name, (0, -1e9))
+            if now - last < PARAM_RETRY_S:
+                continue
+            if attempts >= PARAM_ATTEMPTS:
+                self._judge_failsafe()
+                return
+            self._params_asked[name] = (attempts + 1, now)
+            self.link.send(mavlink.MAVLink_param_request_read_message(
+                self.settings.autopilot_system, self.settings.autopilot_component, name.encode(), -1))
+
+    def _on_param_value(self, msg) -> None:
+        name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
+        name = name.rstrip("\x00")
+        if name not in FAILSAFE_PARAMS:
+            return
+        value = float(msg.param_value)
+        if msg.param_type in (mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_UINT32, mavlink.MAV_PARAM_TYPE_INT8,
+                              mavlink.MAV_PARAM_TYPE_UINT8, mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_UINT16):
+            # PX4 encodes integer parameters bytewise in the float field (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+            value = float(struct.unpack("<i", struct.pack("<f", msg.param_value))[0])
+        self.summary.autopilot_params[name] = value
+
+    def _judge_failsafe(self) -> None:
+        self._params_checked = True
+        params = self.summary.autopilot_params
+        problems = failsafe_problems(params)
+        unread = [n for n in FAILSAFE_PARAMS if n not in params]
+        if unread:
+            problems.append(f"could not read {', '.join(unread)} from the autopilot (PARAM_REQUEST_READ unanswered): "
+                            "check its offboard-loss failsafe by hand")
+        if not problems:
+            log.info("offboard-loss failsafe: COM_OF_LOSS_T = %g s, COM_OBL_RC_ACT = %d (%s)", params["COM_OF_LOSS_T"],
+                     int(params["COM_OBL_RC_ACT"]), SAFE_LOSS_ACTIONS[int(params["COM_OBL_RC_ACT"])])
+            return
+        for problem in problems:
+            self.summary.failsafe_warnings += 1
+            message = f"WARNING unsafe for direct motor control: {problem}"
+            log.warning("%s", message)
+            print(message, file=self.out, flush=True)
+
+    def _status_text(self, severity: int, text: str) -> None:
+        """A STATUSTEXT to the autopilot (recorded in the .tlog; PX4 forwards it to the ground station)."""
+        self.link.send(mavlink.MAVLink_statustext_message(severity, text.encode("ascii", "replace")[:50]))
+
+    # ------------------------------------------------------------------ solver health
+    def _check_solver_health(self, time_s: float) -> None:
+        """Count NMPC fallback episodes and budget-cut updates of a controller that has an ``nmpc``."""
+        nmpc = getattr(self.controller, "nmpc", None)
+        info = getattr(nmpc, "last", None)
+        if info is None:
+            return
+        budget = int(getattr(nmpc, "budget_count", 0))
+        if budget > self._budget_seen:
+            self.summary.nmpc_budget_cycles += budget - self._budget_seen
+            self._budget_seen = budget
+        if getattr(info, "fallback", False):
+            self.summary.nmpc_fallback_cycles += 1
+            self._fallback_run += 1
+            if self._fallback_run == 1:
+                self.summary.nmpc_fallback_episodes += 1
+                n = self.summary.nmpc_fallback_episodes
+                log.warning("NMPC fallback episode %d at t=%.3f s: flying the last accepted plan", n, time_s)
+                self._status_text(mavlink.MAV_SEVERITY_WARNING, f"FTC NMPC fallback #{n} t={time_s:.2f}s")
+        elif self._fallback_run:
+            log.warning("NMPC solution accepted again at t=%.3f s after %d fallback cycles", time_s, self._fallback_run)
+            self._status_text(mavlink.MAV_SEVERITY_WARNING, f"FTC NMPC ok after {self._fallback_run} fallback cycles")
+            self._fallback_run = 0
 
     def _note_imu_stamp(self, time_s: float) -> None:
         stamps = self._imu_stamps_s
@@ -327,11 +617,15 @@ class CompanionApp:
             self.summary.imu_rejected_held += 1
 
     def rejections(self) -> dict[str, int]:
-        """Refusals so far by kind (:data:`firmware_bridge.telemetry.REJECTION_KINDS`), the link's included."""
+        """Refusals so far by kind (:data:`firmware_bridge.telemetry.REJECTION_KINDS`, with signing also
+        :data:`firmware_bridge.link.SIGNING_REJECTION_KINDS`), the link's included."""
         counts = Counter(self.rejected)
         counts["wrong_source"] += self.link.stats.wrong_source
         counts["bad_frame"] += self.link.stats.bad_frame
-        return {kind: counts[kind] for kind in telemetry.REJECTION_KINDS}
+        out = {kind: counts[kind] for kind in telemetry.REJECTION_KINDS}
+        if getattr(self.link, "signing", None) is not None:
+            out.update({kind: getattr(self.link.stats, kind) for kind in SIGNING_REJECTION_KINDS})
+        return out
 
     def _update_engagement(self) -> None:
         peer = self.link.peer
@@ -345,18 +639,33 @@ class CompanionApp:
         if self._last_imu_time_s is not None:
             self.imu_intervals_s.append(imu.time_s - self._last_imu_time_s)
         self._last_imu_time_s = imu.time_s
+        if self._lost_since_s is not None:
+            self._telemetry_returned()
         if self._attitude is None or self._position is None:
             return  # no complete telemetry yet: nothing to stream
+        predicted_until = self._predicted_time_s
+        self._last_imu_wall_s, self._last_imu = time.monotonic(), imu
+        self._predicted_state = self._predicted_time_s = None
+        if self.engaged and predicted_until is not None and imu.time_s <= predicted_until + 1e-9:
+            # the controller has already been driven past this sample by the prediction
+            self.summary.imu_held_after_prediction += 1
+            self.link.send(actuator_message(self._last_command, time_usec))
+            return
         peer = self.link.peer
         wanted = self.settings.engage_immediately or (peer.armed and peer.offboard)
         if not self.engaged and wanted and self._rate_allows_engaging():
-            self.controller.engage(np.array(self._position.position_m))
+            if self._reengage_keeping_diagnosis:
+                self.controller.engage(np.array(self._position.position_m), keep_diagnosis=True)
+            else:
+                self.controller.engage(np.array(self._position.position_m))
+            self._reengage_keeping_diagnosis = False
             self.engaged = True
             self.summary.engagements += 1
             print(f"engaged at {np.round(self._position.position_m, 3).tolist()} m ({peer.describe()})", file=self.out, flush=True)
         command = self._standby
         if self.engaged:
             command = self._controller_command(imu, *propagated(self._attitude, self._position, imu, self.settings.vehicle.gravity_mps2))
+            self._check_solver_health(imu.time_s)
         self.link.send(actuator_message(command, time_usec))
         self._last_command = command
         if self.engaged:
@@ -387,12 +696,19 @@ class CompanionApp:
         rate = self._window_cycles / max(now - self._window_start, 1e-9)
         self._window_cycles, self._window_start = 0, now
         parts = [f"cycles {rate:6.1f} Hz", f"link {self.link.peer.describe()}", "ENGAGED" if self.engaged else "standby"]
-        if self.imu_intervals_s:
-            recent = list(self.imu_intervals_s)[-200:]
-            parts.append(f"imu dt {1e3 * float(np.median(recent)):.2f} ms")
-        if self.latencies_s:
-            recent = np.array(list(self.latencies_s)[-200:]) * 1e3
+        if self._lost_since_s is not None:
+            parts.append(f"TELEMETRY LOST {now - self._lost_since_s:.1f} s (not commanding)")
+        if len(self.imu_intervals_s):
+            parts.append(f"imu dt {1e3 * float(np.median(self.imu_intervals_s.recent(200))):.2f} ms")
+        if len(self.latencies_s):
+            recent = self.latencies_s.recent(200) * 1e3
             parts.append(f"latency {np.median(recent):.2f}/{recent.max():.2f} ms")
+        s = self.summary
+        if s.predicted_cycles or s.telemetry_losses:
+            parts.append(f"predicted {s.predicted_cycles} losses {s.telemetry_losses}")
+        if s.nmpc_fallback_episodes or s.nmpc_budget_cycles:
+            parts.append(f"NMPC fallback episodes {s.nmpc_fallback_episodes} ({s.nmpc_fallback_cycles} cycles"
+                         f"{', now' if self._fallback_run else ''}) budget cuts {s.nmpc_budget_cycles}")
         if self.engaged:
             parts.extend(format_status(self.controller.status()))
         refused = {k: n for k, n in self.rejections().items() if n}
@@ -403,12 +719,14 @@ class CompanionApp:
     def _finish_summary(self) -> None:
         self.summary.rejected_by_kind = self.rejections()
         self.summary.time_resyncs = self.validator.resyncs
-        if self.latencies_s:
-            lat = np.array(self.latencies_s) * 1e3
+        if self._lost_since_s is not None:
+            self.summary.telemetry_lost_s += time.monotonic() - self._lost_since_s
+        if len(self.latencies_s):
+            lat = self.latencies_s.values() * 1e3
             self.summary.latency_median_ms = float(np.median(lat))
             self.summary.latency_p99_ms = float(np.percentile(lat, 99))
-        if self.imu_intervals_s:
-            self.summary.imu_interval_median_ms = float(np.median(self.imu_intervals_s)) * 1e3
+        if len(self.imu_intervals_s):
+            self.summary.imu_interval_median_ms = float(np.median(self.imu_intervals_s.values())) * 1e3
         rate = self.imu_rate_hz()
         if rate is not None:
             self.summary.imu_rate_hz = rate
@@ -446,6 +764,18 @@ def propagated(attitude: AttitudeSample, position: PositionSample, imu: ImuSampl
             position.velocity_mps + accel * dt_p,
         )
     return attitude, position
+
+
+def _rk4(x, thrust_n, effectiveness, dt_s: float, vehicle: Vehicle, mass_kg: float) -> np.ndarray:
+    """One Runge-Kutta step of eq. (10) (:func:`companion.model.state_derivative`) for ``mass_kg``, input held."""
+    def f(state):
+        return np.asarray(model.state_derivative(state, thrust_n, effectiveness, vehicle, mass_kg), dtype=float)
+
+    k1 = f(x)
+    k2 = f(x + 0.5 * dt_s * k1)
+    k3 = f(x + 0.5 * dt_s * k2)
+    k4 = f(x + dt_s * k3)
+    return x + (dt_s / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
 def format_status(status: Mapping) -> list[str]:
@@ -524,6 +854,12 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         + " ".join(f"{lo:g} {hi:g}" for lo, hi in zip(limits.position_min_m, limits.position_max_m)) + ")")
     parser.add_argument("--gyro-range", type=float, default=limits.gyro_range_radps, metavar="RADPS",
                         help="body rates accepted per axis, rad/s (default %(default).4g: 2000 deg/s)")
+    parser.add_argument("--telemetry-timeout", type=float, default=DEFAULT_TELEMETRY_TIMEOUT_S, metavar="S",
+                        help="stop commanding when the newest HIGHRES_IMU is older than this, s; shorter gaps are "
+                        "flown on the model's prediction (default %(default)g)")
+    parser.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                        help="MAVLink 2 signing: 32-byte key file (raw or 64 hex digits; keep it out of the repository, "
+                        "chmod 600); sign everything and hear only signed frames (HEARTBEAT, RADIO_STATUS excepted)")
 
 
 def tlog_path(args: argparse.Namespace, now_s: float | None = None) -> Path | None:
@@ -550,6 +886,8 @@ def telemetry_limits(args: argparse.Namespace) -> TelemetryLimits:
 def run_from_args(args: argparse.Namespace, factory: ControllerFactory | None = None) -> int:
     """Run the companion from parsed :func:`add_run_arguments` options; returns the exit code."""
     vehicle = load_vehicle(args.vehicle)
+    if args.signing_key is not None:
+        load_signing_key(args.signing_key)  # before the controller is built: a bad key file fails at once
     if factory is None:
         if not args.controller:
             raise SystemExit("no controller: pass --controller module:callable")
@@ -568,6 +906,8 @@ def run_from_args(args: argparse.Namespace, factory: ControllerFactory | None = 
         autopilot_system=args.autopilot_id[0],
         autopilot_component=args.autopilot_id[1],
         telemetry_limits=telemetry_limits(args),
+        telemetry_timeout_s=args.telemetry_timeout,
+        signing_key_path=args.signing_key,
     )
     summary = CompanionApp(settings, controller).run()
     print(summary.table())

@@ -16,7 +16,9 @@ Filtering (the LPF of Fig. 2): f_hat is linear in the noisy measurements, so one
 first-order low-pass on f_hat filters them; the same filter runs on the command before
 the ratio is taken, so the ratio stays unbiased while the command moves. A second
 low-pass smooths m_hat. The sample interval is measured from the IMU time
-stamps, never assumed (a PX4 link may deliver 50-180 Hz instead of 200 Hz).
+stamps, never assumed (a PX4 link may deliver 50-180 Hz instead of 200 Hz). A sample
+after a gap (more than GAP_INTERVALS of the last interval: lost samples, a link outage) is
+not learnt from: the gyro difference over a gap is not an angular acceleration.
 
 Actuators: the ratio is taken against the thrust the rotors are believed to have
 produced over the interval: the command when the motors do not lag, else the mean of
@@ -49,7 +51,11 @@ from firmware_bridge.samples import ImuSample, check_finite
 
 from .config import DiagnosisSettings, Vehicle
 
-__all__ = ["FaultEvent", "ThrustEstimator", "FaultDiagnosis"]
+__all__ = ["FaultEvent", "ThrustEstimator", "FaultDiagnosis", "GAP_INTERVALS"]
+
+GAP_INTERVALS = 3.0
+"""A sample more than this many of the last intervals after the previous one follows a gap: it
+restarts the difference quotient instead of entering it."""
 
 
 @dataclass(frozen=True)
@@ -123,7 +129,8 @@ class FaultDiagnosis:
         self._engaged_at = None  # time of the first sample after reset: calibration window
         self.events: list[FaultEvent] = []
         self.mass_kg = self.vehicle.mass_kg
-        self.sample_interval_s = math.nan
+        self.sample_interval_s = math.nan  # the last interval learnt from, s
+        self.gaps = 0  # samples skipped after a gap
 
     @property
     def effectiveness(self) -> np.ndarray:
@@ -154,6 +161,12 @@ class FaultDiagnosis:
         if not dt > 0.0:
             return self.effectiveness  # duplicate or out-of-order sample: nothing to learn
         self._prev = (t, rate)
+        if dt > GAP_INTERVALS * self.sample_interval_s:
+            # a gap (lost samples): the gyro difference across it is no angular acceleration, and
+            # the confirmation time of a departing rotor must not run on the time without evidence
+            self.gaps += 1
+            self._since = [None] * 4
+            return self.effectiveness
         self.sample_interval_s = dt
         # the difference quotient is the interval mean: evaluate rate terms at the midpoint
         f_hat = self._estimator.estimate(force[2], 0.5 * (rate + rate_prev), (rate - rate_prev) / dt, self.mass_kg)

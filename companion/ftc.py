@@ -154,11 +154,14 @@ class FaultTolerantController:
         self.nmpc.set_cycle_budget(self._budget_s)
 
     # ------------------------------------------------------------------ life cycle
-    def engage(self, position_m, velocity_mps=(0.0, 0.0, 0.0)) -> None:
-        """Hold ``position_m`` (inertial, z up) from the next update on; restarts the solver and diagnosis."""
+    def engage(self, position_m, velocity_mps=(0.0, 0.0, 0.0), keep_diagnosis: bool = False) -> None:
+        """Hold ``position_m`` (inertial, z up) from the next update on; restarts the solver and
+        the diagnosis (``keep_diagnosis``: not the diagnosis: m_hat, mass and fault events stay,
+        as after a telemetry loss, when the rotors are what they were)."""
         self._target = (tuple(check_finite("engage position", position_m)), tuple(check_finite("engage velocity", velocity_mps)))
         self._needs_reset = True
-        self.diagnosis.reset()
+        if not keep_diagnosis:
+            self.diagnosis.reset()
         self._command = np.full(4, self.vehicle.hover_thrust_n)
         self._rotor_thrust = self._command.copy()
         self._t_prev = None

@@ -17,6 +17,15 @@ in its loop, which also sends the 1 Hz heartbeat, (re)sends pending
 MAV_CMD_SET_MESSAGE_INTERVAL requests until acknowledged and tracks the peer's state
 (armed, offboard) from its HEARTBEATs.
 
+Signing (optional; :class:`MessageSigning`): with a 32-byte key (:func:`load_signing_key`)
+every frame sent is signed (MAVLink 2 signing: SHA-256 over key, frame and a 48-bit time
+stamp in 10 us since 2015-01-01) and every frame received must carry a valid signature
+with a time stamp newer than the last one accepted on its stream (link id, system,
+component); only HEARTBEAT and RADIO_STATUS are accepted unsigned, and an unsigned
+HEARTBEAT neither pins the peer nor changes :attr:`MavlinkLink.peer`. The signature is
+checked here, not by pymavlink: pymavlink records a stream's time stamp before it compares
+the signature, so one forged frame with a huge time stamp would lock the genuine stream out.
+
 Recording: every frame sent or received is appended to the .tlog as an 8-byte
 big-endian microsecond UNIX timestamp followed by the raw MAVLink frame, the format of
 MAVProxy and QGroundControl telemetry logs that pymavlink's ``mavlogdump.py`` reads.
@@ -24,7 +33,10 @@ MAVProxy and QGroundControl telemetry logs that pymavlink's ``mavlogdump.py`` re
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import logging
+import os
 import select
 import socket
 import struct
@@ -47,6 +59,14 @@ __all__ = [
     "PeerState",
     "MavlinkLink",
     "companion_heartbeat",
+    "SigningKeyError",
+    "SIGNING_KEY_BYTES",
+    "UNSIGNED_ALLOWED",
+    "SIGNING_REJECTION_KINDS",
+    "load_signing_key",
+    "signing_timestamp",
+    "MessageSigning",
+    "open_transport",
 ]
 
 log = logging.getLogger(__name__)
@@ -59,6 +79,98 @@ _TLOG_FLUSH_S = 1.0
 
 class LinkError(RuntimeError):
     """The link cannot be opened or used; the message names the URL."""
+
+
+class SigningKeyError(LinkError, ValueError):
+    """A signing key file cannot be used; the message names the file (a user's input error)."""
+
+
+# ----------------------------------------------------------------------------- signing
+SIGNING_KEY_BYTES = 32
+UNSIGNED_ALLOWED = ("HEARTBEAT", "RADIO_STATUS")
+"""The only messages accepted without a signature when signing is on (as PX4 accepts them)."""
+SIGNING_REJECTION_KINDS = ("unsigned", "bad_signature", "replayed")
+"""Refusals of a signing link: an unsigned frame of another type, a signature that does not
+match the key, a time stamp not newer than its stream's last (a replay) or, on a stream not
+heard before, more than a minute behind this end's clock."""
+_SIGNING_EPOCH_S = 1420070400.0  # 2015-01-01T00:00:00Z
+_NEW_STREAM_WINDOW = 60 * 100_000  # 60 s in 10 us units
+_IFLAG_SIGNED = 0x01
+_SIGNATURE_BLOCK = 13  # link id (1), time stamp (6), signature (6)
+
+
+def load_signing_key(path: str | Path) -> bytes:
+    """The 32-byte signing key in ``path``: 32 raw bytes, or 64 hex digits (white space ignored).
+
+    Raises SigningKeyError naming the file when it cannot be read or holds anything else. Keep the
+    file out of the repository, readable by the companion's user alone (chmod 600).
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise SigningKeyError(f"signing key {path}: cannot read: {exc.strerror or exc}") from None
+    if len(data) == SIGNING_KEY_BYTES:
+        key = data
+    else:
+        text = b"".join(data.split())
+        try:
+            key = bytes.fromhex(text.decode("ascii"))
+        except (UnicodeDecodeError, ValueError):
+            key = b""
+        if len(key) != SIGNING_KEY_BYTES:
+            raise SigningKeyError(
+                f"signing key {path}: expected {SIGNING_KEY_BYTES} raw bytes or {2 * SIGNING_KEY_BYTES} hex digits, "
+                f"got {len(data)} bytes"
+            )
+    if key == bytes(SIGNING_KEY_BYTES):
+        raise SigningKeyError(f"signing key {path}: all zero (MAVLink's 'signing off' key)")
+    if os.name == "posix" and path.stat().st_mode & 0o077:
+        log.warning("signing key %s is readable by other users (chmod 600 it)", path)
+    return key
+
+
+def signing_timestamp(now_s: float | None = None) -> int:
+    """MAVLink 2 signing time: 10 us units since 2015-01-01 UTC, of the wall clock ``now_s`` (default now)."""
+    return int(((time.time() if now_s is None else now_s) - _SIGNING_EPOCH_S) * 100_000)
+
+
+class MessageSigning:
+    """Verification of received MAVLink 2 signatures with one key, and this end's signing clock.
+
+    A stream (link id, system, component) is remembered only once a frame of it has passed
+    the signature check, so a forged frame moves nothing.
+    """
+
+    def __init__(self, key: bytes):
+        if len(key) != SIGNING_KEY_BYTES:
+            raise LinkError(f"signing key must be {SIGNING_KEY_BYTES} bytes, got {len(key)}")
+        self.key = bytes(key)
+        self.stream_timestamps: dict[tuple[int, int, int], int] = {}
+
+    @staticmethod
+    def is_signed(frame: bytes) -> bool:
+        return len(frame) > 2 and frame[0] == 0xFD and bool(frame[2] & _IFLAG_SIGNED)
+
+    def check(self, frame: bytes, now_s: float | None = None) -> str | None:
+        """None when ``frame`` (a whole MAVLink 2 frame) is signed with the key and newer than its
+        stream's last; else the refusal's kind (:data:`SIGNING_REJECTION_KINDS`)."""
+        if not self.is_signed(frame) or len(frame) < 12 + _SIGNATURE_BLOCK:
+            return "unsigned"
+        body, signature = frame[:-6], frame[-6:]
+        if not hmac.compare_digest(hashlib.sha256(self.key + body).digest()[:6], signature):
+            return "bad_signature"
+        link_id = frame[-_SIGNATURE_BLOCK]
+        stamp = int.from_bytes(frame[-12:-6], "little")
+        stream = (link_id, frame[5], frame[6])
+        last = self.stream_timestamps.get(stream)
+        if last is None:
+            if stamp + _NEW_STREAM_WINDOW < signing_timestamp(now_s):
+                return "replayed"
+        elif stamp <= last:
+            return "replayed"
+        self.stream_timestamps[stream] = stamp
+        return None
 
 
 # ----------------------------------------------------------------------------- URLs
@@ -164,7 +276,9 @@ class LinkStats:
     ``received``: messages delivered to the owner; ``wrong_source``: frames (or, from an
     address other than the pinned peer's, whole datagrams) not from the peer's ids and
     transport address; ``bad_frame``: bad CRC, unknown message, truncated or unparsable
-    bytes; ``unsent``: frames with nowhere to go (no peer pinned yet) or refused by the OS.
+    bytes; ``unsent``: frames with nowhere to go (no peer pinned yet) or refused by the OS;
+    ``unsigned``, ``bad_signature``, ``replayed``: refused by signing (:data:`SIGNING_REJECTION_KINDS`);
+    ``unsigned_accepted``: unsigned HEARTBEAT / RADIO_STATUS let through by a signing link.
     """
 
     sent: int = 0
@@ -173,6 +287,10 @@ class LinkStats:
     wrong_source: int = 0
     unsent: int = 0
     heartbeats_sent: int = 0
+    unsigned: int = 0
+    bad_signature: int = 0
+    replayed: int = 0
+    unsigned_accepted: int = 0
 
 
 @dataclass
@@ -298,6 +416,10 @@ class MavlinkLink:
         tlog_path: if given, all traffic both ways is recorded there (received: what is
             delivered).
         source_filter: deliver only the peer's frames (above).
+        signing_key: 32 bytes (:func:`load_signing_key`): sign every frame sent and accept
+            only validly signed frames, HEARTBEAT and RADIO_STATUS excepted (module docstring);
+            None (default): no signing.
+        signing_link_id: the link id in this end's signatures (0..255).
     """
 
     def __init__(
@@ -312,6 +434,8 @@ class MavlinkLink:
         heartbeat_period_s: float = 1.0,
         tlog_path: str | Path | None = None,
         source_filter: bool = True,
+        signing_key: bytes | None = None,
+        signing_link_id: int = 0,
     ):
         self.endpoint = parse_url(url)
         self.url = url
@@ -323,6 +447,10 @@ class MavlinkLink:
         self.heartbeat_period_s = float(heartbeat_period_s)
         self.tlog_path = Path(tlog_path) if tlog_path is not None else None
         self.source_filter = bool(source_filter)
+        self.signing = MessageSigning(signing_key) if signing_key is not None else None
+        if not 0 <= int(signing_link_id) <= 255:
+            raise LinkError(f"link {url!r}: signing_link_id must be in 0..255, got {signing_link_id}")
+        self.signing_link_id = int(signing_link_id)
         self.peer = PeerState()
         self.stats = LinkStats()
         self.stream_results: dict[int, int] = {}  # message id -> MAV_RESULT of its interval request
@@ -357,19 +485,17 @@ class MavlinkLink:
         """
         if self._transport is not None:
             return self
-        ep = self.endpoint
         if transport is None:
-            try:
-                if ep.kind in ("udpin", "udpout"):
-                    _, host, port = ep.device.split(":")
-                    transport = _UdpTransport(ep.kind, host, int(port))
-                else:
-                    transport = _StreamTransport(ep, self.url)
-            except (OSError, ValueError) as exc:
-                raise LinkError(f"cannot open link {self.url!r}: {exc}") from exc
+            transport = open_transport(self.url)
         # MAVLink 2 codecs of the common dialect for this link only (pymavlink's module-level
         # dialect is global state chosen by environment variables)
         self._encoder = mavlink.MAVLink(self._writer, srcSystem=self.system_id, srcComponent=self.component_id)
+        if self.signing is not None:
+            # pymavlink signs what it packs; the received side is checked by self.signing alone
+            self._encoder.signing.secret_key = self.signing.key
+            self._encoder.signing.link_id = self.signing_link_id
+            self._encoder.signing.timestamp = signing_timestamp()
+            self._encoder.signing.sign_outgoing = True
         self._stream_parser = None if transport.datagrams else self._new_parser()
         self._transport = transport
         self._pinned = not self.source_filter and transport.peer_address is not None
@@ -411,6 +537,9 @@ class MavlinkLink:
     def send(self, msg) -> None:
         """Pack ``msg`` (a pymavlink message object) with this end's identity, send to the peer, record."""
         self._require_open()
+        if self.signing is not None:  # the signing clock never runs behind the wall clock
+            sig = self._encoder.signing
+            sig.timestamp = max(sig.timestamp, signing_timestamp())
         self._encoder.send(msg)
         frame = self._writer.frame
         if self._transport.send(frame):
@@ -476,8 +605,10 @@ class MavlinkLink:
             return
         parser = self._stream_parser if self._stream_parser is not None else self._new_parser()
         for msg in self._parse(parser, data):
+            if self.signing is not None and not self._signature_accepts(msg):
+                continue
             from_peer_ids = msg.get_srcSystem() == self.peer_system and msg.get_srcComponent() == self.peer_component
-            if not self._pinned and from_peer_ids and msg.get_type() == "HEARTBEAT":
+            if not self._pinned and from_peer_ids and msg.get_type() == "HEARTBEAT" and self._trusted(msg):
                 transport.pin(address)
                 self._pinned = True
                 self._last_heartbeat_sent_s = -1e9  # answer with ours at once
@@ -486,6 +617,22 @@ class MavlinkLink:
                 self.stats.wrong_source += 1
                 continue
             self._inbox.append(msg)
+
+    def _signature_accepts(self, msg) -> bool:
+        """Check ``msg``'s signature (sets ``msg._signed``); False, counted, when it is refused."""
+        kind = self.signing.check(msg.get_msgbuf())
+        msg._signed = kind is None
+        if kind == "unsigned" and msg.get_type() in UNSIGNED_ALLOWED:
+            self.stats.unsigned_accepted += 1
+            return True
+        if kind is not None:
+            setattr(self.stats, kind, getattr(self.stats, kind) + 1)
+            return False
+        return True
+
+    def _trusted(self, msg) -> bool:
+        """May ``msg`` change the link's state (pin, peer state)? Without signing any; with it, a signed one."""
+        return self.signing is None or msg._signed
 
     def _deliver(self, msg):
         self._on_message(msg)
@@ -523,7 +670,7 @@ class MavlinkLink:
         self._record(msg.get_msgbuf())
         mtype = msg.get_type()
         from_peer = msg.get_srcSystem() == self.peer_system and msg.get_srcComponent() == self.peer_component
-        if mtype == "HEARTBEAT" and from_peer:
+        if mtype == "HEARTBEAT" and from_peer and self._trusted(msg):
             self.peer.update(msg, time.monotonic())
         elif mtype == "COMMAND_ACK" and from_peer:
             req = self._head_request()
@@ -580,6 +727,19 @@ class MavlinkLink:
     def pending_requests(self) -> tuple[int, ...]:
         """Message ids whose interval request has not been acknowledged yet."""
         return tuple(self._pending)
+
+
+def open_transport(url: str):
+    """The transport of ``url`` opened (what :meth:`MavlinkLink.connect` uses; a wrapper for
+    tests and the simulator's link faults can be put around it). Raises LinkError naming the URL."""
+    ep = parse_url(url)
+    try:
+        if ep.kind in ("udpin", "udpout"):
+            _, host, port = ep.device.split(":")
+            return _UdpTransport(ep.kind, host, int(port))
+        return _StreamTransport(ep, url)
+    except (OSError, ValueError) as exc:
+        raise LinkError(f"cannot open link {url!r}: {exc}") from exc
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:

@@ -76,7 +76,7 @@ def cmd_scenario(args) -> int:
 def cmd_sitl(args) -> int:
     from .sitl import fly_sitl
 
-    metrics = fly_sitl(args.scenario, args.out, args.variant, args.port)
+    metrics = fly_sitl(args.scenario, args.out, args.variant, args.port, signing_key=args.signing_key)
     return 1 if metrics["diverged"] else 0
 
 
@@ -96,6 +96,8 @@ def main(argv=None) -> int:
     p.add_argument("--variant", choices=VARIANTS, default="proposed", help="fault-tolerant controller variant")
     p.add_argument("--out", type=Path, default=Path("out/sitl"))
     p.add_argument("--port", type=int, default=None, help="UDP port on 127.0.0.1 (default: a free one)")
+    p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                   help="MAVLink 2 signing key file (32 bytes) for both processes; default: unsigned")
     p.set_defaults(func=cmd_sitl)
     p = sub.add_parser("run", help="the mock autopilot: the plant behind MAVLink (see the contract)")
     autopilot.add_run_arguments(p)

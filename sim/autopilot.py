@@ -29,8 +29,21 @@ offboard only once a setpoint stream is running. ``auto_engage`` plays the pilot
 arms and switches to offboard once the stream has run ``auto_engage_after_s``.
 Offboard loss (PX4's COM_OF_LOSS_T): with no command for ``loss_timeout_s`` the last
 command is held, then the autopilot leaves offboard and applies the failsafe action
-("hover": level-hover thrust m g / 4 on every motor, this mock's stand-in for PX4's
-own position hold; "cut": motors off).
+(PX4's COM_OBL_RC_ACT; both are parameters it answers and accepts): "hover" (Hold, 5):
+level-hover thrust m g / 4 on every motor, open loop, this mock's stand-in for PX4's own
+hold; "land" (Land, 4): AUTO.LAND, a built-in PD controller on the true state (healthy
+rotors assumed, as PX4's own controllers assume them) descends at 0.5 m/s to the ground
+(z = 0 m) and disarms; "cut" (Terminate, 6): motors off.
+
+Link faults (:class:`LinkFaultSettings`, ``--cut``, ``--loss``, ``--bursts``): datagrams
+are dropped on the scenario's clock, by direction ("down": autopilot to companion, "up":
+companion to autopilot): outages at given times, independent random loss, and seeded
+random bursts. In lockstep a dropped HIGHRES_IMU is followed by one period of wall time
+(commands that arrive meanwhile are applied), so a companion sees an outage of the
+simulated length; a dropped command counts as the answer for pacing.
+
+Signing (``--signing-key``): every frame is signed and only signed frames are applied
+(HEARTBEAT and RADIO_STATUS excepted), see :mod:`firmware_bridge.link`.
 
 The mock has no ground: until the first engagement the plant is held at its initial
 state (the vehicle on a launch stand) while the scenario clock and its fault schedule
@@ -44,7 +57,9 @@ import argparse
 import json
 import logging
 import math
+import random
 import signal
+import struct
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
@@ -55,6 +70,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion import model
 from companion.records import PLANT_TRUTH
+from companion.rotations import rotation_matrix
 from firmware_bridge import contract, telemetry
 from firmware_bridge.contract import (
     DEFAULT_AUTOPILOT_URL,
@@ -66,7 +82,7 @@ from firmware_bridge.contract import (
     TELEMETRY_MESSAGES,
     px4_custom_mode,
 )
-from firmware_bridge.link import MavlinkLink
+from firmware_bridge.link import MavlinkLink, load_signing_key, open_transport
 from firmware_bridge.motors import MotorCommandError, ThrustModel, decode_actuator_message
 from firmware_bridge.scheduling import set_realtime_priority
 
@@ -77,6 +93,8 @@ from .streams import TelemetrySchedule
 
 __all__ = [
     "FailsafeSettings",
+    "LinkFaultSettings",
+    "LinkFaults",
     "AutopilotSettings",
     "AutopilotCore",
     "AutopilotSummary",
@@ -93,18 +111,115 @@ _OUR_COMPONENTS = (0, contract.AUTOPILOT_COMPONENT_ID)
 _CUSTOM_MODE_BASE = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 
 
+FAILSAFE_ACTIONS = {"land": 4, "hover": 5, "cut": 6}  # this mock's actions -> PX4 COM_OBL_RC_ACT (Land, Hold, Terminate)
+_INT_PARAMS = ("COM_OBL_RC_ACT",)  # sent as PX4 sends integers: the int32's bytes in the float field
+PX4_AUTO_SUB_MODE_LAND = 6
+LAND_SPEED_MPS = 0.5
+GROUND_Z_M = 0.0
+
+
 @dataclass(frozen=True)
 class FailsafeSettings:
     """Offboard-loss failsafe: hold the last command ``loss_timeout_s`` (PX4 COM_OF_LOSS_T), then ``action``."""
 
     loss_timeout_s: float = 1.0
-    action: str = "hover"  # "hover" (level-hover thrust m g / 4 per motor) or "cut" (motors off, disarm)
+    action: str = "hover"  # "hover" (Hold: level-hover thrust per motor), "land" (Land: PD descent) or "cut" (motors off, disarm)
 
     def __post_init__(self):
         if not self.loss_timeout_s > 0:
             raise ValueError(f"failsafe loss_timeout_s must be > 0, got {self.loss_timeout_s}")
-        if self.action not in ("hover", "cut"):
-            raise ValueError(f"failsafe action must be 'hover' or 'cut', got {self.action!r}")
+        if self.action not in FAILSAFE_ACTIONS:
+            raise ValueError(f"failsafe action must be one of {', '.join(FAILSAFE_ACTIONS)}, got {self.action!r}")
+
+
+@dataclass(frozen=True)
+class LinkFaultSettings:
+    """Datagrams the simulated link drops, on the scenario's clock (s).
+
+    ``outages``: (start_s, duration_s, direction) with direction "down" (autopilot to
+    companion), "up" or "both"; ``loss_probability``: each datagram either way, independently;
+    ``burst_rate_hz``, ``burst_duration_s``: outages both ways at seeded random (Poisson) times.
+    """
+
+    outages: tuple = ()
+    loss_probability: float = 0.0
+    burst_rate_hz: float = 0.0
+    burst_duration_s: float = 0.1
+    seed: int = 0
+
+    def __post_init__(self):
+        for i, outage in enumerate(self.outages):
+            if len(outage) != 3 or outage[2] not in ("down", "up", "both") or not (outage[0] >= 0 and outage[1] > 0):
+                raise ValueError(f"link outage {i}: expected (start_s >= 0, duration_s > 0, 'down'|'up'|'both'), got {outage!r}")
+        if not 0.0 <= self.loss_probability < 1.0:
+            raise ValueError(f"link loss_probability must be in [0, 1), got {self.loss_probability}")
+        if not (self.burst_rate_hz >= 0.0 and self.burst_duration_s > 0.0):
+            raise ValueError(f"link bursts: rate >= 0 Hz and duration > 0 s, got {self.burst_rate_hz}, {self.burst_duration_s}")
+
+    @property
+    def active(self) -> bool:
+        return bool(self.outages) or self.loss_probability > 0.0 or self.burst_rate_hz > 0.0
+
+
+class LinkFaults:
+    """Decides which datagrams the simulated link drops (:class:`LinkFaultSettings`); seeded."""
+
+    def __init__(self, settings: LinkFaultSettings, duration_s: float):
+        self.settings = settings
+        self._rng = random.Random(settings.seed)
+        self.windows = [(float(a), float(a) + float(d), w) for a, d, w in settings.outages]
+        if settings.burst_rate_hz > 0.0:
+            t = 0.0
+            while True:
+                t += self._rng.expovariate(settings.burst_rate_hz)
+                if t >= duration_s:
+                    break
+                self.windows.append((t, t + settings.burst_duration_s, "both"))
+        self.dropped = {"down": 0, "up": 0}
+
+    def drops(self, direction: str, time_s: float) -> bool:
+        """Is a datagram going ``direction`` ("down"/"up") at ``time_s`` lost? Counts it if so."""
+        lost = any(a <= time_s < b and w in (direction, "both") for a, b, w in self.windows)
+        if not lost and self.settings.loss_probability > 0.0:
+            lost = self._rng.random() < self.settings.loss_probability
+        if lost:
+            self.dropped[direction] += 1
+        return lost
+
+
+class _FaultyTransport:
+    """A link transport that loses datagrams as :class:`LinkFaults` decides, on ``clock()`` (s)."""
+
+    _COMMAND_ID = mavlink.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET
+
+    def __init__(self, inner, faults: LinkFaults, clock):
+        self.inner, self.faults, self.clock = inner, faults, clock
+        self.datagrams = inner.datagrams
+        self.dropped_commands = 0  # SET_ACTUATOR_CONTROL_TARGET datagrams lost on the way up
+        self.last_send_dropped = False
+
+    @property
+    def peer_address(self):
+        return self.inner.peer_address
+
+    def pin(self, address) -> None:
+        self.inner.pin(address)
+
+    def send(self, buf) -> bool:
+        self.last_send_dropped = self.faults.drops("down", self.clock())
+        return True if self.last_send_dropped else self.inner.send(buf)
+
+    def recv(self, timeout_s: float):
+        got = self.inner.recv(timeout_s)
+        if got is not None and self.faults.drops("up", self.clock()):
+            data = got[0]
+            if len(data) >= 10 and data[0] == 0xFD and int.from_bytes(data[7:10], "little") == self._COMMAND_ID:
+                self.dropped_commands += 1
+            return None
+        return got
+
+    def close(self) -> None:
+        self.inner.close()
 
 
 @dataclass(frozen=True)
@@ -121,6 +236,8 @@ class AutopilotSettings:
     tlog_path: Path | None = None
     truth_path: Path | None = None  # write the true plant history (npz) here at the end
     rates_hz: dict = field(default_factory=lambda: dict(STREAM_RATES_HZ))  # real-time start-up rates
+    link_faults: LinkFaultSettings = field(default_factory=LinkFaultSettings)
+    signing_key_path: Path | None = None  # MAVLink 2 signing key file; None: unsigned
 
 
 # ----------------------------------------------------------------------------- core
@@ -152,11 +269,14 @@ class AutopilotCore:
         self.stream_started_s: float | None = None
         self.engaged_at_s: float | None = None
         self.failsafe_at_s: float | None = None
+        self.landed_at_s: float | None = None
+        self._failsafe_action: str | None = None  # the action taken at failsafe_at_s
+        self._land_target_m: np.ndarray | None = None
         self.rates_hz = dict(settings.rates_hz)  # requested (real time)
         self._now_us = 0  # the autopilot's clock, integer microseconds (the plant's time, without rounding drift)
         rates = scenario.stream_rates_hz if settings.lockstep else {n: self.streamed_rate_hz(n) for n in TELEMETRY_MESSAGES}
         self.schedule = TelemetrySchedule.for_scenario(scenario, rates)
-        self.counts = {"commands": 0, "commands_rejected": 0, "commands_stale": 0}
+        self.counts = {"commands": 0, "commands_rejected": 0, "commands_stale": 0, "commands_ahead": 0}
         self.state_changed = False  # set when armed/mode changed; the runner sends a heartbeat at once
         self.max_position_error_m = 0.0
         self.min_altitude_m = float(scenario.initial_state[2])
@@ -164,6 +284,7 @@ class AutopilotCore:
         self._hover = np.full(4, self.vehicle.hover_thrust_n)
         self._params = {
             "COM_OF_LOSS_T": settings.failsafe.loss_timeout_s,
+            "COM_OBL_RC_ACT": float(FAILSAFE_ACTIONS[settings.failsafe.action]),
             "THR_MDL_FAC": self.vehicle.thrust_model_factor,
             "MAV_SYS_ID": float(contract.AUTOPILOT_SYSTEM_ID),
             "MAV_TYPE": float(mavlink.MAV_TYPE_QUADROTOR),
@@ -204,8 +325,19 @@ class AutopilotCore:
         if self.armed and self.offboard and self.engaged_at_s is None:
             self.engaged_at_s = self.time_s
 
+    @property
+    def loss_timeout_s(self) -> float:
+        """COM_OF_LOSS_T now (s): the parameter, which a PARAM_SET may change."""
+        return self._params["COM_OF_LOSS_T"]
+
+    @property
+    def failsafe_action(self) -> str:
+        """The action COM_OBL_RC_ACT selects now (values this mock does not fly act as Hold)."""
+        value = int(self._params["COM_OBL_RC_ACT"])
+        return next((name for name, v in FAILSAFE_ACTIONS.items() if v == value), "hover")
+
     def _stream_running(self) -> bool:
-        return self.last_command_time_s is not None and self.time_s - self.last_command_time_s < self.settings.failsafe.loss_timeout_s
+        return self.last_command_time_s is not None and self.time_s - self.last_command_time_s < self.loss_timeout_s
 
     # ------------------------------------------------------------------ telemetry
     @property
@@ -256,9 +388,12 @@ class AutopilotCore:
             return []
         if mtype == "PARAM_SET":
             names = sorted(self._params)
-            name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id.decode().rstrip("\x00")
-            if name in self._params and math.isfinite(msg.param_value):
-                self._params[name] = float(msg.param_value)
+            name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace").rstrip("\x00")
+            value = msg.param_value
+            if name in _INT_PARAMS:
+                value = float(struct.unpack("<i", struct.pack("<f", value))[0])
+            if name in self._params and math.isfinite(value) and (name != "COM_OF_LOSS_T" or value > 0):
+                self._params[name] = float(value)
                 return [self._param_value(name, names.index(name), len(names))]
             return []
         return []
@@ -284,6 +419,9 @@ class AutopilotCore:
         return mavlink.MAVLink_command_ack_message(command, result, 0, 0, 0, 0)
 
     def _param_value(self, name, index, count):
+        if name in _INT_PARAMS:  # as PX4: an INT32 parameter's bytes in the float field
+            value = struct.unpack("<f", struct.pack("<i", int(self._params[name])))[0]
+            return mavlink.MAVLink_param_value_message(name.encode(), value, mavlink.MAV_PARAM_TYPE_INT32, count, index)
         return mavlink.MAVLink_param_value_message(
             name.encode(), float(self._params[name]), mavlink.MAV_PARAM_TYPE_REAL32, count, index
         )
@@ -352,21 +490,48 @@ class AutopilotCore:
 
     def applied_thrust_n(self) -> np.ndarray:
         """Motor thrusts (N) the autopilot applies now; runs the offboard-loss failsafe."""
-        fs = self.settings.failsafe
         if self.offboard and self.armed:
-            if self.last_command is not None and self.time_s - self.last_command_time_s <= fs.loss_timeout_s + 1e-9:
+            timeout = self.loss_timeout_s
+            if self.last_command is not None and self.time_s - self.last_command_time_s <= timeout + 1e-9:
                 return self.thrust_model.thrust_n(self.last_command)
-            self.failsafe_at_s = self.time_s
-            log.warning("t=%.3f s: offboard setpoints lost for > %.3f s: failsafe '%s'", self.time_s, fs.loss_timeout_s, fs.action)
-            if fs.action == "cut":
+            action = self.failsafe_action
+            self.failsafe_at_s, self._failsafe_action = self.time_s, action
+            log.warning("t=%.3f s: offboard setpoints lost for > %.3f s: failsafe '%s'", self.time_s, timeout, action)
+            if action == "cut":
                 self._set_state(armed=False, main_mode=PX4_MAIN_MODE_AUTO, sub_mode=PX4_AUTO_SUB_MODE_LOITER)
+            elif action == "land":
+                self._land_target_m = np.array(self.plant.state[model.POSITION])
+                self._set_state(main_mode=PX4_MAIN_MODE_AUTO, sub_mode=PX4_AUTO_SUB_MODE_LAND)
             else:
                 self._set_state(main_mode=PX4_MAIN_MODE_AUTO, sub_mode=PX4_AUTO_SUB_MODE_LOITER)
         if not self.armed:
             return np.zeros(4)
-        if self.failsafe_at_s is not None and fs.action == "cut":
+        if self.failsafe_at_s is not None and self._failsafe_action == "cut":
             return np.zeros(4)
+        if self.main_mode == PX4_MAIN_MODE_AUTO and self.sub_mode == PX4_AUTO_SUB_MODE_LAND and self._land_target_m is not None:
+            return self._land_thrust_n()
         return self._hover.copy()  # armed, not offboard: this mock's stand-in for PX4's own hold
+
+    def _land_thrust_n(self) -> np.ndarray:
+        """AUTO.LAND: hold the failsafe's north/west position, descend at LAND_SPEED_MPS (PD on the true state,
+        geometric attitude PD, healthy allocation: a fault the companion was flying is not known here)."""
+        v, x = self.vehicle, self.plant.state
+        p, vel, w = x[model.POSITION], x[model.VELOCITY], x[model.RATE]
+        R = rotation_matrix(x[model.QUATERNION])
+        accel = np.array([
+            -4.0 * (p[0] - self._land_target_m[0]) - 3.2 * vel[0],
+            -4.0 * (p[1] - self._land_target_m[1]) - 3.2 * vel[1],
+            -3.2 * (vel[2] + LAND_SPEED_MPS) + v.gravity_mps2,
+        ])
+        thrust = v.mass_kg * float(accel @ R[:, 2])
+        b3 = accel / np.linalg.norm(accel)
+        b2 = np.cross(b3, [1.0, 0.0, 0.0])
+        b2 /= np.linalg.norm(b2)
+        Rd = np.column_stack([np.cross(b2, b3), b2, b3])  # yaw 0
+        E = 0.5 * (Rd.T @ R - R.T @ Rd)
+        torque = -np.array(v.inertia_diag) * (225.0 * np.array([E[2, 1], E[0, 2], E[1, 0]]) + 24.0 * w)
+        u = np.linalg.solve(np.array(v.allocation_matrix()), np.concatenate(([thrust], torque)))
+        return np.clip(u, v.thrust_min_n, v.thrust_max_n)
 
     def maybe_auto_engage(self) -> None:
         """Play the pilot: arm and switch to offboard once the setpoint stream has run long enough."""
@@ -392,8 +557,18 @@ class AutopilotCore:
             # on the launch stand: the scenario clock runs, the vehicle does not move
             self.plant.reset(self.time_s + duration_s, self.scenario.initial_state)
             return
+        if self.landed_at_s is not None:  # on the ground, disarmed
+            self.plant.reset(self.time_s + duration_s, self.plant.state)
+            return
         self.plant.step(thrust, duration_s)
         x = self.plant.state
+        if self._land_target_m is not None and self.armed and float(x[2]) <= GROUND_Z_M:
+            self.landed_at_s = self.plant.time_s
+            log.warning("t=%.3f s: landed at %s m: disarmed", self.landed_at_s, np.round(x[model.POSITION], 3).tolist())
+            x = np.array(x)
+            x[model.VELOCITY], x[model.RATE] = 0.0, 0.0
+            self.plant.reset(self.plant.time_s, x)
+            self._set_state(armed=False)
         self.history.append((self.plant.time_s, x, self.plant.effectiveness, thrust))
         self.max_position_error_m = max(self.max_position_error_m, float(np.linalg.norm(x[model.POSITION] - self._reference_m)))
         self.min_altitude_m = min(self.min_altitude_m, float(x[2]))
@@ -416,6 +591,8 @@ class AutopilotSummary:
     missed_cycles: int
     engaged_at_s: float | None
     failsafe_at_s: float | None
+    failsafe_action: str | None
+    landed_at_s: float | None
     max_position_error_m: float
     min_altitude_m: float
     final_position_m: list
@@ -423,6 +600,10 @@ class AutopilotSummary:
     final_effectiveness: list
     command_round_trip_median_ms: float | None
     command_round_trip_p99_ms: float | None
+    commands_ahead: int = 0  # lockstep: commands for a time not reached yet (a companion's prediction), ignored
+    dropped_down: int = 0  # datagrams the simulated link lost, autopilot -> companion
+    dropped_up: int = 0  # and companion -> autopilot
+    rejected_by_signing: dict = field(default_factory=dict)
 
     def table(self) -> str:
         rows = [(k, v) for k, v in asdict(self).items()]
@@ -448,12 +629,16 @@ class MockAutopilot:
     def __init__(self, scenario: Scenario, settings: AutopilotSettings):
         self.core = AutopilotCore(scenario, settings)
         self.settings = settings
+        key = load_signing_key(settings.signing_key_path) if settings.signing_key_path is not None else None
         self.link = MavlinkLink(
             settings.url, system_id=contract.AUTOPILOT_SYSTEM_ID, component_id=contract.AUTOPILOT_COMPONENT_ID,
             peer_system=contract.COMPANION_SYSTEM_ID, peer_component=contract.COMPANION_COMPONENT_ID,
             heartbeat=self.core.heartbeat, tlog_path=settings.tlog_path,
             source_filter=False,  # like PX4, it serves any ground station as well as the companion
+            signing_key=key,
         )
+        self.faults = LinkFaults(settings.link_faults, scenario.duration_s) if settings.link_faults.active else None
+        self._transport: _FaultyTransport | None = None
         self._stop = False
         self._cycles = 0
         self._lockstep_timeouts = 0
@@ -479,6 +664,11 @@ class MockAutopilot:
                 self._last_answered_usec = max(self._last_answered_usec, msg.time_usec)
             if expected_usec is not None and self._first_usec is not None and self._first_usec <= msg.time_usec < expected_usec:
                 core.counts["commands_stale"] += 1  # answers an earlier cycle: arrived too late
+                return False
+            if expected_usec is not None and msg.time_usec > expected_usec:
+                # lockstep: a command for a time not reached yet is a companion's prediction made
+                # while this process stalled; the answer to the sample sent is what counts
+                core.counts["commands_ahead"] += 1
                 return False
             answered = core.accept_command(msg)
         else:
@@ -514,7 +704,11 @@ class MockAutopilot:
         """Connect, fly the scenario, close; returns the summary."""
         self.core.warm_up()
         wall0 = time.monotonic()
-        self.link.connect()
+        if self.faults is not None:
+            self._transport = _FaultyTransport(open_transport(self.settings.url), self.faults, lambda: self.core.time_s)
+            self.link.connect(self._transport)
+        else:
+            self.link.connect()
         try:
             if self.settings.lockstep:
                 self._run_lockstep()
@@ -563,6 +757,9 @@ class MockAutopilot:
             if usec is None:
                 continue
             self._cycles += 1
+            if self._transport is not None and self._transport.last_send_dropped:
+                self._pass_wall_time(imu_period_s)  # the sample was lost: the companion sees a gap in real time
+                continue
             answered = self._wait_for_answer(usec, imu_period_s if lost else self.settings.lockstep_timeout_s)
             if not answered:
                 self._lockstep_timeouts += 1
@@ -572,16 +769,32 @@ class MockAutopilot:
 
     def _wait_for_answer(self, usec, timeout_s) -> bool:
         deadline = time.monotonic() + timeout_s
+        dropped = self._transport.dropped_commands if self._transport is not None else 0
         while not self._stop:
+            if self._transport is not None and self._transport.dropped_commands > dropped:
+                return True  # the answer was lost on the way: for pacing it came
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return False
             msg = self.link.recv(remaining)
             if msg is None:
+                if self._transport is not None and self._transport.dropped_commands > dropped:
+                    return True
                 return False
             if self._dispatch(msg, usec):
                 return True
         return False
+
+    def _pass_wall_time(self, duration_s: float) -> None:
+        """Lockstep after a lost sample: let ``duration_s`` of wall time pass, applying what arrives."""
+        deadline = time.monotonic() + duration_s
+        while not self._stop:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return
+            msg = self.link.recv(remaining)
+            if msg is not None:
+                self._dispatch(msg)
 
     def _run_realtime(self):
         core, period = self.core, self.core.period_s
@@ -639,6 +852,8 @@ class MockAutopilot:
             missed_cycles=sum(1 for u in self._unanswered_usec if u < self._last_answered_usec),
             engaged_at_s=core.engaged_at_s,
             failsafe_at_s=core.failsafe_at_s,
+            failsafe_action=core._failsafe_action,
+            landed_at_s=core.landed_at_s,
             max_position_error_m=core.max_position_error_m,
             min_altitude_m=core.min_altitude_m,
             final_position_m=[float(v) for v in x[model.POSITION]],
@@ -646,6 +861,13 @@ class MockAutopilot:
             final_effectiveness=[float(v) for v in core.plant.effectiveness],
             command_round_trip_median_ms=float(np.median(rt)) if rt.size else None,
             command_round_trip_p99_ms=float(np.percentile(rt, 99)) if rt.size else None,
+            commands_ahead=core.counts["commands_ahead"],
+            dropped_down=self.faults.dropped["down"] if self.faults is not None else 0,
+            dropped_up=self.faults.dropped["up"] if self.faults is not None else 0,
+            rejected_by_signing=(
+                {k: getattr(self.link.stats, k) for k in ("unsigned", "bad_signature", "replayed")}
+                if self.link.signing is not None else {}
+            ),
         )
 
 
@@ -660,17 +882,34 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tlog", type=Path, default=None, help="record all traffic to this .tlog")
     parser.add_argument("--no-auto-engage", dest="auto_engage", action="store_false", help="wait for ARM and DO_SET_MODE commands")
     parser.add_argument("--loss-timeout", type=float, default=1.0, help="offboard loss timeout, s (PX4 COM_OF_LOSS_T)")
-    parser.add_argument("--failsafe", choices=("hover", "cut"), default="hover", help="action after offboard loss")
+    parser.add_argument("--failsafe", choices=tuple(FAILSAFE_ACTIONS), default="hover",
+                        help="action after offboard loss (PX4 COM_OBL_RC_ACT): hover = Hold, land = Land, cut = Terminate")
     parser.add_argument("--lockstep-timeout", type=float, default=0.5, help="wall time to wait for a command, s")
     parser.add_argument("--wait-for-companion", type=float, default=30.0, help="give up after this long without any command, s")
     parser.add_argument("--summary-json", type=Path, default=None, help="also write the summary here as JSON")
     parser.add_argument("--truth", type=Path, default=None, help="write the true plant history (npz) here")
     parser.add_argument("--rt-priority", type=int, default=None, help="run under SCHED_FIFO at this priority (1..99; Linux, root)")
+    parser.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                        help="MAVLink 2 signing: 32-byte key file (raw or 64 hex digits); sign everything, apply only signed frames")
+    parser.add_argument("--cut", nargs=3, action="append", default=[], metavar=("START_S", "DURATION_S", "DIRECTION"),
+                        help="simulated link outage on the scenario clock; DIRECTION down (telemetry), up (commands) or both; repeatable")
+    parser.add_argument("--loss", type=float, default=0.0, metavar="P", help="simulated random loss of each datagram, either way (0..1)")
+    parser.add_argument("--bursts", type=float, nargs=2, default=(0.0, 0.1), metavar=("RATE_HZ", "DURATION_S"),
+                        help="simulated outages both ways at seeded random times: mean rate and length")
+    parser.add_argument("--link-seed", type=int, default=0, help="seed of the simulated link's random loss and bursts")
 
 
 def run_from_args(args: argparse.Namespace) -> int:
     """Run the mock autopilot from parsed :func:`add_run_arguments` options; prints the summary."""
     scenario = load_scenario(args.scenario)
+    try:
+        outages = tuple((float(a), float(d), w) for a, d, w in args.cut)
+    except ValueError:
+        raise ValueError(f"--cut: expected START_S DURATION_S DIRECTION with numbers, got {args.cut}") from None
+    faults = LinkFaultSettings(outages=outages, loss_probability=args.loss, burst_rate_hz=args.bursts[0],
+                               burst_duration_s=args.bursts[1], seed=args.link_seed)
+    if args.signing_key is not None:
+        load_signing_key(args.signing_key)  # a bad key file fails before the flight
     settings = AutopilotSettings(
         url=args.connect,
         lockstep=args.lockstep,
@@ -680,6 +919,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         wait_for_companion_s=args.wait_for_companion,
         tlog_path=args.tlog,
         truth_path=args.truth,
+        link_faults=faults,
+        signing_key_path=args.signing_key,
     )
     if args.rt_priority is not None:
         set_realtime_priority(args.rt_priority)

@@ -81,8 +81,14 @@ def _merge(scenario, variant, truth_path: Path, cycles_path: Path) -> Run:
 
 
 def fly_sitl(scenario_name: str, out: Path, variant: str = "proposed", port: int | None = None,
-             timeout_s: float | None = None, echo=print) -> dict:
-    """Fly ``scenario_name`` in lockstep through two processes; returns the metrics dict."""
+             timeout_s: float | None = None, echo=print, signing_key: Path | None = None,
+             autopilot_listens: bool = False, autopilot_args=(), companion_args=()) -> dict:
+    """Fly ``scenario_name`` in lockstep through two processes; returns the metrics dict.
+
+    ``signing_key``: a key file, passed to both (``--signing-key``). ``autopilot_listens``: the
+    autopilot binds the port (``udpin``) and the companion sends to it, as with a PX4 that
+    serves several clients. ``autopilot_args``, ``companion_args``: more options for each
+    (link faults, timeouts)."""
     scenario = load_scenario(scenario_name)
     out.mkdir(parents=True, exist_ok=True)
     echo("[sitl] preparing the controller (compiled NMPC, equilibrium table; cached after the first run)")
@@ -95,15 +101,21 @@ def fly_sitl(scenario_name: str, out: Path, variant: str = "proposed", port: int
     vehicle_file = out / "vehicle.yaml"
     vehicle_file.write_text(vehicle_yaml(scenario.vehicle))
     vehicle_args = ["--vehicle", str(vehicle_file)]
+    companion_url, autopilot_url = f"udpin:127.0.0.1:{port}", f"udpout:127.0.0.1:{port}"
+    if autopilot_listens:
+        companion_url, autopilot_url = f"udpout:127.0.0.1:{port}", f"udpin:127.0.0.1:{port}"
+    signing = ["--signing-key", str(signing_key)] if signing_key is not None else []
     companion_cmd = [
-        sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{port}",
+        sys.executable, "-m", "companion", "run", "--connect", companion_url,
         "--tlog", str(files["companion.tlog"]), "--record", str(files["companion_cycles.npz"]),
         "--variant", variant, "--exit-when-autopilot-lost", "--status-period", "1", *vehicle_args,
+        *signing, *companion_args,
     ]
     autopilot_cmd = [
         sys.executable, "-m", "sim", "run", "--scenario", str(scenario.path), "--lockstep",
-        "--connect", f"udpout:127.0.0.1:{port}", "--tlog", str(files["autopilot.tlog"]),
+        "--connect", autopilot_url, "--tlog", str(files["autopilot.tlog"]),
         "--truth", str(files["truth.npz"]), "--summary-json", str(files["autopilot.json"]),
+        *signing, *autopilot_args,
     ]
     timeout_s = timeout_s or 120.0 + 10.0 * scenario.duration_s
     echo(f"[sitl] companion: {' '.join(companion_cmd[1:])}")
