@@ -34,7 +34,8 @@ rate. Once engaged it keeps flying whatever the rate does.
 Link loss, autopilot to companion: every cycle is answered from the newest telemetry. When
 no HIGHRES_IMU has arrived for ``PREDICTION_START_PERIODS`` control periods, the companion
 predicts the state with the model (:mod:`companion.model`, the last command, the controller's
-m_hat and mass) and keeps commanding, one predicted cycle per period; once the newest
+m_hat and mass) and keeps commanding, one predicted cycle per period (not when the autopilot's
+clock runs faster than the wall clock: a lockstep simulator's gaps are its own stalls); once the newest
 telemetry is older than ``telemetry_timeout_s`` (0.1 s) it stops commanding altogether, so
 PX4's own offboard-loss failsafe takes over (COM_OF_LOSS_T, then COM_OBL_RC_ACT), and says
 so. When telemetry returns it re-engages (armed + offboard still) with a fresh reference
@@ -114,6 +115,7 @@ DEFAULT_MIN_IMU_RATE_HZ = 50.0  # PX4's default HIGHRES_IMU rate on an Onboard l
 IMU_RATE_WINDOW_S = 1.0  # the HIGHRES_IMU rate is measured over the sample time stamps of this last span
 DEFAULT_TELEMETRY_TIMEOUT_S = 0.1  # newest telemetry older than this (wall time): stop commanding
 PREDICTION_START_PERIODS = 3.0  # no HIGHRES_IMU for this many control periods: predicted cycles
+REALTIME_CLOCK_RATIO_MAX = 1.5  # autopilot clock / wall clock above this: a lockstep simulator, no predictions
 PARAM_RETRY_S = 1.0
 PARAM_ATTEMPTS = 5
 FAILSAFE_PARAMS = ("COM_OF_LOSS_T", "COM_OBL_RC_ACT")
@@ -299,6 +301,8 @@ class CompanionApp:
         self._window_start = time.monotonic()
         self._heard_peer = False
         self._imu_stamps_s: deque[float] = deque()  # HIGHRES_IMU time stamps of the last IMU_RATE_WINDOW_S
+        self._imu_walls_s: deque[float] = deque()  # and the monotonic times they arrived
+        self._controller_time_s: float | None = None  # the latest sample time the controller has been driven to
         self._refusal_printed_at: float | None = None
         self._last_imu_wall_s: float | None = None  # monotonic time of the last HIGHRES_IMU cycle
         self._last_imu: ImuSample | None = None
@@ -419,6 +423,11 @@ class CompanionApp:
         period = self.settings.control_period_s
         if age < PREDICTION_START_PERIODS * period:
             return
+        ratio = self.autopilot_clock_ratio()
+        if ratio is None or ratio > REALTIME_CLOCK_RATIO_MAX:
+            # a lockstep simulator: its clock stops while it (or this process) is descheduled, so a
+            # wall-clock gap is no gap of the vehicle's time and a prediction would run ahead of it
+            return
         # one predicted cycle per period of wall time since the last sample, on the autopilot's time line
         elapsed_periods = math.floor(age / period + 1e-9)
         while not self._stop:
@@ -474,6 +483,7 @@ class CompanionApp:
         attitude = AttitudeSample(t, x[model.QUATERNION].copy(), x[model.RATE].copy())
         position = PositionSample(t, x[model.POSITION].copy(), x[model.VELOCITY].copy())
         command = self._controller_command(imu, attitude, position)
+        self._controller_time_s = t
         self.link.send(actuator_message(command, int(round(t * 1e6))))
         self._last_command = command
         self.summary.predicted_cycles += 1
@@ -561,14 +571,25 @@ class CompanionApp:
             self._fallback_run = 0
 
     def _note_imu_stamp(self, time_s: float) -> None:
-        stamps = self._imu_stamps_s
+        stamps, walls = self._imu_stamps_s, self._imu_walls_s
         if stamps and time_s <= stamps[-1]:
             if time_s == stamps[-1]:
                 return  # the same sample again
             stamps.clear()  # the autopilot's clock restarted
+            walls.clear()
         stamps.append(time_s)
+        walls.append(time.monotonic())
         while time_s - stamps[0] > IMU_RATE_WINDOW_S:
             stamps.popleft()
+            walls.popleft()
+
+    def autopilot_clock_ratio(self) -> float | None:
+        """How fast the autopilot's clock runs against the wall clock over the last IMU_RATE_WINDOW_S
+        (1 for a real autopilot; more for a lockstep simulator running faster than real time)."""
+        stamps, walls = self._imu_stamps_s, self._imu_walls_s
+        if len(stamps) < 20 or walls[-1] - walls[0] <= 0.0:
+            return None
+        return (stamps[-1] - stamps[0]) / (walls[-1] - walls[0])
 
     def imu_rate_hz(self) -> float | None:
         """The HIGHRES_IMU rate (Hz) over the sample time stamps of the last IMU_RATE_WINDOW_S; None before two samples."""
@@ -643,10 +664,9 @@ class CompanionApp:
             self._telemetry_returned()
         if self._attitude is None or self._position is None:
             return  # no complete telemetry yet: nothing to stream
-        predicted_until = self._predicted_time_s
         self._last_imu_wall_s, self._last_imu = time.monotonic(), imu
         self._predicted_state = self._predicted_time_s = None
-        if self.engaged and predicted_until is not None and imu.time_s <= predicted_until + 1e-9:
+        if self.engaged and self._controller_time_s is not None and imu.time_s <= self._controller_time_s + 1e-9:
             # the controller has already been driven past this sample by the prediction
             self.summary.imu_held_after_prediction += 1
             self.link.send(actuator_message(self._last_command, time_usec))
@@ -665,6 +685,7 @@ class CompanionApp:
         command = self._standby
         if self.engaged:
             command = self._controller_command(imu, *propagated(self._attitude, self._position, imu, self.settings.vehicle.gravity_mps2))
+            self._controller_time_s = imu.time_s
             self._check_solver_health(imu.time_s)
         self.link.send(actuator_message(command, time_usec))
         self._last_command = command

@@ -82,13 +82,13 @@ def _merge(scenario, variant, truth_path: Path, cycles_path: Path) -> Run:
 
 def fly_sitl(scenario_name: str, out: Path, variant: str = "proposed", port: int | None = None,
              timeout_s: float | None = None, echo=print, signing_key: Path | None = None,
-             autopilot_listens: bool = False, autopilot_args=(), companion_args=()) -> dict:
+             autopilot_listens: bool = False, autopilot_args=(), companion_args=(), realtime: bool = False) -> dict:
     """Fly ``scenario_name`` in lockstep through two processes; returns the metrics dict.
 
     ``signing_key``: a key file, passed to both (``--signing-key``). ``autopilot_listens``: the
     autopilot binds the port (``udpin``) and the companion sends to it, as with a PX4 that
     serves several clients. ``autopilot_args``, ``companion_args``: more options for each
-    (link faults, timeouts)."""
+    (link faults, timeouts). ``realtime``: the autopilot runs on the wall clock instead of in lockstep."""
     scenario = load_scenario(scenario_name)
     out.mkdir(parents=True, exist_ok=True)
     echo("[sitl] preparing the controller (compiled NMPC, equilibrium table; cached after the first run)")
@@ -112,7 +112,7 @@ def fly_sitl(scenario_name: str, out: Path, variant: str = "proposed", port: int
         *signing, *companion_args,
     ]
     autopilot_cmd = [
-        sys.executable, "-m", "sim", "run", "--scenario", str(scenario.path), "--lockstep",
+        sys.executable, "-m", "sim", "run", "--scenario", str(scenario.path), "--realtime" if realtime else "--lockstep",
         "--connect", autopilot_url, "--tlog", str(files["autopilot.tlog"]),
         "--truth", str(files["truth.npz"]), "--summary-json", str(files["autopilot.json"]),
         *signing, *autopilot_args,

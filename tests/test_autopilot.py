@@ -279,18 +279,12 @@ def test_end_to_end_lockstep_flight_between_separate_processes(tmp_path):
     assert summary["max_position_error_m"] < 0.02  # hover with noisy sensors under the PD
     assert "engaged at" in comp_out and "cycles" in comp_out and "latency_median_ms" in comp_out
 
-    # the companion's tlog: every command answers one IMU sample, with its time stamp; after the
-    # autopilot's last sample the companion flies the model's prediction until the telemetry
-    # timeout (0.1 s), one command per period on the same time line, then stops
+    # the companion's tlog: every command answers one IMU sample, with its time stamp
     flight = read_tlog(tmp_path / "companion.tlog")
     imu_times = {round(s.time_s * 1e6) for s in flight.imu}
     command_times = [round(s.time_s * 1e6) for s in flight.motors]
     assert len(flight.imu) >= cycles and len(command_times) >= cycles
-    last_imu = max(imu_times)
-    assert {t for t in command_times if t <= last_imu} <= imu_times
-    predicted = [t for t in command_times if t > last_imu]
-    assert predicted == [last_imu + round(PERIOD * 1e6) * k for k in range(1, len(predicted) + 1)]
-    assert len(predicted) <= round(0.1 / PERIOD)
+    assert set(command_times) <= imu_times
     assert flight.dropped == {}
 
     # pymavlink's own tool reads both tlogs

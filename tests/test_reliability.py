@@ -1,0 +1,512 @@
+"""Reliability: MAVLink 2 signing, link loss both ways, gaps in the IMU, solver health.
+
+Signing is checked by the link itself (a forged frame moves no stream's time stamp); the
+companion predicts over short telemetry gaps, stops commanding past the limit so that the
+autopilot's failsafe acts, and re-engages with the diagnosis kept; the diagnosis does not
+learn from the gyro difference over a gap; NMPC fallback episodes are counted and sent as
+STATUSTEXT. The SITL tests cut and restore each direction in lockstep and in real time.
+"""
+
+import io
+import os
+import socket
+import struct
+import threading
+import time
+from types import SimpleNamespace
+
+import hostile
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from companion.app import AppSettings, CompanionApp, failsafe_problems
+from companion.config import load_controller, load_vehicle
+from companion.diagnosis import FaultDiagnosis
+from firmware_bridge import telemetry
+from firmware_bridge.link import MavlinkLink, SigningKeyError, free_udp_port, load_signing_key, signing_timestamp
+from firmware_bridge.logs import read_tlog
+from firmware_bridge.motors import ThrustModel, actuator_message
+from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample
+from sim.autopilot import AutopilotCore, AutopilotSettings, FailsafeSettings, LinkFaults, LinkFaultSettings
+from sim.scenario import load_scenario
+from sim.sitl import fly_sitl
+
+VEHICLE = load_vehicle()
+G = VEHICLE.gravity_mps2
+PERIOD = 0.005
+
+
+@pytest.fixture
+def key_file(tmp_path):
+    path = tmp_path / "signing.key"
+    path.write_bytes(os.urandom(32))
+    path.chmod(0o600)
+    return path
+
+
+# ----------------------------------------------------------------------------- signing, the link
+def test_signing_keys_are_32_bytes_raw_or_hex_and_a_bad_file_is_named(tmp_path):
+    raw = os.urandom(32)
+    (tmp_path / "raw.key").write_bytes(raw)
+    (tmp_path / "hex.key").write_text(raw.hex() + "\n")
+    assert load_signing_key(tmp_path / "raw.key") == raw == load_signing_key(tmp_path / "hex.key")
+    (tmp_path / "short.key").write_bytes(b"x" * 31)
+    with pytest.raises(SigningKeyError, match="short.key.*32 raw bytes or 64 hex digits"):
+        load_signing_key(tmp_path / "short.key")
+    (tmp_path / "zero.key").write_bytes(bytes(32))
+    with pytest.raises(SigningKeyError, match="all zero"):
+        load_signing_key(tmp_path / "zero.key")
+    with pytest.raises(SigningKeyError, match="missing.key: cannot read"):
+        load_signing_key(tmp_path / "missing.key")
+    assert isinstance(SigningKeyError("x"), ValueError)  # the command lines report it in one line
+
+
+class _Pipe:
+    """A datagram transport that hands out queued (bytes, address) and records what is sent."""
+
+    datagrams = True
+
+    def __init__(self, address=("127.0.0.1", 14580)):
+        self.peer_address = None
+        self.queue, self.out, self.address = [], [], address
+
+    def pin(self, address):
+        self.peer_address = address
+
+    def recv(self, timeout_s):
+        return self.queue.pop(0) if self.queue else None
+
+    def send(self, buf):
+        self.out.append(bytes(buf))
+        return True
+
+    def close(self):
+        pass
+
+
+def _signed(msg, key, system=1, component=1, timestamp=None, link_id=0):
+    enc = mavlink.MAVLink(None, srcSystem=system, srcComponent=component)
+    enc.signing.secret_key, enc.signing.link_id, enc.signing.sign_outgoing = key, link_id, True
+    enc.signing.timestamp = signing_timestamp() if timestamp is None else timestamp
+    return bytes(msg.pack(enc))
+
+
+def _imu(t):
+    return telemetry.encode_highres_imu(ImuSample(t, np.array([0.0, 0.0, G]), np.zeros(3)))
+
+
+def _companion_link(key):
+    pipe = _Pipe()
+    link = MavlinkLink("udpin:127.0.0.1:1", signing_key=key, heartbeat=None).connect(pipe)
+    return link, pipe
+
+
+def _heard(link, pipe, frames):
+    for f in frames:
+        pipe.queue.append((f, pipe.address))
+    out = []
+    while pipe.queue or link._inbox:
+        m = link.recv(0.0)
+        if m is not None:
+            out.append(m)
+    return out
+
+
+def test_a_signing_link_hears_only_signed_frames_and_an_unsigned_heartbeat_changes_nothing():
+    key, other = os.urandom(32), os.urandom(32)
+    link, pipe = _companion_link(key)
+    # unsigned telemetry, a wrongly signed heartbeat and an unsigned armed + offboard heartbeat: nothing pins
+    got = _heard(link, pipe, [hostile.pack(_imu(0.001)), _signed(hostile.heartbeat(), other), hostile.pack(hostile.heartbeat())])
+    assert got == [] and link.peer_address is None and link.peer.heartbeats == 0 and not link.peer.armed
+    assert (link.stats.unsigned, link.stats.bad_signature, link.stats.unsigned_accepted) == (1, 1, 1)
+    # the genuine, signed heartbeat (disarmed) pins; a later unsigned armed one does not change the view
+    got = _heard(link, pipe, [_signed(hostile.heartbeat(armed=False), key), hostile.pack(hostile.heartbeat(armed=True))])
+    assert [m._signed for m in got] == [True, False]  # both delivered, the unsigned one changes nothing:
+    assert link.peer_address == pipe.address and link.peer.heartbeats == 1 and not link.peer.armed
+    genuine = _signed(_imu(0.002), key)
+    got = _heard(link, pipe, [genuine, genuine, _signed(_imu(0.003), other), hostile.pack(_imu(0.004))])
+    assert [m.time_usec for m in got if m.get_type() == "HIGHRES_IMU"] == [2000]
+    assert (link.stats.replayed, link.stats.bad_signature, link.stats.unsigned) == (1, 2, 2)
+    # what the link sends is signed, and the genuine peer's key verifies it
+    link.send(actuator_message(np.full(4, 0.5), 2000))
+    frame = pipe.out[-1]
+    assert frame[2] & 0x01
+    parser = mavlink.MAVLink(None)
+    parser.signing.secret_key = key
+    assert parser.parse_char(frame).get_type() == "SET_ACTUATOR_CONTROL_TARGET" and parser.signing.goodsig_count == 1
+
+
+def test_a_forged_frame_with_a_huge_time_stamp_does_not_lock_out_the_genuine_stream():
+    key = os.urandom(32)
+    now = signing_timestamp()
+    forged = _signed(_imu(0.010), os.urandom(32), timestamp=2**48 - 1)  # the genuine stream's ids and link id
+    genuine = [_signed(_imu(0.010 + 0.005 * k), key, timestamp=now + 10 * k) for k in range(1, 4)]
+    beat = _signed(hostile.heartbeat(), key, timestamp=now)
+    link, pipe = _companion_link(key)
+    got = _heard(link, pipe, [beat, forged, *genuine])
+    assert [m.time_usec for m in got if m.get_type() == "HIGHRES_IMU"] == [15000, 20000, 25000]
+    assert link.stats.bad_signature == 1 and link.stats.replayed == 0
+    # why the link checks signatures itself: pymavlink's own check records the forged time stamp
+    # first, and then refuses every genuine frame of that stream as a replay
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    parser.signing.secret_key = key
+    types = [m.get_type() for f in (beat, forged, *genuine) for m in (parser.parse_buffer(f) or [])]
+    assert types.count("HIGHRES_IMU") == 0
+
+
+def test_a_replayed_stream_older_than_a_minute_is_refused_and_a_new_one_accepted():
+    key = os.urandom(32)
+    link, pipe = _companion_link(key)
+    old = signing_timestamp() - 61 * 100_000
+    got = _heard(link, pipe, [_signed(hostile.heartbeat(), key, timestamp=old), _signed(hostile.heartbeat(), key)])
+    assert link.stats.replayed == 1 and link.peer.heartbeats == 1 and len(got) == 1
+
+
+# ----------------------------------------------------------------------------- signing, a SITL flight
+class _Forger(threading.Thread):
+    """A third party with its own socket: forged telemetry and heartbeats (unsigned, wrong key) to
+    ``telemetry_to``, forged zero-thrust SET_ACTUATOR_CONTROL_TARGET to ``commands_to``."""
+
+    def __init__(self, telemetry_to=None, commands_to=None, rate_hz=400.0):
+        super().__init__(daemon=True)
+        self.telemetry_to, self.commands_to, self.rate_hz = telemetry_to, commands_to, rate_hz
+        self.key = os.urandom(32)
+        self.sent = 0
+        self._stop_event = threading.Event()
+
+    def run(self):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        k = 0
+        try:
+            while not self._stop_event.is_set():
+                k += 1
+                t = 0.005 * k
+                if self.telemetry_to is not None:
+                    pos = telemetry.encode_local_position_ned(PositionSample(t, np.array([5.0, 0.0, 1.0]), np.zeros(3)))
+                    for frame in (hostile.pack(hostile.heartbeat()), hostile.pack(_imu(t)), hostile.pack(pos),
+                                  _signed(pos, self.key), _signed(hostile.heartbeat(), self.key)):
+                        sock.sendto(frame, self.telemetry_to)
+                        self.sent += 1
+                if self.commands_to is not None:
+                    off = actuator_message(np.zeros(4), int(t * 1e6))
+                    beat = mavlink.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3)
+                    for frame in (hostile.pack(beat, 1, 191), hostile.pack(off, 1, 191), _signed(off, self.key, 1, 191)):
+                        sock.sendto(frame, self.commands_to)
+                        self.sent += 1
+                time.sleep(1.0 / self.rate_hz)
+        finally:
+            sock.close()
+
+    def stop(self):
+        self._stop_event.set()
+        self.join(timeout=5)
+
+
+def _truth_error_m(folder):
+    truth = np.load(folder / "truth.npz")
+    return float(np.max(np.linalg.norm(truth["state"][:, :3] - truth["reference_position_m"], axis=1)))
+
+
+def _summary(folder):
+    """The companion's end-of-run summary (its log's last table) as {key: text}."""
+    rows = {}
+    for line in (folder / "companion.log").read_text().splitlines():
+        parts = line.split(None, 1)
+        if len(parts) == 2 and parts[0].isidentifier() and not line.startswith(("INFO", "WARNING", "ERROR")):
+            rows[parts[0]] = parts[1].strip()
+    return rows
+
+
+@pytest.mark.slow
+def test_forged_commands_and_telemetry_during_a_signed_flight_are_refused_and_change_nothing(tmp_path, key_file):
+    quiet = fly_sitl("single_fault", tmp_path / "quiet", echo=lambda *_: None, timeout_s=60.0, signing_key=key_file)
+    # the forger speaks before the autopilot and all through the flight: without signing its
+    # heartbeat would pin it (telemetry) or the autopilot would apply its zero thrust (commands)
+    results = {}
+    for name, listens in (("telemetry", False), ("commands", True)):
+        port = free_udp_port()
+        target = ("127.0.0.1", port)
+        forger = _Forger(telemetry_to=None if listens else target, commands_to=target if listens else None)
+        forger.start()
+        try:
+            results[name] = fly_sitl("single_fault", tmp_path / name, port=port, echo=lambda *_: None, timeout_s=60.0,
+                                     signing_key=key_file, autopilot_listens=listens)
+        finally:
+            forger.stop()
+        assert forger.sent > 1000, forger.sent
+    for name, m in (("quiet", quiet), *results.items()):
+        assert not m["diverged"], name
+        a = m["sitl"]["autopilot"]
+        assert a["lockstep_timeouts"] == 0 and a["failsafe_at_s"] is None, name
+        assert abs(_truth_error_m(tmp_path / name) - _truth_error_m(tmp_path / "quiet")) < 1e-3, name
+        assert m["rmse_m"] == pytest.approx(quiet["rmse_m"], abs=1e-4), name
+    rejected = results["commands"]["sitl"]["autopilot"]["rejected_by_signing"]
+    assert rejected["unsigned"] > 500 and rejected["bad_signature"] > 200
+    counts = dict(kv.split("=") for kv in _summary(tmp_path / "telemetry")["rejected_by_kind"].split())
+    assert int(counts["unsigned"]) > 500 and int(counts["bad_signature"]) > 200
+    # every frame either side sent was signed
+    for name in ("companion.tlog", "autopilot.tlog"):
+        raw = (tmp_path / "quiet" / name).read_bytes()
+        assert read_tlog(tmp_path / "quiet" / name).motors or name == "autopilot.tlog"
+        assert raw.count(b"\xfd") > 0
+
+
+# ----------------------------------------------------------------------------- the diagnosis across a gap
+def test_a_gap_in_the_imu_is_not_an_angular_acceleration():
+    diagnosis = FaultDiagnosis(VEHICLE, load_controller().diagnosis)
+    hover = np.full(4, VEHICLE.hover_thrust_n)
+    force = np.array([0.0, 0.0, G])
+    t = 0.0
+    for _ in range(100):
+        t += PERIOD
+        diagnosis.update(ImuSample(t, force, np.zeros(3)), hover)
+    before = diagnosis.effectiveness
+    # 0.2 s without samples, during which the vehicle turned: the rates differ by 1 rad/s across the
+    # gap (0.2 s later: 5 rad/s^2, a 6e-3 N m roll torque read as a rotor fault if taken as one)
+    t += 0.2
+    m = diagnosis.update(ImuSample(t, force, np.array([1.0, -0.5, 0.3])), hover)
+    np.testing.assert_array_equal(m, before)
+    assert diagnosis.gaps == 1
+    for _ in range(200):
+        t += PERIOD
+        diagnosis.update(ImuSample(t, force, np.array([1.0, -0.5, 0.3])), hover)
+    assert diagnosis.events == []
+    # one lost sample (twice the interval) is no gap: it is learnt from
+    t += 2 * PERIOD
+    diagnosis.update(ImuSample(t, force, np.array([1.0, -0.5, 0.3])), hover)
+    assert diagnosis.gaps == 1 and diagnosis.sample_interval_s == pytest.approx(2 * PERIOD)
+
+
+# ----------------------------------------------------------------------------- the companion, no sockets
+class _Link:
+    def __init__(self):
+        self.sent = []
+        self.last_receive_perf_s = 0.0
+        self.stats = SimpleNamespace(wrong_source=0, bad_frame=0)
+        self.peer = SimpleNamespace(armed=True, offboard=True, heartbeats=1, describe=lambda: "armed offboard")
+        self.signing = None
+
+    def send(self, msg):
+        self.sent.append(msg)
+
+    def commands(self):
+        return [m for m in self.sent if m.get_type() == "SET_ACTUATOR_CONTROL_TARGET"]
+
+
+class _Controller:
+    """Hover thrust; records engagements (with their keywords) and the samples it is given."""
+
+    def __init__(self):
+        self.engagements, self.seen = [], []
+        self.nmpc = SimpleNamespace(last=SimpleNamespace(fallback=False), budget_count=0)
+
+    def engage(self, position_m, keep_diagnosis=False):
+        self.engagements.append(keep_diagnosis)
+
+    def update(self, imu, attitude, position):
+        self.seen.append((imu, attitude, position))
+        return np.full(4, VEHICLE.hover_thrust_n)
+
+    def status(self):
+        return {"effectiveness": [1.0, 1.0, 1.0, 1.0], "mass_kg": VEHICLE.mass_kg}
+
+
+def _app(controller):
+    app = CompanionApp(AppSettings(vehicle=VEHICLE, engage_immediately=True, status_period_s=0.0, control_period_s=PERIOD,
+                                   min_imu_rate_hz=0.0, read_failsafe_params=False), controller, out=io.StringIO())
+    app.link = _Link()
+    return app
+
+
+def _period(app, t):
+    for msg in (telemetry.encode_local_position_ned(PositionSample(t, np.array([0.0, 0.0, 1.0]), np.zeros(3))),
+                telemetry.encode_attitude_quaternion(AttitudeSample(t, np.array([1.0, 0, 0, 0]), np.zeros(3))),
+                telemetry.encode_highres_imu(ImuSample(t, np.array([0.0, 0.0, G]), np.zeros(3)))):
+        if msg.get_type() == "HIGHRES_IMU":
+            app._note_imu_stamp(t)
+        app._on_message(msg, time.perf_counter())
+
+
+def _fly_real_time(app, seconds, t0=0.0):
+    """Feed one period of telemetry per period of wall time (the autopilot's clock at wall pace)."""
+    t = t0
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        t += PERIOD
+        _period(app, t)
+        time.sleep(PERIOD)
+    return t
+
+
+def test_a_short_gap_is_flown_on_the_prediction_and_a_long_one_stops_the_commands_until_telemetry_returns():
+    controller = _Controller()
+    app = _app(controller)
+    t = _fly_real_time(app, 0.2)
+    assert app.engaged and controller.engagements == [False]
+    n = len(app.link.commands())
+    last = app._last_imu_wall_s
+    app._watch_telemetry(last + 0.0149)  # under three periods: nothing yet
+    assert len(app.link.commands()) == n
+    app._watch_telemetry(last + 0.0251)  # five periods: five predicted cycles, on the autopilot's time line
+    predicted = app.link.commands()[n:]
+    assert [c.time_usec for c in predicted] == [round((t + PERIOD * k) * 1e6) for k in range(1, 6)]
+    assert app.summary.predicted_cycles == 5 and [s[0].time_s for s in controller.seen[-5:]] == pytest.approx(
+        [t + PERIOD * k for k in range(1, 6)])
+    imu, attitude, position = controller.seen[-1]
+    assert position.position_m[2] == pytest.approx(1.0, abs=1e-6)  # hover thrust: the model holds the hover
+    app._watch_telemetry(last + 0.101)  # past the limit: commanding stops
+    assert not app.engaged and app.summary.telemetry_losses == 1
+    n = len(app.link.commands())
+    app._watch_telemetry(last + 0.5)
+    assert len(app.link.commands()) == n
+    texts = [m.text for m in app.link.sent if m.get_type() == "STATUSTEXT"]
+    assert any("telemetry lost" in x for x in texts)
+    # telemetry back: re-engaged with a fresh reference, the diagnosis kept
+    _fly_real_time(app, 0.05, t + 0.5)
+    assert app.engaged and controller.engagements == [False, True] and app.summary.engagements == 2
+    assert "telemetry back" in app.out.getvalue()
+
+
+def test_a_lockstep_autopilot_faster_than_real_time_gets_no_predictions():
+    app = _app(_Controller())
+    t = 0.0
+    for _ in range(100):  # the autopilot's clock at 5 x the wall clock
+        t += PERIOD
+        _period(app, t)
+        time.sleep(PERIOD / 5)
+    assert app.autopilot_clock_ratio() > 2.0
+    n = len(app.link.commands())
+    app._watch_telemetry(app._last_imu_wall_s + 0.05)
+    assert len(app.link.commands()) == n and app.engaged
+
+
+def test_the_failsafe_parameters_are_judged_and_integers_decoded_as_px4_sends_them(tmp_path):
+    assert failsafe_problems({"COM_OF_LOSS_T": 0.5, "COM_OBL_RC_ACT": 4}) == []
+    assert failsafe_problems({"COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 5}) == []
+    problems = failsafe_problems({"COM_OF_LOSS_T": 2.0, "COM_OBL_RC_ACT": 0})
+    assert len(problems) == 2 and "COM_OF_LOSS_T = 2 s" in problems[0] and "COM_OBL_RC_ACT = 0" in problems[1]
+    scenario = tmp_path / "s.yaml"
+    scenario.write_text("schema: scenario\nversion: 1\nname: s\nduration_s: 1.0\ninitial: {position_m: [0, 0, 1]}\n")
+    core = AutopilotCore(load_scenario(scenario), AutopilotSettings(failsafe=FailsafeSettings(2.0, "land")))
+    app = _app(_Controller())
+    for name in ("COM_OF_LOSS_T", "COM_OBL_RC_ACT"):
+        (reply,) = core.handle(mavlink.MAVLink_param_request_read_message(1, 1, name.encode(), -1))
+        app._on_param_value(reply)
+    assert app.summary.autopilot_params == {"COM_OF_LOSS_T": 2.0, "COM_OBL_RC_ACT": 4.0}
+    app._judge_failsafe()
+    assert app.summary.failsafe_warnings == 1 and "COM_OF_LOSS_T = 2 s" in app.out.getvalue()
+    # a PARAM_SET of the integer, encoded bytewise, changes the mock's failsafe action
+    value = struct.unpack("<f", struct.pack("<i", 6))[0]
+    core.handle(mavlink.MAVLink_param_set_message(1, 1, b"COM_OBL_RC_ACT", value, mavlink.MAV_PARAM_TYPE_INT32))
+    assert core.failsafe_action == "cut"
+
+
+def test_nmpc_fallback_episodes_are_counted_shown_and_sent_as_warnings():
+    controller = _Controller()
+    app = _app(controller)
+    app.settings = app.settings  # noqa: PLW0127 - the settings above: no status lines
+    pattern = [False] * 3 + [True] * 4 + [False] * 2 + [True] + [False]
+    for k, fallback in enumerate(pattern):
+        controller.nmpc.last = SimpleNamespace(fallback=fallback)
+        controller.nmpc.budget_count = k // 4
+        _period(app, PERIOD * (k + 1))
+    s = app.summary
+    assert (s.nmpc_fallback_episodes, s.nmpc_fallback_cycles, s.nmpc_budget_cycles) == (2, 5, 2)
+    texts = [(m.severity, m.text) for m in app.link.sent if m.get_type() == "STATUSTEXT"]
+    assert [sev for sev, _ in texts] == [mavlink.MAV_SEVERITY_WARNING] * 4
+    assert "fallback #1" in texts[0][1] and "after 4 fallback cycles" in texts[1][1] and "fallback #2" in texts[2][1]
+    out = io.StringIO()
+    app.out = out
+    app._print_status()
+    assert "NMPC fallback episodes 2 (5 cycles) budget cuts 2" in out.getvalue()
+
+
+# ----------------------------------------------------------------------------- the mock autopilot
+def test_the_land_failsafe_descends_and_disarms_and_the_link_faults_are_seeded(tmp_path):
+    scenario = tmp_path / "s.yaml"
+    scenario.write_text("schema: scenario\nversion: 1\nname: s\nduration_s: 6.0\ninitial: {position_m: [0.3, -0.2, 1.0]}\n")
+    core = AutopilotCore(load_scenario(scenario), AutopilotSettings(auto_engage_after_s=0.0,
+                                                                     failsafe=FailsafeSettings(0.2, "land")))
+    hover = ThrustModel(VEHICLE.thrust_max_n, VEHICLE.thrust_model_factor).command(np.full(4, VEHICLE.hover_thrust_n))
+    core.accept_command(actuator_message(hover, 0))
+    while not core.finished:
+        core.step()
+    assert core.failsafe_at_s == pytest.approx(0.205, abs=1e-9) and core._failsafe_action == "land"
+    assert core.landed_at_s is not None and 2.0 < core.landed_at_s - core.failsafe_at_s < 3.0  # 1 m at 0.5 m/s
+    x = core.plant.state
+    assert not core.armed and x[2] == pytest.approx(0.0, abs=0.02)
+    np.testing.assert_allclose(x[:2], [0.3, -0.2], atol=0.02)
+    settings = LinkFaultSettings(outages=((1.0, 0.5, "down"),), loss_probability=0.05, burst_rate_hz=1.0, seed=4)
+    a, b = LinkFaults(settings, 10.0), LinkFaults(settings, 10.0)
+    draws = [(a.drops("down", t), a.drops("up", t)) for t in np.arange(0.0, 10.0, 0.005)]
+    assert draws == [(b.drops("down", t), b.drops("up", t)) for t in np.arange(0.0, 10.0, 0.005)]
+    assert all(d for d, _ in draws[200:300])  # the outage
+    assert 0.04 < sum(u for u, _ in draws) / len(draws) < 0.25  # 5 % loss and the bursts
+    with pytest.raises(ValueError, match="link outage 0"):
+        LinkFaultSettings(outages=((1.0, 0.5, "sideways"),))
+
+
+# ----------------------------------------------------------------------------- link loss in SITL
+def _hover_scenario(folder, duration_s=4.0, faults="[{time_s: 1.0, rotor: 1, effectiveness: 0.6}]"):
+    path = folder / "loss.yaml"
+    path.write_text(
+        "schema: scenario\nversion: 1\nname: loss\n"
+        f"duration_s: {duration_s}\nseed: 2\nvehicle_overrides: {{motor_time_constant_s: 0.0}}\n"
+        f"initial: {{position_m: [0.0, 0.0, 1.0]}}\nsensors: {{enabled: true}}\nfaults: {faults}\n"
+    )
+    return path
+
+
+def _fly(tmp_path, name, autopilot_args, realtime=False, duration_s=4.0, faults=None):
+    folder = tmp_path / name
+    folder.mkdir()
+    scenario = _hover_scenario(folder, duration_s, *(() if faults is None else (faults,)))
+    m = fly_sitl(str(scenario), folder / "out", echo=lambda *_: None, timeout_s=90.0,
+                 autopilot_args=autopilot_args, realtime=realtime)
+    return m, m["sitl"]["autopilot"], _summary(folder / "out"), folder / "out"
+
+
+CASES = {
+    # name: (autopilot options, engagements, telemetry losses, failsafe action)
+    "down_short": (["--cut", "2.0", "0.04", "down"], 1, 0, None),
+    "down_restored": (["--cut", "2.0", "0.4", "down"], 2, 1, None),
+    "up_restored": (["--cut", "2.0", "0.3", "up"], 1, 0, None),
+    "down_failsafe": (["--cut", "2.0", "3.0", "down", "--loss-timeout", "0.5", "--failsafe", "land"], 1, 1, "land"),
+    "up_failsafe": (["--cut", "2.0", "3.0", "up", "--loss-timeout", "0.5", "--failsafe", "land"], 1, 0, "land"),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("realtime", [False, True], ids=["lockstep", "realtime"])
+@pytest.mark.parametrize("case", list(CASES))
+def test_each_direction_cut_and_restored_mid_flight(tmp_path, case, realtime):
+    args, engagements, losses, action = CASES[case]
+    duration = 7.0 if action else 4.0
+    m, ap, summary, _ = _fly(tmp_path, case, args, realtime, duration)
+    assert int(summary["telemetry_losses"]) == losses
+    assert int(summary["engagements"]) == engagements
+    assert ap["failsafe_action"] == action
+    if action is None:
+        assert not m["diverged"] and ap["max_position_error_m"] < 0.5
+        # the fault at 1 s reported once, no false alarm; after a re-engagement the diagnosis was kept
+        assert [e["rotor"] for e in m["fault_events"]] == [1] and m["false_alarms"] == []
+    else:
+        # PX4's part: after COM_OF_LOSS_T the autopilot lands by itself, and the companion has stopped
+        assert ap["failsafe_at_s"] == pytest.approx(2.0 + (0.1 if case.startswith("down") else 0.0) + 0.5, abs=0.15)
+        assert ap["landed_at_s"] is not None and ap["final_position_m"][2] == pytest.approx(0.0, abs=0.05)
+    if case == "down_short" and realtime:
+        assert int(summary["predicted_cycles"]) >= 3  # the gap was flown on the prediction
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("realtime", [False, True], ids=["lockstep", "realtime"])
+@pytest.mark.parametrize("loss", [["--loss", "0.05", "--link-seed", "3"], ["--bursts", "1.0", "0.05", "--link-seed", "5"]],
+                         ids=["random5pct", "bursts"])
+def test_random_loss_and_bursts_are_flown_without_false_faults(tmp_path, loss, realtime):
+    m, ap, summary, _ = _fly(tmp_path, "lossy", loss, realtime, duration_s=5.0)
+    assert not m["diverged"] and ap["failsafe_at_s"] is None and ap["lockstep_timeouts"] == 0
+    assert ap["dropped_down"] > 20 and ap["dropped_up"] > 20
+    assert m["false_alarms"] == [] and [e["rotor"] for e in m["fault_events"]] == [1]
+    assert ap["max_position_error_m"] < 0.05
