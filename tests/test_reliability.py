@@ -485,7 +485,9 @@ def test_each_direction_cut_and_restored_mid_flight(tmp_path, case, realtime):
     args, engagements, losses, action = CASES[case]
     duration = 7.0 if action else 4.0
     m, ap, summary, _ = _fly(tmp_path, case, args, realtime, duration)
-    assert int(summary["telemetry_losses"]) == losses
+    # one more loss at the end: the autopilot stops streaming when the scenario ends, seconds
+    # before the companion stops on the missing heartbeats
+    assert int(summary["telemetry_losses"]) == losses + 1
     assert int(summary["engagements"]) == engagements
     assert ap["failsafe_action"] == action
     if action is None:

@@ -1,0 +1,186 @@
+"""Soak: the real two-process SITL in real time for minutes, with sensor noise and rotor faults.
+
+The mock autopilot (``python -m sim run --realtime``) runs in its own process; the companion
+loop (:class:`companion.app.CompanionApp` with the fault-tolerant controller) runs here. Rotor
+faults (one rotor at 0.5-0.9, restored after 10-20 s) come at seeded random times. Measured:
+the companion's resident memory (after the first window, when everything is loaded and
+cached), the loop latency p99 of each window (HIGHRES_IMU received -> command sent), fault
+alarms, NMPC fallback episodes, telemetry losses, the autopilot's missed cycles and the
+largest position error.
+
+Pass: no crash, memory growth <= 5 MB, every window's p99 within 20 % of the first's;
+with ``--healthy`` (no faults: a noisy hover) also zero fault alarms.
+
+    python benchmarks/soak.py --minutes 10
+    python benchmarks/soak.py --minutes 10 --healthy
+    python benchmarks/soak.py --minutes 0.5 --window 10      # the suite's 30-second version
+
+The last line printed is one JSON object of figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from companion.app import AppSettings, CompanionApp
+from companion.config import load_vehicle
+from firmware_bridge.link import free_udp_port
+
+MAX_MEMORY_GROWTH_MB = 5.0
+MAX_P99_RATIO = 1.2
+STARTUP_S = 4.0  # autopilot start-up, stream start and auto-engage before the first window
+FAULT_MARGIN_S = 3.0  # a fault event within this time after a fault change is a diagnosis, not a false alarm
+
+
+def resident_mb() -> float:
+    """This process's resident set size (MB), from /proc."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    raise RuntimeError("no VmRSS in /proc/self/status")
+
+
+def fault_schedule(duration_s: float, seed: int, start_s: float) -> list[tuple[float, int, float]]:
+    """(time s, rotor, effectiveness) changes: a fault every 20-40 s, restored after 10-20 s."""
+    rng = random.Random(seed)
+    out, t = [], start_s + rng.uniform(5.0, 15.0)
+    while t < duration_s - 5.0:
+        rotor, m = rng.randint(1, 4), round(rng.uniform(0.5, 0.9), 3)
+        out.append((round(t, 3), rotor, m))
+        back = t + rng.uniform(10.0, 20.0)
+        if back < duration_s:
+            out.append((round(back, 3), rotor, 1.0))
+        t = back + rng.uniform(10.0, 20.0)
+    return out
+
+
+def write_scenario(folder: Path, duration_s: float, faults, seed: int) -> Path:
+    path = folder / "soak.yaml"
+    lines = "".join(f"  - {{time_s: {t}, rotor: {r}, effectiveness: {m}}}\n" for t, r, m in faults)
+    path.write_text(
+        "schema: scenario\nversion: 1\nname: soak\n"
+        f"duration_s: {duration_s}\nseed: {seed}\nvehicle_overrides: {{motor_time_constant_s: 0.0}}\n"
+        "initial: {position_m: [0.0, 0.0, 1.0]}\nsensors: {enabled: true}\n"
+        + ("faults:\n" + lines if faults else "faults: []\n")
+    )
+    return path
+
+
+def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path) -> dict:
+    """Fly ``minutes`` of real time; returns the figures (see the module docstring)."""
+    from companion.ftc import FaultTolerantController
+
+    vehicle = load_vehicle()
+    controller = FaultTolerantController.build("proposed", vehicle=vehicle, progress=False)
+    flight_s = 60.0 * minutes
+    faults = [] if healthy else fault_schedule(STARTUP_S + flight_s, seed, STARTUP_S)
+    scenario = write_scenario(folder, STARTUP_S + flight_s, faults, seed)  # the companion flies to its end
+    port = free_udp_port()
+    summary_path = folder / "autopilot.json"
+    autopilot = subprocess.Popen(
+        [sys.executable, "-m", "sim", "run", "--realtime", "--scenario", str(scenario), "--connect", f"udpout:127.0.0.1:{port}",
+         "--summary-json", str(summary_path), "--wait-for-companion", "30"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    settings = AppSettings(vehicle=vehicle, connect_url=f"udpin:127.0.0.1:{port}", status_period_s=0.0,
+                           max_duration_s=STARTUP_S + flight_s + 10.0, exit_when_peer_lost=True)
+    app = CompanionApp(settings, controller)
+    marks = []  # (wall s since start, latencies counted, resident MB) at each window's end
+    done = threading.Event()
+
+    def sample():
+        start = time.monotonic()
+        k = 0
+        while not done.wait(0.2):
+            elapsed = time.monotonic() - start
+            if elapsed >= STARTUP_S + k * window_s:
+                marks.append((elapsed, app.latencies_s.count, resident_mb()))
+                k += 1
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    error = None
+    try:
+        summary = app.run()
+    except Exception as exc:  # noqa: BLE001 - a soak reports a crash as a figure
+        error, summary = f"{type(exc).__name__}: {exc}", app.summary
+    finally:
+        done.set()
+        sampler.join(timeout=5)
+        if marks and app.latencies_s.count > marks[-1][1]:
+            marks.append((float("nan"), app.latencies_s.count, resident_mb()))  # the last, partial window
+        autopilot.terminate()
+        autopilot.wait(timeout=30)
+    ap = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    p99 = []
+    for (_, a, _), (_, b, _) in zip(marks, marks[1:]):
+        lat = app.latencies_s.since(a)[: b - a] * 1e3
+        if lat.size:
+            p99.append(float(np.percentile(lat, 99)))
+    rss = [r for _, _, r in marks]
+    changes = [t for t, _, _ in faults]
+    events = [(e.time_s, e.rotor, e.effectiveness) for e in controller.diagnosis.events]
+    false = [e for e in events if not any(0.0 <= e[0] - c <= FAULT_MARGIN_S for c in changes)]
+    growth = rss[-1] - rss[1] if len(rss) > 2 else float("nan")
+    figures = {
+        "minutes": minutes,
+        "window_s": window_s,
+        "healthy": healthy,
+        "error": error,
+        "cycles": summary.cycles,
+        "fault_changes": len(faults),
+        "fault_events": len(events),
+        "false_alarms": len(false),
+        "resident_mb_first_window": rss[1] if len(rss) > 1 else None,
+        "resident_mb_end": rss[-1] if rss else None,
+        "memory_growth_mb": growth,
+        "p99_ms_per_window": [round(v, 3) for v in p99],
+        "p99_worst_ratio": max(p99) / p99[0] if p99 else float("nan"),
+        "latency_median_ms": summary.latency_median_ms,
+        "nmpc_fallback_episodes": summary.nmpc_fallback_episodes,
+        "nmpc_budget_cycles": summary.nmpc_budget_cycles,
+        "telemetry_losses": summary.telemetry_losses,
+        "predicted_cycles": summary.predicted_cycles,
+        "autopilot_missed": ap.get("missed_cycles"),
+        "max_position_error_m": ap.get("max_position_error_m"),
+    }
+    figures["passed"] = bool(
+        error is None and ap and growth <= MAX_MEMORY_GROWTH_MB and p99 and figures["p99_worst_ratio"] <= MAX_P99_RATIO
+        and (not healthy or not events)
+    )
+    return figures
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=10.0, help="real-time flight after start-up (default 10)")
+    parser.add_argument("--window", type=float, default=60.0, help="seconds per latency window (default 60)")
+    parser.add_argument("--healthy", action="store_true", help="no faults: a noisy hover, for false alarms")
+    parser.add_argument("--seed", type=int, default=7, help="seed of the fault times and the sensor noise")
+    args = parser.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        f = soak(args.minutes, args.window, args.healthy, args.seed, Path(tmp))
+    print(f"{'window':>6} {'p99 ms':>8}")
+    for i, v in enumerate(f["p99_ms_per_window"]):
+        print(f"{i + 1:>6} {v:>8.3f}")
+    print(f"cycles {f['cycles']}, memory {f['resident_mb_first_window']} -> {f['resident_mb_end']} MB "
+          f"(growth {f['memory_growth_mb']:.2f} MB), worst p99 / first {f['p99_worst_ratio']:.2f}, "
+          f"fault changes {f['fault_changes']}, events {f['fault_events']}, false alarms {f['false_alarms']}, "
+          f"NMPC fallback episodes {f['nmpc_fallback_episodes']}, telemetry losses {f['telemetry_losses']}, "
+          f"max position error {f['max_position_error_m']} m, error {f['error']} -> {'PASS' if f['passed'] else 'FAIL'}")
+    print(json.dumps(f))
+    return 0 if f["passed"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

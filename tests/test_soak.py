@@ -1,0 +1,28 @@
+"""The soak benchmark's 30-second version: the real two-process SITL in real time with noise and faults.
+
+The 10-minute figures are in the README (``python benchmarks/soak.py --minutes 10``). Here: no
+crash, resident memory bounded, no false alarm, the flight held; the per-window latency p99 is
+printed, not asserted (on a shared machine another process' load moves it).
+"""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+HERE = Path(__file__).resolve().parent
+_spec = importlib.util.spec_from_file_location("soak", HERE.parent / "benchmarks" / "soak.py")
+soak = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(soak)
+
+
+@pytest.mark.slow
+def test_thirty_seconds_of_real_time_sitl_with_faults(tmp_path):
+    f = soak.soak(minutes=0.5, window_s=10.0, healthy=False, seed=7, folder=tmp_path)
+    print(json.dumps(f))
+    assert f["error"] is None and f["cycles"] > 0.8 * 200 * 30
+    assert f["memory_growth_mb"] <= soak.MAX_MEMORY_GROWTH_MB
+    assert f["false_alarms"] == 0 and f["fault_changes"] >= 1
+    assert f["max_position_error_m"] < 0.1
+    assert len(f["p99_ms_per_window"]) >= 3
