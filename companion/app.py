@@ -344,6 +344,9 @@ class CompanionApp:
                     self._print_status()
                     next_status = now + self.settings.status_period_s
                 self._service_params(now)
+                # what is already here first: a stall of this process is no gap of the link
+                self._drain(self.link.recv(0.0))
+                now = time.monotonic()
                 self._watch_telemetry(now)
                 self._drain(self.link.recv(self._receive_timeout_s(now)))
         finally:
