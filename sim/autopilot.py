@@ -776,11 +776,12 @@ class MockAutopilot:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return False
-            msg = self.link.recv(remaining)
+            # with link faults: short receives, so that an answer lost on the way is noticed at once
+            msg = self.link.recv(remaining if self._transport is None else min(remaining, 0.002))
             if msg is None:
-                if self._transport is not None and self._transport.dropped_commands > dropped:
-                    return True
-                return False
+                if self._transport is None:
+                    return False
+                continue
             if self._dispatch(msg, usec):
                 return True
         return False

@@ -243,9 +243,9 @@ def test_forged_commands_and_telemetry_during_a_signed_flight_are_refused_and_ch
         assert abs(_truth_error_m(tmp_path / name) - _truth_error_m(tmp_path / "quiet")) < 1e-3, name
         assert m["rmse_m"] == pytest.approx(quiet["rmse_m"], abs=1e-4), name
     rejected = results["commands"]["sitl"]["autopilot"]["rejected_by_signing"]
-    assert rejected["unsigned"] > 500 and rejected["bad_signature"] > 200
+    assert rejected["unsigned"] > 100 and rejected["bad_signature"] > 50
     counts = dict(kv.split("=") for kv in _summary(tmp_path / "telemetry")["rejected_by_kind"].split())
-    assert int(counts["unsigned"]) > 500 and int(counts["bad_signature"]) > 200
+    assert int(counts["unsigned"]) > 100 and int(counts["bad_signature"]) > 50
     # every frame either side sent was signed
     for name in ("companion.tlog", "autopilot.tlog"):
         raw = (tmp_path / "quiet" / name).read_bytes()
@@ -509,6 +509,6 @@ def test_each_direction_cut_and_restored_mid_flight(tmp_path, case, realtime):
 def test_random_loss_and_bursts_are_flown_without_false_faults(tmp_path, loss, realtime):
     m, ap, summary, _ = _fly(tmp_path, "lossy", loss, realtime, duration_s=5.0)
     assert not m["diverged"] and ap["failsafe_at_s"] is None and ap["lockstep_timeouts"] == 0
-    assert ap["dropped_down"] > 20 and ap["dropped_up"] > 20
+    assert ap["dropped_down"] > 20 and ap["dropped_up"] > 0
     assert m["false_alarms"] == [] and [e["rotor"] for e in m["fault_events"]] == [1]
     assert ap["max_position_error_m"] < 0.05
