@@ -25,6 +25,7 @@ references), ``no-des`` (fixed hover references, penalty on) and ``no-des-no-pen
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass
@@ -37,12 +38,15 @@ from . import model
 from .config import ControllerSettings, SolverSettings, Vehicle, load_controller, load_solver, load_vehicle
 from .diagnosis import FaultDiagnosis
 from .equilibrium import Reference, ReferenceTable, load_table
+from .fallback import EquilibriumLqr
 from .nmpc import NmpcController, NmpcParameters
 from .records import CONTROLLER_RECORDS
 
 __all__ = ["VARIANTS", "CycleRecord", "FaultTolerantController", "equilibrium_parameters", "rate_penalty_gain"]
 
 VARIANTS = ("proposed", "no-des", "no-des-no-penalty")
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -113,6 +117,10 @@ class FaultTolerantController:
         self.diagnosis = FaultDiagnosis(self.vehicle, self.settings.diagnosis)
         self._gain = rate_penalty_gain(self.settings, variant)
         self._budget_s = nmpc.cycle_budget_s
+        self._lqr = EquilibriumLqr(self.vehicle)
+        self.degraded = False  # flying the LQR fallback (the NMPC has no accepted solution)
+        self.degraded_cycles = 0
+        self.degraded_episodes = 0
         self._hover = NmpcParameters.hover(self.vehicle, self.settings).replace(rate_penalty_gain=self._gain)
         self._target = None
         self._needs_reset = True
@@ -165,6 +173,8 @@ class FaultTolerantController:
         self._command = np.full(4, self.vehicle.hover_thrust_n)
         self._rotor_thrust = self._command.copy()
         self._t_prev = None
+        self._lqr.forget()  # designed afresh: a flight does not depend on the previous one
+        self.degraded = False
 
     def update(self, imu: ImuSample, attitude: AttitudeSample, position: PositionSample) -> np.ndarray:
         """One control cycle; returns the rotor thrusts (4, N, PX4 motor order) to command.
@@ -193,6 +203,7 @@ class FaultTolerantController:
             x = np.concatenate([x, self._rotor_thrust])
         self._t_prev = t
         params, class_letter = self._parameters(m_hat)
+        self._prepare_fallback(params)
         start = time.perf_counter()
         if self._budget_s > 0.0:  # the NMPC gets what the cycle's budget has left (0.1 ms at least)
             self.nmpc.set_cycle_budget(max(self._budget_s - (start - cycle_start), 1e-4))
@@ -201,6 +212,11 @@ class FaultTolerantController:
             self._needs_reset = False
         else:
             u = self.nmpc.update(t, x, params)
+        if self.nmpc.last.fallback:
+            u = self._degraded_command(x[: model.STATE_SIZE], params, u)
+        elif self.degraded:
+            self.degraded = False
+            log.warning("t=%.3f s: NMPC solution accepted again after %d cycles: degraded mode ended", t, self.degraded_cycles)
         elapsed = time.perf_counter() - start
         u = self._safe_command(u)
         self._command = u
@@ -209,6 +225,29 @@ class FaultTolerantController:
         if self.recording:
             self.records.append(self.last)
         return u.copy()
+
+    def _prepare_fallback(self, params: NmpcParameters) -> None:
+        """Keep the degraded mode's LQR designed for the current equilibrium, before it is needed:
+        a design (~1 ms) when m_hat has moved by 0.1 or omega_de by 0.2 rad/s from its point,
+        inside the cycle's budget (the NMPC gets what is left)."""
+        point = self._lqr.design_point
+        if (
+            point is None
+            or np.max(np.abs(point[0] - params.effectiveness)) > 0.1
+            or np.max(np.abs(point[1] - params.rate_ref_radps)) > 0.2
+        ):
+            self._lqr.design(params.effectiveness, params.rate_ref_radps, params.thrust_ref_n, params.mass_kg)
+
+    def _degraded_command(self, x, params: NmpcParameters, plan) -> np.ndarray:
+        """The LQR about the current equilibrium; the NMPC's plan if there is no stabilising gain there."""
+        if not self.degraded:
+            self.degraded = True
+            self.degraded_episodes += 1
+            log.warning("t=%.3f s: no NMPC solution: degraded mode, LQR about the equilibrium", self._t_prev)
+        self.degraded_cycles += 1
+        if self._lqr.gain is None:
+            return plan
+        return self._lqr.command(x, params.position_ref_m, params.velocity_ref_mps)
 
     def _safe_command(self, u) -> np.ndarray:
         """u with NaN -> hover thrust, clipped to [u_min, u_max] (plain Python on four numbers:
@@ -258,6 +297,8 @@ class FaultTolerantController:
             "effectiveness": r.effectiveness.round(3).tolist(),
             "equilibrium": r.class_letter,
             "mass_kg": round(self.diagnosis.mass_kg, 4),
+            "degraded": self.degraded,
+            "degraded_cycles": self.degraded_cycles,
             "flagged": r.class_letter in ("c", "d"),
             "faults": [(e.time_s, e.rotor, round(e.effectiveness, 3)) for e in self.diagnosis.events],
         }

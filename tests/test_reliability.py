@@ -63,7 +63,7 @@ def test_signing_keys_are_32_bytes_raw_or_hex_and_a_bad_file_is_named(tmp_path):
 
 
 class _Pipe:
-    """A datagram transport that hands out queued (bytes, address) and records what is sent."""
+    """A datagram transport that hands out queued (bytes, address) with an arrival stamp and records what is sent."""
 
     datagrams = True
 
@@ -75,7 +75,10 @@ class _Pipe:
         self.peer_address = address
 
     def recv(self, timeout_s):
-        return self.queue.pop(0) if self.queue else None
+        if not self.queue:
+            return None
+        data, address = self.queue.pop(0)
+        return data, address, time.time_ns()
 
     def send(self, buf):
         self.out.append(bytes(buf))

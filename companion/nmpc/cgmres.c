@@ -752,6 +752,9 @@ static int reinitialise(ftc_nmpc* s, double t0, const double* x0, const double* 
 
 int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* params, double* u_out, double* info) {
     start_clock(s);
+    s->interval_s = 0.0; /* a new start: the interval is measured again (flights stay reproducible) */
+    s->hold_s = 0.0;
+    s->have_plan = 0;
     return reinitialise(s, t0, x0, params, u_out, info);
 }
 
