@@ -8,8 +8,11 @@ cached), the loop latency p99 of each window (HIGHRES_IMU received -> command se
 alarms, NMPC fallback episodes, telemetry losses, the autopilot's missed cycles and the
 largest position error.
 
-Pass: no crash, memory growth <= 5 MB, every window's p99 within 20 % of the first's;
-with ``--healthy`` (no faults: a noisy hover) also zero fault alarms.
+Pass: no crash, the flight held (position error <= 0.5 m), memory growth <= 5 MB, every
+window's p99 within 20 % of the first's; with ``--healthy`` (no faults: a noisy hover) also
+zero fault alarms. ``budget_cut_fraction`` (NMPC updates the wall-clock budget cut short, of
+all cycles) says how much CPU the loop got: on a machine whose cores are taken by others it
+is most of them, and the flight measures the machine.
 
     python benchmarks/soak.py --minutes 10
     python benchmarks/soak.py --minutes 10 --healthy
@@ -38,6 +41,7 @@ from firmware_bridge.link import free_udp_port
 
 MAX_MEMORY_GROWTH_MB = 5.0
 MAX_P99_RATIO = 1.2
+MAX_POSITION_ERROR_M = 0.5  # the flight held: a vehicle this far from its hover point is lost
 STARTUP_S = 4.0  # autopilot start-up, stream start and auto-engage before the first window
 FAULT_MARGIN_S = 3.0  # a fault event within this time after a fault change is a diagnosis, not a false alarm
 
@@ -141,6 +145,8 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         "fault_changes": len(faults),
         "fault_events": len(events),
         "false_alarms": len(false),
+        "false_alarm_events": [(round(t, 3), r, round(m, 3)) for t, r, m in false],  # (time s, rotor, m_hat)
+        "fault_schedule": faults,
         "resident_mb_first_window": rss[1] if len(rss) > 1 else None,
         "resident_mb_end": rss[-1] if rss else None,
         "memory_growth_mb": growth,
@@ -154,9 +160,11 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         "autopilot_missed": ap.get("missed_cycles"),
         "max_position_error_m": ap.get("max_position_error_m"),
     }
+    held = ap.get("max_position_error_m") is not None and ap["max_position_error_m"] <= MAX_POSITION_ERROR_M
+    figures["budget_cut_fraction"] = summary.nmpc_budget_cycles / max(summary.cycles, 1)
     figures["passed"] = bool(
-        error is None and ap and growth <= MAX_MEMORY_GROWTH_MB and p99 and figures["p99_worst_ratio"] <= MAX_P99_RATIO
-        and (not healthy or not events)
+        error is None and ap and held and growth <= MAX_MEMORY_GROWTH_MB and p99
+        and figures["p99_worst_ratio"] <= MAX_P99_RATIO and (not healthy or not events)
     )
     return figures
 

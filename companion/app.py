@@ -308,6 +308,7 @@ class CompanionApp:
         self._last_imu: ImuSample | None = None
         self._predicted_state: np.ndarray | None = None  # the model's state (13) at _predicted_time_s during a gap
         self._predicted_time_s: float | None = None
+        self._predicted_since_measured = False  # the controller's last sample was a predicted one
         self._lost_since_s: float | None = None  # monotonic time the telemetry was declared lost
         self._keep_diagnosis = _accepts_keyword(controller.engage, "keep_diagnosis")
         self._reengage_keeping_diagnosis = False
@@ -344,8 +345,7 @@ class CompanionApp:
                     self._print_status()
                     next_status = now + self.settings.status_period_s
                 self._service_params(now)
-                # what is already here first: a stall of this process is no gap of the link
-                self._drain(self.link.recv(0.0))
+                self._drain_arrived()
                 now = time.monotonic()
                 self._watch_telemetry(now)
                 self._drain(self.link.recv(self._receive_timeout_s(now)))
@@ -356,6 +356,13 @@ class CompanionApp:
         self.summary.wall_time_s = time.monotonic() - start
         self._finish_summary()
         return self.summary
+
+    def _drain_arrived(self) -> None:
+        """Handle everything that has arrived, until nothing is left, before the telemetry's age is
+        judged: a stall of this process (also one inside a cycle of this very drain, while the
+        autopilot kept sending) is no gap of the link."""
+        while (msg := self.link.recv(0.0)) is not None:
+            self._drain(msg)
 
     def _drain(self, msg) -> None:
         """Handle ``msg`` and everything already queued behind it; one cycle, on the newest IMU.
@@ -481,6 +488,7 @@ class CompanionApp:
         x[model.QUATERNION] = normalized(x[model.QUATERNION])
         t += period_s
         self._predicted_state, self._predicted_time_s = x, t
+        self._predicted_since_measured = True
         force = np.asarray(model.specific_force_body(thrust, m_hat, vehicle), dtype=float) * (vehicle.mass_kg / mass_kg)
         imu = ImuSample(t, force, x[model.RATE].copy())
         attitude = AttitudeSample(t, x[model.QUATERNION].copy(), x[model.RATE].copy())
@@ -687,6 +695,13 @@ class CompanionApp:
             print(f"engaged at {np.round(self._position.position_m, 3).tolist()} m ({peer.describe()})", file=self.out, flush=True)
         command = self._standby
         if self.engaged:
+            if self._predicted_since_measured:
+                self._predicted_since_measured = False
+                # the last sample the diagnosis saw was predicted: the rate step from it to this
+                # measured one is the prediction's error, no angular acceleration
+                mark_gap = getattr(getattr(self.controller, "diagnosis", None), "mark_gap", None)
+                if mark_gap is not None:
+                    mark_gap()
             command = self._controller_command(imu, *propagated(self._attitude, self._position, imu, self.settings.vehicle.gravity_mps2))
             self._controller_time_s = imu.time_s
             self._check_solver_health(imu.time_s)

@@ -17,8 +17,9 @@ first-order low-pass on f_hat filters them; the same filter runs on the command 
 the ratio is taken, so the ratio stays unbiased while the command moves. A second
 low-pass smooths m_hat. The sample interval is measured from the IMU time
 stamps, never assumed (a PX4 link may deliver 50-180 Hz instead of 200 Hz). A sample
-after a gap (more than GAP_INTERVALS of the last interval: lost samples, a link outage) is
-not learnt from: the gyro difference over a gap is not an angular acceleration.
+after a gap (more than GAP_INTERVALS of the last interval: lost samples, a link outage; or
+one the caller marks, :meth:`FaultDiagnosis.mark_gap`: the first measured sample after
+predicted ones) is not learnt from: the gyro difference over a gap is not an angular acceleration.
 
 Actuators: the ratio is taken against the thrust the rotors are believed to have
 produced over the interval: the command when the motors do not lag, else the mean of
@@ -131,6 +132,12 @@ class FaultDiagnosis:
         self.mass_kg = self.vehicle.mass_kg
         self.sample_interval_s = math.nan  # the last interval learnt from, s
         self.gaps = 0  # samples skipped after a gap
+        self._gap_marked = False
+
+    def mark_gap(self) -> None:
+        """The next sample follows a gap the caller knows of (the samples since the last measured one
+        were predicted, not measured): it restarts the difference quotient like a gap in time would."""
+        self._gap_marked = True
 
     @property
     def effectiveness(self) -> np.ndarray:
@@ -161,7 +168,8 @@ class FaultDiagnosis:
         if not dt > 0.0:
             return self.effectiveness  # duplicate or out-of-order sample: nothing to learn
         self._prev = (t, rate)
-        if dt > GAP_INTERVALS * self.sample_interval_s:
+        if self._gap_marked or dt > GAP_INTERVALS * self.sample_interval_s:
+            self._gap_marked = False
             # a gap (lost samples): the gyro difference across it is no angular acceleration, and
             # the confirmation time of a departing rotor must not run on the time without evidence
             self.gaps += 1
