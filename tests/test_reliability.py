@@ -281,6 +281,13 @@ def test_a_gap_in_the_imu_is_not_an_angular_acceleration():
     t += 2 * PERIOD
     diagnosis.update(ImuSample(t, force, np.array([1.0, -0.5, 0.3])), hover)
     assert diagnosis.gaps == 1 and diagnosis.sample_interval_s == pytest.approx(2 * PERIOD)
+    # a gap the caller marks (the samples before were predicted): one period, yet not learnt from
+    before = diagnosis.effectiveness
+    diagnosis.mark_gap()
+    t += PERIOD
+    m = diagnosis.update(ImuSample(t, force, np.array([0.0, 0.0, 0.0])), hover)
+    np.testing.assert_array_equal(m, before)
+    assert diagnosis.gaps == 2
 
 
 # ----------------------------------------------------------------------------- the companion, no sockets
@@ -303,8 +310,9 @@ class _Controller:
     """Hover thrust; records engagements (with their keywords) and the samples it is given."""
 
     def __init__(self):
-        self.engagements, self.seen = [], []
+        self.engagements, self.seen, self.gaps_marked = [], [], []
         self.nmpc = SimpleNamespace(last=SimpleNamespace(fallback=False), budget_count=0)
+        self.diagnosis = SimpleNamespace(mark_gap=lambda: self.gaps_marked.append(len(self.seen)))
 
     def engage(self, position_m, keep_diagnosis=False):
         self.engagements.append(keep_diagnosis)
@@ -360,6 +368,11 @@ def test_a_short_gap_is_flown_on_the_prediction_and_a_long_one_stops_the_command
         [t + PERIOD * k for k in range(1, 6)])
     imu, attitude, position = controller.seen[-1]
     assert position.position_m[2] == pytest.approx(1.0, abs=1e-6)  # hover thrust: the model holds the hover
+    assert controller.gaps_marked == []
+    # a measured sample after the predicted ones is a gap for the diagnosis
+    _period(app, t + 6 * PERIOD)
+    assert controller.gaps_marked == [len(controller.seen) - 1]
+    last = app._last_imu_wall_s
     app._watch_telemetry(last + 0.101)  # past the limit: commanding stops
     assert not app.engaged and app.summary.telemetry_losses == 1
     n = len(app.link.commands())
