@@ -82,10 +82,11 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_bridge import contract, telemetry
 from firmware_bridge.contract import DEFAULT_COMPANION_URL
-from firmware_bridge.link import SIGNING_REJECTION_KINDS, MavlinkLink, load_signing_key
+from firmware_bridge.link import SIGNING_REJECTION_KINDS, LinkError, load_signing_key
 from firmware_bridge.motors import MotorCommandError, ThrustModel, actuator_message
 from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample
 from firmware_bridge.scheduling import set_realtime_priority
+from firmware_bridge.transport import is_dds_url, open_link
 from firmware_bridge.validation import TelemetryLimits, TelemetryValidator
 
 from . import model
@@ -283,7 +284,10 @@ class CompanionApp:
         self.out = out if out is not None else sys.stdout
         self.thrust_model = ThrustModel(settings.vehicle.thrust_max_n, settings.vehicle.thrust_model_factor)
         key = load_signing_key(settings.signing_key_path) if settings.signing_key_path is not None else None
-        self.link = MavlinkLink(settings.connect_url, tlog_path=settings.tlog_path, signing_key=key,
+        if key is not None and is_dds_url(settings.connect_url):
+            raise LinkError(f"signing key {settings.signing_key_path}: MAVLink 2 signing does not apply to the DDS link "
+                            f"{settings.connect_url!r}")
+        self.link = open_link(settings.connect_url, tlog_path=settings.tlog_path, signing_key=key,
                                 peer_system=settings.autopilot_system, peer_component=settings.autopilot_component)
         self.validator = TelemetryValidator(settings.telemetry_limits)
         self.rejected: Counter[str] = Counter()  # what this loop refused after decoding (the link counts its own)
@@ -869,7 +873,8 @@ def load_factory(spec: str) -> ControllerFactory:
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``python -m companion run`` (added by companion/__main__.py)."""
-    parser.add_argument("--connect", default=DEFAULT_COMPANION_URL, help=f"link URL (default {DEFAULT_COMPANION_URL}); udpin:/udpout:/tcp:/tcpin:HOST:PORT or serial:DEVICE[:BAUD]")
+    parser.add_argument("--connect", default=DEFAULT_COMPANION_URL, help=f"link URL (default {DEFAULT_COMPANION_URL}); udpin:/udpout:/tcp:/tcpin:HOST:PORT or serial:DEVICE[:BAUD] (MAVLink), "
+                        "dds://?domain=0&namespace=&release=1.16 (PX4 v1.14+ through MicroXRCEAgent; the dds extra)")
     parser.add_argument("--vehicle", metavar="YAML", type=Path, default=None, help="vehicle configuration file (default: the packaged Clover 4.2)")
     parser.add_argument("--controller", default=DEFAULT_CONTROLLER_FACTORY,
                         help=f"controller factory 'module:callable' taking the Vehicle (default {DEFAULT_CONTROLLER_FACTORY})")
