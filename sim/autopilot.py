@@ -138,12 +138,15 @@ class LinkFaultSettings:
     """Datagrams the simulated link drops, on the scenario's clock (s).
 
     ``outages``: (start_s, duration_s, direction) with direction "down" (autopilot to
-    companion), "up" or "both"; ``loss_probability``: each datagram either way, independently;
+    companion), "up" or "both"; ``loss_probability``: each datagram going ``loss_direction``
+    ("both" by default), independently, from ``loss_start_s`` on;
     ``burst_rate_hz``, ``burst_duration_s``: outages both ways at seeded random (Poisson) times.
     """
 
     outages: tuple = ()
     loss_probability: float = 0.0
+    loss_direction: str = "both"  # which way the random loss acts: "down", "up" or "both"
+    loss_start_s: float = 0.0  # the random loss acts from this scenario time on
     burst_rate_hz: float = 0.0
     burst_duration_s: float = 0.1
     seed: int = 0
@@ -152,6 +155,8 @@ class LinkFaultSettings:
         for i, outage in enumerate(self.outages):
             if len(outage) != 3 or outage[2] not in ("down", "up", "both") or not (outage[0] >= 0 and outage[1] > 0):
                 raise ValueError(f"link outage {i}: expected (start_s >= 0, duration_s > 0, 'down'|'up'|'both'), got {outage!r}")
+        if self.loss_direction not in ("down", "up", "both"):
+            raise ValueError(f"link loss_direction: expected 'down', 'up' or 'both', got {self.loss_direction!r}")
         if not 0.0 <= self.loss_probability < 1.0:
             raise ValueError(f"link loss_probability must be in [0, 1), got {self.loss_probability}")
         if not (self.burst_rate_hz >= 0.0 and self.burst_duration_s > 0.0):
@@ -181,7 +186,8 @@ class LinkFaults:
     def drops(self, direction: str, time_s: float) -> bool:
         """Is a datagram going ``direction`` ("down"/"up") at ``time_s`` lost? Counts it if so."""
         lost = any(a <= time_s < b and w in (direction, "both") for a, b, w in self.windows)
-        if not lost and self.settings.loss_probability > 0.0:
+        if (not lost and self.settings.loss_probability > 0.0 and self.settings.loss_direction in (direction, "both")
+                and time_s >= self.settings.loss_start_s):
             lost = self._rng.random() < self.settings.loss_probability
         if lost:
             self.dropped[direction] += 1
@@ -870,7 +876,7 @@ class MockAutopilot:
             dropped_up=self.faults.dropped["up"] if self.faults is not None else 0,
             rejected_by_signing=(
                 {k: getattr(self.link.stats, k) for k in ("unsigned", "bad_signature", "replayed")}
-                if self.link.signing is not None else {}
+                if getattr(self.link, "signing", None) is not None else {}  # a DDS link has none
             ),
         )
 
@@ -897,7 +903,10 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="MAVLink 2 signing: 32-byte key file (raw or 64 hex digits); sign everything, apply only signed frames")
     parser.add_argument("--cut", nargs=3, action="append", default=[], metavar=("START_S", "DURATION_S", "DIRECTION"),
                         help="simulated link outage on the scenario clock; DIRECTION down (telemetry), up (commands) or both; repeatable")
-    parser.add_argument("--loss", type=float, default=0.0, metavar="P", help="simulated random loss of each datagram, either way (0..1)")
+    parser.add_argument("--loss", type=float, default=0.0, metavar="P", help="simulated random loss of each datagram (0..1)")
+    parser.add_argument("--loss-direction", choices=("down", "up", "both"), default="both",
+                        help="which way --loss acts: down (telemetry), up (commands) or both (default)")
+    parser.add_argument("--loss-after", type=float, default=0.0, metavar="S", help="--loss acts from this scenario time on, s")
     parser.add_argument("--bursts", type=float, nargs=2, default=(0.0, 0.1), metavar=("RATE_HZ", "DURATION_S"),
                         help="simulated outages both ways at seeded random times: mean rate and length")
     parser.add_argument("--link-seed", type=int, default=0, help="seed of the simulated link's random loss and bursts")
@@ -910,7 +919,9 @@ def run_from_args(args: argparse.Namespace) -> int:
         outages = tuple((float(a), float(d), w) for a, d, w in args.cut)
     except ValueError:
         raise ValueError(f"--cut: expected START_S DURATION_S DIRECTION with numbers, got {args.cut}") from None
-    faults = LinkFaultSettings(outages=outages, loss_probability=args.loss, burst_rate_hz=args.bursts[0],
+    faults = LinkFaultSettings(outages=outages, loss_probability=args.loss, loss_direction=args.loss_direction,
+                               loss_start_s=args.loss_after,
+                               burst_rate_hz=args.bursts[0],
                                burst_duration_s=args.bursts[1], seed=args.link_seed)
     if args.signing_key is not None:
         load_signing_key(args.signing_key)  # a bad key file fails before the flight

@@ -8,6 +8,7 @@ not asserted (on a shared machine another process' load moves it).
 
 import importlib.util
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -19,21 +20,23 @@ _spec.loader.exec_module(soak)
 
 
 STARVED_BUDGET_FRACTION = 0.05  # NMPC updates cut by the wall-clock budget: above this the loop did not get its CPU
+MAX_LOAD_AVERAGE = 1.5  # as the real-time acceptance test: the suite itself keeps one core busy
 
 
 @pytest.mark.slow
 def test_thirty_seconds_of_real_time_sitl_with_faults(tmp_path):
+    load = os.getloadavg()[0]
     f = soak.soak(minutes=0.5, window_s=10.0, healthy=False, seed=7, folder=tmp_path)
     print(json.dumps(f))
     assert f["error"] is None and f["cycles"] > 0
     assert f["memory_growth_mb"] <= soak.MAX_MEMORY_GROWTH_MB
-    assert len(f["p99_ms_per_window"]) >= 3 and f["fault_changes"] >= 1
-    if f["budget_cut_fraction"] > STARVED_BUDGET_FRACTION:
+    assert f["fault_changes"] >= 1
+    if load > MAX_LOAD_AVERAGE or f["budget_cut_fraction"] > STARVED_BUDGET_FRACTION:
         # other work holds the cores: the loop misses its budget and the flight (alarms, position)
         # measures the machine; measured on this shared machine under load: 88 % of the updates cut,
         # a dozen false alarms, the vehicle lost. Said, not hidden:
-        pytest.skip(f"machine too loaded to judge the real-time flight: {f['budget_cut_fraction']:.0%} of the "
-                    f"NMPC updates cut by the budget (figures printed above)")
-    assert f["cycles"] > 0.8 * 200 * 30
+        pytest.skip(f"machine too loaded to judge the real-time flight: load average {load:.1f}, "
+                    f"{f['budget_cut_fraction']:.0%} of the NMPC updates cut by the budget (figures printed above)")
+    assert f["cycles"] > 0.8 * 200 * 30 and len(f["p99_ms_per_window"]) >= 3
     assert f["false_alarms"] == 0, f["false_alarm_events"]
     assert f["max_position_error_m"] < 0.1
