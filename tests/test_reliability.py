@@ -614,7 +614,7 @@ def test_random_loss_both_ways_is_flown(tmp_path):
     """5 % of the datagrams lost both ways, in lockstep. Each lost command leaves the last one on
     the motors for a period while the diagnosis believes the new one: an m_hat excursion of a
     rotor that did not do what was commanded can cross the 0.1 threshold for the 50 ms of
-    confirmation (measured: none, or one event at |m_hat - 1| ~ 0.11, between runs)."""
+    confirmation (measured: none in some runs, one event at m_hat = 1.11 in others)."""
     m, ap, summary, out = _fly(tmp_path, "lossy", ["--loss", "0.05", "--link-seed", "3", *AFTER_ENGAGEMENT], False,
                           duration_s=5.0)
     assert not m["diverged"] and ap["failsafe_at_s"] is None and ap["lockstep_timeouts"] == 0
