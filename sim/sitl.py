@@ -91,8 +91,14 @@ TRANSPORTS = ("mavlink", "dds")
 
 
 def fly_sitl(scenario_name: str, out: Path, variant: str = "proposed", port: int | None = None,
-             timeout_s: float | None = None, echo=print, transport: str = "mavlink") -> dict:
-    """Fly ``scenario_name`` in lockstep through two processes over ``transport``; returns the metrics dict."""
+             timeout_s: float | None = None, echo=print, transport: str = "mavlink", signing_key: Path | None = None,
+             autopilot_listens: bool = False, autopilot_args=(), companion_args=(), realtime: bool = False) -> dict:
+    """Fly ``scenario_name`` in lockstep through two processes over ``transport``; returns the metrics dict.
+
+    ``signing_key``: a key file, passed to both (``--signing-key``; MAVLink only). ``autopilot_listens``:
+    the autopilot binds the port (``udpin``) and the companion sends to it, as with a PX4 that
+    serves several clients (MAVLink only). ``autopilot_args``, ``companion_args``: more options for each
+    (link faults, timeouts). ``realtime``: the autopilot runs on the wall clock instead of in lockstep."""
     if transport not in TRANSPORTS:
         raise ValueError(f"transport must be one of {', '.join(TRANSPORTS)}, got {transport!r}")
     scenario = load_scenario(scenario_name)
@@ -104,6 +110,8 @@ def fly_sitl(scenario_name: str, out: Path, variant: str = "proposed", port: int
     else:
         port = port or free_udp_port()
         companion_url, autopilot_url = f"udpin:127.0.0.1:{port}", f"udpout:127.0.0.1:{port}"
+        if autopilot_listens:
+            companion_url, autopilot_url = f"udpout:127.0.0.1:{port}", f"udpin:127.0.0.1:{port}"
     files = {name: out / name for name in (
         "companion.tlog", "autopilot.tlog", "truth.npz", "companion_cycles.npz", "autopilot.json",
         "companion.log", "autopilot.log")}
@@ -111,15 +119,18 @@ def fly_sitl(scenario_name: str, out: Path, variant: str = "proposed", port: int
     vehicle_file = out / "vehicle.yaml"
     vehicle_file.write_text(vehicle_yaml(scenario.vehicle))
     vehicle_args = ["--vehicle", str(vehicle_file)]
+    signing = ["--signing-key", str(signing_key)] if signing_key is not None else []
     companion_cmd = [
         sys.executable, "-m", "companion", "run", "--connect", companion_url,
         "--tlog", str(files["companion.tlog"]), "--record", str(files["companion_cycles.npz"]),
         "--variant", variant, "--exit-when-autopilot-lost", "--status-period", "1", *vehicle_args,
+        *signing, *companion_args,
     ]
     autopilot_cmd = [
-        sys.executable, "-m", "sim", "run", "--scenario", str(scenario.path), "--lockstep",
+        sys.executable, "-m", "sim", "run", "--scenario", str(scenario.path), "--realtime" if realtime else "--lockstep",
         "--connect", autopilot_url, "--tlog", str(files["autopilot.tlog"]),
         "--truth", str(files["truth.npz"]), "--summary-json", str(files["autopilot.json"]),
+        *signing, *autopilot_args,
     ]
     timeout_s = timeout_s or 120.0 + 10.0 * scenario.duration_s
     echo(f"[sitl] companion: {' '.join(companion_cmd[1:])}")

@@ -181,7 +181,7 @@ def test_noisy_fig4_in_real_time_over_mavlink_is_flown():
     assert child.returncode == 0, child.stderr[-3000:]
     r = json.loads(child.stdout.strip().splitlines()[-1])
     assert r["failsafe_at_s"] is None, r
-    assert r["autopilot_cycles"] >= 4000, r  # flown to the end (20 s at 200 Hz)
+    assert r["autopilot_cycles"] >= 3980, r  # flown to the end (20 s at 200 Hz; a stall of the autopilot process skips a sample or two)
     assert 0.5 * MM <= r["max_position_error_m"] <= 6 * MM, r
     m_hat = np.array(r["final_effectiveness_hat"])
     np.testing.assert_allclose(m_hat[:3], [0.6, 1.0, 0.1], atol=0.05)
