@@ -70,6 +70,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion import model
+from companion.config import Vehicle
 from companion.records import PLANT_TRUTH
 from companion.rotations import rotation_matrix
 from firmware_bridge import contract, telemetry
@@ -249,6 +250,23 @@ class AutopilotSettings:
 
 
 # ----------------------------------------------------------------------------- core
+def geometric_thrusts(vehicle: Vehicle, quaternion, rate_radps, accel_mps2) -> np.ndarray:
+    """Rotor thrusts (4, N, within the bounds) that produce the inertial acceleration ``accel_mps2``
+    (gravity included, z up): its component on the body z axis as thrust, a geometric attitude PD
+    (15 rad/s, damping 0.8, yaw 0) towards the axis along it, healthy rotors' exact allocation."""
+    R = rotation_matrix(quaternion)
+    accel = np.asarray(accel_mps2, dtype=float)
+    thrust = vehicle.mass_kg * float(accel @ R[:, 2])
+    b3 = accel / np.linalg.norm(accel)
+    b2 = np.cross(b3, [1.0, 0.0, 0.0])
+    b2 /= np.linalg.norm(b2)
+    Rd = np.column_stack([np.cross(b2, b3), b2, b3])
+    E = 0.5 * (Rd.T @ R - R.T @ Rd)
+    torque = -np.array(vehicle.inertia_diag) * (225.0 * np.array([E[2, 1], E[0, 2], E[1, 0]]) + 24.0 * np.asarray(rate_radps))
+    u = np.linalg.solve(np.array(vehicle.allocation_matrix()), np.concatenate(([thrust], torque)))
+    return np.clip(u, vehicle.thrust_min_n, vehicle.thrust_max_n)
+
+
 class AutopilotCore:
     """The autopilot's state machine around the plant, without any I/O.
 
@@ -524,22 +542,14 @@ class AutopilotCore:
         """AUTO.LAND: hold the failsafe's north/west position, descend at LAND_SPEED_MPS (PD on the true state,
         geometric attitude PD, healthy allocation: a fault the companion was flying is not known here)."""
         v, x = self.vehicle, self.plant.state
-        p, vel, w = x[model.POSITION], x[model.VELOCITY], x[model.RATE]
-        R = rotation_matrix(x[model.QUATERNION])
+        p, vel = x[model.POSITION], x[model.VELOCITY]
         accel = np.array([
             -4.0 * (p[0] - self._land_target_m[0]) - 3.2 * vel[0],
             -4.0 * (p[1] - self._land_target_m[1]) - 3.2 * vel[1],
             -3.2 * (vel[2] + LAND_SPEED_MPS) + v.gravity_mps2,
         ])
-        thrust = v.mass_kg * float(accel @ R[:, 2])
-        b3 = accel / np.linalg.norm(accel)
-        b2 = np.cross(b3, [1.0, 0.0, 0.0])
-        b2 /= np.linalg.norm(b2)
-        Rd = np.column_stack([np.cross(b2, b3), b2, b3])  # yaw 0
-        E = 0.5 * (Rd.T @ R - R.T @ Rd)
-        torque = -np.array(v.inertia_diag) * (225.0 * np.array([E[2, 1], E[0, 2], E[1, 0]]) + 24.0 * w)
-        u = np.linalg.solve(np.array(v.allocation_matrix()), np.concatenate(([thrust], torque)))
-        return np.clip(u, v.thrust_min_n, v.thrust_max_n)
+        return geometric_thrusts(v, x[model.QUATERNION], x[model.RATE], accel)
+
 
     def maybe_auto_engage(self) -> None:
         """Play the pilot: arm and switch to offboard once the setpoint stream has run long enough."""

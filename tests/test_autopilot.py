@@ -27,14 +27,13 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.app import AppSettings, CompanionApp
 from companion.config import load_controller, load_vehicle
-from companion.rotations import rotation_matrix
 from firmware_bridge import contract, telemetry
 from firmware_bridge.contract import px4_custom_mode
 from firmware_bridge.link import MavlinkLink, free_udp_port
 from firmware_bridge.logs import read_tlog
 from firmware_bridge.motors import ThrustModel, actuator_message, decode_actuator_message
 from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample
-from sim.autopilot import AutopilotCore, AutopilotSettings, FailsafeSettings
+from sim.autopilot import AutopilotCore, AutopilotSettings, FailsafeSettings, geometric_thrusts
 from sim.scenario import load_scenario
 
 HERE = Path(__file__).resolve().parent
@@ -50,8 +49,6 @@ class HoverPD:
 
     def __init__(self, vehicle):
         self.vehicle = vehicle
-        self.inverse_allocation = np.linalg.inv(np.array(vehicle.allocation_matrix()))
-        self.inertia = np.array(vehicle.inertia_diag)
         self.reference = None
         self.updates = 0
 
@@ -59,20 +56,9 @@ class HoverPD:
         self.reference = np.array(position_m, dtype=float)
 
     def update(self, imu, attitude, position):
-        v = self.vehicle
-        R = rotation_matrix(attitude.quaternion)
-        accel = -4.0 * (position.position_m - self.reference) - 3.2 * position.velocity_mps + np.array([0.0, 0.0, v.gravity_mps2])
-        thrust = v.mass_kg * float(accel @ R[:, 2])
-        b3 = accel / np.linalg.norm(accel)
-        b2 = np.cross(b3, [1.0, 0.0, 0.0])
-        b2 /= np.linalg.norm(b2)
-        Rd = np.column_stack([np.cross(b2, b3), b2, b3])  # yaw 0
-        E = 0.5 * (Rd.T @ R - R.T @ Rd)
-        attitude_error = np.array([E[2, 1], E[0, 2], E[1, 0]])
-        torque = -self.inertia * (225.0 * attitude_error + 24.0 * imu.rate_radps)  # 15 rad/s, damping 0.8
+        accel = -4.0 * (position.position_m - self.reference) - 3.2 * position.velocity_mps + np.array([0.0, 0.0, G])
         self.updates += 1
-        u = self.inverse_allocation @ np.concatenate(([thrust], torque))
-        return np.clip(u, v.thrust_min_n, v.thrust_max_n)
+        return geometric_thrusts(self.vehicle, attitude.quaternion, imu.rate_radps, accel)
 
     def status(self):
         return {"updates": self.updates}
