@@ -29,6 +29,7 @@ __all__ = [
     "ConfigError",
     "Rotor",
     "Vehicle",
+    "EquilibriumObjective",
     "CostWeights",
     "RatePenalty",
     "DiagnosisSettings",
@@ -100,6 +101,29 @@ class RotationalDrag:
 
 
 @dataclass(frozen=True)
+class EquilibriumObjective:
+    """Which dynamic equilibrium the vehicle is to fly under a fault (the objective of eq. (9) and more).
+
+    At a tilted equilibrium (tilt alpha of the spin axis from the vertical, yaw rate psidot) the
+    centre of mass circles with radius r = g tan(alpha) / psidot^2, so the position the NMPC is told
+    to hold and the equilibrium it is told to track disagree by r. The objective is
+
+        J = omega_3^2 + beta sum((m_i u_i)^2) + circle_radius_weight r^2,
+
+    omega_3 in rad/s, r in m. ``circle_radius_weight`` ((rad/s)^2 per m^2): 0 is the paper's
+    least-|omega_3| objective; larger values prefer a (nearly) level spin that holds its position
+    at a slightly faster spin. Not a physical property: it lives with the vehicle because the
+    equilibrium table is built per vehicle (it is part of the table's content hash).
+    """
+
+    circle_radius_weight: float = 0.0
+
+    def _check(self, err):
+        if not self.circle_radius_weight >= 0.0:
+            raise err("circle_radius_weight", f"must be >= 0, got {self.circle_radius_weight}")
+
+
+@dataclass(frozen=True)
 class Vehicle:
     """Physical parameters of a quadcopter (SI units, paper frames)."""
 
@@ -116,6 +140,7 @@ class Vehicle:
     gyro_limit_radps: float
     rotors: tuple[Rotor, ...]
     motor_time_constant_s: float = 0.0  # first-order lag of rotor thrust behind its command; 0: none
+    equilibrium: EquilibriumObjective = EquilibriumObjective()  # the equilibrium chosen under a fault
 
     def _check(self, err):
         if not 0.0 <= self.motor_time_constant_s <= 0.5:

@@ -20,6 +20,12 @@ motor_time_constant_s: 0.0      # first-order lag of rotor thrust behind its com
                                 # (Mueller & D'Andrea model 15 ms on a smaller vehicle; larger
                                 # propellers are slower); 0.03 is a documented mid-range estimate,
                                 # not a measurement. Set your own: see README "Real actuators".
+# The equilibrium flown under a fault (companion.config.EquilibriumObjective): J = omega_3^2 +
+# beta sum(f^2) + circle_radius_weight r^2, r = g tan(tilt) / psidot^2 the circle the centre of mass
+# flies at a tilted spin. 0: the paper's least-|omega_3| objective (eq. 9). 1.0e4 ((rad/s)^2 per m^2:
+# a 1 cm circle costs as much as 1 rad/s of spin at 0) picks the nearly level spin that holds its
+# position (Fig. 4's second fault: 0.2 mm instead of 58 mm at -3.498 instead of -3.479 rad/s).
+equilibrium: {circle_radius_weight: 0.0}
 # Rotor i of the paper = PX4 quad-X motor i. Positions: body x forward, y left, metres,
 # at 45 degrees on arms of l = 0.117 m (l / sqrt(2) = 0.0827315).
 # Spin seen from above; ccw rotors give yaw torque row -k, cw rotors +k (eq. 3).

@@ -55,10 +55,11 @@ def _layout(*fields: tuple[str, int]) -> tuple[dict[str, slice], int]:
 
 #: The search's problem vector (vehicle and fault): weight m g (N), A^-1 (16, row-major),
 #: inertia diagonal (kg m^2), drag diagonal (N m s/rad), tie-break weight beta, bound
-#: tolerance (N), bounds m_i u_min and m_i u_max of the effective thrusts (N).
+#: tolerance (N), bounds m_i u_min and m_i u_max of the effective thrusts (N), the weight of
+#: the squared circle radius ((rad/s)^2 / m^2) and gravity (m/s^2) of the radius g tan(alpha) / psidot^2.
 PROBLEM_LAYOUT, PROBLEM_SIZE = _layout(
     ("weight_n", 1), ("allocation_inverse", 16), ("inertia_kgm2", 3), ("drag", 3), ("beta", 1),
-    ("tolerance_n", 1), ("effective_min_n", 4), ("effective_max_n", 4),
+    ("tolerance_n", 1), ("effective_min_n", 4), ("effective_max_n", 4), ("radius_weight", 1), ("gravity_mps2", 1),
 )
 #: One reference-table node: class code, own solution (1) or borrowed fallback (0), the
 #: optimum's roll and pitch (rad), yaw rate (rad/s) and effective thrusts m_i u_i (N).

@@ -24,6 +24,18 @@ static void coeffs(const double *p, double ph, double th, double *c, double f0[4
     }
 }
 
+/* w_r r^2 with r = g tan(alpha) / s^2 the radius the centre of mass circles at tilt alpha (cos alpha
+   = c) and yaw rate s: 0 when level, inf for a tilt without spin (it accelerates sideways). */
+static double radius_term(const double *p, double c, double s)
+{
+    double w = p[DES_PRM_RADIUS_WEIGHT], t2 = 1.0 - c * c;
+    if (!(w > 0.0) || !(t2 > 0.0)) return 0.0;
+    double s2 = s * s;
+    if (!(s2 > 0.0)) return INFINITY;
+    double g = p[DES_PRM_GRAVITY_MPS2];
+    return w * g * g * t2 / (c * c * s2 * s2);
+}
+
 static void score(const double *p, double c, const double *f0, const double *f1, const double *f2,
                   double s, double *J, double *V)
 {
@@ -35,7 +47,7 @@ static void score(const double *p, double c, const double *f0, const double *f1,
         if (hi > v) v = hi;
         sum += f * f;
     }
-    *J = (s * c) * (s * c) + p[DES_PRM_BETA] * sum;
+    *J = (s * c) * (s * c) + p[DES_PRM_BETA] * sum + radius_term(p, c, s);
     *V = v;
 }
 
@@ -43,10 +55,19 @@ static void score(const double *p, double c, const double *f0, const double *f1,
 static void scan_point(const double *p, double ph, double th, int want_lv,
                        double *s_best, double *j_best, double *s_lv, double *v_lv)
 {
-    double c, f0[4], f1[4], f2[4], cand[17];
+    double c, f0[4], f1[4], f2[4], cand[19];
     int m = 0;
     coeffs(p, ph, th, &c, f0, f1, f2);
     cand[m++] = 0.0;
+    if (p[DES_PRM_RADIUS_WEIGHT] > 0.0 && c < 1.0) {
+        /* the stationary points of c^2 s^2 + w_r g^2 (1 - c^2) / (c^2 s^4) in s: an interior optimum
+           of the radius term against the spin (beta's tie-break aside) */
+        double g = p[DES_PRM_GRAVITY_MPS2];
+        double s6 = 2.0 * p[DES_PRM_RADIUS_WEIGHT] * g * g * (1.0 - c * c) / (c * c * c * c);
+        double st = pow(s6, 1.0 / 6.0);
+        cand[m++] = st;
+        cand[m++] = -st;
+    }
     for (int i = 0; i < 4; i++) {
         for (int side = 0; side < 2; side++) {
             double b = side ? p[DES_PRM_EFFECTIVE_MAX_N + i] : p[DES_PRM_EFFECTIVE_MIN_N + i];

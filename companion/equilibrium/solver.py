@@ -11,7 +11,13 @@ n being the inertial vertical in body axes, and the equilibrium conditions (eq. 
 
 i.e. zero angular and vertical acceleration of the plant model (:mod:`companion.model`).
 Among all equilibria with u_min <= u_i <= u_max and |phi|, |theta| <= tau_max the optimal
-one minimises J = omega_3^2 + beta * sum((m_i u_i)^2) (eq. 9).
+one minimises J = omega_3^2 + beta * sum((m_i u_i)^2) (eq. 9), plus, when the vehicle's
+``equilibrium.circle_radius_weight`` w_r is > 0, w_r r^2 with r = g tan(alpha) / psidot^2 the
+radius of the circle the centre of mass flies at the tilt alpha (cos alpha = cos ph cos th):
+a position-aware choice. The paper's objective is w_r = 0. At the second fault of Fig. 4
+(m = (0.6, 1, 0.1, 1)) the least-|omega_3| optimum is tilted by 0.072 rad at -3.479 rad/s and
+circles 5.8 cm; the nearly level spin at -3.498 rad/s holds its position. A level
+equilibrium has r = 0; a tilted one without spin (which accelerates sideways) has r = inf.
 
 Method (global, deterministic; no random starts)
 -------------------------------------------------
@@ -34,6 +40,10 @@ The smallest-|psidot| feasible yaw rate at an attitude is 0 or a root of one of 
    grids shrinking 4x per level down to 1e-9 rad, each level again solved exactly in
    psidot (roots and tube points); if no sample is feasible, the least-violation samples
    are followed down instead, so a feasible set thinner than the grid is still found.
+
+With w_r > 0 the optimum at a fixed attitude may also lie inside a feasible interval of
+psidot: at a stationary point of c^2 s^2 + w_r g^2 (1 - c^2) / (c^2 s^4), s^6 = 2 w_r g^2
+(1 - c^2) / c^4, which joins the candidates of steps 2-4.
 
 Steps 2-4 run in a small compiled C kernel (``search.c``, :mod:`.kernels`); a
 class (a) solve takes ~0.07 ms, the others ~1.5-3 ms, versus ~2 s per cell for the paper's
@@ -74,6 +84,7 @@ __all__ = [
     "solve_equilibrium",
     "rate_from_attitude",
     "tilt_from_attitude",
+    "circle_radius",
     "check_effectiveness",
 ]
 
@@ -133,6 +144,20 @@ def rate_from_attitude(roll_rad, pitch_rad, yaw_rate_radps) -> np.ndarray:
     return np.asarray(yaw_rate_radps)[..., None] * n
 
 
+def circle_radius(roll_rad: float, pitch_rad: float, yaw_rate_radps: float, gravity_mps2: float) -> float:
+    """Radius (m) of the circle the centre of mass flies at a dynamic equilibrium: the thrust tilted
+    by alpha (cos alpha = cos phi cos theta) turning at psidot needs the centripetal acceleration
+    g tan(alpha) = r psidot^2. 0 when level; inf for a tilt without spin; NaN without equilibrium."""
+    c = math.cos(roll_rad) * math.cos(pitch_rad)
+    t2 = 1.0 - c * c
+    if not t2 > 0.0:
+        return 0.0 if t2 == t2 else math.nan
+    s2 = yaw_rate_radps * yaw_rate_radps
+    if not s2 > 0.0:
+        return math.inf if s2 == s2 else math.nan
+    return gravity_mps2 * math.sqrt(t2) / (c * s2)
+
+
 def tilt_from_attitude(roll_rad, pitch_rad):
     """(q1^2 + q2^2)_de = (1 - cos phi cos theta) / 2, the NMPC attitude reference."""
     return 0.5 * (1.0 - np.cos(roll_rad) * np.cos(pitch_rad))
@@ -160,6 +185,10 @@ class Equilibrium:
     def exists(self) -> bool:
         return self.class_letter != "d"
 
+    def circle_radius_m(self, gravity_mps2: float) -> float:
+        """Radius (m) of the circle the centre of mass flies: g tan(alpha) / psidot^2 (0 when level)."""
+        return circle_radius(self.roll_rad, self.pitch_rad, self.yaw_rate_radps, gravity_mps2)
+
     @property
     def effective_thrust_n(self) -> tuple[float, ...]:
         """m_i u_i, N."""
@@ -180,7 +209,9 @@ class EquilibriumSolver:
     """Global solver of eq. (9) s.t. eq. (8) for one vehicle; reuse it for many solves.
 
     ``grid_points`` attitude samples per axis (odd keeps the level attitude on the grid);
-    ``tilt_limit_rad`` is tau_max; ``beta`` the tie-break weight of eq. (9).
+    ``tilt_limit_rad`` is tau_max; ``beta`` the tie-break weight of eq. (9);
+    ``circle_radius_weight`` ((rad/s)^2 / m^2) the weight of the squared circle radius, by
+    default the vehicle's ``equilibrium.circle_radius_weight`` (0: the paper's objective).
     """
 
     def __init__(
@@ -190,6 +221,7 @@ class EquilibriumSolver:
         beta: float = DEFAULT_BETA,
         tilt_limit_rad: float = TILT_LIMIT_RAD,
         grid_points: int = 49,
+        circle_radius_weight: float | None = None,
     ):
         if not 0 < tilt_limit_rad < math.pi / 2:
             raise ValueError(f"tilt_limit_rad must be in (0, pi/2), got {tilt_limit_rad}")
@@ -197,7 +229,12 @@ class EquilibriumSolver:
             raise ValueError(f"beta must be >= 0, got {beta}")
         if grid_points < 3:
             raise ValueError(f"grid_points must be >= 3, got {grid_points}")
+        if circle_radius_weight is None:
+            circle_radius_weight = vehicle.equilibrium.circle_radius_weight
+        if not (math.isfinite(circle_radius_weight) and circle_radius_weight >= 0):
+            raise ValueError(f"circle_radius_weight must be finite and >= 0, got {circle_radius_weight}")
         self.vehicle = vehicle
+        self.circle_radius_weight = float(circle_radius_weight)
         self.beta = float(beta)
         self.tilt_limit_rad = float(tilt_limit_rad)
         self.grid_points = int(grid_points)
@@ -215,7 +252,8 @@ class EquilibriumSolver:
         self._grid_theta = np.ascontiguousarray(theta.ravel())
         self._prm = pack(PROBLEM_LAYOUT, PROBLEM_SIZE, weight_n=self._weight_n, allocation_inverse=self._ainv.ravel(),
                          inertia_kgm2=self._j, drag=self._d, beta=self.beta, tolerance_n=_FEAS_TOL_N,
-                         effective_min_n=0.0, effective_max_n=0.0)
+                         effective_min_n=0.0, effective_max_n=0.0, radius_weight=self.circle_radius_weight,
+                         gravity_mps2=vehicle.gravity_mps2)
         self._lib = None  # the compiled search kernel, loaded on first use
 
     # ------------------------------------------------------------------ physics pieces
@@ -413,6 +451,8 @@ class EquilibriumSolver:
         u = [min(u_max, max(u_min, fi / mi)) if mi > 0 else u_min for fi, mi in zip(f, mm)]
         w = (s * n[0], s * n[1], s * n[2])
         cost = w[2] * w[2] + self.beta * sum((mi * ui) ** 2 for mi, ui in zip(mm, u))
+        if self.circle_radius_weight > 0.0:
+            cost += self.circle_radius_weight * circle_radius(phi, theta, s, veh.gravity_mps2) ** 2
         return Equilibrium(
             effectiveness=tuple(mm),
             class_letter=classify(w[2], veh.gyro_limit_radps),

@@ -8,7 +8,7 @@ duration_s: 20.0
 seed: 7
 control_period_s: 0.005
 plant: {rate_hz: 1000.0}
-vehicle_overrides: {motor_time_constant_s: 0.03}
+vehicle_overrides: {motor_time_constant_s: 0.03, equilibrium: {circle_radius_weight: 0.0}}  # and the paper's equilibrium objective
 initial: {position_m: [0.0, 0.0, 1.0]}
 faults:
   - {time_s: 3.0, rotor: 1, effectiveness: 0.6}
