@@ -32,7 +32,7 @@ def radius(eq, vehicle):
 def assert_is_equilibrium(solver, eq):
     res = solver.residual(eq)
     assert np.max(np.abs(res)) < 1e-6, res
-    m, u = np.array(eq.effectiveness), np.array(eq.thrust_n)
+    u = np.array(eq.thrust_n)
     v = solver.vehicle
     assert np.all(u >= v.thrust_min_n - 1e-12) and np.all(u <= v.thrust_max_n + 1e-12)
 
