@@ -117,8 +117,14 @@ def test_rotor_1_lost_the_weight_picks_the_spin_of_least_radius(wide_gyro):
     # no feasible spin nearby has a smaller radius: the tilt is what rotor 2's torque at u_min needs
     for dphi, dth in ((0.01, 0.0), (-0.01, 0.0), (0.0, 0.01), (0.0, -0.01)):
         f = solver.effective_thrust(least.roll_rad + dphi, least.pitch_rad + dth, least.yaw_rate_radps)
-        assert np.any(f < np.array(m) * wide_gyro.thrust_min_n - 1e-9) or np.any(f > np.array(m) * wide_gyro.thrust_max_n) or (
-            circle_radius(least.roll_rad + dphi, least.pitch_rad + dth, least.yaw_rate_radps, g) >= radius(least, wide_gyro) - 1e-4)
+        assert (
+            np.any(f < np.array(m) * wide_gyro.thrust_min_n - 1e-9)
+            or np.any(f > np.array(m) * wide_gyro.thrust_max_n)
+            or (
+                circle_radius(least.roll_rad + dphi, least.pitch_rad + dth, least.yaw_rate_radps, g)
+                >= radius(least, wide_gyro) - 1e-4
+            )
+        )
 
 
 @pytest.mark.parametrize("m", [(0.0, 0.0, 1.0, 1.0), (0.1, 1.0, 0.3, 1.0), (0.3, 1.0, 0.1, 1.0), (0.5, 0.7, 0.2, 0.9)])
