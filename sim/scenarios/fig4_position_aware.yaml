@@ -1,0 +1,21 @@
+# Fig. 4 (fig4.yaml) flown with the position-aware equilibrium: the circle-radius weight 1.0e4 picks
+# the nearly level spin (-3.498 rad/s) instead of the paper's optimum tilted by 0.072 rad (-3.479 rad/s).
+# The paper's Fig. 4 scenario (Sec. IV-B): stationary hover; rotor 1 loses 40 % of its
+# effectiveness at t = 3 s; the adjacent rotor 3 then loses 90 % at t = 10 s; 20 s.
+# Noise-free sensors, as in the paper.
+schema: scenario
+version: 1
+name: fig4_position_aware
+description: "Fig. 4 with the circle-radius weight 1e4: rotor 1 -> 0.6 at 3 s, adjacent rotor 3 -> 0.1 at 10 s"
+duration_s: 20.0
+seed: 1
+control_period_s: 0.005
+plant: {rate_hz: 1000.0}
+# the paper's model: rotor thrust follows its command at once (plant and controller); the
+# equilibrium objective with the circle radius (companion.config.EquilibriumObjective)
+vehicle_overrides: {motor_time_constant_s: 0.0, equilibrium: {circle_radius_weight: 1.0e+4}}
+initial: {position_m: [0.0, 0.0, 1.0]}
+faults:
+  - {time_s: 3.0, rotor: 1, effectiveness: 0.6}
+  - {time_s: 10.0, rotor: 3, effectiveness: 0.1}
+sensors: {enabled: false}
