@@ -1,12 +1,17 @@
-"""A complete single-rotor loss at once in noisy hover (sim/scenarios/rotor_loss_1.yaml: the 2000 deg/s
-Clover, rotor 1 -> 0 at 1 s, 8 s), in one process.
+"""Complete rotor losses at once in noisy hover on the 2000 deg/s Clover (relaxed hovers in the gyro's
+range), in one process: the bar of a flown loss is a max position error after the fault <= 0.3 m and
+an RMS <= 2 cm over the last 2 s, every body rate in the gyro's range.
 
-What holds today: the vehicle stays airborne to the end of the run, spinning at the relaxed hover's
-yaw rate, with every body rate in the gyro's range. What does not: the bar of a flown loss (max
-position error after the fault <= 0.3 m, RMS <= 2 cm over the last 2 s). The NMPC has no accepted
-solution most of the time after the fault (its re-initialisation does not converge while the
-diagonal partner's thrust sits at u_min), and the degraded-mode LQR drifts ~2 m during the spin-up.
-That test is a strict xfail: it fails the suite the day the bar is met, to be turned into a plain test.
+* Both rotors of a diagonal pair lost (sim/scenarios/diagonal_pair_loss.yaml): the level spin at
+  k M g / d3 = 7.05 rad/s is flown to the bar. It needs the dead rotors' m_hat near 0: before the
+  diagnosis stopped clipping each sample's thrust ratio at 0, their m_hat read 0.08 .. 0.18 on average
+  (up to 1.16) and the references they select moved every cycle (measured 0.23 m, RMS 0.16 m).
+* One rotor lost (sim/scenarios/rotor_loss_1.yaml): survived, spinning at the relaxed hover's yaw
+  rate, but not to the bar. The diagonal partner is then held at u_min, whose torque nothing cancels
+  before the spin builds up; the NMPC has no accepted solution most of the time after the fault (its
+  re-initialisation does not converge while that rotor's thrust is pressed against its bound) and the
+  degraded-mode LQR drifts ~2 m during the spin-up. That test is a strict xfail: it fails the suite the
+  day the bar is met, to be turned into a plain test.
 """
 
 from __future__ import annotations
@@ -22,9 +27,8 @@ from sim.scenario import load_scenario
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture(scope="module")
-def flight():
-    scenario = load_scenario("rotor_loss_1")
+def fly(name):
+    scenario = load_scenario(name)
     controller = FaultTolerantController.build("proposed", vehicle=scenario.vehicle, progress=False)
     run = run_scenario(scenario, controller)
     t, x = run.time_s, run.state
@@ -40,6 +44,24 @@ def flight():
         "max_rate_radps": float(np.abs(rate).max()),
         "steady_yaw_rate_radps": float(rate[last, 2].mean()),
     }
+
+
+@pytest.fixture(scope="module")
+def flight():
+    return fly("rotor_loss_1")
+
+
+def test_a_lost_diagonal_pair_is_flown_to_the_bar():
+    f = fly("diagonal_pair_loss")
+    scenario, run = f["scenario"], f["run"]
+    assert not run.diverged and run.time_s[-1] == pytest.approx(scenario.duration_s, abs=0.01)
+    assert f["max_error_m"] <= 0.1  # measured 0.018 m
+    assert f["rms_last_2s_m"] <= 0.02  # measured 0.010 m
+    assert f["max_rate_radps"] < scenario.vehicle.gyro_limit_radps
+    k, d3 = scenario.vehicle.torque_coefficient_m, scenario.vehicle.rotational_drag_nms.z
+    level_spin = k * scenario.vehicle.mass_kg * scenario.vehicle.gravity_mps2 / d3
+    assert f["steady_yaw_rate_radps"] == pytest.approx(level_spin, rel=0.01)  # cw rotors 3, 4: +7.05 rad/s
+    assert f["controller"].nmpc.fallback_count <= 20  # measured 3 cycles of 1400 on the degraded mode
 
 
 def test_a_lost_rotor_is_survived_spinning_in_the_gyro_range(flight):
