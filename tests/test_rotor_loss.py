@@ -71,12 +71,12 @@ def test_a_lost_rotor_is_survived_spinning_in_the_gyro_range(flight):
     # the relaxed hover of rotor 1 lost spins at +6.9 rad/s (cw rotors 3 and 4 carry the weight)
     assert flight["steady_yaw_rate_radps"] == pytest.approx(6.9, abs=0.2)
     assert [e.rotor for e in run.fault_events][:1] == [1]
-    assert flight["max_error_m"] < 3.0  # measured 2.09 m: airborne, not held
+    assert flight["max_error_m"] < 3.0  # measured 2.32 m: airborne, not held
 
 
 @pytest.mark.xfail(
     strict=True,
-    reason="measured: max error 2.09 m, RMS over the last 2 s 0.11 m (the NMPC re-initialisation fails at the u_min-bound optimum)",
+    reason="measured: max error 2.32 m, RMS over the last 2 s 0.17 m (the NMPC re-initialisation fails at the u_min-bound optimum)",
 )
 def test_a_lost_rotor_is_flown_to_the_bar(flight):
     assert flight["max_error_m"] <= 0.3
