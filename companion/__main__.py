@@ -188,9 +188,10 @@ def run_table_build(args) -> int:
     with batch.on_cluster(args.scheduler):
         table = rt.load_table(vehicle, build=True, workers=args.workers, progress=not args.no_progress)
     elapsed = time.perf_counter() - start
-    counts = table.class_counts()
+    counts, descents = table.class_counts(), table.descent_counts()
     print(f"table {path} ({table.axis.size}^4 nodes, {elapsed:.1f} s): "
-          + ", ".join(f"({k}) {counts[k]}" for k in "abcd"))
+          + ", ".join(f"({k}) {counts[k]}" for k in "abcd")
+          + f"; of (c) and (d): {descents['descent']} descents, {descents['none']} without any equilibrium")
     return 0
 
 

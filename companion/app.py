@@ -56,7 +56,13 @@ Signing: with ``signing_key_path`` every frame is signed and only signed frames 
 Plug a controller in through :class:`Controller` (``engage``, ``update``, ``status``).
 ``status()`` keys shown when present: ``solver_time_us``, ``residual_norm`` (the NMPC
 optimality residual ||F||), ``effectiveness`` (m_hat, 4), ``equilibrium`` (the class of
-the equilibrium flown); any other keys are printed as ``key=value``.
+the equilibrium flown), ``emergency_descent`` (present while an emergency descent is flown:
+its acceleration, m/s^2; the status line says EMERGENCY DESCENT); any other keys are printed as
+``key=value``.
+
+Emergency descent: a controller with a ``descent`` attribute (:class:`companion.ftc.FaultTolerantController`)
+is watched after every cycle; when a descent starts, a STATUSTEXT of severity EMERGENCY says so,
+once per descent, and ``AppSummary.emergency_descents`` counts it.
 """
 
 from __future__ import annotations
@@ -201,6 +207,8 @@ class AppSummary:
     nmpc_fallback_episodes: int = 0  # runs of NMPC updates on the last accepted plan instead of a solution
     nmpc_fallback_cycles: int = 0
     nmpc_budget_cycles: int = 0  # NMPC updates the cycle budget cut short
+    emergency_descents: int = 0  # emergency descents started (no hover for the diagnosed faults)
+    emergency_descent_time_s: float | None = None  # autopilot time (s) the first one started
     autopilot_params: dict[str, float] = field(default_factory=dict)  # COM_OF_LOSS_T, COM_OBL_RC_ACT as read
     failsafe_warnings: int = 0  # unsafe or unreadable offboard-loss failsafe parameters
     wall_time_s: float = 0.0
@@ -319,6 +327,7 @@ class CompanionApp:
         self._reengage_keeping_diagnosis = False
         self._fallback_run = 0
         self._budget_seen = 0
+        self._descent_seen = None  # the controller's descent last announced
         self._params_asked: dict[str, tuple[int, float]] = {}  # name -> (attempts, monotonic time of the last)
         self._params_checked = not settings.read_failsafe_params
 
@@ -591,6 +600,21 @@ class CompanionApp:
             self._status_text(mavlink.MAV_SEVERITY_WARNING, f"FTC NMPC ok after {self._fallback_run} fallback cycles")
             self._fallback_run = 0
 
+    def _check_descent(self) -> None:
+        """Announce a controller's emergency descent once when it starts (STATUSTEXT EMERGENCY)."""
+        descent = getattr(self.controller, "descent", None)
+        if descent is self._descent_seen:
+            return
+        self._descent_seen = descent
+        if descent is None:
+            return
+        self.summary.emergency_descents += 1
+        if self.summary.emergency_descent_time_s is None:
+            self.summary.emergency_descent_time_s = float(descent.start_time_s)
+        a = float(descent.start_acceleration_mps2)
+        log.warning("emergency descent at t=%.3f s: %.2f m/s^2", descent.start_time_s, a)
+        self._status_text(mavlink.MAV_SEVERITY_EMERGENCY, f"FTC EMERGENCY DESCENT a={a:.1f}m/s2 t={descent.start_time_s:.1f}s")
+
     def _note_imu_stamp(self, time_s: float) -> None:
         stamps, walls = self._imu_stamps_s, self._imu_walls_s
         if stamps and time_s <= stamps[-1]:
@@ -715,6 +739,7 @@ class CompanionApp:
             command = self._controller_command(imu, *propagated(self._attitude, self._position, imu, self.settings.vehicle.gravity_mps2))
             self._controller_time_s = imu.time_s
             self._check_solver_health(imu.time_s)
+            self._check_descent()
         self.link.send(actuator_message(command, time_usec))
         self._last_command = command
         if self.engaged:
@@ -835,6 +860,7 @@ def format_status(status: Mapping) -> list[str]:
         "residual_norm": lambda v: f"|F| {float(v):.2e}",
         "effectiveness": lambda v: "m_hat [" + " ".join(f"{float(x):.2f}" for x in v) + "]",
         "equilibrium": lambda v: f"eq {v}",
+        "emergency_descent": lambda v: f"EMERGENCY DESCENT a={float(v):.2f} m/s^2",
     }
     for key, fmt in known.items():
         if key in status:

@@ -18,6 +18,16 @@ estimated thrust with.
 One fixed set of weights serves all faults; nothing switches. In classes (c) and (d)
 the table's best effort is flown and :meth:`status` flags it (``flagged``).
 
+Emergency descent (classes c and d with a descending equilibrium, ``Reference.descent_mps2``
+> 0): the NMPC gets the descent's rates, thrusts and tilt and a vertical reference that
+descends at the constant acceleration a from the state measured when the descent starts
+(z(t) = z0 + v0 (t - t0) - a (t - t0)^2 / 2, the horizontal position held), given per stage
+over the horizon (``reference_trajectory``), so position and velocity references agree along
+it. The acceleration follows the table's a for the current m_hat (piecewise constant per
+cycle). It is latched: it ends only when the table has a hover again for
+:data:`DESCENT_END_S` (the vehicle then holds where it is) or on ``engage``. :attr:`descent`
+says whether one is flown (the companion announces it); :meth:`status` shows it.
+
 Variants, for the paper's comparison (Sec. IV-B, Table IV): ``proposed`` (DES
 references), ``no-des`` (fixed hover references, penalty on) and ``no-des-no-penalty``
 (fixed hover references, penalty gain 0). All use the diagnosis in the model.
@@ -25,6 +35,7 @@ references), ``no-des`` (fixed hover references, penalty on) and ``no-des-no-pen
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -42,7 +53,7 @@ from .fallback import EquilibriumLqr
 from .nmpc import NmpcController, NmpcParameters
 from .records import CONTROLLER_RECORDS
 
-__all__ = ["VARIANTS", "CycleRecord", "FaultTolerantController", "equilibrium_parameters", "rate_penalty_gain"]
+__all__ = ["VARIANTS", "CycleRecord", "Descent", "FaultTolerantController", "equilibrium_parameters", "rate_penalty_gain"]
 
 VARIANTS = ("proposed", "no-des", "no-des-no-penalty")
 
@@ -50,6 +61,44 @@ log = logging.getLogger(__name__)
 
 # the degraded mode's gain is designed again at most this often while a fault develops
 _LQR_FOLLOW_S = 0.05
+#: an emergency descent ends when the table has had a hover for m_hat this long (s)
+DESCENT_END_S = 0.5
+#: the descent reference of the degraded mode leads the vehicle by at most this much (m, m/s)
+DESCENT_LEAD_M = 0.02
+DESCENT_LEAD_MPS = 0.1
+# the degraded mode's LQR of a descent is linearised at gravity g - a (where the descent is an
+# equilibrium); a new one (~2 ms) when the table's a moves this far (m/s^2) from its own
+_DESCENT_LQR_STEP_MPS2 = 0.25
+
+
+@dataclass
+class Descent:
+    """The emergency descent being flown (inertial z up, SI units).
+
+    ``start_*`` is the state measured when it started; ``z_m``, ``vz_mps`` the vertical
+    reference now, descending at ``acceleration_mps2`` (the table's a for the current m_hat).
+    """
+
+    start_time_s: float
+    start_position_m: tuple[float, float, float]
+    start_velocity_mps: tuple[float, float, float]
+    start_acceleration_mps2: float
+    hold_xy_m: tuple[float, float]
+    time_s: float
+    z_m: float
+    vz_mps: float
+    acceleration_mps2: float
+    hover_since_s: float | None = None
+
+    def as_dict(self) -> dict:
+        """JSON-ready figures for metrics and summaries."""
+        return {
+            "start_time_s": self.start_time_s,
+            "start_position_m": list(self.start_position_m),
+            "start_velocity_mps": list(self.start_velocity_mps),
+            "start_acceleration_mps2": self.start_acceleration_mps2,
+            "acceleration_mps2": self.acceleration_mps2,
+        }
 
 
 @dataclass(frozen=True)
@@ -64,6 +113,11 @@ class CycleRecord:
     class_letter: str  # class of the equilibrium reference, 'a'..'d' ('-' for fixed-reference variants)
     residual: float  # NMPC ||F||
     solve_time_s: float
+
+
+def _flies_descent(ref: Reference) -> bool:
+    """A descending equilibrium of its own (source 'none' borrows one where none exists)."""
+    return ref.descent_mps2 > 0.0 and ref.source != "none"
 
 
 def rate_penalty_gain(settings: ControllerSettings, variant: str = "proposed") -> float:
@@ -121,6 +175,8 @@ class FaultTolerantController:
         self._gain = rate_penalty_gain(self.settings, variant)
         self._budget_s = nmpc.cycle_budget_s
         self._lqr = EquilibriumLqr(self.vehicle)
+        self._hover_lqr = self._lqr  # the degraded mode's LQR outside a descent
+        self._lqr_descent_mps2 = 0.0  # the descent the current LQR is linearised for (0: none)
         self.degraded = False  # flying the LQR fallback (the NMPC has no accepted solution)
         self.degraded_cycles = 0
         self.degraded_episodes = 0
@@ -128,6 +184,10 @@ class FaultTolerantController:
         self._lqr_designed_at_s = -math.inf
         self._hover = NmpcParameters.hover(self.vehicle, self.settings).replace(rate_penalty_gain=self._gain)
         self._target = None
+        self._ref: Reference | None = None  # the table's last answer (proposed variant)
+        self.descent: Descent | None = None  # the emergency descent being flown, if any
+        self.descents: list[Descent] = []  # every descent started since engage (the first for metrics)
+        self._stages = np.arange(nmpc.grid_points + 1) / nmpc.grid_points  # stage times / horizon
         self._needs_reset = True
         self._command = np.full(4, self.vehicle.hover_thrust_n)
         self._rotor_thrust = self._command.copy()  # the lag model's thrusts, N
@@ -182,6 +242,9 @@ class FaultTolerantController:
         self._lqr.forget()  # designed afresh: a flight does not depend on the previous one
         self._lqr_designed_at_s = -math.inf
         self.degraded = False
+        self.descent = None
+        self.descents = []
+        self._lqr, self._lqr_descent_mps2 = self._hover_lqr, 0.0
 
     def update(self, imu: ImuSample, attitude: AttitudeSample, position: PositionSample) -> np.ndarray:
         """One control cycle; returns the rotor thrusts (4, N, PX4 motor order) to command.
@@ -210,6 +273,9 @@ class FaultTolerantController:
             x = np.concatenate([x, self._rotor_thrust])
         self._t_prev = t
         params, class_letter = self._parameters(m_hat)
+        trajectory = None
+        if self._ref is not None and (self.descent is not None or _flies_descent(self._ref)):
+            params, trajectory = self._descent_reference(t, x, params)
         self._prepare_fallback(params)
         start = time.perf_counter()
         if self._budget_s > 0.0:
@@ -218,10 +284,10 @@ class FaultTolerantController:
             budget = self._budget_s * max(1.0, dt / self.settings.sampling_period_s)
             self.nmpc.set_cycle_budget(max(budget - (start - cycle_start), 1e-4))
         if self._needs_reset:
-            u = self.nmpc.reset(t, x, params)
+            u = self.nmpc.reset(t, x, params, reference_trajectory=trajectory)
             self._needs_reset = False
         else:
-            u = self.nmpc.update(t, x, params)
+            u = self.nmpc.update(t, x, params, reference_trajectory=trajectory)
         if self.nmpc.last.fallback:
             u = self._degraded_command(x[: model.STATE_SIZE], params, u)
         elif self.degraded:
@@ -235,6 +301,68 @@ class FaultTolerantController:
         if self.recording:
             self.records.append(self.last)
         return u.copy()
+
+    # ------------------------------------------------------------------ emergency descent
+    def _descent_reference(self, t: float, x: np.ndarray, params: NmpcParameters):
+        """Start, continue or end the emergency descent; its parameters and per-stage (N+1, 6)
+        position/velocity reference (None once it has ended)."""
+        ref, d = self._ref, self.descent
+        if d is None:  # starts: from the measured state, holding the target's horizontal position
+            a = ref.descent_mps2
+            position, velocity = tuple(float(v) for v in x[0:3]), tuple(float(v) for v in x[3:6])
+            hold = self._target[0]
+            d = self.descent = Descent(t, position, velocity, a, (hold[0], hold[1]), t, position[2], velocity[2], a)
+            self.descents.append(d)
+            log.warning("t=%.3f s: EMERGENCY DESCENT: no hover for m_hat %s; descending at %.2f m/s^2",
+                        t, np.round(params.effectiveness, 3).tolist(), a)
+        else:
+            dt = t - d.time_s
+            if dt > 0.0:  # the descent flown from the start moves on at the acceleration held since the last cycle
+                d.z_m += d.vz_mps * dt - 0.5 * d.acceleration_mps2 * dt * dt
+                d.vz_mps -= d.acceleration_mps2 * dt
+                d.time_s = t
+            if _flies_descent(ref):
+                d.acceleration_mps2, d.hover_since_s = ref.descent_mps2, None
+            elif d.hover_since_s is None:
+                d.hover_since_s = t
+            elif t - d.hover_since_s >= DESCENT_END_S:  # a hover again: hold where the vehicle is
+                log.warning("t=%.3f s: emergency descent ended: the table has a hover for m_hat again", t)
+                self.descent = None
+                self._use_lqr(0.0)
+                self._target = (tuple(float(v) for v in x[0:3]), (0.0, 0.0, 0.0))
+                self._needs_reset = True  # the NMPC restarts from the measured state, without the trajectory
+                return params.replace(position_ref_m=self._target[0], velocity_ref_mps=self._target[1]), None
+        a = d.acceleration_mps2
+        if abs(a - self._lqr_descent_mps2) > _DESCENT_LQR_STEP_MPS2:
+            self._use_lqr(a)
+        # the NMPC's reference is the gentlest descent from the measured vertical state: the vehicle
+        # cannot descend slower than at a, so a reference it has fallen behind could never be caught
+        # up with (the NMPC would saturate and lose its solution), and one it is ahead of would pull
+        # it down faster
+        z, vz = float(x[2]), float(x[5])
+        tau = self.nmpc.horizon_s(t) * self._stages
+        trajectory = np.zeros((tau.size, 6))
+        trajectory[:, 0], trajectory[:, 1] = d.hold_xy_m
+        trajectory[:, 2] = z + vz * tau - 0.5 * a * tau * tau
+        trajectory[:, 5] = vz - a * tau
+        # the degraded mode's LQR (and the records) get the descent flown from the start, at most
+        # DESCENT_LEAD_M and DESCENT_LEAD_MPS above and slower than the vehicle: a bounded request to
+        # slow down when the vehicle falls faster than the equilibrium
+        d.z_m = min(d.z_m, z + DESCENT_LEAD_M)
+        d.vz_mps = min(d.vz_mps, vz + DESCENT_LEAD_MPS)
+        params = params.replace(position_ref_m=(d.hold_xy_m[0], d.hold_xy_m[1], d.z_m), velocity_ref_mps=(0.0, 0.0, d.vz_mps))
+        return params, trajectory
+
+    def _use_lqr(self, descent_mps2: float) -> None:
+        """The degraded mode's LQR for a descent at ``descent_mps2`` (0: the hover's), designed afresh."""
+        if descent_mps2 > 0.0:
+            lighter = dataclasses.replace(self.vehicle, gravity_mps2=self.vehicle.gravity_mps2 - descent_mps2)
+            self._lqr = EquilibriumLqr(lighter)
+        else:
+            self._lqr = self._hover_lqr
+            self._lqr.forget()
+        self._lqr_descent_mps2 = descent_mps2
+        self._lqr_designed_at_s = -math.inf
 
     def _prepare_fallback(self, params: NmpcParameters) -> None:
         """Keep the degraded mode's LQR designed for the current equilibrium, before it is needed:
@@ -297,7 +425,7 @@ class FaultTolerantController:
         if self.variant != "proposed":
             m = tuple(float(v) for v in m_hat)
             return self._hover.replace(effectiveness=m, position_ref_m=position, velocity_ref_mps=velocity, mass_kg=mass), "-"
-        ref = self.table.query(m_hat / self.diagnosis.mass_scale)
+        ref = self._ref = self.table.query(m_hat / self.diagnosis.mass_scale)
         return equilibrium_parameters(m_hat, ref, position, velocity, self._gain, mass), ref.class_letter
 
     def status(self) -> dict:
@@ -316,4 +444,5 @@ class FaultTolerantController:
             "degraded_cycles": self.degraded_cycles,
             "flagged": r.class_letter in ("c", "d"),
             "faults": [(e.time_s, e.rotor, round(e.effectiveness, 3)) for e in self.diagnosis.events],
+            **({"emergency_descent": self.descent.acceleration_mps2} if self.descent is not None else {}),
         }

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from companion import model
-from companion.equilibrium import solve_equilibrium
+from companion.equilibrium import solve_descent, solve_equilibrium
 
 from .runner import Run
 
@@ -47,6 +47,7 @@ def run_metrics(run: Run) -> dict:
         "duration_s": float(t[-1]),
         "diverged": bool(run.diverged),
         "touchdown": run.touchdown,
+        "descent": _descent_metrics(run),
         "rmse_m": {axis: float(np.sqrt(np.mean(err[:, i] ** 2))) for i, axis in enumerate("xyz")},
         "max_abs_rate_radps": [float(v) for v in np.max(np.abs(omega), axis=0)],
         "time_above_rate_limit_s": float(np.sum(above) * dt),
@@ -98,6 +99,29 @@ def run_metrics(run: Run) -> dict:
                 "time_above_rate_limit_s": float(np.sum(above[seg]) * dt),
             }
         )
+    return out
+
+
+def _descent_metrics(run: Run) -> dict | None:
+    """The emergency descent: when and where it started, the acceleration flown and the true
+    fault's descending equilibrium, and (over a ground) its touchdown speed sqrt(2 a h) from the
+    height h descended since the descent started, against the touchdown measured."""
+    d = run.descent
+    if d is None:
+        return None
+    out = dict(d)
+    k = min(int(np.searchsorted(run.time_s, d["start_time_s"])), len(run.time_s) - 1)
+    eq = solve_descent(run.effectiveness[k], run.scenario.plant_vehicle)
+    a = eq.acceleration_mps2 if eq is not None else None
+    out["true_fault_acceleration_mps2"] = a
+    ground = run.scenario.ground_z_m
+    if ground is not None:
+        h = float(d["start_position_m"][2] - ground)
+        out["height_descended_m"] = h
+        out["equilibrium_touchdown_speed_mps"] = float(np.sqrt(2.0 * a * h)) if a is not None else None
+        out["free_fall_touchdown_speed_mps"] = float(np.sqrt(2.0 * run.scenario.vehicle.gravity_mps2 * h))
+        if run.touchdown is not None and a is not None:
+            out["touchdown_speed_ratio"] = run.touchdown["vertical_speed_mps"] / out["equilibrium_touchdown_speed_mps"]
     return out
 
 

@@ -86,7 +86,7 @@ class Plant:
         self._t = float(t0)
         self._thrust = np.full(4, self.vehicle.hover_thrust_n)
         self._last_thrust = self._thrust.copy()
-        self.touchdown: dict | None = None  # time_s, vertical/horizontal speed (m/s), tilt (rad) at contact
+        self.touchdown: dict | None = None  # time_s, vertical/horizontal speed (m/s), tilt (rad), |body rate| (rad/s) at contact
 
     @property
     def state(self) -> np.ndarray:
@@ -164,6 +164,7 @@ class Plant:
             "vertical_speed_mps": float(-v[2]),
             "horizontal_speed_mps": float(np.hypot(v[0], v[1])),
             "tilt_rad": float(np.arccos(np.clip(1.0 - 2.0 * model.tilt_measure(q), -1.0, 1.0))),
+            "body_rate_radps": float(np.linalg.norm(self._x[model.RATE])),
         }
         self._x[2] = self.ground_z_m
         self._x[model.VELOCITY] = 0.0

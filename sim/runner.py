@@ -60,6 +60,7 @@ class Run:
     fault_events: tuple
     diverged: bool
     touchdown: dict | None = None  # the plant's record of the first ground contact (scenario ground_z_m)
+    descent: dict | None = None  # the controller's first emergency descent (companion.ftc.Descent.as_dict), if any
 
     def save_npz(self, path) -> None:
         """Write the arrays to ``path`` as :data:`companion.records.RUN_TIMESERIES` (npz, no pickle)."""
@@ -151,4 +152,10 @@ def _fly(scenario: Scenario, controller, progress) -> Run:
         fault_events=tuple(controller.diagnosis.events),
         diverged=has_diverged,
         touchdown=plant.touchdown,
+        descent=_first_descent(controller),
     )
+
+
+def _first_descent(controller) -> dict | None:
+    descents = getattr(controller, "descents", None)
+    return descents[0].as_dict() if descents else None

@@ -2,7 +2,8 @@
 
 The arithmetic is tiny and branchy (roots of 8 quadratics per attitude sample, a 4-D
 multilinear interpolation per control cycle), which numpy executes at ~100x the cost of
-plain C. ``search.c`` and ``query.c`` are compiled on first use by
+plain C. ``search.c``, ``descent.c`` (the maximum-weight search of the descending
+equilibrium) and ``query.c`` are compiled on first use by
 :func:`companion.build.build_library` into ``cache_dir('equilibrium')``; loading an existing
 build never compiles.
 
@@ -40,8 +41,9 @@ __all__ = [
 
 #: The Fig. 3 classes; a class's code in the C kernels and the table is its index here.
 CLASS_LETTERS = "abcd"
-#: Where a table reference comes from; the code is the index.
-SOURCES = ("exact", "interpolated", "fallback")
+#: Where a table reference comes from; the code is the index. 'none': no equilibrium, not even a
+#: descending one, at most of the interpolation weight (the values are the borrowed best effort).
+SOURCES = ("exact", "interpolated", "fallback", "none")
 
 
 def _layout(*fields: tuple[str, int]) -> tuple[dict[str, slice], int]:
@@ -60,11 +62,13 @@ PROBLEM_LAYOUT, PROBLEM_SIZE = _layout(
     ("weight_n", 1), ("allocation_inverse", 16), ("inertia_kgm2", 3), ("drag", 3), ("beta", 1),
     ("tolerance_n", 1), ("effective_min_n", 4), ("effective_max_n", 4),
 )
-#: One reference-table node: class code, own solution (1) or borrowed fallback (0), the
-#: optimum's roll and pitch (rad), yaw rate (rad/s) and effective thrusts m_i u_i (N).
+#: One reference-table node: class code (Fig. 3, of the hover), own solution (1: a hover or a
+#: descent of its own) or borrowed fallback (0), the optimum's roll and pitch (rad), yaw rate
+#: (rad/s), effective thrusts m_i u_i (N) and the descent's acceleration a (m/s^2, downward;
+#: 0 for a hover, > 0: the node holds the descending equilibrium, solved at gravity g - a).
 NODE_LAYOUT, NODE_SIZE = _layout(
     ("class_code", 1), ("own_solution", 1), ("roll_rad", 1), ("pitch_rad", 1), ("yaw_rate_radps", 1),
-    ("effective_thrust_n", 4),
+    ("effective_thrust_n", 4), ("descent_mps2", 1),
 )
 #: The query's parameters: weight (N), thrust bounds (N), gyro limit omega_max and the
 #: class (a) yaw-rate threshold (rad/s).
@@ -72,10 +76,10 @@ QUERY_PARAMS, QUERY_PARAMS_SIZE = _layout(
     ("weight_n", 1), ("thrust_min_n", 1), ("thrust_max_n", 1), ("gyro_limit_radps", 1), ("yaw_free_radps", 1),
 )
 #: The query's output: class and source codes, roll and pitch (rad), yaw rate (rad/s),
-#: omega_de (body, rad/s), u_de (N) and (q1^2 + q2^2)_de.
+#: omega_de (body, rad/s), u_de (N), (q1^2 + q2^2)_de and the descent acceleration (m/s^2, 0: hover).
 QUERY_OUT, QUERY_OUT_SIZE = _layout(
     ("class_code", 1), ("source_code", 1), ("roll_rad", 1), ("pitch_rad", 1), ("yaw_rate_radps", 1),
-    ("rate_radps", 3), ("thrust_n", 4), ("tilt", 1),
+    ("rate_radps", 3), ("thrust_n", 4), ("tilt", 1), ("descent_mps2", 1),
 )
 
 _HEADER_BLOCKS = (
@@ -110,11 +114,11 @@ def layout_header() -> str:
 
 
 def kernel_source(name: str) -> str:
-    """The packaged C source ``name`` ('search' or 'query')."""
+    """The packaged C source ``name`` ('search', 'descent' or 'query')."""
     return (resources.files(__package__) / f"{name}.c").read_text()
 
 
 def load_kernel(name: str) -> ctypes.CDLL:
-    """Compile the kernel ``name`` ('search' or 'query') with the layout header, or reuse the cached build."""
+    """Compile the kernel ``name`` ('search', 'descent' or 'query') with the layout header, or reuse the cached build."""
     sources = {f"{name}.c": kernel_source(name), "des_layout.h": layout_header()}
     return ctypes.CDLL(str(build_library(f"des_{name}", sources, kind="equilibrium").library))

@@ -1,12 +1,13 @@
 /* One reference-table query (companion.equilibrium.table): class (a) in closed form, else the
-   multilinear interpolation of the 16 nodes around m. Compiled by companion.build with the
+   multilinear interpolation of the 16 nodes around m (hover and descending equilibria alike,
+   the descent acceleration with them: 0 at a hover node). Compiled by companion.build with the
    generated layout header des_layout.h (offsets DES_NODE_*, DES_QPRM_*, DES_QOUT_*, codes
    DES_CLASS_*, DES_SOURCE_*). */
 #include <math.h>
 
 #include "des_layout.h"
 
-/* the node fields interpolated, from the roll angle on: attitude, yaw rate, effective thrusts */
+/* the node fields interpolated, from the roll angle on: attitude, yaw rate, effective thrusts, descent */
 #define NI (DES_NODE_SIZE - DES_NODE_ROLL_RAD)
 #define ACC(field) (DES_NODE_##field - DES_NODE_ROLL_RAD)
 
@@ -43,7 +44,7 @@ int des_query(const double *tab, const double *axis, int n, const double *prm, c
         t[d] = (x - axis[lo]) / (axis[lo + 1] - axis[lo]);
         if (t[d] != 0.0 && t[d] != 1.0) on_node = 0;
     }
-    double acc[NI] = {0}, feasible = 0.0;
+    double acc[NI] = {0}, own = 0.0, no_hover = 0.0;
     int borrowed = 0;
     for (int corner = 0; corner < 16; corner++) {
         double w = 1.0;
@@ -55,8 +56,8 @@ int des_query(const double *tab, const double *axis, int n, const double *prm, c
         }
         if (w == 0.0) continue;
         const double *v = tab + DES_NODE_SIZE * (long)node;
-        if (v[DES_NODE_CLASS_CODE] != DES_CLASS_D) feasible += w;
-        if (v[DES_NODE_OWN_SOLUTION] < 0.5) borrowed = 1;
+        if (v[DES_NODE_OWN_SOLUTION] < 0.5) borrowed = 1; else own += w;
+        if (v[DES_NODE_CLASS_CODE] == DES_CLASS_D) no_hover += w;
         for (int k = 0; k < NI; k++) acc[k] += w * v[DES_NODE_ROLL_RAD + k];
     }
     double ph = acc[ACC(ROLL_RAD)], th = acc[ACC(PITCH_RAD)], s = acc[ACC(YAW_RATE_RADPS)];
@@ -68,12 +69,18 @@ int des_query(const double *tab, const double *axis, int n, const double *prm, c
         out[DES_QOUT_THRUST_N + d] = u < umin ? umin : (u > umax ? umax : u);
     }
     out[DES_QOUT_TILT] = 0.5 * (1.0 - n3);
-    /* the Fig. 3 rule of companion.equilibrium.solver.classify, thresholds from prm */
+    double descent = acc[ACC(DESCENT_MPS2)];
+    out[DES_QOUT_DESCENT_MPS2] = descent > 0.0 ? descent : 0.0;
+    /* the class (the rule of ReferenceTable.query_python): no equilibrium at all when borrowed
+       nodes carry most of the weight; a descent is (d) where hover-infeasible nodes carry most of
+       it, else (c); a hover by the Fig. 3 rule of companion.equilibrium.solver.classify */
     double w3 = fabs(s * n3);
-    int cls = feasible < 0.5 ? DES_CLASS_D
+    int cls = own < 0.5 ? DES_CLASS_D
+            : descent > 0.0 ? (no_hover > 0.5 ? DES_CLASS_D : DES_CLASS_C)
             : (w3 < prm[DES_QPRM_YAW_FREE_RADPS] ? DES_CLASS_A : (w3 <= prm[DES_QPRM_GYRO_LIMIT_RADPS] ? DES_CLASS_B : DES_CLASS_C));
     out[DES_QOUT_CLASS_CODE] = cls;
-    out[DES_QOUT_SOURCE_CODE] = (borrowed || clamped || cls == DES_CLASS_D) ? DES_SOURCE_FALLBACK
+    out[DES_QOUT_SOURCE_CODE] = own < 0.5 ? DES_SOURCE_NONE
+                              : (borrowed || clamped) ? DES_SOURCE_FALLBACK
                               : (on_node ? DES_SOURCE_EXACT : DES_SOURCE_INTERPOLATED);
     return 0;
 }

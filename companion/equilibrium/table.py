@@ -24,16 +24,31 @@ follows from eq. (7), u_de = clip(f / m_hat, u_min, u_max) (u_min for a dead rot
 Behaviour by class and at boundaries (:attr:`Reference.source`):
 
 * (a) anywhere: exact closed form (level, no spin, u_i = m g / (4 m_i)), source 'exact';
-* inside a cell whose 16 corners all hold their own optimum: multilinear interpolation,
+* inside a cell whose 16 corners all hold their own solution: multilinear interpolation,
   continuous in m_hat, source 'interpolated' ('exact' on a node). Across an (a)/(b)
-  boundary the reference is continuous (the spin grows from 0); the class of a query is
-  decided from the interpolated |omega_3| (a < 1e-3 rad/s <= b <= omega_max < c);
-* (c): the optimal DES anyway, flagged 'c' (the NMPC's rate penalty keeps the gyro in range);
-* (d) nodes store a best effort: the optimum of the nearest feasible node met by stepping
-  every faulty rotor one grid node at a time toward healthy (1.0), i.e. the equilibrium of
-  the closest less-damaged vehicle; a query is class (d) when corners without an
-  equilibrium carry more than half of its interpolation weight, and any query touching
-  such a corner, or outside the grid (clamped), has source 'fallback'.
+  boundary the reference is continuous (the spin grows from 0); a hover query's class is
+  decided from the interpolated |omega_3| (a < 1e-3 rad/s <= b <= omega_max);
+* (c) and (d) nodes (no hover within the gyro range) store the *descending* equilibrium
+  (:mod:`.descent`): eq. (8) with a constant downward acceleration a, solved at gravity g - a,
+  the smallest a whose equilibrium lies within the thrust, tilt and gyro bounds (|omega_3| kept
+  :data:`~.descent.TABLE_GYRO_MARGIN_RADPS` = 0.1 rad/s inside the gyro range, off the NMPC's
+  rate-penalty slope); its attitude,
+  yaw rate, effective thrusts and a (field ``descent_mps2``; 0 at a hover node). Built by the
+  compiled maximum-weight search (``descent.c``, a = g - W_max / M), about 1.4 ms a node;
+* interpolation rule in cells mixing hover and descent nodes: every field is interpolated
+  multilinearly, a with them (0 at the hover corners). a(m_hat) is continuous (it leaves 0 where
+  the hover leaves the gyro range or the thrust bounds, as the spin of an (a)/(b) boundary
+  leaves 0), so the interpolated a grows from 0 across such a cell and the attitude, rates and
+  thrusts move from the hover's to the descent's with it. A query with interpolated a > 0 is a
+  descent (:attr:`Reference.descent_mps2` > 0): class (d) when corners without a hover carry
+  more than half of the weight, else (c); the controller flies it as a descent at that a;
+* nodes with no equilibrium even descending (e.g. two adjacent rotors lost: their pair's
+  torque cannot be balanced at any thrust) store a best effort: the solution of the nearest
+  node with one of its own met by stepping every faulty rotor one grid node at a time toward
+  healthy (1.0), i.e. the equilibrium of the closest less-damaged vehicle. A query whose
+  corners of that kind carry more than half of the weight is class (d) with source 'none'
+  (no equilibrium: the controller does not fly this reference, see :mod:`companion.ftc`); any
+  other query touching such a corner, or outside the grid (clamped), has source 'fallback'.
 
 The table is stored in ``cache_dir('equilibrium')`` under a content hash of the vehicle
 configuration, the grid, the solver settings and the solver's source code: a changed
@@ -77,23 +92,28 @@ __all__ = ["AXIS", "Reference", "ReferenceTable", "load_table", "build_table", "
 log = logging.getLogger(__name__)
 
 AXIS = (0.0, 0.04, 0.08, 0.12, 0.16, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 1.2)
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 _CLASS = NODE_LAYOUT["class_code"].start
 _OWN = NODE_LAYOUT["own_solution"].start
 _INTERPOLATED = slice(NODE_LAYOUT["roll_rad"].start, NODE_SIZE)  # the node fields interpolated
 _NO_EQUILIBRIUM = CLASS_LETTERS.index("d")
+_DESCENT = NODE_LAYOUT["descent_mps2"].start
 # ReferenceTable.query unpacks the query's output in one statement (the cheapest read) in this
 # order, which must be QUERY_OUT's
 _UNPACKED = (("class_code", 1), ("source_code", 1), ("roll_rad", 1), ("pitch_rad", 1), ("yaw_rate_radps", 1),
-             ("rate_radps", 3), ("thrust_n", 4), ("tilt", 1))
+             ("rate_radps", 3), ("thrust_n", 4), ("tilt", 1), ("descent_mps2", 1))
 if tuple((k, sl.stop - sl.start) for k, sl in QUERY_OUT.items()) != _UNPACKED:
     raise RuntimeError("kernels.QUERY_OUT changed: update the unpacking in ReferenceTable.query and _UNPACKED")
 
 
 @dataclass(frozen=True)
 class Reference:
-    """NMPC reference for one fault estimate (rad, rad/s body frame, N)."""
+    """NMPC reference for one fault estimate (rad, rad/s body frame, N, m/s^2).
+
+    ``descent_mps2`` > 0: no hover within the gyro range; the reference is the descending
+    equilibrium with this constant downward acceleration (its attitude, rates and thrusts).
+    """
 
     class_letter: str  # Fig. 3 class 'a'..'d' at this m_hat
     roll_rad: float
@@ -102,7 +122,13 @@ class Reference:
     rate_radps: tuple[float, float, float]  # omega_de
     thrust_n: tuple[float, float, float, float]  # u_de
     tilt: float  # (q1^2 + q2^2)_de
-    source: str  # 'exact', 'interpolated' or 'fallback'
+    source: str  # 'exact', 'interpolated', 'fallback' or 'none'
+    descent_mps2: float = 0.0  # a of the descending equilibrium, downward; 0: a hover
+
+    @property
+    def descent(self) -> bool:
+        """True when the reference is a descending equilibrium (flagged 'descent')."""
+        return self.descent_mps2 > 0.0
 
 
 _new = object.__new__
@@ -117,10 +143,11 @@ def _solver_source_digest() -> str:
     """Hash of the code that determines node values: the solver, its search kernel and layout, the build."""
     import inspect
 
-    from . import solver
+    from . import descent, solver
 
-    return content_hash(Path(solver.__file__).read_bytes(), kernel_source("search"), layout_header(),
-                        *(inspect.getsource(fn) for fn in (build_table, _fill_fallbacks)))
+    return content_hash(Path(solver.__file__).read_bytes(), Path(descent.__file__).read_bytes(), kernel_source("search"),
+                        kernel_source("descent"), layout_header(),
+                        *(inspect.getsource(fn) for fn in (build_table, _fill_fallbacks, _descents)))
 
 
 def table_key(vehicle: Vehicle, axis=AXIS) -> str:
@@ -139,7 +166,8 @@ def table_path(vehicle: Vehicle, axis=AXIS) -> Path:
 
 
 def build_table(vehicle: Vehicle, axis=AXIS, *, workers: int = 2, progress: bool = True) -> np.ndarray:
-    """Solve every node; returns values (n, n, n, n, NODE_SIZE) by NODE_LAYOUT, (d) fallbacks filled."""
+    """Solve every node; returns values (n, n, n, n, NODE_SIZE) by NODE_LAYOUT: hovers, descents
+    where no hover is within the gyro range, best-effort fallbacks where neither exists."""
     from .batch import solve_patterns
 
     axis = np.asarray(axis, dtype=float)
@@ -153,22 +181,42 @@ def build_table(vehicle: Vehicle, axis=AXIS, *, workers: int = 2, progress: bool
     for k, r in enumerate(results):
         values[k] = pack(NODE_LAYOUT, NODE_SIZE, class_code=CLASS_LETTERS.index(r.class_letter), own_solution=1.0,
                          roll_rad=r.roll_rad, pitch_rad=r.pitch_rad, yaw_rate_radps=r.yaw_rate_radps,
-                         effective_thrust_n=r.effective_thrust_n)
+                         effective_thrust_n=r.effective_thrust_n, descent_mps2=0.0)
+    _descents(values, patterns, vehicle, workers)
     values = values.reshape(n, n, n, n, -1)
     _fill_fallbacks(values, axis)
     return values
 
 
+def _descents(values: np.ndarray, patterns: np.ndarray, vehicle: Vehicle, workers: int) -> None:
+    """Nodes of class (c) and (d) get their descending equilibrium, or own_solution 0 when none exists."""
+    from .descent import TABLE_GYRO_MARGIN_RADPS, solve_descents
+
+    need = np.flatnonzero(values[:, _CLASS] >= CLASS_LETTERS.index("c"))
+    d = solve_descents(patterns[need], vehicle, workers=workers, gyro_margin_radps=TABLE_GYRO_MARGIN_RADPS)
+    a = d["acceleration_mps2"]
+    found = np.isfinite(a)
+    v = values[need]
+    v[found, NODE_LAYOUT["roll_rad"].start] = d["roll_rad"][found]
+    v[found, NODE_LAYOUT["pitch_rad"].start] = d["pitch_rad"][found]
+    v[found, NODE_LAYOUT["yaw_rate_radps"].start] = d["yaw_rate_radps"][found]
+    v[found, NODE_LAYOUT["effective_thrust_n"]] = d["effective_thrust_n"][found]
+    v[found, _DESCENT] = a[found]
+    v[:, _OWN] = found
+    values[need] = v
+
+
 def _fill_fallbacks(values: np.ndarray, axis: np.ndarray) -> None:
-    """(d) nodes take the optimum of the first feasible node stepping every rotor toward 1.0."""
+    """Nodes without a solution of their own (no hover, no descent) take the solution of the first
+    node with one, stepping every rotor toward 1.0."""
     healthy = int(np.argmin(np.abs(axis - 1.0)))
-    infeasible = np.argwhere(values[..., _CLASS] == _NO_EQUILIBRIUM)
+    infeasible = np.argwhere(values[..., _OWN] == 0.0)
     for idx in infeasible:
         k = idx.copy()
         while True:
             k = np.where(k < healthy, k + 1, np.where(k > healthy, k - 1, k))
             v = values[tuple(k)]
-            if v[_CLASS] != _NO_EQUILIBRIUM and v[_OWN] == 1.0:
+            if v[_OWN] == 1.0:
                 break
             if np.all(k == healthy):
                 break
@@ -223,12 +271,12 @@ class ReferenceTable:
             raise ValueError(f"effectiveness must be 4 numbers (rotors 1..4), got {m_hat!r}") from exc
         if self._fn() != 0:
             raise ValueError(f"effectiveness must be finite, got {list(m_hat)}")
-        code, source, roll, pitch, yaw_rate, w1, w2, w3, u1, u2, u3, u4, tilt = self._out[:]  # _UNPACKED order
+        code, source, roll, pitch, yaw_rate, w1, w2, w3, u1, u2, u3, u4, tilt, descent = self._out[:]  # _UNPACKED order
         # frozen-dataclass construction without its per-field __setattr__ (3x faster; same object)
         ref = _new(Reference)
         ref.__dict__.update(class_letter=CLASS_LETTERS[int(code)], roll_rad=roll, pitch_rad=pitch,
                             yaw_rate_radps=yaw_rate, rate_radps=(w1, w2, w3), thrust_n=(u1, u2, u3, u4), tilt=tilt,
-                            source=SOURCES[int(source)])
+                            source=SOURCES[int(source)], descent_mps2=descent)
         return ref
 
     def query_python(self, m_hat) -> Reference:
@@ -246,7 +294,7 @@ class ReferenceTable:
         idx = np.clip(np.searchsorted(self.axis, x, side="right") - 1, 0, self.axis.size - 2)
         t = (x - self.axis[idx]) / (self.axis[idx + 1] - self.axis[idx])
         acc = np.zeros(NODE_SIZE)  # the interpolated node (its class and source fields unused)
-        feasible = 0.0
+        own = no_hover = 0.0
         borrowed = False
         for corner in range(16):
             bits = np.array([(corner >> (3 - d)) & 1 for d in range(4)])
@@ -254,7 +302,8 @@ class ReferenceTable:
             if w == 0:
                 continue
             v = self.values[tuple(idx + bits)]
-            feasible += w * (v[_CLASS] != _NO_EQUILIBRIUM)
+            own += w * (v[_OWN] >= 0.5)
+            no_hover += w * (v[_CLASS] == _NO_EQUILIBRIUM)
             borrowed |= v[_OWN] < 0.5
             acc += w * v
         ph, th, s = (acc[NODE_LAYOUT[k].start] for k in ("roll_rad", "pitch_rad", "yaw_rate_radps"))
@@ -263,16 +312,31 @@ class ReferenceTable:
             f = acc[NODE_LAYOUT["effective_thrust_n"]]
             u = np.where(mq > 1e-12, f / np.where(mq > 1e-12, mq, 1.0), veh.thrust_min_n)
         u = np.clip(u, veh.thrust_min_n, veh.thrust_max_n)
-        letter = "d" if feasible < 0.5 else classify(w[2], veh.gyro_limit_radps)
+        descent = max(0.0, float(acc[_DESCENT]))
+        if own < 0.5:
+            letter = "d"
+        elif descent > 0.0:
+            letter = "d" if no_hover > 0.5 else "c"
+        else:
+            letter = classify(w[2], veh.gyro_limit_radps)
         on_node = bool(np.all((t == 0) | (t == 1)))
-        source = "fallback" if (borrowed or clamped or letter == "d") else ("exact" if on_node else "interpolated")
+        if own < 0.5:
+            source = "none"
+        else:
+            source = "fallback" if (borrowed or clamped) else ("exact" if on_node else "interpolated")
         return Reference(letter, float(ph), float(th), float(s), tuple(float(v) for v in w), tuple(float(v) for v in u),
-                         float(tilt_from_attitude(ph, th)), source)
+                         float(tilt_from_attitude(ph, th)), source, descent)
 
     def class_counts(self) -> dict[str, int]:
-        """Number of nodes per class, for reports."""
+        """Number of nodes per (hover) class, for reports."""
         codes = self.values[..., _CLASS].ravel().astype(int)
         return {k: int(np.sum(codes == i)) for i, k in enumerate(CLASS_LETTERS)}
+
+    def descent_counts(self) -> dict[str, int]:
+        """Nodes of classes (c) and (d) holding a descent ('descent'), and without any equilibrium ('none')."""
+        v = self.values.reshape(-1, NODE_SIZE)
+        own = v[:, _OWN] == 1.0
+        return {"descent": int(np.sum(own & (v[:, _DESCENT] > 0.0))), "none": int(np.sum(~own))}
 
 
 def load_table(

@@ -283,6 +283,10 @@ class NmpcController:
         """The parameters of the last reset/update."""
         return self._params
 
+    def horizon_s(self, t: float) -> float:
+        """The prediction horizon T(t) (s) an update at ``t`` uses; its stages are at t + i T / N."""
+        return self._horizon(t)
+
     def _horizon(self, t: float) -> float:
         s = self.solver
         el = max(0.0, t - self._t0)
