@@ -20,12 +20,19 @@ the table's best effort is flown and :meth:`status` flags it (``flagged``).
 
 Emergency descent (classes c and d with a descending equilibrium, ``Reference.descent_mps2``
 > 0): the NMPC gets the descent's rates, thrusts and tilt and a vertical reference that
-descends at the constant acceleration a from the state measured when the descent starts
-(z(t) = z0 + v0 (t - t0) - a (t - t0)^2 / 2, the horizontal position held), given per stage
-over the horizon (``reference_trajectory``), so position and velocity references agree along
-it. The acceleration follows the table's a for the current m_hat (piecewise constant per
-cycle). It is latched: it ends only when the table has a hover again for
-:data:`DESCENT_END_S` (the vehicle then holds where it is) or on ``engage``. :attr:`descent`
+descends at the constant acceleration a from the vertical state measured in the cycle
+(z(tau) = z + v_z tau - a tau^2 / 2, v_z(tau) = v_z - a tau at the stages tau = i T / N; the
+horizontal position held at the target, velocity 0), given per stage over the horizon
+(``reference_trajectory``), so position and velocity references agree along it. It is the
+gentlest descent from where the vehicle is: no vehicle can descend slower, so a reference it
+had fallen behind (after the diagnosis delay, say) could never be caught up with. The
+acceleration follows the table's a for the current m_hat (piecewise constant per
+cycle). It starts once the table has answered with a descent for :data:`DESCENT_CONFIRM_S` and
+is latched: it ends only when the table has a hover again for :data:`DESCENT_END_S` (the
+vehicle then holds where it is) or on ``engage``. When the NMPC has no accepted solution the
+degraded mode's LQR is linearised at gravity g - a, where the descent is an equilibrium, and
+tracks the descent flown from its start (leading the vehicle by at most
+:data:`DESCENT_LEAD_M`, :data:`DESCENT_LEAD_MPS`). :attr:`descent`
 says whether one is flown (the companion announces it); :meth:`status` shows it.
 
 Variants, for the paper's comparison (Sec. IV-B, Table IV): ``proposed`` (DES
@@ -61,6 +68,10 @@ log = logging.getLogger(__name__)
 
 # the degraded mode's gain is designed again at most this often while a fault develops
 _LQR_FOLLOW_S = 0.05
+#: an emergency descent starts when the table has answered with one for this long (s), as a fault
+#: is confirmed (diagnosis ``fault_confirm_s``): one noisy m_hat near a hover/descent boundary
+#: must not land the vehicle
+DESCENT_CONFIRM_S = 0.05
 #: an emergency descent ends when the table has had a hover for m_hat this long (s)
 DESCENT_END_S = 0.5
 #: the descent reference of the degraded mode leads the vehicle by at most this much (m, m/s)
@@ -187,6 +198,7 @@ class FaultTolerantController:
         self._ref: Reference | None = None  # the table's last answer (proposed variant)
         self.descent: Descent | None = None  # the emergency descent being flown, if any
         self.descents: list[Descent] = []  # every descent started since engage (the first for metrics)
+        self._descent_since_s: float | None = None  # the table has answered with a descent since
         self._stages = np.arange(nmpc.grid_points + 1) / nmpc.grid_points  # stage times / horizon
         self._needs_reset = True
         self._command = np.full(4, self.vehicle.hover_thrust_n)
@@ -244,6 +256,7 @@ class FaultTolerantController:
         self.degraded = False
         self.descent = None
         self.descents = []
+        self._descent_since_s = None
         self._lqr, self._lqr_descent_mps2 = self._hover_lqr, 0.0
 
     def update(self, imu: ImuSample, attitude: AttitudeSample, position: PositionSample) -> np.ndarray:
@@ -274,7 +287,7 @@ class FaultTolerantController:
         self._t_prev = t
         params, class_letter = self._parameters(m_hat)
         trajectory = None
-        if self._ref is not None and (self.descent is not None or _flies_descent(self._ref)):
+        if self._ref is not None and (self.descent is not None or self._descent_confirmed(t)):
             params, trajectory = self._descent_reference(t, x, params)
         self._prepare_fallback(params)
         start = time.perf_counter()
@@ -303,6 +316,15 @@ class FaultTolerantController:
         return u.copy()
 
     # ------------------------------------------------------------------ emergency descent
+    def _descent_confirmed(self, t: float) -> bool:
+        """True once the table has answered with a descent for DESCENT_CONFIRM_S without a break."""
+        if not _flies_descent(self._ref):
+            self._descent_since_s = None
+            return False
+        if self._descent_since_s is None:
+            self._descent_since_s = t
+        return t - self._descent_since_s >= DESCENT_CONFIRM_S
+
     def _descent_reference(self, t: float, x: np.ndarray, params: NmpcParameters):
         """Start, continue or end the emergency descent; its parameters and per-stage (N+1, 6)
         position/velocity reference (None once it has ended)."""

@@ -214,8 +214,8 @@ def test_shipped_table_nodes_are_the_solver_on_non_a_cells(shipped_table, solver
         eq, ref = solver.solve(m), shipped_table.query(m)
         assert eq.class_letter != "a", m
         seen[eq.class_letter] += 1
-        if not eq.exists:
-            assert ref.class_letter == "d" and ref.source == "fallback", m
+        if eq.class_letter in "cd":  # no hover in the gyro range: its descent, or nothing (tests/test_descent.py)
+            assert (ref.class_letter, ref.source, ref.descent) == (eq.class_letter, "exact", True) or ref.source == "none", m
             continue
         assert (ref.class_letter, ref.source) == (eq.class_letter, "exact"), m
         assert ref.rate_radps == pytest.approx(eq.rate_radps, abs=1e-9)
@@ -235,7 +235,7 @@ def test_shipped_table_interpolates_close_to_the_solver_between_nodes(shipped_ta
         m[pair[0]] = rng.uniform(0, 0.2)
         eq, ref = solver.solve(m), shipped_table.query(m)
         agree += ref.class_letter == eq.class_letter
-        if eq.exists and ref.class_letter == eq.class_letter and ref.source != "fallback":
+        if eq.exists and ref.class_letter == eq.class_letter and ref.source != "fallback" and not ref.descent:
             interpolated += ref.source == "interpolated"  # the rest: class (a), exact in closed form
             errors.append(abs(ref.rate_radps[2] - eq.rate_radps[2]))
     assert agree / 150 >= 0.95

@@ -55,10 +55,11 @@ def test_nodes_reproduce_the_solver(table, solver):
     for _ in range(40):
         m = axis[rng.integers(0, axis.size, 4)]
         eq, ref = solver.solve(m), table.query(m)
-        if not eq.exists:
-            assert ref.class_letter == "d" and ref.source == "fallback"
+        if eq.class_letter in "cd":  # no hover in the gyro range: a descent or nothing (tests/test_descent.py)
+            assert ref.class_letter == eq.class_letter or ref.source == "none", m
+            assert ref.descent or ref.source == "none", m
             continue
-        assert ref.class_letter == eq.class_letter, m
+        assert ref.class_letter == eq.class_letter and not ref.descent, m
         assert ref.source == "exact", m
         assert ref.rate_radps == pytest.approx(eq.rate_radps, abs=1e-9)
         assert ref.thrust_n == pytest.approx(eq.thrust_n, abs=1e-9)
@@ -81,7 +82,7 @@ def test_compiled_query_equals_numpy_reference(table):
     for m in samples:
         c, p = table.query(m), table.query_python(m)
         assert (c.class_letter, c.source) == (p.class_letter, p.source), m
-        for field in ("roll_rad", "pitch_rad", "yaw_rate_radps", "tilt"):
+        for field in ("roll_rad", "pitch_rad", "yaw_rate_radps", "tilt", "descent_mps2"):
             assert getattr(c, field) == pytest.approx(getattr(p, field), abs=1e-12)
         assert c.rate_radps == pytest.approx(p.rate_radps, abs=1e-12)
         assert c.thrust_n == pytest.approx(p.thrust_n, abs=1e-12)
@@ -93,12 +94,13 @@ def test_every_query_is_a_finite_in_range_command(table, vehicle):
         ref = table.query(m)
         assert all(math.isfinite(v) for v in (*ref.rate_radps, *ref.thrust_n, ref.tilt, ref.roll_rad))
         assert all(vehicle.thrust_min_n <= u <= vehicle.thrust_max_n for u in ref.thrust_n)
-        assert ref.class_letter in "abcd" and ref.source in ("exact", "interpolated", "fallback")
+        assert ref.class_letter in "abcd" and ref.source in ("exact", "interpolated", "fallback", "none")
+        assert math.isfinite(ref.descent_mps2) and 0.0 <= ref.descent_mps2 < vehicle.gravity_mps2
 
 
 def test_no_equilibrium_gives_flagged_best_effort(table):
-    ref = table.query((0, 1, 0, 1))
-    assert ref.class_letter == "d" and ref.source == "fallback"
+    ref = table.query((0, 1, 0, 1))  # two adjacent rotors lost: not even a descent
+    assert ref.class_letter == "d" and ref.source == "none"
     assert abs(ref.roll_rad) <= 0.67 and abs(ref.pitch_rad) <= 0.67
 
 
