@@ -138,14 +138,16 @@ def run_feasibility(args) -> int:
         name, patterns = "patterns", np.array(args.pattern, dtype=float)
     results = batch.solve_patterns(patterns, vehicle, workers=args.workers, progress=not args.no_progress,
                                    description=f"feasibility {name}", scheduler=args.scheduler)
-    csv_path = fz.write_csv(results, out / f"feasibility_{name}.csv")
+    descents = fz.descent_accelerations(results, vehicle, workers=args.workers)
+    csv_path = fz.write_csv(results, out / f"feasibility_{name}.csv", descents)
     written = [csv_path]
     if name in fz.PAIRS:
-        written.append(fz.plot_pair_map(results, name, out / f"feasibility_{name}.png", vehicle))
+        written.append(fz.plot_pair_map(results, name, out / f"feasibility_{name}.png", vehicle, descents))
     elif name == "single":
-        written.append(fz.plot_single_map(results, out / f"feasibility_{name}.png", vehicle))
+        written.append(fz.plot_single_map(results, out / f"feasibility_{name}.png", vehicle, descents))
     counts = Counter(r.class_letter for r in results)
-    print(f"{len(results)} patterns: " + ", ".join(f"({k}) {counts.get(k, 0)}" for k in "abcd"))
+    print(f"{len(results)} patterns: " + ", ".join(f"({k}) {counts.get(k, 0)}" for k in "abcd")
+          + f"; of (c) and (d): {int(np.sum(np.isfinite(descents)))} with a descent")
     for path in written:
         print(f"wrote {path}")
     return 0

@@ -62,7 +62,8 @@ its acceleration, m/s^2; the status line says EMERGENCY DESCENT); any other keys
 
 Emergency descent: a controller with a ``descent`` attribute (:class:`companion.ftc.FaultTolerantController`)
 is watched after every cycle; when a descent starts, a STATUSTEXT of severity EMERGENCY says so,
-once per descent, and ``AppSummary.emergency_descents`` counts it.
+once per descent, and ``AppSummary.emergency_descents`` counts it. Likewise a controller's
+``motors_cut_s`` (no equilibrium at all: motors cut), once, ``AppSummary.motors_cut_time_s``.
 """
 
 from __future__ import annotations
@@ -209,6 +210,7 @@ class AppSummary:
     nmpc_budget_cycles: int = 0  # NMPC updates the cycle budget cut short
     emergency_descents: int = 0  # emergency descents started (no hover for the diagnosed faults)
     emergency_descent_time_s: float | None = None  # autopilot time (s) the first one started
+    motors_cut_time_s: float | None = None  # autopilot time (s) the controller cut the motors (no equilibrium at all)
     autopilot_params: dict[str, float] = field(default_factory=dict)  # COM_OF_LOSS_T, COM_OBL_RC_ACT as read
     failsafe_warnings: int = 0  # unsafe or unreadable offboard-loss failsafe parameters
     wall_time_s: float = 0.0
@@ -601,7 +603,12 @@ class CompanionApp:
             self._fallback_run = 0
 
     def _check_descent(self) -> None:
-        """Announce a controller's emergency descent once when it starts (STATUSTEXT EMERGENCY)."""
+        """Announce a controller's emergency descent once when it starts, and its motors cut (STATUSTEXT EMERGENCY)."""
+        cut = getattr(self.controller, "motors_cut_s", None)
+        if cut is not None and self.summary.motors_cut_time_s is None:
+            self.summary.motors_cut_time_s = float(cut)
+            log.warning("no equilibrium at all at t=%.3f s: the controller cut the motors", cut)
+            self._status_text(mavlink.MAV_SEVERITY_EMERGENCY, f"FTC NO EQUILIBRIUM: MOTORS CUT t={float(cut):.1f}s")
         descent = getattr(self.controller, "descent", None)
         if descent is self._descent_seen:
             return
@@ -861,6 +868,7 @@ def format_status(status: Mapping) -> list[str]:
         "effectiveness": lambda v: "m_hat [" + " ".join(f"{float(x):.2f}" for x in v) + "]",
         "equilibrium": lambda v: f"eq {v}",
         "emergency_descent": lambda v: f"EMERGENCY DESCENT a={float(v):.2f} m/s^2",
+        "motors_cut": lambda v: f"NO EQUILIBRIUM: MOTORS CUT at t={float(v):.2f} s",
     }
     for key, fmt in known.items():
         if key in status:

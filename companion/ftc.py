@@ -35,6 +35,15 @@ tracks the descent flown from its start (leading the vehicle by at most
 :data:`DESCENT_LEAD_M`, :data:`DESCENT_LEAD_MPS`). :attr:`descent`
 says whether one is flown (the companion announces it); :meth:`status` shows it.
 
+No equilibrium at all, not even descending (the table's source 'none': two adjacent rotors
+lost, whose torque no thrust balances): the motors are cut to u_min, once the table has said so
+for :data:`DESCENT_CONFIRM_S`, and stay cut until ``engage``. Measured against holding the last
+command and against flying the table's borrowed best effort (docs/fault-envelope.md): the
+vertical speed at touchdown is free fall's whatever is done, the tilt at touchdown depends on the
+height fallen (a rotation that only the dead rotors could stop), and cutting leaves the least
+body rate (3.8-4.2 rad/s from 3, 5 and 8 m against 9.5-11.9 holding and 14.7-19.7 flying on) and
+the least horizontal speed. :attr:`motors_cut_s` says when (None: not cut).
+
 Variants, for the paper's comparison (Sec. IV-B, Table IV): ``proposed`` (DES
 references), ``no-des`` (fixed hover references, penalty on) and ``no-des-no-penalty``
 (fixed hover references, penalty gain 0). All use the diagnosis in the model.
@@ -199,6 +208,8 @@ class FaultTolerantController:
         self.descent: Descent | None = None  # the emergency descent being flown, if any
         self.descents: list[Descent] = []  # every descent started since engage (the first for metrics)
         self._descent_since_s: float | None = None  # the table has answered with a descent since
+        self._none_since_s: float | None = None  # ... with no equilibrium at all since
+        self.motors_cut_s: float | None = None  # when the motors were cut (no equilibrium at all)
         self._stages = np.arange(nmpc.grid_points + 1) / nmpc.grid_points  # stage times / horizon
         self._needs_reset = True
         self._command = np.full(4, self.vehicle.hover_thrust_n)
@@ -257,6 +268,8 @@ class FaultTolerantController:
         self.descent = None
         self.descents = []
         self._descent_since_s = None
+        self._none_since_s = None
+        self.motors_cut_s = None
         self._lqr, self._lqr_descent_mps2 = self._hover_lqr, 0.0
 
     def update(self, imu: ImuSample, attitude: AttitudeSample, position: PositionSample) -> np.ndarray:
@@ -307,6 +320,8 @@ class FaultTolerantController:
             self.degraded = False
             log.warning("t=%.3f s: NMPC solution accepted again: degraded mode ended (%d degraded cycles in all)", t, self.degraded_cycles)
         elapsed = time.perf_counter() - start
+        if self._ref is not None and (self.motors_cut_s is not None or self._no_equilibrium_confirmed(t)):
+            u = self._cut_motors(t)
         u = self._safe_command(u)
         self._command = u
         info = self.nmpc.last
@@ -374,6 +389,23 @@ class FaultTolerantController:
         d.vz_mps = min(d.vz_mps, vz + DESCENT_LEAD_MPS)
         params = params.replace(position_ref_m=(d.hold_xy_m[0], d.hold_xy_m[1], d.z_m), velocity_ref_mps=(0.0, 0.0, d.vz_mps))
         return params, trajectory
+
+    def _no_equilibrium_confirmed(self, t: float) -> bool:
+        """True once the table has answered 'none' (no equilibrium, not even a descent) for DESCENT_CONFIRM_S."""
+        if self._ref.source != "none":
+            self._none_since_s = None
+            return False
+        if self._none_since_s is None:
+            self._none_since_s = t
+        return t - self._none_since_s >= DESCENT_CONFIRM_S
+
+    def _cut_motors(self, t: float) -> np.ndarray:
+        """u_min on every rotor (latched until engage): the least harmful command where nothing balances."""
+        if self.motors_cut_s is None:
+            self.motors_cut_s = t
+            log.warning("t=%.3f s: NO EQUILIBRIUM, not even a descent, for m_hat %s: motors cut to u_min",
+                        t, np.round(self.diagnosis.effectiveness, 3).tolist())
+        return np.full(4, self.vehicle.thrust_min_n)
 
     def _use_lqr(self, descent_mps2: float) -> None:
         """The degraded mode's LQR for a descent at ``descent_mps2`` (0: the hover's), designed afresh."""
@@ -467,4 +499,5 @@ class FaultTolerantController:
             "flagged": r.class_letter in ("c", "d"),
             "faults": [(e.time_s, e.rotor, round(e.effectiveness, 3)) for e in self.diagnosis.events],
             **({"emergency_descent": self.descent.acceleration_mps2} if self.descent is not None else {}),
+            **({"motors_cut": self.motors_cut_s} if self.motors_cut_s is not None else {}),
         }

@@ -48,6 +48,7 @@ def run_metrics(run: Run) -> dict:
         "diverged": bool(run.diverged),
         "touchdown": run.touchdown,
         "descent": _descent_metrics(run),
+        "motors_cut_s": run.motors_cut_s,
         "rmse_m": {axis: float(np.sqrt(np.mean(err[:, i] ** 2))) for i, axis in enumerate("xyz")},
         "max_abs_rate_radps": [float(v) for v in np.max(np.abs(omega), axis=0)],
         "time_above_rate_limit_s": float(np.sum(above) * dt),

@@ -61,6 +61,7 @@ class Run:
     diverged: bool
     touchdown: dict | None = None  # the plant's record of the first ground contact (scenario ground_z_m)
     descent: dict | None = None  # the controller's first emergency descent (companion.ftc.Descent.as_dict), if any
+    motors_cut_s: float | None = None  # when the controller cut the motors (no equilibrium at all), if it did
 
     def save_npz(self, path) -> None:
         """Write the arrays to ``path`` as :data:`companion.records.RUN_TIMESERIES` (npz, no pickle)."""
@@ -153,6 +154,7 @@ def _fly(scenario: Scenario, controller, progress) -> Run:
         diverged=has_diverged,
         touchdown=plant.touchdown,
         descent=_first_descent(controller),
+        motors_cut_s=getattr(controller, "motors_cut_s", None),
     )
 
 

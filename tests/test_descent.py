@@ -27,10 +27,13 @@ SMALL_AXIS = (0.0, 0.1, 0.16, 0.2, 0.6, 1.0, 1.2)  # as tests/test_reference_tab
 
 @pytest.fixture(scope="module")
 def table(tmp_path_factory):
+    """The small table, built in a cache of its own; the flights below use the suite's shipped table."""
     mp = pytest.MonkeyPatch()
     mp.setenv("FTC_CACHE_DIR", str(tmp_path_factory.mktemp("ftc-cache")))
-    yield load_table(VEHICLE, axis=SMALL_AXIS, workers=2, progress=False)
-    mp.undo()
+    try:
+        return load_table(VEHICLE, axis=SMALL_AXIS, workers=2, progress=False)
+    finally:
+        mp.undo()
 
 
 def _margined(vehicle=VEHICLE):
@@ -227,3 +230,52 @@ def test_the_descent_touches_down_at_the_equilibrium_speed(scenario_name, true_m
     assert td["vertical_speed_mps"] < 0.75 * d["free_fall_touchdown_speed_mps"]
     assert td["tilt_rad"] <= 0.7, td
     assert controller.status()["emergency_descent"] > 0.0
+
+
+@pytest.mark.slow
+def test_where_nothing_balances_the_motors_are_cut():
+    """Rotors 1 and 3 lost at once (no hover, no descent): u_min on every rotor once the table has said so
+    for 0.05 s, latched; the fall is a free fall with the least body rate (docs/fault-envelope.md)."""
+    from companion.ftc import FaultTolerantController
+    from sim.metrics import run_metrics
+    from sim.runner import run_scenario
+    from sim.scenario import load_scenario
+
+    scenario = load_scenario("no_equilibrium_front_pair")
+    controller = FaultTolerantController.build("proposed", vehicle=scenario.vehicle, progress=False)
+    run = run_scenario(scenario, controller)
+    m = run_metrics(run)
+    assert m["descent"] is None and 1.05 < m["motors_cut_s"] < 1.2
+    after = run.time_s >= m["motors_cut_s"]
+    assert after.sum() > 100 and np.all(run.thrust_n[after] == VEHICLE.thrust_min_n)
+    assert np.any(run.thrust_n[~after] > VEHICLE.thrust_min_n)
+    td = m["touchdown"]
+    assert td["vertical_speed_mps"] == pytest.approx(math.sqrt(2 * VEHICLE.gravity_mps2 * 5.0), rel=0.03)
+    assert td["body_rate_radps"] < 6.0 and td["horizontal_speed_mps"] < 0.5, td
+    assert "motors_cut" in controller.status()
+
+
+def test_a_motor_cut_is_sent_once_as_an_emergency_statustext():
+    controller = _DescendingController(start_s=math.inf)
+    controller.motors_cut_s = None
+    app = CompanionApp(
+        AppSettings(
+            vehicle=VEHICLE,
+            engage_immediately=True,
+            status_period_s=0.0,
+            control_period_s=0.005,
+            min_imu_rate_hz=0.0,
+            read_failsafe_params=False,
+        ),
+        controller,
+        out=io.StringIO(),
+    )
+    app.link = _Link()
+    app._check_descent()
+    controller.motors_cut_s = 1.12
+    for _ in range(3):
+        app._check_descent()
+    texts = [(m.severity, m.text) for m in app.link.sent if m.get_type() == "STATUSTEXT"]
+    assert texts == [(mavlink.MAV_SEVERITY_EMERGENCY, "FTC NO EQUILIBRIUM: MOTORS CUT t=1.1s")]
+    assert app.summary.motors_cut_time_s == 1.12 and app.summary.emergency_descents == 0
+    assert format_status({"motors_cut": 1.12}) == ["NO EQUILIBRIUM: MOTORS CUT at t=1.12 s"]

@@ -10,6 +10,11 @@ vary a pair on a square grid from 0 to 1 with the other rotors healthy:
 ``single`` varies each rotor alone. Any other list of patterns (three or four faulty
 rotors included) can be solved with :func:`companion.equilibrium.batch.solve_patterns` and
 written with :func:`write_csv`. matplotlib is imported by the plot functions only.
+
+Cells without a hover in the gyro range (classes c, d) that have a descending equilibrium
+(:mod:`.descent`) are shaded by its acceleration a (m/s^2, a colour bar) when the plot is
+given the descents (:func:`descent_accelerations`); the hover cells keep the Fig. 3 colours,
+and cells with no equilibrium even descending stay grey.
 """
 
 from __future__ import annotations
@@ -34,13 +39,30 @@ __all__ = [
     "read_csv",
     "plot_pair_map",
     "plot_single_map",
+    "descent_accelerations",
     "CLASS_COLOURS",
+    "DESCENT_COLOURMAP",
 ]
 
 #: Faulty rotor indices (0-based) of the paper's two-rotor maps.
 PAIRS = {"diagonal": (0, 1), "adjacent": (0, 2)}
 #: Fig. 3-like colours: a green, b yellow, c orange, d grey.
 CLASS_COLOURS = {"a": "#4daf4a", "b": "#ffd92f", "c": "#ff7f00", "d": "#999999"}
+#: matplotlib colour map of the descent-only cells, by the descent's acceleration
+DESCENT_COLOURMAP = "RdPu"
+
+
+def descent_accelerations(results: Sequence[Equilibrium], vehicle: Vehicle, workers: int = 2) -> np.ndarray:
+    """The descent acceleration a (m/s^2) of every class (c)/(d) result; NaN for hovers and where no
+    descent exists. The exact descent (no gyro margin), by the compiled search of :mod:`.descent`."""
+    from .descent import solve_descents
+
+    a = np.full(len(results), np.nan)
+    need = [k for k, r in enumerate(results) if r.class_letter in ("c", "d")]
+    if need:
+        m = np.array([results[k].effectiveness for k in need], dtype=float)
+        a[need] = solve_descents(m, vehicle, workers=workers)["acceleration_mps2"]
+    return a
 
 
 def pair_patterns(pair: str, points: int = 101) -> np.ndarray:
@@ -89,15 +111,17 @@ def read_patterns(path: str | Path) -> np.ndarray:
     return np.array(rows)
 
 
-def write_csv(results: Iterable[Equilibrium], path: str | Path) -> Path:
-    """One row per pattern with :data:`~companion.equilibrium.solver.CSV_FIELDS`; NaN where no equilibrium."""
+def write_csv(results: Iterable[Equilibrium], path: str | Path, descents=None) -> Path:
+    """One row per pattern with :data:`~companion.equilibrium.solver.CSV_FIELDS`; NaN where no equilibrium.
+    With ``descents`` (:func:`descent_accelerations`) a last column ``descent_mps2`` (NaN: none or a hover)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(CSV_FIELDS)
-        for r in results:
-            w.writerow([v if isinstance(v, str) else repr(float(v)) for v in r.as_row()])
+        w.writerow(CSV_FIELDS + (("descent_mps2",) if descents is not None else ()))
+        for k, r in enumerate(results):
+            row = [v if isinstance(v, str) else repr(float(v)) for v in r.as_row()]
+            w.writerow(row + ([repr(float(descents[k]))] if descents is not None else []))
     return path
 
 
@@ -113,8 +137,9 @@ def _class_index(results: Sequence[Equilibrium]) -> np.ndarray:
     return np.array([CLASS_LETTERS.index(r.class_letter) for r in results])
 
 
-def plot_pair_map(results: Sequence[Equilibrium], pair: str, path: str | Path, vehicle: Vehicle) -> Path:
-    """PNG like Fig. 3: class of every cell (left) and |omega_3| (right), boundaries drawn."""
+def plot_pair_map(results: Sequence[Equilibrium], pair: str, path: str | Path, vehicle: Vehicle, descents=None) -> Path:
+    """PNG like Fig. 3: class of every cell (left) and |omega_3| (right), boundaries drawn; with
+    ``descents`` (:func:`descent_accelerations`) the descent-only cells on the left shaded by a."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -137,6 +162,11 @@ def plot_pair_map(results: Sequence[Equilibrium], pair: str, path: str | Path, v
     ax = axes[0]
     ax.imshow(cls, origin="lower", extent=extent, cmap=cmap, norm=BoundaryNorm([-0.5, 0.5, 1.5, 2.5, 3.5], 4),
               interpolation="nearest", aspect="equal")
+    if descents is not None and np.any(np.isfinite(descents)):
+        a = np.asarray(descents, dtype=float).reshape(n, n)
+        shade = ax.imshow(np.ma.masked_invalid(a), origin="lower", extent=extent, cmap=DESCENT_COLOURMAP,
+                          vmin=0.0, vmax=vehicle.gravity_mps2, interpolation="nearest", aspect="equal")
+        fig.colorbar(shade, ax=ax, label="descent a (m/s^2), no hover")
     feasible = (cls < 3).astype(float)
     ax.contour(b, a, cls, levels=[0.5, 1.5, 2.5], colors="k", linewidths=0.6)
     if 0 < feasible.sum() < feasible.size:
@@ -158,26 +188,35 @@ def plot_pair_map(results: Sequence[Equilibrium], pair: str, path: str | Path, v
     return Path(path)
 
 
-def plot_single_map(results: Sequence[Equilibrium], path: str | Path, vehicle: Vehicle) -> Path:
-    """PNG for single-rotor faults: |omega_3| against m_hat_i per rotor, cells coloured by class."""
+def plot_single_map(results: Sequence[Equilibrium], path: str | Path, vehicle: Vehicle, descents=None) -> Path:
+    """PNG for single-rotor faults: |omega_3| against m_hat_i per rotor, cells coloured by class; with
+    ``descents`` (:func:`descent_accelerations`) the descent-only cells shaded by a."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
 
     per = len(results) // 4
     fig, axes = plt.subplots(4, 1, figsize=(7, 8), sharex=True, constrained_layout=True)
+    shade = ScalarMappable(Normalize(0.0, vehicle.gravity_mps2), DESCENT_COLOURMAP)
+    a_all = np.full(len(results), np.nan) if descents is None else np.asarray(descents, dtype=float)
     for r, ax in enumerate(axes):
         part = results[r * per:(r + 1) * per]
+        a_part = a_all[r * per:(r + 1) * per]
         mm = np.array([p.effectiveness[r] for p in part])
         w3 = np.abs([p.rate_radps[2] for p in part])
         step = mm[1] - mm[0] if len(mm) > 1 else 1.0
-        for x, p in zip(mm, part):
-            ax.axvspan(x - step / 2, x + step / 2, color=CLASS_COLOURS[p.class_letter], lw=0)
+        for x, p, a in zip(mm, part, a_part):
+            colour = shade.to_rgba(a) if np.isfinite(a) else CLASS_COLOURS[p.class_letter]
+            ax.axvspan(x - step / 2, x + step / 2, color=colour, lw=0)
         ax.plot(mm, w3, "k.-", ms=2, lw=0.8)
         ax.axhline(vehicle.gyro_limit_radps, color="r", ls="--", lw=0.8)
         ax.set_ylabel(f"|omega_3| rotor {r + 1}\n(rad/s)")
     axes[-1].set_xlabel("effectiveness of the faulty rotor")
+    if np.any(np.isfinite(a_all)):
+        fig.colorbar(shade, ax=list(axes), label="descent a (m/s^2), no hover")
     axes[0].set_title("single-rotor faults (colours: class a green, b yellow, c orange, d grey)")
     fig.savefig(path, dpi=130)
     plt.close(fig)
