@@ -10,8 +10,9 @@ map is projected as sum over classes of (cells of that class in the map) x (mean
 per cell of that class), on one core, and compared with this solver's map on one core (one
 worker); both parallelise over cells, so the ratio holds for two workers too.
 
-Table queries are timed per class and path: (a) closed form, (b)/(c) interpolated, (d) the
-flagged fallback, each on its own set of queries.
+Table queries are timed per class and path: (a) closed form, (b) interpolated hovers, the
+descents of (c)/(d) (``Reference.descent``), and the flagged fallbacks (borrowed nodes, or no
+equilibrium at all), each on its own set of queries.
 
 ``--quick`` uses 51 x 51 maps and fewer samples (for a smoke run); ``--build-table`` forces
 a fresh build of the reference table into a temporary cache to time it.
@@ -183,14 +184,14 @@ def main(argv=None) -> int:
     two_weak = np.ones((2000, 4))
     two_weak[:, 0] = qrng.uniform(0, 0.3, 2000)
     two_weak[np.arange(2000), qrng.integers(1, 4, 2000)] = qrng.uniform(0, 1.0, 2000)
-    groups = {"a closed form": [], "b/c interpolated": [], "d fallback": []}
+    groups = {"a closed form": [], "b/c interpolated": [], "descent interpolated": [], "d fallback": []}
     for m in np.concatenate((one_weak, two_weak)):
         ref = table.query(m)
         if ref.source == "exact" and ref.class_letter == "a":
             groups["a closed form"].append(m)
         elif ref.source == "interpolated":
-            groups["b/c interpolated"].append(m)
-        elif ref.source == "fallback":
+            groups["descent interpolated" if ref.descent else "b/c interpolated"].append(m)
+        elif ref.source in ("fallback", "none"):
             groups["d fallback"].append(m)
     repeats = 20 if args.quick else 100
     for name, ms in groups.items():
@@ -224,7 +225,7 @@ def main(argv=None) -> int:
         m[pair[0]] = erng.uniform(0, 0.2)
         ref, eq = table.query(m), solver.solve(m)
         same += ref.class_letter == eq.class_letter
-        if eq.exists and ref.class_letter == eq.class_letter and ref.source != "fallback":
+        if eq.exists and ref.class_letter == eq.class_letter and ref.source != "fallback" and not ref.descent:
             errs.append(abs(ref.rate_radps[2] - eq.rate_radps[2]))
     fig["table_class_agreement"] = same / tests
     fig["table_omega3_err_median_radps"] = statistics.median(errs)
