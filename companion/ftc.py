@@ -95,8 +95,10 @@ _DESCENT_LQR_STEP_MPS2 = 0.25
 class Descent:
     """The emergency descent being flown (inertial z up, SI units).
 
-    ``start_*`` is the state measured when it started; ``z_m``, ``vz_mps`` the vertical
-    reference now, descending at ``acceleration_mps2`` (the table's a for the current m_hat).
+    ``start_*`` is the state measured when it started; ``z_m``, ``vz_mps`` the degraded mode's
+    vertical reference now (the descent flown from the start, at most DESCENT_LEAD_M and
+    DESCENT_LEAD_MPS ahead of the vehicle), descending at ``acceleration_mps2`` (the table's a
+    for the current m_hat).
     """
 
     start_time_s: float
@@ -358,8 +360,10 @@ class FaultTolerantController:
                 d.z_m += d.vz_mps * dt - 0.5 * d.acceleration_mps2 * dt * dt
                 d.vz_mps -= d.acceleration_mps2 * dt
                 d.time_s = t
-            if _flies_descent(ref):
-                d.acceleration_mps2, d.hover_since_s = ref.descent_mps2, None
+            if _flies_descent(ref) or ref.source == "none":  # 'none': the motors are cut, see update
+                if ref.source != "none":
+                    d.acceleration_mps2 = ref.descent_mps2
+                d.hover_since_s = None
             elif d.hover_since_s is None:
                 d.hover_since_s = t
             elif t - d.hover_since_s >= DESCENT_END_S:  # a hover again: hold where the vehicle is

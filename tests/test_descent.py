@@ -92,7 +92,8 @@ def test_descent_nodes_are_the_descending_equilibrium(table):
     cls = values[:, NODE_LAYOUT["class_code"].start]
     own = values[:, NODE_LAYOUT["own_solution"].start]
     a = values[:, NODE_LAYOUT["descent_mps2"].start]
-    assert np.all(a[cls <= 1] == 0.0)  # hover nodes: a = 0
+    assert np.all(a[cls <= 1] <= 0.0)  # hover nodes: a <= 0 (minus the margin, next to descents)
+    assert np.any(a[cls <= 1] < 0.0)
     descents, nothing = np.flatnonzero((cls >= 2) & (own == 1)), np.flatnonzero(own == 0)
     assert len(descents) > 100 and len(nothing) > 10
     assert np.all(a[descents] > 0.0)
@@ -118,14 +119,25 @@ def test_descent_nodes_are_the_descending_equilibrium(table):
 
 
 def test_a_cell_between_a_hover_and_a_descent_interpolates_the_acceleration(table):
-    """Rotor 1 from 0 (a descent node, class c) to 0.1 (a hover node, class b): a falls linearly to 0."""
+    """Rotor 1 from 0 (a descent node, class c) to 0.1 (a hover node, class b): the interpolated a is the
+    linear estimate of g - W_max / M between the descent's a and minus the hover's margin; a descent
+    where it is positive, a hover beyond its zero, continuous across it."""
     lo, hi = table.query((0, 1, 1, 1)), table.query((0.1, 1, 1, 1))
     assert lo.descent and not hi.descent and hi.class_letter == "b"
+    axis = list(SMALL_AXIS)
+    node = table.values[axis.index(0.1), axis.index(1.0), axis.index(1.0), axis.index(1.0)]
+    margin = node[NODE_LAYOUT["descent_mps2"].start]  # minus the hover's acceleration margin
+    assert margin < 0.0
+    a_hover = -max_weight_descents([(0.1, 1, 1, 1)], VEHICLE, gyro_margin_radps=TABLE_GYRO_MARGIN_RADPS)["margin_mps2"][0]
+    assert -margin == pytest.approx(a_hover, abs=1e-9)
     xs = np.linspace(0.0, 0.1, 41)
     refs = [table.query((x, 1, 1, 1)) for x in xs]
     a = np.array([r.descent_mps2 for r in refs])
-    assert a == pytest.approx(lo.descent_mps2 * (0.1 - xs) / 0.1, abs=1e-9)
-    assert all(r.descent and r.class_letter in "cd" for r in refs[:-1]) and refs[-1].class_letter in "ab"
+    linear = lo.descent_mps2 * (0.1 - xs) / 0.1 + margin * xs / 0.1
+    assert a == pytest.approx(np.maximum(0.0, linear), abs=1e-9)
+    edge = lo.descent_mps2 / (lo.descent_mps2 - margin) * 0.1
+    assert all(r.descent and r.class_letter in "cd" for x, r in zip(xs, refs) if x < edge - 1e-9)
+    assert all(not r.descent and r.class_letter == "b" for x, r in zip(xs, refs) if x > edge + 1e-9)
     w3 = np.array([r.rate_radps[2] for r in refs])
     assert np.max(np.abs(np.diff(w3))) < 0.5  # continuous: no jump between the hover's spin and the descent's
 

@@ -131,15 +131,16 @@ def max_weight_descents(patterns, vehicle: Vehicle, *, tilt_limit_rad: float = T
     g = vehicle.gravity_mps2
     floor = m.sum(axis=1) * vehicle.thrust_min_n  # below this the rotors cannot push less
     with np.errstate(invalid="ignore"):
-        a = np.where(np.isfinite(weight), np.maximum(0.0, g - weight / vehicle.mass_kg), np.nan)
-    a = np.where(np.isfinite(weight) & (weight > floor), a, np.nan)
+        margin = np.where(np.isfinite(weight) & (weight > floor), g - weight / vehicle.mass_kg, np.nan)
+    a = np.maximum(0.0, margin)
     sp, cp, st, ct = np.sin(phi), np.cos(phi), np.sin(theta), np.cos(theta)
     n = np.stack((-st, sp * ct, cp * ct), axis=1)
     jn = n * np.asarray(vehicle.inertia_diag)
     b = np.column_stack((vehicle.mass_kg * (g - np.nan_to_num(a)) / n[:, 2],
                          s[:, None] * n * np.asarray(vehicle.drag_diag) + (s * s)[:, None] * np.cross(n, jn)))
     f = np.clip(b @ ainv.T, bounds[:, :4], bounds[:, 4:])
-    return {"acceleration_mps2": a, "roll_rad": phi, "pitch_rad": theta, "yaw_rate_radps": s, "effective_thrust_n": f}
+    return {"acceleration_mps2": a, "margin_mps2": margin, "roll_rad": phi, "pitch_rad": theta, "yaw_rate_radps": s,
+            "effective_thrust_n": f}
 
 
 def _descent_chunk(args):

@@ -36,12 +36,16 @@ Behaviour by class and at boundaries (:attr:`Reference.source`):
   yaw rate, effective thrusts and a (field ``descent_mps2``; 0 at a hover node). Built by the
   compiled maximum-weight search (``descent.c``, a = g - W_max / M), about 1.4 ms a node;
 * interpolation rule in cells mixing hover and descent nodes: every field is interpolated
-  multilinearly, a with them (0 at the hover corners). a(m_hat) is continuous (it leaves 0 where
-  the hover leaves the gyro range or the thrust bounds, as the spin of an (a)/(b) boundary
-  leaves 0), so the interpolated a grows from 0 across such a cell and the attitude, rates and
-  thrusts move from the hover's to the descent's with it. A query with interpolated a > 0 is a
-  descent (:attr:`Reference.descent_mps2` > 0): class (d) when corners without a hover carry
-  more than half of the weight, else (c); the controller flies it as a descent at that a;
+  multilinearly, ``descent_mps2`` with them, which at the hover nodes of such cells holds
+  minus the hover's acceleration margin, g - W_max / M <= 0 (W_max: the largest weight an
+  equilibrium within the bounds carries, the same maximum-weight search; 0 where the margin is
+  not positive). So the interpolated value is the linear estimate of g - W_max(m_hat) / M,
+  a quantity continuous in m_hat, and its zero is the estimated edge of the hover region: a
+  query is a descent (:attr:`Reference.descent_mps2` = the interpolated value, > 0) beyond it,
+  class (d) when hover-infeasible corners carry more than half of the weight, else (c); a
+  hover (descent 0, class by the interpolated |omega_3|) before it. Across the edge the
+  descent's a grows from 0 and the attitude, rates and thrusts move from the hover's to the
+  descent's;
 * nodes with no equilibrium even descending (e.g. two adjacent rotors lost: their pair's
   torque cannot be balanced at any thrust) store a best effort: the solution of the nearest
   node with one of its own met by stepping every faulty rotor one grid node at a time toward
@@ -147,7 +151,7 @@ def _solver_source_digest() -> str:
 
     return content_hash(Path(solver.__file__).read_bytes(), Path(descent.__file__).read_bytes(), kernel_source("search"),
                         kernel_source("descent"), layout_header(),
-                        *(inspect.getsource(fn) for fn in (build_table, _fill_fallbacks, _descents)))
+                        *(inspect.getsource(fn) for fn in (build_table, _fill_fallbacks, _descents, _dilate)))
 
 
 def table_key(vehicle: Vehicle, axis=AXIS) -> str:
@@ -189,7 +193,8 @@ def build_table(vehicle: Vehicle, axis=AXIS, *, workers: int = 2, progress: bool
 
 
 def _descents(values: np.ndarray, patterns: np.ndarray, vehicle: Vehicle, workers: int) -> None:
-    """Nodes of class (c) and (d) get their descending equilibrium, or own_solution 0 when none exists."""
+    """Nodes of class (c) and (d) get their descending equilibrium, or own_solution 0 when none exists;
+    hover nodes sharing a cell with a descent get minus their acceleration margin (see the module docstring)."""
     from .descent import TABLE_GYRO_MARGIN_RADPS, solve_descents
 
     need = np.flatnonzero(values[:, _CLASS] >= CLASS_LETTERS.index("c"))
@@ -204,6 +209,29 @@ def _descents(values: np.ndarray, patterns: np.ndarray, vehicle: Vehicle, worker
     v[found, _DESCENT] = a[found]
     v[:, _OWN] = found
     values[need] = v
+    # the hover nodes of mixed cells: -(g - W_max / M) <= 0, so that the interpolated a crosses 0 where
+    # the linear estimate of the weight margin does (0 where the margin is not positive)
+    n = round(len(values) ** 0.25)
+    descent = (values[:, _DESCENT] > 0.0).reshape((n,) * 4)
+    near = _dilate(descent)
+    hover = np.flatnonzero(near.ravel() & (values[:, _CLASS] < CLASS_LETTERS.index("c")))
+    if hover.size:
+        margin = solve_descents(patterns[hover], vehicle, workers=workers, gyro_margin_radps=TABLE_GYRO_MARGIN_RADPS)["margin_mps2"]
+        values[hover, _DESCENT] = np.minimum(0.0, np.nan_to_num(margin, nan=0.0))
+
+
+def _dilate(mask: np.ndarray) -> np.ndarray:
+    """Nodes within one grid step (in every axis, diagonals included) of a True node."""
+    out = mask.copy()
+    for axis in range(mask.ndim):
+        grown = out.copy()
+        lo = [slice(None)] * mask.ndim
+        hi = [slice(None)] * mask.ndim
+        lo[axis], hi[axis] = slice(1, None), slice(None, -1)
+        grown[tuple(lo)] |= out[tuple(hi)]
+        grown[tuple(hi)] |= out[tuple(lo)]
+        out = grown
+    return out
 
 
 def _fill_fallbacks(values: np.ndarray, axis: np.ndarray) -> None:
