@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.app import AppSettings, CompanionApp, format_status
 from companion.config import load_vehicle
 from companion.equilibrium import EquilibriumSolver, load_table, solve_descent
-from companion.equilibrium.descent import TABLE_GYRO_MARGIN_RADPS, max_weight_descents
+from companion.equilibrium.descent import TABLE_GYRO_MARGIN_RADPS, TABLE_SEARCH, max_weight_descents
 from companion.equilibrium.kernels import NODE_LAYOUT
 from firmware_bridge import telemetry
 from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample
@@ -105,7 +105,8 @@ def test_descent_nodes_are_the_descending_equilibrium(table):
         d = solve_descent(m, _margined())
         # the same a as the bisection, or (the exact maximum where the bisection's attitude grid misses a
         # thin feasible set) a little less; the state below proves it feasible
-        assert d is not None and d.acceleration_mps2 - 0.02 <= ref.descent_mps2 <= d.acceleration_mps2 + 1e-9, m
+        # (the table's coarser search: up to 0.01 above)
+        assert d is not None and d.acceleration_mps2 - 0.02 <= ref.descent_mps2 <= d.acceleration_mps2 + 0.01, m
         lighter = dataclasses.replace(VEHICLE, gravity_mps2=VEHICLE.gravity_mps2 - ref.descent_mps2)
         eq = dataclasses.replace(
             d.equilibrium, roll_rad=ref.roll_rad, pitch_rad=ref.pitch_rad, rate_radps=ref.rate_radps, thrust_n=ref.thrust_n
@@ -128,7 +129,7 @@ def test_a_cell_between_a_hover_and_a_descent_interpolates_the_acceleration(tabl
     node = table.values[axis.index(0.1), axis.index(1.0), axis.index(1.0), axis.index(1.0)]
     margin = node[NODE_LAYOUT["descent_mps2"].start]  # minus the hover's acceleration margin
     assert margin < 0.0
-    a_hover = -max_weight_descents([(0.1, 1, 1, 1)], VEHICLE, gyro_margin_radps=TABLE_GYRO_MARGIN_RADPS)["margin_mps2"][0]
+    a_hover = -max_weight_descents([(0.1, 1, 1, 1)], VEHICLE, **TABLE_SEARCH)["margin_mps2"][0]
     assert -margin == pytest.approx(a_hover, abs=1e-9)
     xs = np.linspace(0.0, 0.1, 41)
     refs = [table.query((x, 1, 1, 1)) for x in xs]

@@ -97,9 +97,9 @@ static double best_at(const double *prm, double wmax, double ph, double th, doub
 
 /* The maximum-weight equilibrium of one pattern. prm: DES_PRM layout (the effective thrust bounds
    m_i u_min, m_i u_max set; the weight unused). wmax: gyro limit (rad/s) on |omega_3| = |s| c;
-   tau: tilt bound (rad). grid: attitude samples per axis. out: (W (N), phi, theta, s); W = -inf
-   when no attitude has a feasible yaw rate. */
-void des_max_weight(const double *prm, double wmax, double tau, int grid, double *out)
+   tau: tilt bound (rad). grid: attitude samples per axis. zoom_to: the refinement stops at this
+   attitude step (rad). out: (W (N), phi, theta, s); W = -inf when no attitude has a feasible yaw rate. */
+void des_max_weight(const double *prm, double wmax, double tau, int grid, double zoom_to, double *out)
 {
     enum { STARTS = 3 };
     double sw[STARTS], sph[STARTS], sth[STARTS], ss[STARTS];
@@ -127,7 +127,7 @@ void des_max_weight(const double *prm, double wmax, double tau, int grid, double
     for (int k = 0; k < STARTS; k++) {
         if (!(sw[k] > -INFINITY)) continue;
         double w = sw[k], ph = sph[k], th = sth[k], s = ss[k];
-        for (double h = h0; h > 1e-9; h /= 3.0) {   /* nested 7 x 7 grids, 3x finer per level */
+        for (double h = h0; h > zoom_to; h /= 3.0) {   /* nested 7 x 7 grids, 3x finer per level */
             double cph = ph, cth = th;
             for (int a = -3; a <= 3; a++) {
                 for (int b = -3; b <= 3; b++) {
@@ -145,7 +145,7 @@ void des_max_weight(const double *prm, double wmax, double tau, int grid, double
 
 /* des_max_weight for count patterns: bounds (count x 8: m_i u_min, then m_i u_max), out count x 4 */
 void des_max_weight_batch(const double *prm_template, int count, const double *bounds, double wmax, double tau, int grid,
-                          double *out)
+                          double zoom_to, double *out)
 {
     double prm[DES_PRM_SIZE];
     for (int k = 0; k < DES_PRM_SIZE; k++) prm[k] = prm_template[k];
@@ -154,6 +154,6 @@ void des_max_weight_batch(const double *prm_template, int count, const double *b
             prm[DES_PRM_EFFECTIVE_MIN_N + i] = bounds[8 * c + i];
             prm[DES_PRM_EFFECTIVE_MAX_N + i] = bounds[8 * c + 4 + i];
         }
-        des_max_weight(prm, wmax, tau, grid, out + 4 * c);
+        des_max_weight(prm, wmax, tau, grid, zoom_to, out + 4 * c);
     }
 }

@@ -21,7 +21,7 @@ from companion.config import Vehicle
 
 from .solver import TILT_LIMIT_RAD, Equilibrium, EquilibriumSolver, check_effectiveness
 
-__all__ = ["Descent", "TABLE_GYRO_MARGIN_RADPS", "solve_descent", "max_weight_descents", "solve_descents"]
+__all__ = ["Descent", "TABLE_GYRO_MARGIN_RADPS", "TABLE_SEARCH", "solve_descent", "max_weight_descents", "solve_descents"]
 
 _HOVER_CLASSES = ("a", "b")  # within the gyro range
 #: The reference table's descents keep |omega_3| this far (rad/s) below the gyro limit omega_max:
@@ -31,6 +31,10 @@ _HOVER_CLASSES = ("a", "b")  # within the gyro range
 #: below it the penalty is gamma e^-10 (0.05 for gamma = 1000). It costs a little acceleration:
 #: (0, 1, 1, 1) on the 4.36 rad/s vehicle descends at 3.88 instead of 3.72 m/s^2.
 TABLE_GYRO_MARGIN_RADPS = 0.1
+#: The reference table's descent search: a 25 x 25 attitude grid refined to 1e-6 rad (0.8 ms a node
+#: on a loaded 2-core machine against 2.1 ms for 49 x 49 to 1e-9 rad; on 600 random nodes of the
+#: grid its a differs from the finer search's by 0.0016 m/s^2 at the 99th percentile, 0.009 at most)
+TABLE_SEARCH = {"grid_points": 25, "zoom_to_rad": 1e-6, "gyro_margin_radps": TABLE_GYRO_MARGIN_RADPS}
 _SCAN_POINTS = 40  # grid over (0, a_max] that finds the feasible interval before the bisection
 
 
@@ -92,7 +96,7 @@ def solve_descent(effectiveness, vehicle: Vehicle, tolerance_mps2: float = 0.005
 
 
 def max_weight_descents(patterns, vehicle: Vehicle, *, tilt_limit_rad: float = TILT_LIMIT_RAD, grid_points: int = 49,
-                        gyro_margin_radps: float = 0.0):
+                        gyro_margin_radps: float = 0.0, zoom_to_rad: float = 1e-9):
     """The gentlest descent of many patterns at once, by the compiled maximum-weight search (``descent.c``).
 
     For each pattern the largest weight W (N) an equilibrium within the thrust, tilt and gyro
@@ -121,12 +125,12 @@ def max_weight_descents(patterns, vehicle: Vehicle, *, tilt_limit_rad: float = T
     lib = load_kernel("descent")
     dbl = np.ctypeslib.ndpointer(np.float64, flags="C_CONTIGUOUS")
     fn = lib.des_max_weight_batch
-    fn.argtypes = [dbl, ctypes.c_int, dbl, ctypes.c_double, ctypes.c_double, ctypes.c_int, dbl]
+    fn.argtypes = [dbl, ctypes.c_int, dbl, ctypes.c_double, ctypes.c_double, ctypes.c_int, ctypes.c_double, dbl]
     fn.restype = None
     limit = float(vehicle.gyro_limit_radps) - float(gyro_margin_radps)
     if not limit > 0.0:
         raise ValueError(f"gyro_margin_radps must leave a positive rate bound, got {gyro_margin_radps}")
-    fn(prm, m.shape[0], bounds, limit, float(tilt_limit_rad), int(grid_points), out)
+    fn(prm, m.shape[0], bounds, limit, float(tilt_limit_rad), int(grid_points), float(zoom_to_rad), out)
     weight, phi, theta, s = out.T
     g = vehicle.gravity_mps2
     floor = m.sum(axis=1) * vehicle.thrust_min_n  # below this the rotors cannot push less

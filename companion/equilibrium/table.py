@@ -34,7 +34,8 @@ Behaviour by class and at boundaries (:attr:`Reference.source`):
   :data:`~.descent.TABLE_GYRO_MARGIN_RADPS` = 0.1 rad/s inside the gyro range, off the NMPC's
   rate-penalty slope); its attitude,
   yaw rate, effective thrusts and a (field ``descent_mps2``; 0 at a hover node). Built by the
-  compiled maximum-weight search (``descent.c``, a = g - W_max / M), about 1.4 ms a node;
+  compiled maximum-weight search (``descent.c``, a = g - W_max / M; :data:`~.descent.TABLE_SEARCH`),
+  about 0.8 ms a node;
 * interpolation rule in cells mixing hover and descent nodes: every field is interpolated
   multilinearly, ``descent_mps2`` with them, which at the hover nodes of such cells holds
   minus the hover's acceleration margin, g - W_max / M <= 0 (W_max: the largest weight an
@@ -195,10 +196,10 @@ def build_table(vehicle: Vehicle, axis=AXIS, *, workers: int = 2, progress: bool
 def _descents(values: np.ndarray, patterns: np.ndarray, vehicle: Vehicle, workers: int) -> None:
     """Nodes of class (c) and (d) get their descending equilibrium, or own_solution 0 when none exists;
     hover nodes sharing a cell with a descent get minus their acceleration margin (see the module docstring)."""
-    from .descent import TABLE_GYRO_MARGIN_RADPS, solve_descents
+    from .descent import TABLE_SEARCH, solve_descents
 
     need = np.flatnonzero(values[:, _CLASS] >= CLASS_LETTERS.index("c"))
-    d = solve_descents(patterns[need], vehicle, workers=workers, gyro_margin_radps=TABLE_GYRO_MARGIN_RADPS)
+    d = solve_descents(patterns[need], vehicle, workers=workers, **TABLE_SEARCH)
     a = d["acceleration_mps2"]
     found = np.isfinite(a)
     v = values[need]
@@ -216,7 +217,7 @@ def _descents(values: np.ndarray, patterns: np.ndarray, vehicle: Vehicle, worker
     near = _dilate(descent)
     hover = np.flatnonzero(near.ravel() & (values[:, _CLASS] < CLASS_LETTERS.index("c")))
     if hover.size:
-        margin = solve_descents(patterns[hover], vehicle, workers=workers, gyro_margin_radps=TABLE_GYRO_MARGIN_RADPS)["margin_mps2"]
+        margin = solve_descents(patterns[hover], vehicle, workers=workers, **TABLE_SEARCH)["margin_mps2"]
         values[hover, _DESCENT] = np.minimum(0.0, np.nan_to_num(margin, nan=0.0))
 
 
