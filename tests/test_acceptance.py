@@ -226,8 +226,10 @@ def test_shipped_table_nodes_are_the_solver_on_non_a_cells(shipped_table, solver
 def test_shipped_table_interpolates_close_to_the_solver_between_nodes(shipped_table, solver):
     """Random two-rotor faults, one rotor below the class-(a) boundary (benchmarks/equilibrium.py
     measures on 400: class agrees 99 %, |d omega3| median 0.0007, p95 0.05 rad/s)."""
+    from companion.equilibrium.descent import TABLE_SEARCH, max_weight_descents
+
     rng = np.random.default_rng(22)
-    errors, agree, interpolated = [], 0, 0
+    errors, agree, interpolated, descents = [], 0, 0, []
     for _ in range(150):
         m = np.ones(4)
         pair = rng.choice(4, 2, replace=False)
@@ -235,12 +237,22 @@ def test_shipped_table_interpolates_close_to_the_solver_between_nodes(shipped_ta
         m[pair[0]] = rng.uniform(0, 0.2)
         eq, ref = solver.solve(m), shipped_table.query(m)
         agree += ref.class_letter == eq.class_letter
-        if eq.exists and ref.class_letter == eq.class_letter and ref.source != "fallback" and not ref.descent:
+        if ref.descent and ref.class_letter == eq.class_letter and ref.source == "interpolated":
+            descents.append((m, ref.descent_mps2))  # no hover in the gyro range: the descent (tests/test_descent.py)
+        elif eq.exists and ref.class_letter == eq.class_letter and ref.source != "fallback" and not ref.descent:
             interpolated += ref.source == "interpolated"  # the rest: class (a), exact in closed form
             errors.append(abs(ref.rate_radps[2] - eq.rate_radps[2]))
     assert agree / 150 >= 0.95
-    assert interpolated >= 80
-    assert np.median(errors) <= 0.005 and np.percentile(errors, 95) <= 0.1 and max(errors) <= 0.5
+    assert interpolated >= 55
+    # p95 0.118 measured (0.1 before the descents): a hover query in a cell with a descent corner
+    # blends toward the descent's spin (within the gyro range) where the hover optimum's was stored
+    assert np.median(errors) <= 0.005 and np.percentile(errors, 95) <= 0.15 and max(errors) <= 0.5
+    # the descents' acceleration against the table's own search at the query (measured: median 0.0013,
+    # p95 0.15, max 0.27 m/s^2 on these 74)
+    assert len(descents) >= 60
+    exact = max_weight_descents([m for m, _ in descents], load_vehicle(), **TABLE_SEARCH)["acceleration_mps2"]
+    a_errors = np.abs(np.array([a for _, a in descents]) - exact)
+    assert np.median(a_errors) <= 0.01 and np.percentile(a_errors, 95) <= 0.3 and a_errors.max() <= 0.5
     # the paper's second fault is a node: the optimum itself
     # the paper's second fault (0.1 lies between the nodes 0.08 and 0.12): the optimum's -3.479 rad/s
     ref = shipped_table.query((0.6, 1, 0.1, 1))
