@@ -36,7 +36,7 @@ def fly(height_m: float, pair: tuple[int, int], action: str) -> tuple[dict, floa
     initial[2] = height_m
     scenario = dataclasses.replace(scenario, initial_state=initial, faults=tuple(Fault(1.0, r, 0.0) for r in pair))
     controller = FaultTolerantController.build("proposed", vehicle=scenario.vehicle, progress=False)
-    controller._no_equilibrium_confirmed = lambda t: False  # the controller's own cut off: the action below decides
+    controller._no_equilibrium_confirmed = lambda t, x: False  # the controller's own cut off: the action below decides
     update = controller.update
     state = {"since": None, "decided": None, "held": None}
 

@@ -37,7 +37,8 @@ says whether one is flown (the companion announces it); :meth:`status` shows it.
 
 No equilibrium at all, not even descending (the table's source 'none': two adjacent rotors
 lost, whose torque no thrust balances): the motors are cut to u_min, once the table has said so
-for :data:`DESCENT_CONFIRM_S`, and stay cut until ``engage``. Measured against holding the last
+for :data:`DESCENT_CONFIRM_S` and the vehicle is seen tumbling (roll/pitch rate above
+:data:`CUT_RATE_RADPS`), and stay cut until ``engage``. Measured against holding the last
 command and against flying the table's borrowed best effort (docs/fault-envelope.md): the
 vertical speed at touchdown is free fall's whatever is done, the tilt at touchdown depends on the
 height fallen (a rotation that only the dead rotors could stop), and cutting leaves the least
@@ -81,6 +82,10 @@ _LQR_FOLLOW_S = 0.05
 #: is confirmed (diagnosis ``fault_confirm_s``): one noisy m_hat near a hover/descent boundary
 #: must not land the vehicle
 DESCENT_CONFIRM_S = 0.05
+#: the motors are cut (no equilibrium at all) only while the measured roll/pitch rate exceeds this
+#: (rad/s): two adjacent rotors lost tumble the vehicle at tens of rad/s^2 (2.1 rad/s 0.07 s after
+#: the fault, measured), a vehicle that holds its attitude does not
+CUT_RATE_RADPS = 1.5
 #: an emergency descent ends when the table has had a hover for m_hat this long (s)
 DESCENT_END_S = 0.5
 #: the descent reference of the degraded mode leads the vehicle by at most this much (m, m/s)
@@ -322,7 +327,7 @@ class FaultTolerantController:
             self.degraded = False
             log.warning("t=%.3f s: NMPC solution accepted again: degraded mode ended (%d degraded cycles in all)", t, self.degraded_cycles)
         elapsed = time.perf_counter() - start
-        if self._ref is not None and (self.motors_cut_s is not None or self._no_equilibrium_confirmed(t)):
+        if self._ref is not None and (self.motors_cut_s is not None or self._no_equilibrium_confirmed(t, x)):
             u = self._cut_motors(t)
         u = self._safe_command(u)
         self._command = u
@@ -394,14 +399,16 @@ class FaultTolerantController:
         params = params.replace(position_ref_m=(d.hold_xy_m[0], d.hold_xy_m[1], d.z_m), velocity_ref_mps=(0.0, 0.0, d.vz_mps))
         return params, trajectory
 
-    def _no_equilibrium_confirmed(self, t: float) -> bool:
-        """True once the table has answered 'none' (no equilibrium, not even a descent) for DESCENT_CONFIRM_S."""
+    def _no_equilibrium_confirmed(self, t: float, x) -> bool:
+        """True once the table has answered 'none' (no equilibrium, not even a descent) for DESCENT_CONFIRM_S
+        and the vehicle is seen tumbling as such a fault makes it (roll/pitch rate above CUT_RATE_RADPS):
+        a wrong diagnosis of a vehicle that holds its attitude never cuts its motors."""
         if self._ref.source != "none":
             self._none_since_s = None
             return False
         if self._none_since_s is None:
             self._none_since_s = t
-        return t - self._none_since_s >= DESCENT_CONFIRM_S
+        return t - self._none_since_s >= DESCENT_CONFIRM_S and math.hypot(x[6], x[7]) > CUT_RATE_RADPS
 
     def _cut_motors(self, t: float) -> np.ndarray:
         """u_min on every rotor (latched until engage): the least harmful command where nothing balances."""
