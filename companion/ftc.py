@@ -27,8 +27,9 @@ horizontal position held at the target, velocity 0), given per stage over the ho
 gentlest descent from where the vehicle is: no vehicle can descend slower, so a reference it
 had fallen behind (after the diagnosis delay, say) could never be caught up with. The
 acceleration follows the table's a for the current m_hat (piecewise constant per
-cycle). It starts once the table has answered with a descent for :data:`DESCENT_CONFIRM_S` and
-is latched: it ends only when the table has a hover again for :data:`DESCENT_END_S` (the
+cycle). It starts once the table has answered with a descent of its own for
+:data:`DESCENT_CONFIRM_S`, m_hat within :data:`GRID_SLACK` of the grid, while the vehicle is
+seen sinking (:data:`DESCENT_SINK_MPS`), and is latched: it ends only when the table has a hover again for :data:`DESCENT_END_S` (the
 vehicle then holds where it is) or on ``engage``. When the NMPC has no accepted solution the
 degraded mode's LQR is linearised at gravity g - a, where the descent is an equilibrium, and
 tracks the descent flown from its start (leading the vehicle by at most
@@ -82,6 +83,12 @@ _LQR_FOLLOW_S = 0.05
 #: is confirmed (diagnosis ``fault_confirm_s``): one noisy m_hat near a hover/descent boundary
 #: must not land the vehicle
 DESCENT_CONFIRM_S = 0.05
+#: m_hat beyond this multiple of the table's largest effectiveness (1.2) starts no descent and cuts nothing
+GRID_SLACK = 1.25
+#: an emergency descent starts only while the vehicle is seen sinking faster than this (m/s): the
+#: faults that need one make it sink at once (0.12-0.46 m/s when the descents measured started);
+#: a wrong diagnosis of a vehicle that holds its height (commands lost on the way up, say) does not
+DESCENT_SINK_MPS = 0.1
 #: the motors are cut (no equilibrium at all) only while the measured roll/pitch rate exceeds this
 #: (rad/s): two adjacent rotors lost tumble the vehicle at tens of rad/s^2 (2.1 rad/s 0.07 s after
 #: the fault, measured), a vehicle that holds its attitude does not
@@ -218,6 +225,10 @@ class FaultTolerantController:
         self._none_since_s: float | None = None  # ... with no equilibrium at all since
         self.motors_cut_s: float | None = None  # when the motors were cut (no equilibrium at all)
         self._stages = np.arange(nmpc.grid_points + 1) / nmpc.grid_points  # stage times / horizon
+        # m_hat within [0, GRID_SLACK x the table's largest m]: a diagnosis to act on (the healthy rotors of a
+        # spinning vehicle read up to 1.3 while the fault is diagnosed; a link that loses the commands, 12)
+        self._grid_top = GRID_SLACK * float(table.axis[-1]) if table is not None else math.inf
+        self._in_grid = True  # the last query's m_hat near the table's grid
         self._needs_reset = True
         self._command = np.full(4, self.vehicle.hover_thrust_n)
         self._rotor_thrust = self._command.copy()  # the lag model's thrusts, N
@@ -307,7 +318,7 @@ class FaultTolerantController:
         self._t_prev = t
         params, class_letter = self._parameters(m_hat)
         trajectory = None
-        if self._ref is not None and (self.descent is not None or self._descent_confirmed(t)):
+        if self._ref is not None and (self.descent is not None or self._descent_confirmed(t, x)):
             params, trajectory = self._descent_reference(t, x, params)
         self._prepare_fallback(params)
         start = time.perf_counter()
@@ -338,14 +349,16 @@ class FaultTolerantController:
         return u.copy()
 
     # ------------------------------------------------------------------ emergency descent
-    def _descent_confirmed(self, t: float) -> bool:
-        """True once the table has answered with a descent for DESCENT_CONFIRM_S without a break."""
-        if not _flies_descent(self._ref):
+    def _descent_confirmed(self, t: float, x) -> bool:
+        """True once the table has answered with a descent of its own for DESCENT_CONFIRM_S without a
+        break, m_hat near the grid (a diagnosis far outside it is no diagnosis to land on), and the
+        vehicle is seen sinking (vertical speed below -DESCENT_SINK_MPS)."""
+        if not (_flies_descent(self._ref) and self._in_grid):
             self._descent_since_s = None
             return False
         if self._descent_since_s is None:
             self._descent_since_s = t
-        return t - self._descent_since_s >= DESCENT_CONFIRM_S
+        return t - self._descent_since_s >= DESCENT_CONFIRM_S and x[5] < -DESCENT_SINK_MPS
 
     def _descent_reference(self, t: float, x: np.ndarray, params: NmpcParameters):
         """Start, continue or end the emergency descent; its parameters and per-stage (N+1, 6)
@@ -366,7 +379,7 @@ class FaultTolerantController:
                 d.vz_mps -= d.acceleration_mps2 * dt
                 d.time_s = t
             if _flies_descent(ref) or ref.source == "none":  # 'none': the motors are cut, see update
-                if ref.source != "none":
+                if ref.source != "none" and self._in_grid:  # a wild m_hat keeps the last a
                     d.acceleration_mps2 = ref.descent_mps2
                 d.hover_since_s = None
             elif d.hover_since_s is None:
@@ -400,10 +413,10 @@ class FaultTolerantController:
         return params, trajectory
 
     def _no_equilibrium_confirmed(self, t: float, x) -> bool:
-        """True once the table has answered 'none' (no equilibrium, not even a descent) for DESCENT_CONFIRM_S
-        and the vehicle is seen tumbling as such a fault makes it (roll/pitch rate above CUT_RATE_RADPS):
-        a wrong diagnosis of a vehicle that holds its attitude never cuts its motors."""
-        if self._ref.source != "none":
+        """True once the table has answered 'none' (no equilibrium, not even a descent) for DESCENT_CONFIRM_S,
+        m_hat within the grid, and the vehicle is seen tumbling as such a fault makes it (roll/pitch rate
+        above CUT_RATE_RADPS): a wrong diagnosis of a vehicle that holds its attitude never cuts its motors."""
+        if self._ref.source != "none" or not self._in_grid:
             self._none_since_s = None
             return False
         if self._none_since_s is None:
@@ -490,7 +503,10 @@ class FaultTolerantController:
         if self.variant != "proposed":
             m = tuple(float(v) for v in m_hat)
             return self._hover.replace(effectiveness=m, position_ref_m=position, velocity_ref_mps=velocity, mass_kg=mass), "-"
-        ref = self._ref = self.table.query(m_hat / self.diagnosis.mass_scale)
+        query = m_hat / self.diagnosis.mass_scale
+        ref = self._ref = self.table.query(query)
+        top = self._grid_top
+        self._in_grid = 0.0 <= query[0] <= top and 0.0 <= query[1] <= top and 0.0 <= query[2] <= top and 0.0 <= query[3] <= top
         return equilibrium_parameters(m_hat, ref, position, velocity, self._gain, mass), ref.class_letter
 
     def status(self) -> dict:
