@@ -181,10 +181,13 @@ class FaultDiagnosis:
         # f_hat is linear in the measurements, so filtering it is the LPF of Fig. 2
         f_filtered = self._thrust.update(f_hat, dt)
         u_filtered = self._command.update(command, dt)
-        # not clipped at 0 before the low-pass (only m_hat is): a lost rotor's ratio is noise about 0,
-        # and clipping each sample would bias its m_hat upwards (measured 0 .. 0.48 on a rotor held at
-        # u_min = 0.14 N), moving the equilibrium references it selects from cycle to cycle
+        # the ratio's step is bounded symmetrically about m_hat (by a full loss or recovery, 1): a rotor
+        # run near u_min divides the thrust-estimate noise by a small u, and the outliers must not steer
+        # m_hat, but clipping them one-sidedly (at 0) biased a lost rotor's m_hat upwards (measured 0 ..
+        # 0.48 on a rotor held at u_min = 0.14 N), moving the equilibrium references it selects
         ratio = f_filtered / np.maximum(u_filtered, 1e-6)
+        if self._m.value is not None:
+            ratio = np.clip(ratio, self._m.value - 1.0, self._m.value + 1.0)
         m_hat = np.maximum(self._m.update(ratio, dt), 0.0)
         self._m.value = m_hat
         common_mode = float(m_hat.max() - m_hat.min()) <= self.settings.collective_spread

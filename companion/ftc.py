@@ -318,7 +318,8 @@ class FaultTolerantController:
         self._t_prev = t
         params, class_letter = self._parameters(m_hat)
         trajectory = None
-        if self._ref is not None and (self.descent is not None or self._descent_confirmed(t, x)):
+        # once the motors are cut no descent starts: with every rotor at u_min the diagnosis reads noise
+        if self._ref is not None and self.motors_cut_s is None and (self.descent is not None or self._descent_confirmed(t, x)):
             params, trajectory = self._descent_reference(t, x, params)
         self._prepare_fallback(params)
         start = time.perf_counter()

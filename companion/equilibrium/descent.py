@@ -119,7 +119,7 @@ def max_weight_descents(patterns, vehicle: Vehicle, *, tilt_limit_rad: float = T
         raise ValueError("max_weight_descents needs every rotor to carry a positive share of the collective thrust")
     prm = pack(PROBLEM_LAYOUT, PROBLEM_SIZE, weight_n=0.0, allocation_inverse=ainv.ravel(),
                inertia_kgm2=vehicle.inertia_diag, drag=vehicle.drag_diag, beta=0.0, tolerance_n=0.0,
-               effective_min_n=0.0, effective_max_n=0.0)
+               effective_min_n=0.0, effective_max_n=0.0, radius_weight=0.0, gravity_mps2=vehicle.gravity_mps2)
     bounds = np.ascontiguousarray(np.hstack((m * vehicle.thrust_min_n, m * vehicle.thrust_max_n)))
     out = np.empty((m.shape[0], 4))
     lib = load_kernel("descent")
