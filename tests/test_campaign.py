@@ -5,6 +5,7 @@ and the equilibrium sweeps on the same cluster."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -132,9 +133,12 @@ def test_two_local_workers_fly_the_campaign(local_run):
     assert fig4["predicted_yaw_rate_radps"] == pytest.approx(-3.479, abs=1e-3)
     assert by[(0.6, 1.0, "simultaneous")]["predicted_class"] == "a"
     assert all(r["outcome"] in ("flown", "diverged") and r["error"] == "" for r in rows)
+    # no ground under this campaign's base: no touchdown; an emergency only where no hover is in range
+    assert all(math.isnan(r["touchdown_vertical_speed_mps"]) for r in rows)
+    assert all(r["emergency"] == "" for r in rows if r["predicted_class"] in ("a", "b"))
     assert all(r["wall_time_s"] >= r["flight_time_s"] > 0 for r in rows)
     assert (out / "results.parquet").exists() and len((out / engine.CASES_FILE).read_text().splitlines()) == 10
-    assert engine.read_results(out) == rows
+    assert json.dumps(engine.read_results(out)) == json.dumps(rows)  # NaN == NaN in JSON only
 
 
 def test_an_external_scheduler_gives_identical_rows(small_spec, local_run, external_scheduler, tmp_path):
@@ -214,3 +218,20 @@ def test_a_malformed_spec_is_one_line_naming_file_and_key(tmp_path, capsys, edit
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: " + message), err
     assert not (tmp_path / "out").exists()
+
+
+def test_over_a_ground_a_descent_is_a_landing_and_a_fall_is_not(tmp_path):
+    """The envelope's base (a hover at 5 m over the ground): the front pair at 10 % has a descending
+    equilibrium and touches down 'landed' near its sqrt(2 a h); two adjacent rotors lost have none and 'fell'."""
+    spec = tmp_path / "ground.yaml"
+    spec.write_text(
+        "schema: campaign\nversion: 1\nname: ground\nbase: fault_over_ground\nduration_s: 4.0\nfault_time_s: 1.0\n"
+        "faults:\n  patterns: [[0.1, 1, 0.1, 1], [0, 1, 0, 1]]\ninitial: [{name: hover, position_m: [0, 0, 5]}]\n"
+    )
+    landed, fell = (engine.fly_case(c, timeout_s=120) for c in load_campaign(spec).cases)
+    assert landed["outcome"] == "landed" and landed["emergency"] == "descent" and not landed["flown"]
+    assert landed["touchdown_speed_ratio"] == pytest.approx(1.0, abs=0.1)
+    assert landed["touchdown_tilt_rad"] <= engine.LANDED_TILT_RAD
+    assert fell["outcome"] == "fell" and fell["touchdown_vertical_speed_mps"] > 9.0  # free fall from 5 m: 9.9 m/s
+    table = summary_table([landed, fell])
+    assert "landed" in table.splitlines()[0]

@@ -46,6 +46,8 @@ from ..metrics import STEADY_WINDOW_S, run_metrics
 from ..runner import run_scenario
 from .spec import Campaign, Case
 
+LANDED_TILT_RAD = 0.7  # a touchdown after an emergency descent with at most this tilt is a landing
+
 __all__ = ["COLUMNS", "CASES_FILE", "CaseTimeout", "fly_case", "run_batch", "run_campaign", "read_finished",
            "write_results", "read_results", "comparable", "connect", "dashboard_line"]
 
@@ -71,7 +73,7 @@ COLUMNS = {
     "duration_s": ("float64", "simulated duration (s)"),
     "predicted_class": ("string", "Fig. 3 class of the final pattern's optimal equilibrium, a..d"),
     "predicted_yaw_rate_radps": ("float64", "omega_3 of that equilibrium (rad/s; NaN in class d)"),
-    "outcome": ("string", "flown, diverged, error or timeout"),
+    "outcome": ("string", "flown, landed (an emergency descent touched down, tilt <= 0.7 rad), fell (any other touchdown), diverged, error or timeout"),
     "flown": ("bool", "flown to the end without diverging"),
     "end_time_s": ("float64", "simulated time reached (s)"),
     "max_position_error_m": ("float64", "largest distance from the held position after the first fault (m; whole run without faults)"),
@@ -80,6 +82,10 @@ COLUMNS = {
     "time_above_rate_limit_s": ("float64", "time with some |omega_i| above the gyro limit (s)"),
     "steady_yaw_rate_radps": ("float64", "mean omega_3 over the last 2 s (rad/s; NaN if diverged)"),
     "diagnosis_delay_s": ("float64", "last fault to all m_hat within 0.05 for 0.1 s (s; NaN if never)"),
+    "emergency": ("string", "'descent' (an emergency descent started), 'motors cut' (no equilibrium at all) or ''"),
+    "touchdown_vertical_speed_mps": ("float64", "vertical speed at the first ground contact (m/s; NaN without a ground contact)"),
+    "touchdown_tilt_rad": ("float64", "tilt of the body z axis from vertical at the touchdown (rad; NaN without one)"),
+    "touchdown_speed_ratio": ("float64", "touchdown vertical speed / the true fault's descending equilibrium's sqrt(2 a h) (NaN without a descent)"),
     "false_alarms": ("int64", "fault events before the first fault or on a healthy rotor"),
     "error": ("string", "what an error or timeout case raised; empty otherwise"),
     "flight_time_s": ("float64", "wall clock of the flight itself (s)"),
@@ -171,9 +177,19 @@ def _outcome(run) -> dict:
     else:
         steady = float(np.mean(run.state[t >= t[-1] - STEADY_WINDOW_S, model.RATE][:, 2]))
         delay = None
+    td, descent = run.touchdown, metrics["descent"]
+    if td is not None:
+        outcome = "landed" if descent is not None and td["tilt_rad"] <= LANDED_TILT_RAD else "fell"
+    else:
+        outcome = "diverged" if run.diverged else "flown"
+    ratio = descent.get("touchdown_speed_ratio") if descent is not None else None
     return {
-        "outcome": "diverged" if run.diverged else "flown",
-        "flown": not run.diverged,
+        "outcome": outcome,
+        "flown": outcome == "flown",
+        "emergency": "motors cut" if run.motors_cut_s is not None else "descent" if descent is not None else "",
+        "touchdown_vertical_speed_mps": math.nan if td is None else float(td["vertical_speed_mps"]),
+        "touchdown_tilt_rad": math.nan if td is None else float(td["tilt_rad"]),
+        "touchdown_speed_ratio": math.nan if ratio is None else float(ratio),
         "end_time_s": float(t[-1]),
         "max_position_error_m": float(np.max(err[after])) if np.any(after) else math.nan,
         "final_position_error_m": float(err[-1]),
@@ -188,7 +204,8 @@ def _outcome(run) -> dict:
 
 def _failed(outcome: str, message: str) -> dict:
     nan = math.nan
-    return {"outcome": outcome, "flown": False, "end_time_s": nan, "max_position_error_m": nan,
+    return {"outcome": outcome, "flown": False, "emergency": "", "touchdown_vertical_speed_mps": nan,
+            "touchdown_tilt_rad": nan, "touchdown_speed_ratio": nan, "end_time_s": nan, "max_position_error_m": nan,
             "final_position_error_m": nan, "max_abs_rate_radps": nan, "time_above_rate_limit_s": nan,
             "steady_yaw_rate_radps": nan, "diagnosis_delay_s": nan, "false_alarms": 0, "error": message,
             "flight_time_s": nan}

@@ -5,8 +5,8 @@ so ``python -m sim campaign-report DIR`` redraws them without flying. A survival
 the flown outcome of each case over the Fig. 3 class predicted for its final pattern: one
 panel per rotor pair of the double faults (background: the predicted class of each grid
 cell, colours of :data:`companion.equilibrium.CLASS_COLOURS`) and one for the single
-faults. Marks: a black dot where every case of the cell was flown, a red cross where none
-was, a half-filled dot in between (several starts, seeds or timings per cell), a question mark
+faults. Marks: a black dot where every case of the cell was flown, a blue triangle where its
+emergency descents landed, a red cross where none was flown or landed, a half-filled dot in between (several starts, seeds or timings per cell), a question mark
 for errors and timeouts. One PNG per vehicle and controller. matplotlib is imported here only.
 """
 
@@ -27,29 +27,41 @@ _FAILED = ("error", "timeout")
 
 
 def summary_table(rows: list[dict]) -> str:
-    """Per predicted class: cases, flown, diverged, failed, median and max position error and |omega_3| of the flown."""
-    lines = [f"{'class':<5} {'cases':>6} {'flown':>6} {'diverged':>8} {'error':>6} {'flown %':>7} "
-             f"{'median max err (mm)':>19} {'worst max err (mm)':>18} {'median |w3| (rad/s)':>19}  description"]
+    """Per predicted class: cases; flown, landed (an emergency descent's touchdown), fell, diverged and
+    failed; median and max position error and |omega_3| of the flown; median touchdown speed and its ratio
+    to the descending equilibrium's sqrt(2 a h) of the landed."""
+    lines = [f"{'class':<5} {'cases':>6} {'flown':>6} {'landed':>6} {'fell':>5} {'diverged':>8} {'error':>6} "
+             f"{'flown %':>7} {'median max err (mm)':>19} {'worst max err (mm)':>18} {'median |w3| (rad/s)':>19} "
+             f"{'landed at (m/s)':>15} {'/ sqrt(2ah)':>11}  description"]
     for letter in sorted({r["predicted_class"] for r in rows} | set("abcd")):
         part = [r for r in rows if r["predicted_class"] == letter]
         if not part and letter not in "abcd":
             continue
+        count = _counts(part)
         flown = [r for r in part if r["outcome"] == "flown"]
-        diverged = sum(r["outcome"] == "diverged" for r in part)
-        failed = sum(r["outcome"] in _FAILED for r in part)
+        landed = [r for r in part if r["outcome"] == "landed"]
         err = [r["max_position_error_m"] * 1e3 for r in flown]
         yaw = [abs(r["steady_yaw_rate_radps"]) for r in flown]
+        speed = [r["touchdown_vertical_speed_mps"] for r in landed]
+        ratio = [r["touchdown_speed_ratio"] for r in landed if math.isfinite(r["touchdown_speed_ratio"])]
         share = f"{100 * len(flown) / len(part):.1f}" if part else "-"
         lines.append(
-            f"{letter or '?':<5} {len(part):>6} {len(flown):>6} {diverged:>8} {failed:>6} {share:>7} "
+            f"{letter or '?':<5} {len(part):>6} {count['flown']:>6} {count['landed']:>6} {count['fell']:>5} "
+            f"{count['diverged']:>8} {count['failed']:>6} {share:>7} "
             f"{_fmt(np.median(err) if err else math.nan):>19} {_fmt(max(err) if err else math.nan):>18} "
-            f"{_fmt(np.median(yaw) if yaw else math.nan, 3):>19}  {CLASSES.get(letter, 'not solved (worker lost)')}"
+            f"{_fmt(np.median(yaw) if yaw else math.nan, 3):>19} {_fmt(np.median(speed) if speed else math.nan):>15} "
+            f"{_fmt(np.median(ratio) if ratio else math.nan, 3):>11}  {CLASSES.get(letter, 'not solved (worker lost)')}"
         )
-    total = len(rows)
-    flown = sum(r["outcome"] == "flown" for r in rows)
-    lines.append(f"{'all':<5} {total:>6} {flown:>6} {sum(r['outcome'] == 'diverged' for r in rows):>8} "
-                 f"{sum(r['outcome'] in _FAILED for r in rows):>6} {100 * flown / max(total, 1):>7.1f}")
+    total = _counts(rows)
+    lines.append(f"{'all':<5} {len(rows):>6} {total['flown']:>6} {total['landed']:>6} {total['fell']:>5} "
+                 f"{total['diverged']:>8} {total['failed']:>6} {100 * total['flown'] / max(len(rows), 1):>7.1f}")
     return "\n".join(lines)
+
+
+def _counts(rows) -> dict:
+    out = {k: sum(r["outcome"] == k for r in rows) for k in ("flown", "landed", "fell", "diverged")}
+    out["failed"] = sum(r["outcome"] in _FAILED for r in rows)
+    return out
 
 
 def _fmt(v, digits=2) -> str:
@@ -106,6 +118,7 @@ def plot_survival_maps(rows: list[dict], out: Path) -> list[Path]:
             Line2D([], [], ls="", marker="o", color="k", label="all flown"),
             Line2D([], [], ls="", marker="o", color="k", fillstyle="left", label="some flown"),
             Line2D([], [], ls="", marker="x", color="r", label="none flown"),
+            Line2D([], [], ls="", marker="v", color="b", label="landed (emergency descent)"),
             Line2D([], [], ls="", marker="$?$", color="k", label="error / timeout"),
         ]
         fig.legend(handles=handles, loc="outside lower center", ncol=8, fontsize=7, frameon=False)
@@ -118,13 +131,13 @@ def plot_survival_maps(rows: list[dict], out: Path) -> list[Path]:
 
 
 def _cells(rows, key) -> dict:
-    """(x, y) -> (predicted class, flown, diverged, failed) counts of the rows drawn at that point."""
+    """(x, y) -> (predicted class, flown, diverged or fell, failed, landed) counts of the rows drawn at that point."""
     cells = {}
     for r in rows:
         k = key(r)
-        cls, flown, div, failed = cells.get(k, (r["predicted_class"], 0, 0, 0))
-        cells[k] = (cls, flown + (r["outcome"] == "flown"), div + (r["outcome"] == "diverged"),
-                    failed + (r["outcome"] in _FAILED))
+        cls, flown, div, failed, landed = cells.get(k, (r["predicted_class"], 0, 0, 0, 0))
+        cells[k] = (cls, flown + (r["outcome"] == "flown"), div + (r["outcome"] in ("diverged", "fell")),
+                    failed + (r["outcome"] in _FAILED), landed + (r["outcome"] == "landed"))
     return cells
 
 
@@ -135,8 +148,10 @@ def _draw(ax, cells, step_y=None) -> None:
     step_y = step_y or _spacing(ys)
     for (x, y), (cls, *_counts) in cells.items():
         ax.add_patch(_rect(x, y, step_x, step_y, CLASS_COLOURS.get(cls, "#ffffff")))
-    for (x, y), (_cls, flown, div, failed) in cells.items():
-        if flown and not div:
+    for (x, y), (_cls, flown, div, failed, landed) in cells.items():
+        if landed and not flown:
+            ax.plot(x, y, "v", color="b", ms=4, fillstyle="full" if not div else "left")
+        elif flown and not div:
             ax.plot(x, y, "o", color="k", ms=3)
         elif flown:
             ax.plot(x, y, "o", color="k", ms=4, fillstyle="left")
