@@ -13,7 +13,7 @@ from companion.equilibrium import solve_descent, solve_equilibrium
 
 from .runner import Run
 
-__all__ = ["run_metrics", "summary_table", "diagnosis_table", "STEADY_WINDOW_S", "DIAGNOSIS_TOLERANCE"]
+__all__ = ["run_metrics", "hold_figures", "summary_table", "diagnosis_table", "STEADY_WINDOW_S", "DIAGNOSIS_TOLERANCE"]
 
 STEADY_WINDOW_S = 2.0  # steady state = the last 2 s of a fault segment
 DIAGNOSIS_TOLERANCE = 0.05  # |m_hat - m| that counts as diagnosed
@@ -101,6 +101,27 @@ def run_metrics(run: Run) -> dict:
             }
         )
     return out
+
+
+def hold_figures(run: Run) -> dict:
+    """How well a fault was held: the bar of the fault envelope.
+
+    ``max_error_m``: the largest distance from the held position after the first fault (the whole run
+    without faults); ``rms_last_2s_m``: its RMS over the last :data:`STEADY_WINDOW_S`;
+    ``max_rate_radps``: the largest |omega_i| of any body axis (rad/s); ``steady_yaw_rate_radps``:
+    the mean omega_3 over the last :data:`STEADY_WINDOW_S`; ``flown``: to the end without diverging.
+    """
+    t, x = run.time_s, run.state
+    error = np.linalg.norm(x[:, model.POSITION] - run.target_position_m, axis=1)
+    after = t >= run.scenario.faults[0].time_s if run.scenario.faults else np.ones(len(t), bool)
+    last = t >= t[-1] - STEADY_WINDOW_S
+    return {
+        "flown": bool(not run.diverged and t[-1] >= run.scenario.duration_s - 0.01),
+        "max_error_m": float(error[after].max()),
+        "rms_last_2s_m": float(np.sqrt(np.mean(error[last] ** 2))),
+        "max_rate_radps": float(np.abs(x[:, model.RATE]).max()),
+        "steady_yaw_rate_radps": float(x[last, model.RATE][:, 2].mean()),
+    }
 
 
 def _descent_metrics(run: Run) -> dict | None:

@@ -16,11 +16,10 @@ an RMS <= 2 cm over the last 2 s, every body rate in the gyro's range.
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
-from companion import model
 from companion.ftc import FaultTolerantController
+from sim.metrics import hold_figures
 from sim.runner import run_scenario
 from sim.scenario import load_scenario
 
@@ -31,19 +30,7 @@ def fly(name):
     scenario = load_scenario(name)
     controller = FaultTolerantController.build("proposed", vehicle=scenario.vehicle, progress=False)
     run = run_scenario(scenario, controller)
-    t, x = run.time_s, run.state
-    error = np.linalg.norm(x[:, model.POSITION] - run.target_position_m, axis=1)
-    rate = x[:, model.RATE]
-    after, last = t >= scenario.faults[0].time_s, t >= t[-1] - 2.0
-    return {
-        "scenario": scenario,
-        "run": run,
-        "controller": controller,
-        "max_error_m": float(error[after].max()),
-        "rms_last_2s_m": float(np.sqrt(np.mean(error[last] ** 2))),
-        "max_rate_radps": float(np.abs(rate).max()),
-        "steady_yaw_rate_radps": float(rate[last, 2].mean()),
-    }
+    return {"scenario": scenario, "run": run, "controller": controller, **hold_figures(run)}
 
 
 @pytest.fixture(scope="module")
