@@ -5,8 +5,13 @@ loop (:class:`companion.app.CompanionApp` with the fault-tolerant controller) ru
 faults (one rotor at 0.5-0.9, restored after 10-20 s) come at seeded random times. Measured:
 the companion's resident memory (after the first window, when everything is loaded and
 cached), the loop latency p99 of each window (HIGHRES_IMU received -> command sent), fault
-alarms, NMPC fallback episodes, telemetry losses, the autopilot's missed cycles and the
-largest position error.
+alarms, NMPC fallback episodes, telemetry losses, the autopilot's missed cycles and stalls
+(its process starved: the plant catches up with the wall clock, the telemetry of that time is
+not sent, see ``sim.autopilot``), the machine's load average and the largest position error.
+
+``--rt-priority N`` runs both processes (this one's loop and the autopilot child) under
+SCHED_FIFO at priority N where the system permits it (root or CAP_SYS_NICE); the table says
+whether it was applied.
 
 Pass: no crash, the flight held (position error <= 0.5 m), memory growth <= 5 MB, every
 window's p99 within 20 % of the first's; with ``--healthy`` (no faults: a noisy hover) also
@@ -14,8 +19,8 @@ zero fault alarms. ``budget_cut_fraction`` (NMPC updates the wall-clock budget c
 all cycles) says how much CPU the loop got: on a machine whose cores are taken by others it
 is most of them, and the flight measures the machine.
 
-    python benchmarks/soak.py --minutes 10
-    python benchmarks/soak.py --minutes 10 --healthy
+    python benchmarks/soak.py --minutes 10 [--rt-priority 50]
+    python benchmarks/soak.py --minutes 10 --healthy [--rt-priority 50]
     python benchmarks/soak.py --minutes 0.5 --window 10      # the suite's 30-second version
 
 The last line printed is one JSON object of figures.
@@ -25,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import random
 import subprocess
 import sys
@@ -54,6 +60,16 @@ def resident_mb() -> float:
     raise RuntimeError("no VmRSS in /proc/self/status")
 
 
+def realtime_permitted(priority: int) -> bool:
+    """Can this process run under SCHED_FIFO at ``priority``? Tried and undone at once."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        return True
+    except (AttributeError, OSError):
+        return False
+
+
 def fault_schedule(duration_s: float, seed: int, start_s: float) -> list[tuple[float, int, float]]:
     """(time s, rotor, effectiveness) changes: a fault every 20-40 s, restored after 10-20 s."""
     rng = random.Random(seed)
@@ -80,9 +96,15 @@ def write_scenario(folder: Path, duration_s: float, faults, seed: int) -> Path:
     return path
 
 
-def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path) -> dict:
-    """Fly ``minutes`` of real time; returns the figures (see the module docstring)."""
+def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path, rt_priority: int | None = None) -> dict:
+    """Fly ``minutes`` of real time; returns the figures (see the module docstring).
+
+    ``rt_priority``: SCHED_FIFO priority for both processes where permitted (None: normal
+    scheduling); the calling thread keeps it after the run."""
     from companion.ftc import FaultTolerantController
+
+    applied = rt_priority if rt_priority is not None and realtime_permitted(rt_priority) else None
+    load_start = os.getloadavg()
 
     vehicle = load_vehicle()
     controller = FaultTolerantController.build("proposed", vehicle=vehicle, progress=False)
@@ -93,13 +115,16 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
     summary_path = folder / "autopilot.json"
     autopilot = subprocess.Popen(
         [sys.executable, "-m", "sim", "run", "--realtime", "--scenario", str(scenario), "--connect", f"udpout:127.0.0.1:{port}",
-         "--summary-json", str(summary_path), "--wait-for-companion", "30"],
+         "--summary-json", str(summary_path), "--wait-for-companion", "30",
+         *(["--rt-priority", str(applied)] if applied is not None else [])],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
     settings = AppSettings(vehicle=vehicle, connect_url=f"udpin:127.0.0.1:{port}", status_period_s=0.0,
-                           max_duration_s=STARTUP_S + flight_s + 10.0, exit_when_peer_lost=True)
+                           max_duration_s=STARTUP_S + flight_s + 10.0, exit_when_peer_lost=True,
+                           realtime_priority=applied)
     app = CompanionApp(settings, controller)
     marks = []  # (wall s since start, latencies counted, resident MB) at each window's end
+    loads = [load_start[0]]  # 1-minute load average at the start and at each window's end
     done = threading.Event()
 
     def sample():
@@ -109,9 +134,10 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
             elapsed = time.monotonic() - start
             if elapsed >= STARTUP_S + k * window_s:
                 marks.append((elapsed, app.latencies_s.count, resident_mb()))
+                loads.append(os.getloadavg()[0])
                 k += 1
 
-    sampler = threading.Thread(target=sample, daemon=True)
+    sampler = threading.Thread(target=sample, daemon=True)  # started before the loop's thread may turn SCHED_FIFO
     sampler.start()
     error = None
     try:
@@ -158,7 +184,18 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         "telemetry_losses": summary.telemetry_losses,
         "predicted_cycles": summary.predicted_cycles,
         "autopilot_missed": ap.get("missed_cycles"),
+        "autopilot_cycles": ap.get("cycles"),
+        "autopilot_stalls": ap.get("stalls"),
+        "autopilot_stall_max_s": ap.get("stall_max_s"),
+        "autopilot_stall_total_s": ap.get("stall_total_s"),
+        "autopilot_stall_samples_lost": ap.get("stall_samples_lost"),
+        "failsafe_at_s": ap.get("failsafe_at_s"),
         "max_position_error_m": ap.get("max_position_error_m"),
+        "sched_fifo_priority": applied,
+        "sched_fifo_requested": rt_priority,
+        "load_average_start": [round(v, 2) for v in load_start],
+        "load_average_per_window": [round(v, 2) for v in loads],
+        "load_average_max": round(max(loads), 2),
     }
     held = ap.get("max_position_error_m") is not None and ap["max_position_error_m"] <= MAX_POSITION_ERROR_M
     figures["budget_cut_fraction"] = summary.nmpc_budget_cycles / max(summary.cycles, 1)
@@ -175,19 +212,49 @@ def main(argv=None) -> int:
     parser.add_argument("--window", type=float, default=60.0, help="seconds per latency window (default 60)")
     parser.add_argument("--healthy", action="store_true", help="no faults: a noisy hover, for false alarms")
     parser.add_argument("--seed", type=int, default=7, help="seed of the fault times and the sensor noise")
+    parser.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                        help="run both processes under SCHED_FIFO at priority N (1..99) where permitted (root or CAP_SYS_NICE)")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
-        f = soak(args.minutes, args.window, args.healthy, args.seed, Path(tmp))
-    print(f"{'window':>6} {'p99 ms':>8}")
+        f = soak(args.minutes, args.window, args.healthy, args.seed, Path(tmp), args.rt_priority)
+    print(f"{'window':>6} {'p99 ms':>8} {'load':>6}")
     for i, v in enumerate(f["p99_ms_per_window"]):
-        print(f"{i + 1:>6} {v:>8.3f}")
-    print(f"cycles {f['cycles']}, memory {f['resident_mb_first_window']} -> {f['resident_mb_end']} MB "
-          f"(growth {f['memory_growth_mb']:.2f} MB), worst p99 / first {f['p99_worst_ratio']:.2f}, "
-          f"fault changes {f['fault_changes']}, events {f['fault_events']}, false alarms {f['false_alarms']}, "
-          f"NMPC fallback episodes {f['nmpc_fallback_episodes']}, telemetry losses {f['telemetry_losses']}, "
-          f"max position error {f['max_position_error_m']} m, error {f['error']} -> {'PASS' if f['passed'] else 'FAIL'}")
+        load = f["load_average_per_window"][i + 1] if i + 1 < len(f["load_average_per_window"]) else float("nan")
+        print(f"{i + 1:>6} {v:>8.3f} {load:>6.2f}")
+    if args.rt_priority is None:
+        fifo = "not requested (normal scheduling)"
+    elif f["sched_fifo_priority"] is None:
+        fifo = f"requested {args.rt_priority}, NOT applied (not permitted): normal scheduling"
+    else:
+        fifo = f"applied, priority {f['sched_fifo_priority']}, both processes"
+    rows = [
+        ("SCHED_FIFO", fifo),
+        ("load average (1 min) start / max", f"{f['load_average_start'][0]:.2f} / {f['load_average_max']:.2f}"),
+        ("cycles (companion / autopilot)", f"{f['cycles']} / {f['autopilot_cycles']}"),
+        ("memory MB (first window -> end)", f"{f['resident_mb_first_window']} -> {f['resident_mb_end']} "
+                                            f"(growth {f['memory_growth_mb']:.3f} MB, limit {MAX_MEMORY_GROWTH_MB:g})"),
+        ("p99 worst / first window", f"{f['p99_worst_ratio']:.2f} (limit {MAX_P99_RATIO:g})"),
+        ("fault changes / events / false alarms", f"{f['fault_changes']} / {f['fault_events']} / {f['false_alarms']}"),
+        ("NMPC fallback episodes / budget cut", f"{f['nmpc_fallback_episodes']} / {f['budget_cut_fraction']:.1%} of the cycles"),
+        ("telemetry losses / predicted cycles", f"{f['telemetry_losses']} / {f['predicted_cycles']}"),
+        ("autopilot missed periods", f"{f['autopilot_missed']}"),
+        ("autopilot stalls (count, longest, total, samples not sent)",
+         f"{f['autopilot_stalls']}, {_ms(f['autopilot_stall_max_s'])}, {_ms(f['autopilot_stall_total_s'])}, "
+         f"{f['autopilot_stall_samples_lost']}"),
+        ("max position error", f"{f['max_position_error_m']} m (limit {MAX_POSITION_ERROR_M:g})"),
+        ("failsafe", f"{f['failsafe_at_s']}"),
+        ("error", f"{f['error']}"),
+        ("result", "PASS" if f["passed"] else "FAIL"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"{k:<{width}}  {v}")
     print(json.dumps(f))
     return 0 if f["passed"] else 1
+
+
+def _ms(seconds) -> str:
+    return "-" if seconds is None else f"{seconds * 1e3:.1f} ms"
 
 
 if __name__ == "__main__":

@@ -20,6 +20,8 @@ stamps, never assumed (a PX4 link may deliver 50-180 Hz instead of 200 Hz). A sa
 after a gap (more than GAP_INTERVALS of the last interval: lost samples, a link outage; or
 one the caller marks, :meth:`FaultDiagnosis.mark_gap`: the first measured sample after
 predicted ones) is not learnt from: the gyro difference over a gap is not an angular acceleration.
+The interval after a gap is measured afresh: a gap judged against one short interval (a sample
+stamped late, the next on time) must not make every later interval a gap, which would freeze m_hat.
 
 Actuators: the ratio is taken against the thrust the rotors are believed to have
 produced over the interval: the command when the motors do not lag, else the mean of
@@ -174,6 +176,7 @@ class FaultDiagnosis:
             # the confirmation time of a departing rotor must not run on the time without evidence
             self.gaps += 1
             self._since = [None] * 4
+            self.sample_interval_s = math.nan  # the next interval is measured afresh, not judged against this one
             return self.effectiveness
         self.sample_interval_s = dt
         # the difference quotient is the interval mean: evaluate rate terms at the midpoint

@@ -119,6 +119,7 @@ _INT_PARAMS = ("COM_OBL_RC_ACT",)  # sent as PX4 sends integers: the int32's byt
 PX4_AUTO_SUB_MODE_LAND = 6
 LAND_SPEED_MPS = 0.5
 GROUND_Z_M = 0.0
+STALL_PERIODS = 2  # real time: a wake-up this many control periods after a sample was due is a stall of this process
 
 
 @dataclass(frozen=True)
@@ -565,6 +566,13 @@ class AutopilotCore:
             self.step((t_us - self._now_us) / 1e6)
             self._now_us = t_us
 
+    def catch_up_to_us(self, t_us: int) -> None:
+        """Advance to ``t_us`` (integer microseconds) in steps of at most one control period, so that the
+        offboard-loss failsafe and the auto-engagement are judged every period of a long interval."""
+        period_us = round(self.period_s * 1e6)
+        while t_us > self._now_us:
+            self.advance_to_us(min(t_us, self._now_us + period_us))
+
     def step(self, duration_s: float | None = None) -> None:
         """Advance the plant ``duration_s`` (default one control period) with the applied thrust."""
         duration_s = self.period_s if duration_s is None else duration_s
@@ -623,6 +631,10 @@ class AutopilotSummary:
     dropped_down: int = 0  # datagrams the simulated link lost, autopilot -> companion
     dropped_up: int = 0  # and companion -> autopilot
     rejected_by_signing: dict = field(default_factory=dict)
+    stalls: int = 0  # real time: this process starved for more than STALL_PERIODS control periods
+    stall_total_s: float = 0.0  # their total length, s (the plant caught up; the telemetry of that time was not sent)
+    stall_max_s: float = 0.0  # the longest, s
+    stall_samples_lost: int = 0  # HIGHRES_IMU samples due during the stalls, not sent
 
     def table(self) -> str:
         rows = [(k, v) for k, v in asdict(self).items()]
@@ -668,6 +680,10 @@ class MockAutopilot:
         self._first_usec: int | None = None  # time_usec of the first HIGHRES_IMU sent
         self._last_answered_usec = -1
         self._unanswered_usec: list[int] = []  # real time: samples still unanswered when the next went out
+        self._stalls = 0  # real time: times this process woke more than STALL_PERIODS periods late
+        self._stall_total_s = 0.0
+        self._stall_max_s = 0.0
+        self._stall_samples_lost = 0  # HIGHRES_IMU samples due during the stalls, not sent
 
     def stop(self, *_args) -> None:
         """Ask the run loop to finish (signal-handler safe)."""
@@ -818,31 +834,73 @@ class MockAutopilot:
             if msg is not None:
                 self._dispatch(msg)
 
+    def _arrival_us(self, t_wall0: float) -> int:
+        """The autopilot-clock time (us) the last received message arrived at: the link's kernel time
+        stamp (CLOCK_REALTIME) on the wall clock ``t_wall0`` starts (perf_counter s), never later than now."""
+        now = time.perf_counter()
+        arrival_ns = getattr(self.link, "last_arrival_ns", 0)
+        at = arrival_ns * 1e-9 - (time.time() - now) if arrival_ns else now
+        return round((min(at, now) - t_wall0) * 1e6)
+
     def _run_realtime(self):
+        """The real-time loop: the plant follows the wall clock and each command acts from its arrival.
+
+        When this process is starved (descheduled, stopped) the vehicle's physics does not pause, as a
+        real one's does not: on resuming, the plant is integrated over the whole interval, each command
+        that arrived meanwhile applied from its arrival time (the link's kernel time stamp), in steps of
+        one control period so that the offboard-loss failsafe acts at its time, as PX4 would have. The
+        telemetry samples due in the interval were never sent: the companion sees a downlink outage of
+        that length (the uplink kept working). Each such stall (woken more than STALL_PERIODS control
+        periods after a sample was due) is counted, with its length and the samples not sent."""
         core, period = self.core, self.core.period_s
+        period_us = round(period * 1e6)
         end_us = round(core.scenario.duration_s * 1e6)
         t_wall0 = time.perf_counter() - core.now_us / 1e6
         last_imu_usec = None
+        pending = None  # (message, arrival us) received but arrived after the sample time due
 
         def wall_us():
             return round((time.perf_counter() - t_wall0) * 1e6)
 
         while not self._stop and not core.finished:
             # the plant advances at least once per control period (the failsafe runs there)
-            target_us = min(core.now_us + round(period * 1e6), end_us)
+            target_us = min(core.now_us + period_us, end_us)
             t_due = core.schedule.next_us()
             if t_due is not None:
                 target_us = min(target_us, max(t_due, core.now_us))
             while not self._stop:
-                remaining = t_wall0 + target_us / 1e6 - time.perf_counter()
-                if remaining <= 0:
+                if pending is None:
+                    remaining = t_wall0 + target_us / 1e6 - time.perf_counter()
+                    if remaining <= 0:
+                        break
+                    msg = self.link.recv(remaining)
+                    if msg is None:
+                        continue
+                    pending = (msg, self._arrival_us(t_wall0))
+                msg, at_us = pending
+                if at_us > target_us:
+                    break  # arrived after the sample time due: it acts from its arrival, after the sample
+                pending = None
+                core.catch_up_to_us(at_us)  # the previous command acted until it arrived
+                self._dispatch(msg)
+            now_us = min(wall_us(), end_us)
+            late_us = now_us - target_us
+            if late_us > STALL_PERIODS * period_us:
+                self._note_stall(late_us, core.schedule, now_us)
+            # everything that arrived while the plant was behind the wall clock, each from its arrival
+            while not self._stop:
+                if pending is None:
+                    msg = self.link.recv(0.0)
+                    if msg is None:
+                        break
+                    pending = (msg, self._arrival_us(t_wall0))
+                msg, at_us = pending
+                if at_us > now_us:
                     break
-                msg = self.link.recv(remaining)
-                if msg is not None:
-                    core.advance_to_us(min(wall_us(), target_us))  # the previous command acted until now
-                    self._dispatch(msg)
-            # behind the wall clock: the plant follows it in one step
-            core.advance_to_us(max(target_us, min(wall_us(), end_us)))
+                pending = None
+                core.catch_up_to_us(min(at_us, end_us))
+                self._dispatch(msg)
+            core.catch_up_to_us(max(target_us, now_us))
             due = core.schedule.pop_due(core.now_us)
             if "HIGHRES_IMU" in due and last_imu_usec is not None and last_imu_usec in self._imu_sent:
                 self._imu_sent.pop(last_imu_usec)
@@ -853,6 +911,18 @@ class MockAutopilot:
                     last_imu_usec = usec
                     self._cycles += 1
             self._flush_state_change()
+
+    def _note_stall(self, late_us: int, schedule: TelemetrySchedule, now_us: int) -> None:
+        """Count a stall of this process ``late_us`` long and the HIGHRES_IMU samples due in it that are not sent."""
+        self._stalls += 1
+        self._stall_total_s += late_us / 1e6
+        self._stall_max_s = max(self._stall_max_s, late_us / 1e6)
+        rate = schedule.rate_hz("HIGHRES_IMU")
+        self._stall_samples_lost += int(late_us / 1e6 * rate) if rate > 0 else 0
+        if self._stalls <= 10 or self._stalls % 100 == 0:
+            log.warning("t=%.3f s: this process was starved for %.3f s (stall %d): the plant caught up with the wall "
+                        "clock, each command applied from its arrival; the telemetry of that time was not sent",
+                        now_us / 1e6, late_us / 1e6, self._stalls)
 
     def _summary(self, wall_s) -> AutopilotSummary:
         core = self.core
@@ -887,6 +957,10 @@ class MockAutopilot:
             commands_ahead=core.counts["commands_ahead"],
             dropped_down=self.faults.dropped["down"] if self.faults is not None else 0,
             dropped_up=self.faults.dropped["up"] if self.faults is not None else 0,
+            stalls=self._stalls,
+            stall_total_s=self._stall_total_s,
+            stall_max_s=self._stall_max_s,
+            stall_samples_lost=self._stall_samples_lost,
             rejected_by_signing=(
                 {k: getattr(self.link.stats, k) for k in ("unsigned", "bad_signature", "replayed")}
                 if getattr(self.link, "signing", None) is not None else {}  # a DDS link has none

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion import model
 from companion.app import AppSettings, CompanionApp, failsafe_problems
 from companion.config import load_controller, load_vehicle
 from companion.diagnosis import FaultDiagnosis
@@ -288,6 +289,31 @@ def test_a_gap_in_the_imu_is_not_an_angular_acceleration():
     m = diagnosis.update(ImuSample(t, force, np.array([0.0, 0.0, 0.0])), hover)
     np.testing.assert_array_equal(m, before)
     assert diagnosis.gaps == 2
+
+
+def test_one_short_imu_interval_does_not_freeze_the_diagnosis():
+    """A sample stamped late and the next on time give one short interval (1 ms of 5): judged
+    against it, every later 5 ms interval would be a gap and m_hat would never move again."""
+    diagnosis = FaultDiagnosis(VEHICLE, load_controller().diagnosis)
+    hover = np.full(4, VEHICLE.hover_thrust_n)
+    t = 0.0
+    for _ in range(100):
+        t += PERIOD
+        diagnosis.update(ImuSample(t, np.array([0.0, 0.0, G]), np.zeros(3)), hover)
+    t += 0.001
+    diagnosis.update(ImuSample(t, np.array([0.0, 0.0, G]), np.zeros(3)), hover)
+    # rotor 1 at 0.6 from here on: the specific force and the roll/pitch acceleration of the lost thrust
+    m_true = np.array([0.6, 1.0, 1.0, 1.0])
+    rate = np.zeros(3)
+    for _ in range(100):
+        t += PERIOD
+        rate = rate + PERIOD * np.asarray(model.angular_acceleration(rate, hover, m_true, VEHICLE))
+        force = np.asarray(model.specific_force_body(hover, m_true, VEHICLE))
+        diagnosis.update(ImuSample(t, force, rate), hover)
+    assert diagnosis.gaps == 1  # the 5 ms interval after the 1 ms one, and no more
+    assert diagnosis.sample_interval_s == pytest.approx(PERIOD)
+    assert diagnosis.effectiveness[0] == pytest.approx(0.6, abs=0.05)
+    assert [e.rotor for e in diagnosis.events] == [1]
 
 
 # ----------------------------------------------------------------------------- the companion, no sockets
