@@ -198,6 +198,7 @@ class AppSummary:
     telemetry_losses: int = 0  # times the telemetry was older than telemetry_timeout_s and commanding stopped
     telemetry_lost_s: float = 0.0  # wall time without telemetry in those losses, s
     imu_held_after_prediction: int = 0  # returning HIGHRES_IMU samples not newer than the last prediction, answered with the last command
+    reengage_waits: int = 0  # returning HIGHRES_IMU samples left unanswered: attitude or position not yet measured after the gap
     nmpc_fallback_episodes: int = 0  # runs of NMPC updates on the last accepted plan instead of a solution
     nmpc_fallback_cycles: int = 0
     nmpc_budget_cycles: int = 0  # NMPC updates the cycle budget cut short
@@ -317,6 +318,7 @@ class CompanionApp:
         self._lost_since_s: float | None = None  # monotonic time the telemetry was declared lost
         self._keep_diagnosis = _accepts_keyword(controller.engage, "keep_diagnosis")
         self._reengage_keeping_diagnosis = False
+        self._lost_in_flight = False  # engaged when the telemetry was lost: re-engage when it returns (armed + offboard)
         self._fallback_run = 0
         self._budget_seen = 0
         self._params_asked: dict[str, tuple[int, float]] = {}  # name -> (attempts, monotonic time of the last)
@@ -460,6 +462,7 @@ class CompanionApp:
         self.engaged = False
         self._lost_since_s = time.monotonic() - age_s
         self._reengage_keeping_diagnosis = self._keep_diagnosis
+        self._lost_in_flight = True
         self.summary.telemetry_losses += 1
         message = (f"telemetry lost: no HIGHRES_IMU for {age_s:.3f} s (limit {self.settings.telemetry_timeout_s:g} s); "
                    f"stopped commanding after {self.summary.predicted_cycles} predicted cycles so far: "
@@ -694,15 +697,19 @@ class CompanionApp:
             return
         peer = self.link.peer
         wanted = self.settings.engage_immediately or (peer.armed and peer.offboard)
-        if not self.engaged and wanted and self._rate_allows_engaging():
-            if self._reengage_keeping_diagnosis:
-                self.controller.engage(np.array(self._position.position_m), keep_diagnosis=True)
-            else:
-                self.controller.engage(np.array(self._position.position_m))
-            self._reengage_keeping_diagnosis = False
-            self.engaged = True
-            self.summary.engagements += 1
-            print(f"engaged at {np.round(self._position.position_m, 3).tolist()} m ({peer.describe()})", file=self.out, flush=True)
+        if not wanted:
+            self._lost_in_flight = False  # the autopilot left offboard: engaging again is a new engagement
+        if not self.engaged and wanted and self._lost_in_flight:
+            # back after a telemetry loss, still armed + offboard: the vehicle is flying on what the autopilot
+            # holds, so re-engage at once (no rate judged across the gap: once engaged it keeps flying), at the
+            # measured state of this sample, but only on attitude and position measured after the gap
+            if imu.time_s - self._attitude.time_s > MAX_PROPAGATION_S or imu.time_s - self._position.time_s > MAX_PROPAGATION_S:
+                self.summary.reengage_waits += 1  # still not commanding: a stale sample is no state to engage at
+                return
+            _, fresh = propagated(self._attitude, self._position, imu, self.settings.vehicle.gravity_mps2)
+            self._engage(np.array(fresh.position_m), peer)
+        elif not self.engaged and wanted and self._rate_allows_engaging():
+            self._engage(np.array(self._position.position_m), peer)
         command = self._standby
         if self.engaged:
             if self._predicted_since_measured:
@@ -724,6 +731,18 @@ class CompanionApp:
                 self.summary.cycles_over_period += 1
         self.summary.cycles += 1
         self._window_cycles += 1
+
+    def _engage(self, position_m: np.ndarray, peer) -> None:
+        """Engage the controller to hold ``position_m`` (inertial, z up, m); after a telemetry loss keeping its diagnosis."""
+        if self._reengage_keeping_diagnosis:
+            self.controller.engage(position_m, keep_diagnosis=True)
+        else:
+            self.controller.engage(position_m)
+        self._reengage_keeping_diagnosis = False
+        self._lost_in_flight = False
+        self.engaged = True
+        self.summary.engagements += 1
+        print(f"engaged at {np.round(position_m, 3).tolist()} m ({peer.describe()})", file=self.out, flush=True)
 
     def _controller_command(self, imu, attitude, position) -> np.ndarray:
         try:

@@ -351,9 +351,9 @@ class _Controller:
         return {"effectiveness": [1.0, 1.0, 1.0, 1.0], "mass_kg": VEHICLE.mass_kg}
 
 
-def _app(controller):
+def _app(controller, min_imu_rate_hz=0.0):
     app = CompanionApp(AppSettings(vehicle=VEHICLE, engage_immediately=True, status_period_s=0.0, control_period_s=PERIOD,
-                                   min_imu_rate_hz=0.0, read_failsafe_params=False), controller, out=io.StringIO())
+                                   min_imu_rate_hz=min_imu_rate_hz, read_failsafe_params=False), controller, out=io.StringIO())
     app.link = _Link()
     return app
 
@@ -410,6 +410,33 @@ def test_a_short_gap_is_flown_on_the_prediction_and_a_long_one_stops_the_command
     _fly_real_time(app, 0.05, t + 0.5)
     assert app.engaged and controller.engagements == [False, True] and app.summary.engagements == 2
     assert "telemetry back" in app.out.getvalue()
+
+
+def test_after_a_loss_it_re_engages_at_once_on_the_first_sample_with_attitude_and_position_measured_after_the_gap():
+    """No standby hover thrust to a flying vehicle meanwhile, no IMU rate judged across the gap (150 Hz
+    minimum here: over the last second, gap included, the stamps give about 60 Hz), no stale state."""
+    controller = _Controller()
+    app = _app(controller, min_imu_rate_hz=150.0)
+    t = _fly_real_time(app, 0.3)
+    assert app.engaged and controller.engagements == [False]
+    app._watch_telemetry(app._last_imu_wall_s + 0.101)
+    assert not app.engaged and app.summary.telemetry_losses == 1
+    n = len(app.link.commands())
+    t += 0.7  # back 0.7 s later: first an IMU sample alone, attitude and position still from before the gap
+    imu = telemetry.encode_highres_imu(ImuSample(t, np.array([0.0, 0.0, G]), np.zeros(3)))
+    app._note_imu_stamp(t)
+    app._on_message(imu, time.perf_counter())
+    assert not app.engaged and len(app.link.commands()) == n and app.summary.reengage_waits == 1
+    assert app.imu_rate_hz() < 150.0
+    # then the vehicle's attitude and position of after the gap, 0.3 m lower, and the next IMU sample
+    t += PERIOD
+    app._on_message(telemetry.encode_local_position_ned(PositionSample(t, np.array([0.0, 0.0, 0.7]), np.zeros(3))), time.perf_counter())
+    app._on_message(telemetry.encode_attitude_quaternion(AttitudeSample(t, np.array([1.0, 0, 0, 0]), np.zeros(3))), time.perf_counter())
+    app._note_imu_stamp(t)
+    app._on_message(telemetry.encode_highres_imu(ImuSample(t, np.array([0.0, 0.0, G]), np.zeros(3))), time.perf_counter())
+    assert app.engaged and controller.engagements == [False, True]
+    assert "engaged at [0.0, 0.0, 0.7] m" in app.out.getvalue()
+    assert len(app.link.commands()) == n + 1 and controller.seen[-1][2].position_m[2] == pytest.approx(0.7)
 
 
 class _StallingController(_Controller):

@@ -1,0 +1,119 @@
+"""A starved autopilot process: the mock autopilot's real-time catch-up and the companion's re-engagement.
+
+A real vehicle's physics does not pause when a process is descheduled; the mock autopilot's
+does not either (``sim.autopilot.MockAutopilot._run_realtime``): on resuming it integrates
+the plant over the whole interval, each command applied from its arrival (kernel time stamp),
+the offboard-loss failsafe judged every control period, and the telemetry of that time is
+never sent, so the companion sees what a 0.2 s downlink outage shows it. Here the autopilot
+process is stopped (SIGSTOP) for 0.2 s mid-flight with rotor 1 at 0.55.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from companion.app import AppSettings, CompanionApp
+from companion.config import load_vehicle
+from companion.records import PLANT_TRUTH
+from firmware_bridge.link import free_udp_port
+from firmware_bridge.motors import actuator_message
+from sim.autopilot import AutopilotCore, AutopilotSettings, FailsafeSettings
+from sim.scenario import load_scenario
+
+VEHICLE = load_vehicle()
+MAX_LOAD_AVERAGE = 1.5  # as the other real-time tests: the suite itself keeps one core busy
+STALL_AT_S, STALL_S, FAULT_AT_S = 2.5, 0.2, 1.0
+
+
+def _scenario(folder, duration_s, noise=True):
+    path = folder / "stall.yaml"
+    path.write_text(textwrap.dedent(f"""\
+        schema: scenario
+        version: 1
+        name: stall
+        duration_s: {duration_s}
+        seed: 7
+        vehicle_overrides: {{motor_time_constant_s: 0.0}}
+        initial: {{position_m: [0.0, 0.0, 1.0]}}
+        faults: [{{time_s: {FAULT_AT_S}, rotor: 1, effectiveness: 0.55}}]
+        sensors: {{enabled: {str(noise).lower()}}}
+        """))
+    return path
+
+
+def test_a_long_catch_up_judges_the_offboard_loss_failsafe_every_period(tmp_path):
+    """The plant integrated over 0.3 s in one go: the last command is held for COM_OF_LOSS_T (0.05 s)
+    and then the failsafe acts, at the time it would have acted had the process not been starved."""
+    ap = AutopilotCore(load_scenario(_scenario(tmp_path, 2.0, noise=False)),
+                       AutopilotSettings(auto_engage_after_s=0.0, failsafe=FailsafeSettings(loss_timeout_s=0.05, action="cut")))
+    ap.accept_command(actuator_message(np.array([0.3, 0.1, 0.2, 0.25]), 0))
+    ap.step()
+    assert ap.offboard and ap.failsafe_at_s is None
+    ap.catch_up_to_us(ap.now_us + 300_000)
+    assert ap.now_us == 305_000 and not ap.armed
+    assert ap.failsafe_at_s == pytest.approx(0.055, abs=1e-9)  # as when stepped period by period
+
+
+@pytest.mark.slow
+def test_a_stalled_autopilot_applies_the_commands_that_arrived_and_the_companion_re_engages_keeping_its_diagnosis(tmp_path):
+    from companion.ftc import FaultTolerantController
+
+    load = os.getloadavg()[0]
+    controller = FaultTolerantController.build("proposed", vehicle=VEHICLE, progress=False)
+    port = free_udp_port()
+    truth, summary_path = tmp_path / "truth.npz", tmp_path / "autopilot.json"
+    autopilot = subprocess.Popen(
+        [sys.executable, "-m", "sim", "run", "--realtime", "--scenario", str(_scenario(tmp_path, 5.0)),
+         "--connect", f"udpout:127.0.0.1:{port}", "--summary-json", str(summary_path), "--truth", str(truth),
+         "--wait-for-companion", "30"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    app = CompanionApp(AppSettings(vehicle=VEHICLE, connect_url=f"udpin:127.0.0.1:{port}", status_period_s=0.0,
+                                   max_duration_s=40.0, exit_when_peer_lost=True), controller, out=open(os.devnull, "w"))
+    stalled = {}
+
+    def stall():  # SIGSTOP once the companion has seen the autopilot's clock reach STALL_AT_S
+        deadline = time.monotonic() + 30.0
+        while (app._last_imu_time_s or 0.0) < STALL_AT_S and time.monotonic() < deadline:
+            time.sleep(0.0005)
+        stalled["at_s"] = app._last_imu_time_s
+        os.kill(autopilot.pid, signal.SIGSTOP)
+        time.sleep(STALL_S)
+        os.kill(autopilot.pid, signal.SIGCONT)
+
+    staller = threading.Thread(target=stall, daemon=True)
+    staller.start()
+    try:
+        s = app.run()
+    finally:
+        staller.join(timeout=5)
+        os.kill(autopilot.pid, signal.SIGCONT)
+        autopilot.wait(timeout=30)
+    ap = json.loads(summary_path.read_text())
+    print(json.dumps({"load": load, "stalled_at_s": stalled.get("at_s"), "autopilot": ap, "losses": s.telemetry_losses,
+                      "engagements": s.engagements, "predicted": s.predicted_cycles, "events": [
+                          (e.time_s, e.rotor, e.effectiveness) for e in controller.diagnosis.events]}))
+    # the autopilot: one stall of about 0.2 s, caught up with the commands that arrived meanwhile
+    assert ap["stalls"] >= 1 and 0.15 <= ap["stall_max_s"] <= 0.6, ap
+    t0 = stalled["at_s"]
+    h = PLANT_TRUTH.read(truth)
+    inside = (h["time_s"] > t0 + 0.02) & (h["time_s"] < t0 + 0.1)  # the companion's predicted cycles reach the plant
+    assert len({tuple(np.round(u, 6)) for u in h["applied_thrust_n"][inside]}) >= 5
+    assert ap["failsafe_at_s"] is None
+    # the companion: predicted, stopped at 0.1 s, re-engaged keeping the diagnosis (rotor 1 found once)
+    assert s.predicted_cycles >= 10 and s.telemetry_losses >= 1 and s.engagements == 2
+    events = controller.diagnosis.events
+    assert events and events[0].rotor == 1 and FAULT_AT_S < events[0].time_s < FAULT_AT_S + 0.3
+    assert controller.diagnosis.effectiveness[0] == pytest.approx(0.55, abs=0.1)
+    if load > MAX_LOAD_AVERAGE:
+        pytest.skip(f"load average {load:.1f} > {MAX_LOAD_AVERAGE}: the flight's quality measures the machine (figures above)")
+    assert [e.rotor for e in events] == [1], events  # the gap is no fault
+    assert ap["max_position_error_m"] < 0.2, ap
