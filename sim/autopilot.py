@@ -22,7 +22,16 @@ Two clocks:
   until answers come back. Interval requests are acknowledged, but the scenario's rates stay.
 - real time: the plant advances with the wall clock, telemetry goes out at the requested
   rates (MAV_CMD_SET_MESSAGE_INTERVAL; the contract's STREAM_RATES_HZ until asked), at
-  most the scenario's rates (what the link carries), and each command acts from its arrival.
+  most the scenario's rates (what the link carries), and each command acts from its arrival
+  (the link's kernel time stamp). When this process is starved (descheduled on a loaded
+  machine, stopped) the simulated time does not slip: a real vehicle's physics does not
+  pause. On resuming, the plant is integrated over the whole interval as PX4 would have
+  flown it: each command that arrived meanwhile from its arrival time, in steps of one
+  control period so that the offboard-loss failsafe acts at its time. The telemetry samples
+  due in the interval cannot be sent in the past and are not sent: the companion sees a
+  downlink outage of that length while its commands kept arriving. Each stall (a wake-up
+  more than STALL_PERIODS control periods late) is counted in the summary (``stalls``,
+  ``stall_max_s``, ``stall_total_s``, ``stall_samples_lost``) and logged.
 
 Like PX4 it applies commands only while armed and in offboard mode, and it accepts
 offboard only once a setpoint stream is running. ``auto_engage`` plays the pilot who
@@ -55,6 +64,7 @@ run; from then on it flies free. This file uses only the public pieces of ``sim`
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import math
@@ -287,7 +297,7 @@ class AutopilotCore:
         )
         self.plant.reset(0.0, scenario.initial_state)
         self.sensors = SensorModel(scenario.sensors, seed=scenario.seed, gyro_range_radps=scenario.plant_vehicle.gyro_limit_radps)
-        self.history = []  # (time_s, true state, true effectiveness, applied thrust N) after each engaged step
+        self.history = []  # (time_s, true state, true effectiveness, applied thrust N) after each engaged step, with truth_path
         self.armed = False
         self.main_mode = PX4_MAIN_MODE_POSCTL
         self.sub_mode = 0
@@ -595,7 +605,8 @@ class AutopilotCore:
             x[model.VELOCITY], x[model.RATE] = 0.0, 0.0
             self.plant.reset(self.plant.time_s, x)
             self._set_state(armed=False)
-        self.history.append((self.plant.time_s, x, self.plant.effectiveness, thrust))
+        if self.settings.truth_path is not None:  # kept only when asked for: a long flight's list would grow without bound
+            self.history.append((self.plant.time_s, x, self.plant.effectiveness, thrust))
         self.max_position_error_m = max(self.max_position_error_m, float(np.linalg.norm(x[model.POSITION] - self._reference_m)))
         self.min_altitude_m = min(self.min_altitude_m, float(x[2]))
 
@@ -740,6 +751,10 @@ class MockAutopilot:
     def run(self) -> AutopilotSummary:
         """Connect, fly the scenario, close; returns the summary."""
         self.core.warm_up()
+        # what is built so far lives for the whole run: out of the collector's sight, so that a full
+        # collection does not walk it in the middle of a period (as the companion does)
+        gc.collect()
+        gc.freeze()
         wall0 = time.monotonic()
         if self.faults is not None:
             self._transport = _FaultyTransport(open_transport(self.settings.url), self.faults, lambda: self.core.time_s)
