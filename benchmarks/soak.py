@@ -52,6 +52,26 @@ STARTUP_S = 4.0  # autopilot start-up, stream start and auto-engage before the f
 FAULT_MARGIN_S = 3.0  # a fault event within this time after a fault change is a diagnosis, not a false alarm
 
 
+def true_effectiveness(faults, rotor: int, time_s: float) -> float:
+    """Rotor ``rotor``'s effectiveness at ``time_s`` under the schedule ``faults`` ((time s, rotor, m) changes)."""
+    m = 1.0
+    for t, r, value in sorted(faults):
+        if r == rotor and t <= time_s:
+            m = value
+    return m
+
+
+def explained(event, faults) -> bool:
+    """Is a fault event (time s, rotor, m_hat) a diagnosis? Within FAULT_MARGIN_S after a change, or a
+    report of a rotor that is faulty then, on the side it is faulty (a fault near the threshold is
+    reported again each time m_hat crosses it: a true report, not a false alarm)."""
+    t, rotor, m_hat = event
+    if any(0.0 <= t - c <= FAULT_MARGIN_S for c, _, _ in faults):
+        return True
+    m = true_effectiveness(faults, rotor, t)
+    return m != 1.0 and (m_hat - 1.0) * (m - 1.0) > 0.0
+
+
 def resident_mb() -> float:
     """This process's resident set size (MB), from /proc."""
     for line in Path("/proc/self/status").read_text().splitlines():
@@ -160,7 +180,8 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
     rss = [r for _, _, r in marks]
     changes = [t for t, _, _ in faults]
     events = [(e.time_s, e.rotor, e.effectiveness) for e in controller.diagnosis.events]
-    false = [e for e in events if not any(0.0 <= e[0] - c <= FAULT_MARGIN_S for c in changes)]
+    false = [e for e in events if not explained(e, faults)]
+    rereports = [e for e in events if explained(e, faults) and not any(0.0 <= e[0] - c <= FAULT_MARGIN_S for c in changes)]
     growth = rss[-1] - rss[1] if len(rss) > 2 else float("nan")
     figures = {
         "minutes": minutes,
@@ -171,6 +192,7 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         "fault_changes": len(faults),
         "fault_events": len(events),
         "false_alarms": len(false),
+        "fault_rereports": len(rereports),  # events on a rotor faulty then, later than FAULT_MARGIN_S after a change
         "false_alarm_events": [(round(t, 3), r, round(m, 3)) for t, r, m in false],  # (time s, rotor, m_hat)
         "fault_schedule": faults,
         "resident_mb_first_window": rss[1] if len(rss) > 1 else None,
@@ -235,6 +257,7 @@ def main(argv=None) -> int:
                                             f"(growth {f['memory_growth_mb']:.3f} MB, limit {MAX_MEMORY_GROWTH_MB:g})"),
         ("p99 worst / first window", f"{f['p99_worst_ratio']:.2f} (limit {MAX_P99_RATIO:g})"),
         ("fault changes / events / false alarms", f"{f['fault_changes']} / {f['fault_events']} / {f['false_alarms']}"),
+        ("events re-reporting a faulty rotor (> 3 s after a change)", f"{f['fault_rereports']}"),
         ("NMPC fallback episodes / budget cut", f"{f['nmpc_fallback_episodes']} / {f['budget_cut_fraction']:.1%} of the cycles"),
         ("telemetry losses / predicted cycles", f"{f['telemetry_losses']} / {f['predicted_cycles']}"),
         ("autopilot missed periods", f"{f['autopilot_missed']}"),

@@ -40,3 +40,13 @@ def test_thirty_seconds_of_real_time_sitl_with_faults(tmp_path):
     assert f["cycles"] > 0.8 * 200 * 30 and len(f["p99_ms_per_window"]) >= 3
     assert f["false_alarms"] == 0, f["false_alarm_events"]
     assert f["max_position_error_m"] < 0.1
+
+
+def test_an_event_is_a_false_alarm_only_on_a_rotor_healthy_then_or_on_the_wrong_side():
+    faults = [(582.308, 1, 0.876), (595.863, 1, 1.0)]
+    assert soak.explained((583.0, 2, 0.8), faults)  # within the margin after a change
+    assert soak.explained((587.3, 1, 0.89), faults)  # rotor 1 at 0.876 reported again as m_hat crosses 0.9
+    assert not soak.explained((587.3, 2, 0.8), faults)  # a healthy rotor
+    assert not soak.explained((587.3, 1, 1.2), faults)  # the faulty rotor, reported on the wrong side
+    assert not soak.explained((600.0, 1, 0.85), faults)  # restored more than the margin before
+    assert soak.true_effectiveness(faults, 1, 590.0) == 0.876 and soak.true_effectiveness(faults, 1, 596.0) == 1.0
