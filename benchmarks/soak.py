@@ -145,6 +145,7 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
     app = CompanionApp(settings, controller)
     marks = []  # (wall s since start, latencies counted, resident MB) at each window's end
     loads = [load_start[0]]  # 1-minute load average at the start and at each window's end
+    interval_start = []  # IMU intervals counted when the first window starts (the flight, after start-up)
     done = threading.Event()
 
     def sample():
@@ -155,6 +156,8 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
             if elapsed >= STARTUP_S + k * window_s:
                 marks.append((elapsed, app.latencies_s.count, resident_mb()))
                 loads.append(os.getloadavg()[0])
+                if k == 0:
+                    interval_start.append(app.imu_intervals_s.count)
                 k += 1
 
     sampler = threading.Thread(target=sample, daemon=True)  # started before the loop's thread may turn SCHED_FIFO
@@ -178,6 +181,8 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         if lat.size:
             p99.append(float(np.percentile(lat, 99)))
     rss = [r for _, _, r in marks]
+    # IMU sample intervals over the windows (the autopilot's time stamps: the gaps it left)
+    intervals = app.imu_intervals_s.since(interval_start[0]) if interval_start else np.empty(0)
     changes = [t for t, _, _ in faults]
     events = [(e.time_s, e.rotor, e.effectiveness) for e in controller.diagnosis.events]
     false = [e for e in events if not explained(e, faults)]
@@ -211,6 +216,10 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         "autopilot_stall_max_s": ap.get("stall_max_s"),
         "autopilot_stall_total_s": ap.get("stall_total_s"),
         "autopilot_stall_samples_lost": ap.get("stall_samples_lost"),
+        "autopilot_stall_log": [[round(t, 3), round(d, 4)] for t, d in ap.get("stall_log", [])],  # (time s, length s)
+        "companion_imu_gaps": int(np.count_nonzero(intervals > 2.0 * settings.control_period_s)),
+        "companion_imu_gap_max_s": float(intervals.max()) if intervals.size else None,
+        "companion_imu_skipped": summary.imu_skipped,
         "failsafe_at_s": ap.get("failsafe_at_s"),
         "max_position_error_m": ap.get("max_position_error_m"),
         "sched_fifo_priority": applied,
@@ -261,6 +270,8 @@ def main(argv=None) -> int:
         ("NMPC fallback episodes / budget cut", f"{f['nmpc_fallback_episodes']} / {f['budget_cut_fraction']:.1%} of the cycles"),
         ("telemetry losses / predicted cycles", f"{f['telemetry_losses']} / {f['predicted_cycles']}"),
         ("autopilot missed periods", f"{f['autopilot_missed']}"),
+        ("IMU gaps > 2 periods seen by the companion (count, longest)",
+         f"{f['companion_imu_gaps']}, {_ms(f['companion_imu_gap_max_s'])}; samples skipped behind newer ones {f['companion_imu_skipped']}"),
         ("autopilot stalls (count, longest, total, samples not sent)",
          f"{f['autopilot_stalls']}, {_ms(f['autopilot_stall_max_s'])}, {_ms(f['autopilot_stall_total_s'])}, "
          f"{f['autopilot_stall_samples_lost']}"),

@@ -130,6 +130,7 @@ PX4_AUTO_SUB_MODE_LAND = 6
 LAND_SPEED_MPS = 0.5
 GROUND_Z_M = 0.0
 STALL_PERIODS = 2  # real time: a wake-up this many control periods after a sample was due is a stall of this process
+STALL_LOG_SIZE = 100  # the stalls whose time and length the summary lists
 
 
 @dataclass(frozen=True)
@@ -646,6 +647,7 @@ class AutopilotSummary:
     stall_total_s: float = 0.0  # their total length, s (the plant caught up; the telemetry of that time was not sent)
     stall_max_s: float = 0.0  # the longest, s
     stall_samples_lost: int = 0  # HIGHRES_IMU samples due during the stalls, not sent
+    stall_log: list = field(default_factory=list)  # [scenario time s at the wake-up, length s] of the first STALL_LOG_SIZE stalls
 
     def table(self) -> str:
         rows = [(k, v) for k, v in asdict(self).items()]
@@ -695,6 +697,7 @@ class MockAutopilot:
         self._stall_total_s = 0.0
         self._stall_max_s = 0.0
         self._stall_samples_lost = 0  # HIGHRES_IMU samples due during the stalls, not sent
+        self._stall_log: list[list[float]] = []
 
     def stop(self, *_args) -> None:
         """Ask the run loop to finish (signal-handler safe)."""
@@ -934,6 +937,8 @@ class MockAutopilot:
         self._stall_max_s = max(self._stall_max_s, late_us / 1e6)
         rate = schedule.rate_hz("HIGHRES_IMU")
         self._stall_samples_lost += int(late_us / 1e6 * rate) if rate > 0 else 0
+        if len(self._stall_log) < STALL_LOG_SIZE:
+            self._stall_log.append([now_us / 1e6, late_us / 1e6])
         if self._stalls <= 10 or self._stalls % 100 == 0:
             log.warning("t=%.3f s: this process was starved for %.3f s (stall %d): the plant caught up with the wall "
                         "clock, each command applied from its arrival; the telemetry of that time was not sent",
@@ -976,6 +981,7 @@ class MockAutopilot:
             stall_total_s=self._stall_total_s,
             stall_max_s=self._stall_max_s,
             stall_samples_lost=self._stall_samples_lost,
+            stall_log=self._stall_log,
             rejected_by_signing=(
                 {k: getattr(self.link.stats, k) for k in ("unsigned", "bad_signature", "replayed")}
                 if getattr(self.link, "signing", None) is not None else {}  # a DDS link has none
