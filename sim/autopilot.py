@@ -662,7 +662,7 @@ def _fmt(v):
     if isinstance(v, float):
         return f"{v:.4g}"
     if isinstance(v, list):
-        return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"  # nested: the stall log
     return str(v)
 
 
