@@ -131,6 +131,7 @@ LAND_SPEED_MPS = 0.5
 GROUND_Z_M = 0.0
 STALL_PERIODS = 2  # real time: a wake-up this many control periods after a sample was due is a stall of this process
 STALL_LOG_SIZE = 100  # the stalls whose time and length the summary lists
+SLIP_AFTER_PERIODS = 4  # real time: a stall this long without a command arriving past it: the companion did not run either
 
 
 @dataclass(frozen=True)
@@ -644,10 +645,12 @@ class AutopilotSummary:
     dropped_up: int = 0  # and companion -> autopilot
     rejected_by_signing: dict = field(default_factory=dict)
     stalls: int = 0  # real time: this process starved for more than STALL_PERIODS control periods
-    stall_total_s: float = 0.0  # their total length, s (the plant caught up; the telemetry of that time was not sent)
+    stall_total_s: float = 0.0  # their total length, s (caught up: the telemetry of that time not sent; or slipped)
     stall_max_s: float = 0.0  # the longest, s
-    stall_samples_lost: int = 0  # HIGHRES_IMU samples due during the stalls, not sent
-    stall_log: list = field(default_factory=list)  # [scenario time s at the wake-up, length s] of the first STALL_LOG_SIZE stalls
+    stall_samples_lost: int = 0  # HIGHRES_IMU samples due during the caught-up stalls, not sent
+    stall_log: list = field(default_factory=list)  # [scenario time s at the wake-up, length s, slipped 0/1] of the first STALL_LOG_SIZE stalls
+    slips: int = 0  # stalls in which no command arrived (the whole machine frozen): the simulated time slipped
+    slipped_s: float = 0.0  # simulated time lost to them, s (sim_time_s falls short of the wall time by this)
 
     def table(self) -> str:
         rows = [(k, v) for k, v in asdict(self).items()]
@@ -698,6 +701,8 @@ class MockAutopilot:
         self._stall_max_s = 0.0
         self._stall_samples_lost = 0  # HIGHRES_IMU samples due during the stalls, not sent
         self._stall_log: list[list[float]] = []
+        self._slips = 0  # stalls in which the companion did not run either: the simulated time slipped
+        self._slipped_s = 0.0
 
     def stop(self, *_args) -> None:
         """Ask the run loop to finish (signal-handler safe)."""
@@ -863,17 +868,23 @@ class MockAutopilot:
     def _run_realtime(self):
         """The real-time loop: the plant follows the wall clock and each command acts from its arrival.
 
-        When this process is starved (descheduled, stopped) the vehicle's physics does not pause, as a
-        real one's does not: on resuming, the plant is integrated over the whole interval, each command
-        that arrived meanwhile applied from its arrival time (the link's kernel time stamp), in steps of
-        one control period so that the offboard-loss failsafe acts at its time, as PX4 would have. The
-        telemetry samples due in the interval were never sent: the companion sees a downlink outage of
-        that length (the uplink kept working). Each such stall (woken more than STALL_PERIODS control
-        periods after a sample was due) is counted, with its length and the samples not sent."""
+        When this process is starved (descheduled, stopped) while the companion kept running (its
+        commands kept arriving), the vehicle's physics does not pause, as a real one's does not: on
+        resuming, the plant is integrated over the whole interval, each command that arrived meanwhile
+        applied from its arrival time (the link's kernel time stamp), in steps of one control period so
+        that the offboard-loss failsafe acts at its time, as PX4 would have. The telemetry samples due
+        in the interval were never sent: the companion sees a downlink outage of that length (the
+        uplink kept working). When no command arrived in the interval past the companion's own
+        reaction time (SLIP_AFTER_PERIODS periods), the companion did not run either: the whole
+        machine was frozen (a virtual machine descheduled by its host), which no real vehicle, whose
+        autopilot and companion are separate computers, goes through. Then the simulated time slips,
+        as Gazebo's does at a real-time factor below 1: the plant resumes where it stopped and the
+        interval is counted as slipped. Each stall (woken more than STALL_PERIODS control periods
+        after a sample was due) is counted, with its length, the samples not sent and whether it slipped."""
         core, period = self.core, self.core.period_s
         period_us = round(period * 1e6)
         end_us = round(core.scenario.duration_s * 1e6)
-        t_wall0 = time.perf_counter() - core.now_us / 1e6
+        t_wall0 = time.perf_counter() - core.now_us / 1e6  # the wall time (perf_counter s) of simulated time 0
         last_imu_usec = None
         pending = None  # (message, arrival us) received but arrived after the sample time due
 
@@ -903,21 +914,34 @@ class MockAutopilot:
                 self._dispatch(msg)
             now_us = min(wall_us(), end_us)
             late_us = now_us - target_us
-            if late_us > STALL_PERIODS * period_us:
-                self._note_stall(late_us, core.schedule, now_us)
+            stalled = late_us > STALL_PERIODS * period_us
             # everything that arrived while the plant was behind the wall clock, each from its arrival
+            backlog = []
             while not self._stop:
                 if pending is None:
                     msg = self.link.recv(0.0)
                     if msg is None:
                         break
                     pending = (msg, self._arrival_us(t_wall0))
-                msg, at_us = pending
-                if at_us > now_us:
+                if pending[1] > now_us:
                     break
+                backlog.append(pending)
                 pending = None
-                core.catch_up_to_us(min(at_us, end_us))
-                self._dispatch(msg)
+            companion_ran = any(m.get_type() == contract.COMMAND_MESSAGE and at > target_us + SLIP_AFTER_PERIODS * period_us
+                                for m, at in backlog)
+            if stalled and late_us > SLIP_AFTER_PERIODS * period_us and not companion_ran:
+                # the whole machine was frozen: the simulated time slips by the interval (see the docstring)
+                t_wall0 += late_us / 1e6
+                self._note_stall(late_us, core.schedule, target_us, slipped=True)
+                for msg, _ in backlog:
+                    self._dispatch(msg)  # from where the plant stopped
+                now_us = target_us
+            else:
+                if stalled:
+                    self._note_stall(late_us, core.schedule, now_us, slipped=False)
+                for msg, at_us in backlog:
+                    core.catch_up_to_us(min(at_us, end_us))
+                    self._dispatch(msg)
             core.catch_up_to_us(max(target_us, now_us))
             due = core.schedule.pop_due(core.now_us)
             if "HIGHRES_IMU" in due and last_imu_usec is not None and last_imu_usec in self._imu_sent:
@@ -930,19 +954,26 @@ class MockAutopilot:
                     self._cycles += 1
             self._flush_state_change()
 
-    def _note_stall(self, late_us: int, schedule: TelemetrySchedule, now_us: int) -> None:
-        """Count a stall of this process ``late_us`` long and the HIGHRES_IMU samples due in it that are not sent."""
+    def _note_stall(self, late_us: int, schedule: TelemetrySchedule, now_us: int, slipped: bool) -> None:
+        """Count a stall of this process ``late_us`` long: caught up (the HIGHRES_IMU samples due in it not
+        sent) or, when the companion did not run either, ``slipped``."""
         self._stalls += 1
         self._stall_total_s += late_us / 1e6
         self._stall_max_s = max(self._stall_max_s, late_us / 1e6)
-        rate = schedule.rate_hz("HIGHRES_IMU")
-        self._stall_samples_lost += int(late_us / 1e6 * rate) if rate > 0 else 0
+        if slipped:
+            self._slips += 1
+            self._slipped_s += late_us / 1e6
+        else:
+            rate = schedule.rate_hz("HIGHRES_IMU")
+            self._stall_samples_lost += int(late_us / 1e6 * rate) if rate > 0 else 0
         if len(self._stall_log) < STALL_LOG_SIZE:
-            self._stall_log.append([now_us / 1e6, late_us / 1e6])
+            self._stall_log.append([now_us / 1e6, late_us / 1e6, int(slipped)])
         if self._stalls <= 10 or self._stalls % 100 == 0:
-            log.warning("t=%.3f s: this process was starved for %.3f s (stall %d): the plant caught up with the wall "
-                        "clock, each command applied from its arrival; the telemetry of that time was not sent",
-                        now_us / 1e6, late_us / 1e6, self._stalls)
+            what = ("no command arrived meanwhile (the companion did not run either): the simulated time slipped"
+                    if slipped else "the plant caught up with the wall clock, each command applied from its arrival; "
+                    "the telemetry of that time was not sent")
+            log.warning("t=%.3f s: this process was starved for %.3f s (stall %d): %s", now_us / 1e6, late_us / 1e6,
+                        self._stalls, what)
 
     def _summary(self, wall_s) -> AutopilotSummary:
         core = self.core
@@ -982,6 +1013,8 @@ class MockAutopilot:
             stall_max_s=self._stall_max_s,
             stall_samples_lost=self._stall_samples_lost,
             stall_log=self._stall_log,
+            slips=self._slips,
+            slipped_s=self._slipped_s,
             rejected_by_signing=(
                 {k: getattr(self.link.stats, k) for k in ("unsigned", "bad_signature", "replayed")}
                 if getattr(self.link, "signing", None) is not None else {}  # a DDS link has none

@@ -5,7 +5,9 @@ does not either (``sim.autopilot.MockAutopilot._run_realtime``): on resuming it 
 the plant over the whole interval, each command applied from its arrival (kernel time stamp),
 the offboard-loss failsafe judged every control period, and the telemetry of that time is
 never sent, so the companion sees what a 0.2 s downlink outage shows it. Here the autopilot
-process is stopped (SIGSTOP) for 0.2 s mid-flight with rotor 1 at 0.55.
+process is stopped (SIGSTOP) for 0.2 s mid-flight with rotor 1 at 0.55. When both processes
+are stopped (the whole machine frozen, which no real vehicle goes through) the simulated time
+slips instead.
 """
 
 import json
@@ -16,6 +18,7 @@ import sys
 import textwrap
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -103,6 +106,8 @@ def test_a_stalled_autopilot_applies_the_commands_that_arrived_and_the_companion
                           (e.time_s, e.rotor, e.effectiveness) for e in controller.diagnosis.events]}))
     # the autopilot: one stall of about 0.2 s, caught up with the commands that arrived meanwhile
     assert ap["stalls"] >= 1 and 0.15 <= ap["stall_max_s"] <= 0.6, ap
+    # caught up, not slipped: the companion ran meanwhile (on a loaded machine shorter stalls of both may slip)
+    assert [slip for _, d, slip in ap["stall_log"] if d >= 0.15] == [0], ap["stall_log"]
     t0 = stalled["at_s"]
     h = PLANT_TRUTH.read(truth)
     inside = (h["time_s"] > t0 + 0.02) & (h["time_s"] < t0 + 0.1)  # the companion's predicted cycles reach the plant
@@ -117,3 +122,43 @@ def test_a_stalled_autopilot_applies_the_commands_that_arrived_and_the_companion
         pytest.skip(f"load average {load:.1f} > {MAX_LOAD_AVERAGE}: the flight's quality measures the machine (figures above)")
     assert [e.rotor for e in events] == [1], events  # the gap is no fault
     assert ap["max_position_error_m"] < 0.2, ap
+
+
+@pytest.mark.slow
+def test_when_both_processes_are_frozen_the_simulated_time_slips(tmp_path):
+    """Both processes stopped for 0.3 s at once (a virtual machine descheduled by its host): no command
+    arrives during the autopilot's stall, so it does not fly the vehicle open loop over it."""
+    here = Path(__file__).resolve().parent
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(here)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+    port = free_udp_port()
+    summary_path = tmp_path / "autopilot.json"
+    autopilot = subprocess.Popen(
+        [sys.executable, "-m", "sim", "run", "--realtime", "--scenario", str(_scenario(tmp_path, 4.0)),
+         "--connect", f"udpout:127.0.0.1:{port}", "--summary-json", str(summary_path), "--wait-for-companion", "30"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    companion = subprocess.Popen(
+        [sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{port}", "--no-tlog",
+         "--controller", "test_autopilot:make_hover_controller", "--exit-when-autopilot-lost", "--status-period", "0"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    try:
+        time.sleep(2.5)  # start-up (about 1 s) and a second of flight
+        for p in (autopilot, companion):
+            os.kill(p.pid, signal.SIGSTOP)
+        time.sleep(0.3)
+        for p in (companion, autopilot):
+            os.kill(p.pid, signal.SIGCONT)
+        autopilot.wait(timeout=60)
+        companion.wait(timeout=30)
+    finally:
+        for p in (autopilot, companion):
+            if p.poll() is None:
+                os.kill(p.pid, signal.SIGCONT)
+                p.kill()
+                p.wait()
+    ap = json.loads(summary_path.read_text())
+    print(json.dumps(ap))
+    assert ap["slips"] >= 1 and 0.25 <= ap["slipped_s"] <= 0.6, ap
+    slipped = [d for _, d, slip in ap["stall_log"] if slip]
+    assert max(slipped) >= 0.25, ap["stall_log"]
+    assert ap["failsafe_at_s"] is None and ap["max_position_error_m"] < 0.1, ap  # not flown open loop for 0.3 s
