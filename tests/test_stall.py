@@ -36,7 +36,7 @@ MAX_LOAD_AVERAGE = 1.5  # as the other real-time tests: the suite itself keeps o
 STALL_AT_S, STALL_S, FAULT_AT_S = 2.5, 0.2, 1.0
 
 
-def _scenario(folder, duration_s, noise=True):
+def _scenario(folder, duration_s, noise=True, fault=True):
     path = folder / "stall.yaml"
     path.write_text(textwrap.dedent(f"""\
         schema: scenario
@@ -46,7 +46,7 @@ def _scenario(folder, duration_s, noise=True):
         seed: 7
         vehicle_overrides: {{motor_time_constant_s: 0.0}}
         initial: {{position_m: [0.0, 0.0, 1.0]}}
-        faults: [{{time_s: {FAULT_AT_S}, rotor: 1, effectiveness: 0.55}}]
+        faults: {f"[{{time_s: {FAULT_AT_S}, rotor: 1, effectiveness: 0.55}}]" if fault else "[]"}
         sensors: {{enabled: {str(noise).lower()}}}
         """))
     return path
@@ -127,14 +127,15 @@ def test_a_stalled_autopilot_applies_the_commands_that_arrived_and_the_companion
 @pytest.mark.slow
 def test_when_both_processes_are_frozen_the_simulated_time_slips(tmp_path):
     """Both processes stopped for 0.3 s at once (a virtual machine descheduled by its host): no command
-    arrives during the autopilot's stall, so it does not fly the vehicle open loop over it."""
+    arrives during the autopilot's stall, so it does not fly the vehicle open loop over it. Healthy
+    rotors: the stand-in hover controller (tests/test_autopilot.py) knows no faults."""
     here = Path(__file__).resolve().parent
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(here)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
     port = free_udp_port()
     summary_path = tmp_path / "autopilot.json"
     autopilot = subprocess.Popen(
-        [sys.executable, "-m", "sim", "run", "--realtime", "--scenario", str(_scenario(tmp_path, 4.0)),
+        [sys.executable, "-m", "sim", "run", "--realtime", "--scenario", str(_scenario(tmp_path, 4.0, fault=False)),
          "--connect", f"udpout:127.0.0.1:{port}", "--summary-json", str(summary_path), "--wait-for-companion", "30"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     companion = subprocess.Popen(
