@@ -7,7 +7,8 @@ the companion's resident memory (after the first window, when everything is load
 cached), the loop latency p99 of each window (HIGHRES_IMU received -> command sent), fault
 alarms, NMPC fallback episodes, telemetry losses, the autopilot's missed cycles and stalls
 (its process starved: the plant catches up with the wall clock, the telemetry of that time is
-not sent, see ``sim.autopilot``), the machine's load average and the largest position error.
+not sent, see ``sim.autopilot``; when no command arrived meanwhile the whole machine was frozen
+and the simulated time slips instead), the machine's load average and the largest position error.
 
 ``--rt-priority N`` runs both processes (this one's loop and the autopilot child) under
 SCHED_FIFO at priority N where the system permits it (root or CAP_SYS_NICE); the table says
@@ -216,7 +217,9 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         "autopilot_stall_max_s": ap.get("stall_max_s"),
         "autopilot_stall_total_s": ap.get("stall_total_s"),
         "autopilot_stall_samples_lost": ap.get("stall_samples_lost"),
-        "autopilot_stall_log": [[round(t, 3), round(d, 4)] for t, d in ap.get("stall_log", [])],  # (time s, length s)
+        "autopilot_stall_log": [[round(e[0], 3), round(e[1], 4), *e[2:]] for e in ap.get("stall_log", [])],  # (time s, length s, slipped)
+        "autopilot_slips": ap.get("slips"),  # stalls with no command arriving (the whole machine frozen): the simulated time slipped
+        "autopilot_slipped_s": ap.get("slipped_s"),
         "companion_imu_gaps": int(np.count_nonzero(intervals > 2.0 * settings.control_period_s)),
         "companion_imu_gap_max_s": float(intervals.max()) if intervals.size else None,
         "companion_imu_skipped": summary.imu_skipped,
@@ -275,6 +278,7 @@ def main(argv=None) -> int:
         ("autopilot stalls (count, longest, total, samples not sent)",
          f"{f['autopilot_stalls']}, {_ms(f['autopilot_stall_max_s'])}, {_ms(f['autopilot_stall_total_s'])}, "
          f"{f['autopilot_stall_samples_lost']}"),
+        ("of them slipped (no command arrived: machine frozen)", f"{f['autopilot_slips']}, {_ms(f['autopilot_slipped_s'])}"),
         ("max position error", f"{f['max_position_error_m']} m (limit {MAX_POSITION_ERROR_M:g})"),
         ("failsafe", f"{f['failsafe_at_s']}"),
         ("error", f"{f['error']}"),
