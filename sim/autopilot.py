@@ -22,7 +22,16 @@ Two clocks:
   until answers come back. Interval requests are acknowledged, but the scenario's rates stay.
 - real time: the plant advances with the wall clock, telemetry goes out at the requested
   rates (MAV_CMD_SET_MESSAGE_INTERVAL; the contract's STREAM_RATES_HZ until asked), at
-  most the scenario's rates (what the link carries), and each command acts from its arrival.
+  most the scenario's rates (what the link carries), and each command acts from its arrival
+  (the link's kernel time stamp). When this process is starved (descheduled on a loaded
+  machine, stopped) the simulated time does not slip: a real vehicle's physics does not
+  pause. On resuming, the plant is integrated over the whole interval as PX4 would have
+  flown it: each command that arrived meanwhile from its arrival time, in steps of one
+  control period so that the offboard-loss failsafe acts at its time. The telemetry samples
+  due in the interval cannot be sent in the past and are not sent: the companion sees a
+  downlink outage of that length while its commands kept arriving. Each stall (a wake-up
+  more than STALL_PERIODS control periods late) is counted in the summary (``stalls``,
+  ``stall_max_s``, ``stall_total_s``, ``stall_samples_lost``) and logged.
 
 Like PX4 it applies commands only while armed and in offboard mode, and it accepts
 offboard only once a setpoint stream is running. ``auto_engage`` plays the pilot who
@@ -55,6 +64,7 @@ run; from then on it flies free. This file uses only the public pieces of ``sim`
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import math
@@ -119,6 +129,9 @@ _INT_PARAMS = ("COM_OBL_RC_ACT",)  # sent as PX4 sends integers: the int32's byt
 PX4_AUTO_SUB_MODE_LAND = 6
 LAND_SPEED_MPS = 0.5
 GROUND_Z_M = 0.0
+STALL_PERIODS = 2  # real time: a wake-up this many control periods after a sample was due is a stall of this process
+STALL_LOG_SIZE = 100  # the stalls whose time and length the summary lists
+SLIP_AFTER_PERIODS = 4  # real time: a stall this long without a command arriving past it: the companion did not run either
 
 
 @dataclass(frozen=True)
@@ -286,7 +299,7 @@ class AutopilotCore:
         )
         self.plant.reset(0.0, scenario.initial_state)
         self.sensors = SensorModel(scenario.sensors, seed=scenario.seed, gyro_range_radps=scenario.plant_vehicle.gyro_limit_radps)
-        self.history = []  # (time_s, true state, true effectiveness, applied thrust N) after each engaged step
+        self.history = []  # (time_s, true state, true effectiveness, applied thrust N) after each engaged step, with truth_path
         self.armed = False
         self.main_mode = PX4_MAIN_MODE_POSCTL
         self.sub_mode = 0
@@ -565,6 +578,13 @@ class AutopilotCore:
             self.step((t_us - self._now_us) / 1e6)
             self._now_us = t_us
 
+    def catch_up_to_us(self, t_us: int) -> None:
+        """Advance to ``t_us`` (integer microseconds) in steps of at most one control period, so that the
+        offboard-loss failsafe and the auto-engagement are judged every period of a long interval."""
+        period_us = round(self.period_s * 1e6)
+        while t_us > self._now_us:
+            self.advance_to_us(min(t_us, self._now_us + period_us))
+
     def step(self, duration_s: float | None = None) -> None:
         """Advance the plant ``duration_s`` (default one control period) with the applied thrust."""
         duration_s = self.period_s if duration_s is None else duration_s
@@ -587,7 +607,8 @@ class AutopilotCore:
             x[model.VELOCITY], x[model.RATE] = 0.0, 0.0
             self.plant.reset(self.plant.time_s, x)
             self._set_state(armed=False)
-        self.history.append((self.plant.time_s, x, self.plant.effectiveness, thrust))
+        if self.settings.truth_path is not None:  # kept only when asked for: a long flight's list would grow without bound
+            self.history.append((self.plant.time_s, x, self.plant.effectiveness, thrust))
         self.max_position_error_m = max(self.max_position_error_m, float(np.linalg.norm(x[model.POSITION] - self._reference_m)))
         self.min_altitude_m = min(self.min_altitude_m, float(x[2]))
 
@@ -623,6 +644,13 @@ class AutopilotSummary:
     dropped_down: int = 0  # datagrams the simulated link lost, autopilot -> companion
     dropped_up: int = 0  # and companion -> autopilot
     rejected_by_signing: dict = field(default_factory=dict)
+    stalls: int = 0  # real time: this process starved for more than STALL_PERIODS control periods
+    stall_total_s: float = 0.0  # their total length, s (caught up: the telemetry of that time not sent; or slipped)
+    stall_max_s: float = 0.0  # the longest, s
+    stall_samples_lost: int = 0  # HIGHRES_IMU samples due during the caught-up stalls, not sent
+    stall_log: list = field(default_factory=list)  # [scenario time s at the wake-up, length s, slipped 0/1] of the first STALL_LOG_SIZE stalls
+    slips: int = 0  # stalls in which no command arrived (the whole machine frozen): the simulated time slipped
+    slipped_s: float = 0.0  # simulated time lost to them, s (sim_time_s falls short of the wall time by this)
 
     def table(self) -> str:
         rows = [(k, v) for k, v in asdict(self).items()]
@@ -637,7 +665,7 @@ def _fmt(v):
     if isinstance(v, float):
         return f"{v:.4g}"
     if isinstance(v, list):
-        return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"  # nested: the stall log
     return str(v)
 
 
@@ -668,6 +696,13 @@ class MockAutopilot:
         self._first_usec: int | None = None  # time_usec of the first HIGHRES_IMU sent
         self._last_answered_usec = -1
         self._unanswered_usec: list[int] = []  # real time: samples still unanswered when the next went out
+        self._stalls = 0  # real time: times this process woke more than STALL_PERIODS periods late
+        self._stall_total_s = 0.0
+        self._stall_max_s = 0.0
+        self._stall_samples_lost = 0  # HIGHRES_IMU samples due during the stalls, not sent
+        self._stall_log: list[list[float]] = []
+        self._slips = 0  # stalls in which the companion did not run either: the simulated time slipped
+        self._slipped_s = 0.0
 
     def stop(self, *_args) -> None:
         """Ask the run loop to finish (signal-handler safe)."""
@@ -724,6 +759,10 @@ class MockAutopilot:
     def run(self) -> AutopilotSummary:
         """Connect, fly the scenario, close; returns the summary."""
         self.core.warm_up()
+        # what is built so far lives for the whole run: out of the collector's sight, so that a full
+        # collection does not walk it in the middle of a period (as the companion does)
+        gc.collect()
+        gc.freeze()
         wall0 = time.monotonic()
         if self.faults is not None:
             self._transport = _FaultyTransport(open_transport(self.settings.url), self.faults, lambda: self.core.time_s)
@@ -818,31 +857,92 @@ class MockAutopilot:
             if msg is not None:
                 self._dispatch(msg)
 
+    def _arrival_us(self, t_wall0: float) -> int:
+        """The autopilot-clock time (us) the last received message arrived at: the link's kernel time
+        stamp (CLOCK_REALTIME) on the wall clock ``t_wall0`` starts (perf_counter s), never later than now."""
+        now = time.perf_counter()
+        arrival_ns = getattr(self.link, "last_arrival_ns", 0)
+        at = arrival_ns * 1e-9 - (time.time() - now) if arrival_ns else now
+        return round((min(at, now) - t_wall0) * 1e6)
+
     def _run_realtime(self):
+        """The real-time loop: the plant follows the wall clock and each command acts from its arrival.
+
+        When this process is starved (descheduled, stopped) while the companion kept running (its
+        commands kept arriving), the vehicle's physics does not pause, as a real one's does not: on
+        resuming, the plant is integrated over the whole interval, each command that arrived meanwhile
+        applied from its arrival time (the link's kernel time stamp), in steps of one control period so
+        that the offboard-loss failsafe acts at its time, as PX4 would have. The telemetry samples due
+        in the interval were never sent: the companion sees a downlink outage of that length (the
+        uplink kept working). When no command arrived in the interval past the companion's own
+        reaction time (SLIP_AFTER_PERIODS periods), the companion did not run either: the whole
+        machine was frozen (a virtual machine descheduled by its host), which no real vehicle, whose
+        autopilot and companion are separate computers, goes through. Then the simulated time slips,
+        as Gazebo's does at a real-time factor below 1: the plant resumes where it stopped and the
+        interval is counted as slipped. Each stall (woken more than STALL_PERIODS control periods
+        after a sample was due) is counted, with its length, the samples not sent and whether it slipped."""
         core, period = self.core, self.core.period_s
+        period_us = round(period * 1e6)
         end_us = round(core.scenario.duration_s * 1e6)
-        t_wall0 = time.perf_counter() - core.now_us / 1e6
+        t_wall0 = time.perf_counter() - core.now_us / 1e6  # the wall time (perf_counter s) of simulated time 0
         last_imu_usec = None
+        pending = None  # (message, arrival us) received but arrived after the sample time due
 
         def wall_us():
             return round((time.perf_counter() - t_wall0) * 1e6)
 
         while not self._stop and not core.finished:
             # the plant advances at least once per control period (the failsafe runs there)
-            target_us = min(core.now_us + round(period * 1e6), end_us)
+            target_us = min(core.now_us + period_us, end_us)
             t_due = core.schedule.next_us()
             if t_due is not None:
                 target_us = min(target_us, max(t_due, core.now_us))
             while not self._stop:
-                remaining = t_wall0 + target_us / 1e6 - time.perf_counter()
-                if remaining <= 0:
+                if pending is None:
+                    remaining = t_wall0 + target_us / 1e6 - time.perf_counter()
+                    if remaining <= 0:
+                        break
+                    msg = self.link.recv(remaining)
+                    if msg is None:
+                        continue
+                    pending = (msg, self._arrival_us(t_wall0))
+                msg, at_us = pending
+                if at_us > target_us:
+                    break  # arrived after the sample time due: it acts from its arrival, after the sample
+                pending = None
+                core.catch_up_to_us(at_us)  # the previous command acted until it arrived
+                self._dispatch(msg)
+            now_us = min(wall_us(), end_us)
+            late_us = now_us - target_us
+            stalled = late_us > STALL_PERIODS * period_us
+            # everything that arrived while the plant was behind the wall clock, each from its arrival
+            backlog = []
+            while not self._stop:
+                if pending is None:
+                    msg = self.link.recv(0.0)
+                    if msg is None:
+                        break
+                    pending = (msg, self._arrival_us(t_wall0))
+                if pending[1] > now_us:
                     break
-                msg = self.link.recv(remaining)
-                if msg is not None:
-                    core.advance_to_us(min(wall_us(), target_us))  # the previous command acted until now
+                backlog.append(pending)
+                pending = None
+            companion_ran = any(m.get_type() == contract.COMMAND_MESSAGE and at > target_us + SLIP_AFTER_PERIODS * period_us
+                                for m, at in backlog)
+            if stalled and late_us > SLIP_AFTER_PERIODS * period_us and not companion_ran:
+                # the whole machine was frozen: the simulated time slips by the interval (see the docstring)
+                t_wall0 += late_us / 1e6
+                self._note_stall(late_us, core.schedule, target_us, slipped=True)
+                for msg, _ in backlog:
+                    self._dispatch(msg)  # from where the plant stopped
+                now_us = target_us
+            else:
+                if stalled:
+                    self._note_stall(late_us, core.schedule, now_us, slipped=False)
+                for msg, at_us in backlog:
+                    core.catch_up_to_us(min(at_us, end_us))
                     self._dispatch(msg)
-            # behind the wall clock: the plant follows it in one step
-            core.advance_to_us(max(target_us, min(wall_us(), end_us)))
+            core.catch_up_to_us(max(target_us, now_us))
             due = core.schedule.pop_due(core.now_us)
             if "HIGHRES_IMU" in due and last_imu_usec is not None and last_imu_usec in self._imu_sent:
                 self._imu_sent.pop(last_imu_usec)
@@ -853,6 +953,27 @@ class MockAutopilot:
                     last_imu_usec = usec
                     self._cycles += 1
             self._flush_state_change()
+
+    def _note_stall(self, late_us: int, schedule: TelemetrySchedule, now_us: int, slipped: bool) -> None:
+        """Count a stall of this process ``late_us`` long: caught up (the HIGHRES_IMU samples due in it not
+        sent) or, when the companion did not run either, ``slipped``."""
+        self._stalls += 1
+        self._stall_total_s += late_us / 1e6
+        self._stall_max_s = max(self._stall_max_s, late_us / 1e6)
+        if slipped:
+            self._slips += 1
+            self._slipped_s += late_us / 1e6
+        else:
+            rate = schedule.rate_hz("HIGHRES_IMU")
+            self._stall_samples_lost += int(late_us / 1e6 * rate) if rate > 0 else 0
+        if len(self._stall_log) < STALL_LOG_SIZE:
+            self._stall_log.append([now_us / 1e6, late_us / 1e6, int(slipped)])
+        if self._stalls <= 10 or self._stalls % 100 == 0:
+            what = ("no command arrived meanwhile (the companion did not run either): the simulated time slipped"
+                    if slipped else "the plant caught up with the wall clock, each command applied from its arrival; "
+                    "the telemetry of that time was not sent")
+            log.warning("t=%.3f s: this process was starved for %.3f s (stall %d): %s", now_us / 1e6, late_us / 1e6,
+                        self._stalls, what)
 
     def _summary(self, wall_s) -> AutopilotSummary:
         core = self.core
@@ -887,6 +1008,13 @@ class MockAutopilot:
             commands_ahead=core.counts["commands_ahead"],
             dropped_down=self.faults.dropped["down"] if self.faults is not None else 0,
             dropped_up=self.faults.dropped["up"] if self.faults is not None else 0,
+            stalls=self._stalls,
+            stall_total_s=self._stall_total_s,
+            stall_max_s=self._stall_max_s,
+            stall_samples_lost=self._stall_samples_lost,
+            stall_log=self._stall_log,
+            slips=self._slips,
+            slipped_s=self._slipped_s,
             rejected_by_signing=(
                 {k: getattr(self.link.stats, k) for k in ("unsigned", "bad_signature", "replayed")}
                 if getattr(self.link, "signing", None) is not None else {}  # a DDS link has none

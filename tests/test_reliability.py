@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion import model
 from companion.app import AppSettings, CompanionApp, failsafe_problems
 from companion.config import load_controller, load_vehicle
 from companion.diagnosis import FaultDiagnosis
@@ -290,6 +291,31 @@ def test_a_gap_in_the_imu_is_not_an_angular_acceleration():
     assert diagnosis.gaps == 2
 
 
+def test_one_short_imu_interval_does_not_freeze_the_diagnosis():
+    """A sample stamped late and the next on time give one short interval (1 ms of 5): judged
+    against it, every later 5 ms interval would be a gap and m_hat would never move again."""
+    diagnosis = FaultDiagnosis(VEHICLE, load_controller().diagnosis)
+    hover = np.full(4, VEHICLE.hover_thrust_n)
+    t = 0.0
+    for _ in range(100):
+        t += PERIOD
+        diagnosis.update(ImuSample(t, np.array([0.0, 0.0, G]), np.zeros(3)), hover)
+    t += 0.001
+    diagnosis.update(ImuSample(t, np.array([0.0, 0.0, G]), np.zeros(3)), hover)
+    # rotor 1 at 0.6 from here on: the specific force and the roll/pitch acceleration of the lost thrust
+    m_true = np.array([0.6, 1.0, 1.0, 1.0])
+    rate = np.zeros(3)
+    for _ in range(100):
+        t += PERIOD
+        rate = rate + PERIOD * np.asarray(model.angular_acceleration(rate, hover, m_true, VEHICLE))
+        force = np.asarray(model.specific_force_body(hover, m_true, VEHICLE))
+        diagnosis.update(ImuSample(t, force, rate), hover)
+    assert diagnosis.gaps == 1  # the 5 ms interval after the 1 ms one, and no more
+    assert diagnosis.sample_interval_s == pytest.approx(PERIOD)
+    assert diagnosis.effectiveness[0] == pytest.approx(0.6, abs=0.05)
+    assert [e.rotor for e in diagnosis.events] == [1]
+
+
 # ----------------------------------------------------------------------------- the companion, no sockets
 class _Link:
     def __init__(self):
@@ -325,9 +351,9 @@ class _Controller:
         return {"effectiveness": [1.0, 1.0, 1.0, 1.0], "mass_kg": VEHICLE.mass_kg}
 
 
-def _app(controller):
+def _app(controller, min_imu_rate_hz=0.0):
     app = CompanionApp(AppSettings(vehicle=VEHICLE, engage_immediately=True, status_period_s=0.0, control_period_s=PERIOD,
-                                   min_imu_rate_hz=0.0, read_failsafe_params=False), controller, out=io.StringIO())
+                                   min_imu_rate_hz=min_imu_rate_hz, read_failsafe_params=False), controller, out=io.StringIO())
     app.link = _Link()
     return app
 
@@ -384,6 +410,33 @@ def test_a_short_gap_is_flown_on_the_prediction_and_a_long_one_stops_the_command
     _fly_real_time(app, 0.05, t + 0.5)
     assert app.engaged and controller.engagements == [False, True] and app.summary.engagements == 2
     assert "telemetry back" in app.out.getvalue()
+
+
+def test_after_a_loss_it_re_engages_at_once_on_the_first_sample_with_attitude_and_position_measured_after_the_gap():
+    """No standby hover thrust to a flying vehicle meanwhile, no IMU rate judged across the gap (150 Hz
+    minimum here: over the last second, gap included, the stamps give about 60 Hz), no stale state."""
+    controller = _Controller()
+    app = _app(controller, min_imu_rate_hz=150.0)
+    t = _fly_real_time(app, 0.3)
+    assert app.engaged and controller.engagements == [False]
+    app._watch_telemetry(app._last_imu_wall_s + 0.101)
+    assert not app.engaged and app.summary.telemetry_losses == 1
+    n = len(app.link.commands())
+    t += 0.7  # back 0.7 s later: first an IMU sample alone, attitude and position still from before the gap
+    imu = telemetry.encode_highres_imu(ImuSample(t, np.array([0.0, 0.0, G]), np.zeros(3)))
+    app._note_imu_stamp(t)
+    app._on_message(imu, time.perf_counter())
+    assert not app.engaged and len(app.link.commands()) == n and app.summary.reengage_waits == 1
+    assert app.imu_rate_hz() < 150.0
+    # then the vehicle's attitude and position of after the gap, 0.3 m lower, and the next IMU sample
+    t += PERIOD
+    app._on_message(telemetry.encode_local_position_ned(PositionSample(t, np.array([0.0, 0.0, 0.7]), np.zeros(3))), time.perf_counter())
+    app._on_message(telemetry.encode_attitude_quaternion(AttitudeSample(t, np.array([1.0, 0, 0, 0]), np.zeros(3))), time.perf_counter())
+    app._note_imu_stamp(t)
+    app._on_message(telemetry.encode_highres_imu(ImuSample(t, np.array([0.0, 0.0, G]), np.zeros(3))), time.perf_counter())
+    assert app.engaged and controller.engagements == [False, True]
+    assert "engaged at [0.0, 0.0, 0.7] m" in app.out.getvalue()
+    assert len(app.link.commands()) == n + 1 and controller.seen[-1][2].position_m[2] == pytest.approx(0.7)
 
 
 class _StallingController(_Controller):
