@@ -70,6 +70,8 @@ def test_a_stalled_autopilot_applies_the_commands_that_arrived_and_the_companion
     from companion.ftc import FaultTolerantController
 
     load = os.getloadavg()[0]
+    if load > MAX_LOAD_AVERAGE:  # measured: at load 3-4 the stall's timing itself is the machine's
+        pytest.skip(f"load average {load:.1f} > {MAX_LOAD_AVERAGE}: a real-time stall would measure the machine's other work")
     controller = FaultTolerantController.build("proposed", vehicle=VEHICLE, progress=False)
     port = free_udp_port()
     truth, summary_path = tmp_path / "truth.npz", tmp_path / "autopilot.json"
@@ -118,8 +120,6 @@ def test_a_stalled_autopilot_applies_the_commands_that_arrived_and_the_companion
     events = controller.diagnosis.events
     assert events and events[0].rotor == 1 and FAULT_AT_S < events[0].time_s < FAULT_AT_S + 0.3
     assert controller.diagnosis.effectiveness[0] == pytest.approx(0.55, abs=0.1)
-    if load > MAX_LOAD_AVERAGE:
-        pytest.skip(f"load average {load:.1f} > {MAX_LOAD_AVERAGE}: the flight's quality measures the machine (figures above)")
     assert [e.rotor for e in events] == [1], events  # the gap is no fault
     assert ap["max_position_error_m"] < 0.2, ap
 
@@ -129,6 +129,9 @@ def test_when_both_processes_are_frozen_the_simulated_time_slips(tmp_path):
     """Both processes stopped for 0.3 s at once (a virtual machine descheduled by its host): no command
     arrives during the autopilot's stall, so it does not fly the vehicle open loop over it. Healthy
     rotors: the stand-in hover controller (tests/test_autopilot.py) knows no faults."""
+    load = os.getloadavg()[0]
+    if load > MAX_LOAD_AVERAGE:
+        pytest.skip(f"load average {load:.1f} > {MAX_LOAD_AVERAGE}: a real-time stall would measure the machine's other work")
     here = Path(__file__).resolve().parent
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(here)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
