@@ -2,7 +2,8 @@
 the peak deviation be under ANY thrust schedule within the motor limits?
 
 Run: ``python benchmarks/rotor_loss_bound.py [--vehicle PATH] [--rotor 1] [--horizon 2.5]
-[--intervals 250] [--delays 0,0.05,0.1] [--controller]``.
+[--intervals 200] [--delays 0,0.05,0.1] [--tilt-limits 1.0,0.5] [--warm-start]
+[--controller]``.
 
 The problem (offline, casadi + IPOPT, RK4 multiple shooting of the shared model
 :func:`companion.model.rk4_step`, one step per interval, thrusts held over each interval):
@@ -17,15 +18,17 @@ The problem (offline, casadi + IPOPT, RK4 multiple shooting of the shared model
 
 Two variants bracket the answer:
 
-* ``free end`` (a LOWER bound): nothing asked of the final state. Every flight that keeps the
-  error below e for all time keeps it below e over the horizon, so no control whatever does better.
+* ``free end`` (the relaxation): nothing asked of the final state. Every flight that keeps the
+  error below e for all time keeps it below e over the horizon, so its global optimum is a lower
+  bound for any control. IPOPT returns a local optimum of a nonconvex problem, and the peak is
+  taken at the nodes only: read it as the best found, not a certified bound.
 * ``equilibrium end`` (ACHIEVED): the final state with the last thrusts held is an exact spinning
   equilibrium of the model (d omega/dt = 0, spin axis vertical, vertical acceleration 0, velocity
   on the circle its tilted thrust flies) and that circle, too, lies within the peak. Its peak is
   what an open-loop schedule actually reaches, ending where a controller can hold it.
 
-Each optimum is checked by flying its thrusts open loop through :class:`sim.plant.Plant` (1 kHz
-RK4, 10 sub-steps per interval); the table prints both peaks. ``--controller`` also flies the
+Each optimum is checked by flying its thrusts open loop through :class:`sim.plant.Plant` (RK4 at
+~1 kHz, round(dt x 1 kHz) sub-steps per interval, the peak taken at every sub-step); the table prints both peaks. ``--controller`` also flies the
 project's controller in the sim/scenarios rotor_loss_ROTOR scenario (noisy sensors, real diagnosis)
 and prints its measured max position error after the fault.
 
@@ -309,6 +312,11 @@ def main(argv=None) -> int:
         default="1.0,0.5",
         help="extra cases (vehicle u_min, equilibrium end) with the tilt kept below these, rad",
     )
+    parser.add_argument(
+        "--warm-start",
+        action="store_true",
+        help="start each delay from the previous delay's optimum (default: the generic start)",
+    )
     parser.add_argument("--controller", action="store_true", help="also fly the project's controller (slow)")
     args = parser.parse_args(argv)
     logging.disable(logging.WARNING)
@@ -316,7 +324,7 @@ def main(argv=None) -> int:
     delays = [float(d) for d in args.delays.split(",")]
     tilts = [float(a) for a in args.tilt_limits.split(",") if a.strip()]
     zero_floor = override_vehicle(base, {"thrust_min_n": 0.0}, "u_min")
-    # (vehicle, u_min, terminal, tilt limit) per family; each family warm-starts along the delays
+    # (vehicle, u_min, terminal, tilt limit) per family; --warm-start: along the delays
     families = [
         (base, base.thrust_min_n, False, None),
         (base, base.thrust_min_n, True, None),
@@ -330,7 +338,7 @@ def main(argv=None) -> int:
         guess = None
         for delay in delays:
             res = _solve_case(vehicle, args.rotor, delay, u_min, terminal, tilt, args, guess)
-            if res["status"] == "ok":
+            if res["status"] == "ok" and args.warm_start:
                 guess = res
             flown = fly_open_loop(vehicle, args.rotor, res)
             feat = features(vehicle, args.rotor, res)
