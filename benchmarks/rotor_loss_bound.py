@@ -90,7 +90,8 @@ def solve_bound(
 ) -> dict:
     """Minimum peak position deviation (m) after the loss of ``rotor`` (1..4) at t = 0 from hover.
 
-    Thrusts are held at the hover thrust for the first round(delay_s / dt) intervals, then free
+    Thrusts are held at the hover thrust for the first delay_s / dt intervals (a whole number,
+    else ValueError), then free
     in [u_min_n, vehicle.thrust_max_n]. ``terminal``: the final state must be a spinning
     equilibrium whose circle lies within the peak (see the module docstring). ``guess``: a
     previous result to start from. ``max_tilt_rad``: if given, the tilt of the body z axis from
@@ -103,6 +104,8 @@ def solve_bound(
     n = intervals
     dt = horizon_s / n
     hold = int(round(delay_s / dt))
+    if abs(hold * dt - delay_s) > 1e-9:
+        raise ValueError(f"delay {delay_s} s is not a whole number of intervals of {dt} s")
     m = np.ones(4)
     m[rotor - 1] = 0.0
     u_hover = vehicle.hover_thrust_n
