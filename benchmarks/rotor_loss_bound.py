@@ -2,8 +2,8 @@
 the peak deviation be under ANY thrust schedule within the motor limits?
 
 Run: ``python benchmarks/rotor_loss_bound.py [--vehicle PATH] [--rotor 1] [--horizon 2.5]
-[--intervals 200] [--delays 0,0.05,0.1] [--tilt-limits 1.0,0.5] [--warm-start]
-[--controller]``.
+[--intervals 200] [--delays 0,0.05,0.1] [--tilt-limits 1.0,0.5] [--ends free,equilibrium]
+[--floors vehicle,0] [--warm-start] [--controller]``.
 
 The problem (offline, casadi + IPOPT, RK4 multiple shooting of the shared model
 :func:`companion.model.rk4_step`, one step per interval, thrusts held over each interval):
@@ -313,13 +313,15 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--tilt-limits",
         default="1.0,0.5",
-        help="extra cases (vehicle u_min, equilibrium end) with the tilt kept below these, rad",
+        help="extra cases (vehicle u_min, each end) with the tilt kept below these, rad; empty: none",
     )
     parser.add_argument(
         "--warm-start",
         action="store_true",
         help="start each delay from the previous delay's optimum (default: the generic start)",
     )
+    parser.add_argument("--ends", default="free,equilibrium", help="free and/or equilibrium (the final-state condition)")
+    parser.add_argument("--floors", default="vehicle,0", help="thrust floors: vehicle (its u_min) and/or 0")
     parser.add_argument("--controller", action="store_true", help="also fly the project's controller (slow)")
     args = parser.parse_args(argv)
     logging.disable(logging.WARNING)
@@ -327,14 +329,13 @@ def main(argv=None) -> int:
     delays = [float(d) for d in args.delays.split(",")]
     tilts = [float(a) for a in args.tilt_limits.split(",") if a.strip()]
     zero_floor = override_vehicle(base, {"thrust_min_n": 0.0}, "u_min")
+    ends = [e.strip() == "equilibrium" for e in args.ends.split(",")]
+    floors = [(base, base.thrust_min_n) if f.strip() == "vehicle" else (zero_floor, 0.0) for f in args.floors.split(",")]
     # (vehicle, u_min, terminal, tilt limit) per family; --warm-start: along the delays
-    families = [
-        (base, base.thrust_min_n, False, None),
-        (base, base.thrust_min_n, True, None),
-        (zero_floor, 0.0, False, None),
-        (zero_floor, 0.0, True, None),
-    ]
-    families += [(base, base.thrust_min_n, True, a) for a in tilts]
+    families = []
+    for terminal in ends:
+        families += [(v, u, terminal, None) for v, u in floors]
+        families += [(base, base.thrust_min_n, terminal, a) for a in tilts]
     out: dict = {}
     rows = []
     for vehicle, u_min, terminal, tilt in families:
