@@ -32,6 +32,13 @@ Each optimum is checked by flying its thrusts open loop through :class:`sim.plan
 project's controller in the sim/scenarios rotor_loss_ROTOR scenario (noisy sensors, real diagnosis)
 and prints its measured max position error after the fault.
 
+Measured (clover42_2000dps.yaml, rotor 1, 2.5 s, 200 intervals; plant peaks agree within 1 mm):
+peak 0.031 / 0.087 / 0.225 m at delays 0 / 0.05 / 0.1 s, the same with the free and the
+equilibrium end; u_min = 0 instead of 0.141 N: 0.025 / 0.081 / 0.217 m. The optimum flips the
+vehicle to 2.1-2.7 rad of tilt at body rates up to 28 rad/s with rotors at u_max. Tilt kept
+below 1 rad: 0.079 / 0.250 / 0.805 m; below 0.5 rad: 0.117 m at delay 0, and IPOPT found no
+feasible schedule at 0.05 or 0.1 s.
+
 Frames: the paper's (inertial z up, body x fwd y left z up); thrusts N, positions m, rates rad/s.
 Prints a table and, last, one JSON object of the figures (units in the keys).
 """
