@@ -11,6 +11,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from fakes import RecordingLink
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.app import AppSettings, CompanionApp, format_status
@@ -146,18 +147,6 @@ def test_a_cell_between_a_hover_and_a_descent_interpolates_the_acceleration(tabl
 # ------------------------------------------------------------------ the companion says so
 
 
-class _Link:
-    def __init__(self):
-        self.sent = []
-        self.last_receive_perf_s = 0.0
-        self.stats = SimpleNamespace(wrong_source=0, bad_frame=0)
-        self.peer = SimpleNamespace(armed=True, offboard=True, heartbeats=1, describe=lambda: "armed offboard")
-        self.signing = None
-
-    def send(self, msg):
-        self.sent.append(msg)
-
-
 class _DescendingController:
     """Hover thrust; its ``descent`` starts at ``start_s`` (as FaultTolerantController.descent does)."""
 
@@ -177,8 +166,8 @@ class _DescendingController:
         return {"equilibrium": "c", **({"emergency_descent": 3.72} if self.descent is not None else {})}
 
 
-def test_an_emergency_descent_is_sent_once_as_an_emergency_statustext_and_shown_in_the_status_line():
-    controller = _DescendingController(start_s=0.0525)
+def _app(controller) -> CompanionApp:
+    """A companion app around ``controller`` with a recording link, engaging at once, no status period."""
     app = CompanionApp(
         AppSettings(
             vehicle=VEHICLE,
@@ -191,7 +180,13 @@ def test_an_emergency_descent_is_sent_once_as_an_emergency_statustext_and_shown_
         controller,
         out=io.StringIO(),
     )
-    app.link = _Link()
+    app.link = RecordingLink()
+    return app
+
+
+def test_an_emergency_descent_is_sent_once_as_an_emergency_statustext_and_shown_in_the_status_line():
+    controller = _DescendingController(start_s=0.0525)
+    app = _app(controller)
     for k in range(1, 41):
         t = 0.005 * k
         for msg in (
@@ -271,19 +266,7 @@ def test_where_nothing_balances_the_motors_are_cut():
 def test_a_motor_cut_is_sent_once_as_an_emergency_statustext():
     controller = _DescendingController(start_s=math.inf)
     controller.motors_cut_s = None
-    app = CompanionApp(
-        AppSettings(
-            vehicle=VEHICLE,
-            engage_immediately=True,
-            status_period_s=0.0,
-            control_period_s=0.005,
-            min_imu_rate_hz=0.0,
-            read_failsafe_params=False,
-        ),
-        controller,
-        out=io.StringIO(),
-    )
-    app.link = _Link()
+    app = _app(controller)
     app._check_descent()
     controller.motors_cut_s = 1.12
     for _ in range(3):

@@ -19,6 +19,7 @@ from types import SimpleNamespace
 import hostile
 import numpy as np
 import pytest
+from fakes import RecordingLink
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion import model
@@ -317,21 +318,6 @@ def test_one_short_imu_interval_does_not_freeze_the_diagnosis():
 
 
 # ----------------------------------------------------------------------------- the companion, no sockets
-class _Link:
-    def __init__(self):
-        self.sent = []
-        self.last_receive_perf_s = 0.0
-        self.stats = SimpleNamespace(wrong_source=0, bad_frame=0)
-        self.peer = SimpleNamespace(armed=True, offboard=True, heartbeats=1, describe=lambda: "armed offboard")
-        self.signing = None
-
-    def send(self, msg):
-        self.sent.append(msg)
-
-    def commands(self):
-        return [m for m in self.sent if m.get_type() == "SET_ACTUATOR_CONTROL_TARGET"]
-
-
 class _Controller:
     """Hover thrust; records engagements (with their keywords) and the samples it is given."""
 
@@ -354,7 +340,7 @@ class _Controller:
 def _app(controller, min_imu_rate_hz=0.0):
     app = CompanionApp(AppSettings(vehicle=VEHICLE, engage_immediately=True, status_period_s=0.0, control_period_s=PERIOD,
                                    min_imu_rate_hz=min_imu_rate_hz, read_failsafe_params=False), controller, out=io.StringIO())
-    app.link = _Link()
+    app.link = RecordingLink()
     return app
 
 
