@@ -43,7 +43,7 @@ for :data:`DESCENT_CONFIRM_S` and the vehicle is seen tumbling (roll/pitch rate 
 command and against flying the table's borrowed best effort (docs/fault-envelope.md): the
 vertical speed at touchdown is free fall's whatever is done, the tilt at touchdown depends on the
 height fallen (a rotation that only the dead rotors could stop), and cutting leaves the least
-body rate (3.8-4.2 rad/s from 3, 5 and 8 m against 9.5-11.9 holding and 14.7-19.7 flying on) and
+body rate (3.8-4.2 rad/s from 3, 5 and 8 m against 9.1-11.8 holding and 15.0-20.3 flying on) and
 the least horizontal speed. :attr:`motors_cut_s` says when (None: not cut).
 
 Variants, for the paper's comparison (Sec. IV-B, Table IV): ``proposed`` (DES
@@ -359,7 +359,7 @@ class FaultTolerantController:
             return False
         if self._descent_since_s is None:
             self._descent_since_s = t
-        return t - self._descent_since_s >= DESCENT_CONFIRM_S and x[5] < -DESCENT_SINK_MPS
+        return t - self._descent_since_s >= DESCENT_CONFIRM_S and x[model.VELOCITY][2] < -DESCENT_SINK_MPS
 
     def _descent_reference(self, t: float, x: np.ndarray, params: NmpcParameters):
         """Start, continue or end the emergency descent; its parameters and per-stage (N+1, 6)
@@ -367,7 +367,7 @@ class FaultTolerantController:
         ref, d = self._ref, self.descent
         if d is None:  # starts: from the measured state, holding the target's horizontal position
             a = ref.descent_mps2
-            position, velocity = tuple(float(v) for v in x[0:3]), tuple(float(v) for v in x[3:6])
+            position, velocity = tuple(float(v) for v in x[model.POSITION]), tuple(float(v) for v in x[model.VELOCITY])
             hold = self._target[0]
             d = self.descent = Descent(t, position, velocity, a, (hold[0], hold[1]), t, position[2], velocity[2], a)
             self.descents.append(d)
@@ -389,7 +389,7 @@ class FaultTolerantController:
                 log.warning("t=%.3f s: emergency descent ended: the table has a hover for m_hat again", t)
                 self.descent = None
                 self._use_lqr(0.0)
-                self._target = (tuple(float(v) for v in x[0:3]), (0.0, 0.0, 0.0))
+                self._target = (tuple(float(v) for v in x[model.POSITION]), (0.0, 0.0, 0.0))
                 self._needs_reset = True  # the NMPC restarts from the measured state, without the trajectory
                 return params.replace(position_ref_m=self._target[0], velocity_ref_mps=self._target[1]), None
         a = d.acceleration_mps2
@@ -399,7 +399,7 @@ class FaultTolerantController:
         # cannot descend slower than at a, so a reference it has fallen behind could never be caught
         # up with (the NMPC would saturate and lose its solution), and one it is ahead of would pull
         # it down faster
-        z, vz = float(x[2]), float(x[5])
+        z, vz = float(x[model.POSITION][2]), float(x[model.VELOCITY][2])
         tau = self.nmpc.horizon_s(t) * self._stages
         trajectory = np.zeros((tau.size, 6))
         trajectory[:, 0], trajectory[:, 1] = d.hold_xy_m
@@ -422,7 +422,7 @@ class FaultTolerantController:
             return False
         if self._none_since_s is None:
             self._none_since_s = t
-        return t - self._none_since_s >= DESCENT_CONFIRM_S and math.hypot(x[6], x[7]) > CUT_RATE_RADPS
+        return t - self._none_since_s >= DESCENT_CONFIRM_S and math.hypot(*x[model.RATE][:2]) > CUT_RATE_RADPS
 
     def _cut_motors(self, t: float) -> np.ndarray:
         """u_min on every rotor (latched until engage): the least harmful command where nothing balances."""

@@ -6,8 +6,9 @@ the flown outcome of each case over the Fig. 3 class predicted for its final pat
 panel per rotor pair of the double faults (background: the predicted class of each grid
 cell, colours of :data:`companion.equilibrium.CLASS_COLOURS`) and one for the single
 faults. Marks: a black dot where every case of the cell was flown, a blue triangle where its
-emergency descents landed, a red cross where none was flown or landed, a half-filled dot in between (several starts, seeds or timings per cell), a question mark
-for errors and timeouts. One PNG per vehicle and controller. matplotlib is imported here only.
+emergency descents landed, a red cross where none was flown or landed, a half-filled dot in
+between (several starts, seeds or timings per cell), a question mark for errors and timeouts.
+One PNG per vehicle and controller. matplotlib is imported here only.
 """
 
 from __future__ import annotations
