@@ -149,11 +149,12 @@ def test_when_both_processes_are_frozen_the_simulated_time_slips(tmp_path):
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     try:
         time.sleep(2.5)  # start-up (about 1 s) and a second of flight
-        for p in (autopilot, companion):
+        # the companion stopped first and resumed last: a command it sends while the autopilot is stopped
+        # (this process descheduled between the two signals, say) arrives inside the stall and reads,
+        # rightly, as a companion that ran
+        for p in (companion, autopilot):
             os.kill(p.pid, signal.SIGSTOP)
         time.sleep(0.3)
-        # the autopilot first: a companion resumed first may send a predicted command before the
-        # autopilot runs again, which arrives inside the stall and reads as a companion that ran
         for p in (autopilot, companion):
             os.kill(p.pid, signal.SIGCONT)
         autopilot.wait(timeout=60)
