@@ -131,7 +131,7 @@ LAND_SPEED_MPS = 0.5
 GROUND_Z_M = 0.0
 STALL_PERIODS = 2  # real time: a wake-up this many control periods after a sample was due is a stall of this process
 STALL_LOG_SIZE = 100  # the stalls whose time and length the summary lists
-SLIP_AFTER_PERIODS = 4  # real time: a stall this long without a command arriving past it: the companion did not run either
+SLIP_AFTER_PERIODS = 4  # real time: a stall without a command arriving this far inside both its ends: the companion did not run either
 
 
 @dataclass(frozen=True)
@@ -874,8 +874,9 @@ class MockAutopilot:
         applied from its arrival time (the link's kernel time stamp), in steps of one control period so
         that the offboard-loss failsafe acts at its time, as PX4 would have. The telemetry samples due
         in the interval were never sent: the companion sees a downlink outage of that length (the
-        uplink kept working). When no command arrived in the interval past the companion's own
-        reaction time (SLIP_AFTER_PERIODS periods), the companion did not run either: the whole
+        uplink kept working). When no command arrived inside the interval, SLIP_AFTER_PERIODS periods
+        clear of either end (the companion's reaction to the last sample, and a command it sent on
+        resuming a moment before this process), the companion did not run either: the whole
         machine was frozen (a virtual machine descheduled by its host), which no real vehicle, whose
         autopilot and companion are separate computers, goes through. Then the simulated time slips,
         as Gazebo's does at a real-time factor below 1: the plant resumes where it stopped and the
@@ -927,9 +928,10 @@ class MockAutopilot:
                     break
                 backlog.append(pending)
                 pending = None
-            companion_ran = any(m.get_type() == contract.COMMAND_MESSAGE and at > target_us + SLIP_AFTER_PERIODS * period_us
+            margin_us = SLIP_AFTER_PERIODS * period_us
+            companion_ran = any(m.get_type() == contract.COMMAND_MESSAGE and target_us + margin_us < at < now_us - margin_us
                                 for m, at in backlog)
-            if stalled and late_us > SLIP_AFTER_PERIODS * period_us and not companion_ran:
+            if stalled and late_us > 2 * margin_us and not companion_ran:
                 # the whole machine was frozen: the simulated time slips by the interval (see the docstring)
                 t_wall0 += late_us / 1e6
                 self._note_stall(late_us, core.schedule, target_us, slipped=True)

@@ -142,21 +142,17 @@ def test_when_both_processes_are_frozen_the_simulated_time_slips(tmp_path):
     autopilot = subprocess.Popen(
         [sys.executable, "-m", "sim", "run", "--realtime", "--scenario", str(_scenario(tmp_path, 4.0, fault=False)),
          "--connect", f"udpout:127.0.0.1:{port}", "--summary-json", str(summary_path), "--wait-for-companion", "30"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, process_group=0)
+    # one process group, stopped and resumed by one signal each, as a frozen virtual machine is
     companion = subprocess.Popen(
         [sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{port}", "--no-tlog",
          "--controller", "test_autopilot:make_hover_controller", "--exit-when-autopilot-lost", "--status-period", "0"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, process_group=autopilot.pid)
     try:
         time.sleep(2.5)  # start-up (about 1 s) and a second of flight
-        # the companion stopped first and resumed last: a command it sends while the autopilot is stopped
-        # (this process descheduled between the two signals, say) arrives inside the stall and reads,
-        # rightly, as a companion that ran
-        for p in (companion, autopilot):
-            os.kill(p.pid, signal.SIGSTOP)
+        os.killpg(autopilot.pid, signal.SIGSTOP)
         time.sleep(0.3)
-        for p in (autopilot, companion):
-            os.kill(p.pid, signal.SIGCONT)
+        os.killpg(autopilot.pid, signal.SIGCONT)
         autopilot.wait(timeout=60)
         companion.wait(timeout=30)
     finally:
