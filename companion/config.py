@@ -239,6 +239,9 @@ class DiagnosisSettings:
     calibration_time_constant_s: float = 0.5
     tracking_time_constant_s: float = 10.0  # afterwards it follows slow changes (battery sag)
     mass_range: tuple[float, float] = (0.7, 1.5)  # bounds of the mass estimate, times the vehicle's
+    # a rotor's m_hat learns at the full rate at or above this fraction of the hover thrust, slower
+    # as (u / (fraction x hover))^2 below it: the thrust ratio's noise grows as 1 / u
+    informative_thrust_fraction: float = 0.5
 
     def _check(self, err):
         _positive(err, "filter_cutoff_hz", self.filter_cutoff_hz)
@@ -251,6 +254,7 @@ class DiagnosisSettings:
             raise err("calibration_s", f"must be >= 0, got {self.calibration_s}")
         _positive(err, "calibration_time_constant_s", self.calibration_time_constant_s)
         _positive(err, "tracking_time_constant_s", self.tracking_time_constant_s)
+        _positive(err, "informative_thrust_fraction", self.informative_thrust_fraction)
         lo, hi = self.mass_range
         if not 0.0 < lo <= 1.0 <= hi:
             raise err("mass_range", f"must be [lo, hi] with 0 < lo <= 1 <= hi, got {list(self.mass_range)}")

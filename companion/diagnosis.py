@@ -15,7 +15,11 @@ m_hat_i = f_hat_i(t - dt) / u_i(t - dt).
 Filtering (the LPF of Fig. 2): f_hat is linear in the noisy measurements, so one
 first-order low-pass on f_hat filters them; the same filter runs on the command before
 the ratio is taken, so the ratio stays unbiased while the command moves. A second
-low-pass smooths m_hat. The sample interval is measured from the IMU time
+low-pass smooths m_hat. The ratio's noise grows as 1 / u, so this second low-pass runs per rotor
+at a rate weighted by min(1, (u / u_inf)^2), u_inf = ``informative_thrust_fraction`` x the hover
+thrust: a least-squares weight on each sample's evidence. A rotor run near u_min (the diagonal
+partner of a lost rotor, a healthy rotor beside a weak one) keeps its m_hat instead of reading
+the amplified noise as a fault. The sample interval is measured from the IMU time
 stamps, never assumed (a PX4 link may deliver 50-180 Hz instead of 200 Hz). A sample
 after a gap (more than GAP_INTERVALS of the last interval: lost samples, a link outage; or
 one the caller marks, :meth:`FaultDiagnosis.mark_gap`: the first measured sample after
@@ -102,12 +106,13 @@ class _LowPass:
         self.tau_s = 1.0 / (2.0 * math.pi * cutoff_hz)
         self.value = None
 
-    def update(self, x, dt_s: float):
+    def update(self, x, dt_s: float, weight=1.0):
+        """Step towards ``x`` over ``dt_s``; ``weight`` (scalar or per element, 0..1) scales the rate."""
         x = np.asarray(x, dtype=float)
         if self.value is None:
             self.value = x.copy()
         else:
-            self.value = self.value + (1.0 - math.exp(-dt_s / self.tau_s)) * (x - self.value)
+            self.value = self.value + (1.0 - np.exp(-dt_s * np.asarray(weight) / self.tau_s)) * (x - self.value)
         return self.value
 
 
@@ -118,6 +123,7 @@ class FaultDiagnosis:
         self.vehicle = vehicle
         self.settings = settings
         self._estimator = ThrustEstimator(vehicle)
+        self._informative_n = settings.informative_thrust_fraction * vehicle.hover_thrust_n
         self.reset()
 
     def reset(self) -> None:
@@ -191,7 +197,11 @@ class FaultDiagnosis:
         ratio = f_filtered / np.maximum(u_filtered, 1e-6)
         if self._m.value is not None:
             ratio = np.clip(ratio, self._m.value - 1.0, self._m.value + 1.0)
-        m_hat = np.maximum(self._m.update(ratio, dt), 0.0)
+        # the ratio's noise grows as 1 / u: a rotor run below the informative thrust learns slower, as
+        # (u / informative)^2 (a least-squares weight), so that a rotor held at u_min keeps its m_hat
+        # instead of reading noise (measured on a lost rotor's diagonal partner at u_min: 0.54 .. 1.52)
+        weight = np.minimum(1.0, (u_filtered / self._informative_n) ** 2)
+        m_hat = np.maximum(self._m.update(ratio, dt, weight), 0.0)
         self._m.value = m_hat
         common_mode = float(m_hat.max() - m_hat.min()) <= self.settings.collective_spread
         if common_mode:

@@ -142,11 +142,12 @@ def test_noisy_fig4_in_process_gives_the_readme_figures():
     assert first["diagnosis_delay_s"] == pytest.approx(0.10, abs=0.03)
     assert first["diagnosis_in_tolerance_fraction"] >= 0.97
     assert max(first["diagnosis_rms_error"]) <= 0.02
-    # fault 2: rotor 3 at once, healthy rotor 4 at ~1 N amplifies the noise (RMS 0.037): 1.36 s, then 79 %
+    # fault 2: rotor 3 at once; healthy rotor 4 at ~1 N, whose ratio's noise the thrust weight
+    # holds down (RMS 0.030; unweighted 0.037, in tolerance after 1.36 s, then 80 %): 0.05 s, then 91 %
     assert second["diagnosis_rms_error"][2] <= 0.01
-    assert second["diagnosis_rms_error"][3] == pytest.approx(0.037, abs=0.008)
-    assert second["diagnosis_delay_s"] is not None and 0.9 <= second["diagnosis_delay_s"] <= 1.9
-    assert second["diagnosis_in_tolerance_fraction"] == pytest.approx(0.79, abs=0.08)
+    assert second["diagnosis_rms_error"][3] == pytest.approx(0.030, abs=0.004)
+    assert second["diagnosis_delay_s"] is not None and second["diagnosis_delay_s"] <= 0.2
+    assert second["diagnosis_in_tolerance_fraction"] == pytest.approx(0.91, abs=0.04)
 
 
 # Flies in a child process: measure() may switch its thread to SCHED_FIFO, which must not outlive the test.

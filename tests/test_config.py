@@ -123,6 +123,10 @@ def test_controller_and_solver_validation(tmp_path):
     data["weights"]["dummy"][2] = 0.0
     with pytest.raises(ConfigError, match=re.escape("ctl.yaml: key 'weights.dummy[2]': must be > 0")):
         load_controller(write(tmp_path, data, "ctl.yaml"))
+    data["weights"]["dummy"][2] = 0.1
+    data["diagnosis"]["informative_thrust_fraction"] = -0.5
+    with pytest.raises(ConfigError, match=re.escape("ctl.yaml: key 'diagnosis.informative_thrust_fraction': must be > 0")):
+        load_controller(write(tmp_path, data, "ctl.yaml"))
     data = yaml.safe_load(default_path("nmpc_solver").read_text())
     data["grid_points"] = 50.5
     with pytest.raises(ConfigError, match="sol.yaml: key 'grid_points': must be an integer"):

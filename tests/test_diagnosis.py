@@ -102,3 +102,33 @@ def test_short_departures_below_the_confirmation_time_raise_no_event():
         diag.update(ImuSample(k * 0.005, plant.specific_force_mps2, plant.state[model.RATE]), command)
         plant.step(command, 0.005)
     assert diag.effectiveness[0] == pytest.approx(0.5, abs=1e-3) and diag.events == []
+
+
+def _noisy_run(settings, command, seconds=0.4, gyro_sigma_radps=4.8e-3, seed=3):
+    """m_hat history for a plant held at ``command``, gyro white noise of PX4's SITL IMU model."""
+    rng = np.random.default_rng(seed)
+    plant = Plant(VEHICLE)
+    plant.reset(0.0, model.hover_state((0, 0, 1)))
+    diag = FaultDiagnosis(VEHICLE, settings)
+    history = []
+    for k in range(int(round(seconds / 0.005)) + 1):
+        rate = plant.state[model.RATE] + rng.normal(0.0, gyro_sigma_radps, 3)
+        history.append(diag.update(ImuSample(k * 0.005, plant.specific_force_mps2, rate), command))
+        plant.step(command, 0.005)
+    return np.array(history)
+
+
+def test_a_rotor_run_near_u_min_keeps_its_m_hat_under_noise():
+    """The ratio f_hat / u divides the estimate's noise by a small u: below the informative thrust a
+    rotor learns at the rate weighted by (u / informative)^2, so a healthy rotor at u_min keeps m_hat
+    near 1 (measured within 0.013 against 0.33 unweighted), while the rotors above it learn as without
+    the weight (they differ by 1e-3 only through the common-mode mass estimate)."""
+    command = np.array([VEHICLE.hover_thrust_n, VEHICLE.thrust_min_n, VEHICLE.hover_thrust_n, VEHICLE.hover_thrust_n])
+    weighted = _noisy_run(SETTINGS, command)
+    unweighted = _noisy_run(dataclasses.replace(SETTINGS, informative_thrust_fraction=1e-9), command)
+    np.testing.assert_allclose(weighted[:, [0, 2, 3]], unweighted[:, [0, 2, 3]], atol=0.005)
+    late = slice(len(weighted) // 2, None)
+    spread_weighted = np.max(np.abs(weighted[late, 1] - 1.0))
+    spread_unweighted = np.max(np.abs(unweighted[late, 1] - 1.0))
+    assert spread_weighted < 0.05 and spread_weighted < 0.2 * spread_unweighted, (spread_weighted, spread_unweighted)
+

@@ -19,3 +19,5 @@ diagnosis:                             # Sec. III-B; values chosen here, not in 
   effectiveness_cutoff_hz: 10.0        # LPF on m_hat
   fault_threshold: 0.1                 # |m_hat - 1| that counts as a departure
   fault_confirm_s: 0.05                # how long it must persist to report a fault
+  informative_thrust_fraction: 0.5     # below this fraction of the hover thrust a rotor's m_hat learns slower,
+                                       # as (u / (fraction x hover))^2: the ratio f_hat / u amplifies noise by 1 / u
