@@ -277,14 +277,14 @@ def test_fig4_lag30_row():
 def test_fig4_imu160_row_in_process():
     m = fly_in_process("fig4_imu160")
     assert not m["diverged"] and m["false_alarms"] == []
-    for axis, value in zip("xyz", (0.93, 0.84, 0.52)):
+    for axis, value in zip("xyz", (0.93, 0.85, 0.51)):
         assert m["rmse_m"][axis] == pytest.approx(value * MM, rel=0.1), (axis, m["rmse_m"])
     first, second = m["faults"]
     assert first["max_position_error_m"] == pytest.approx(1.37 * MM, rel=0.15)
-    assert second["max_position_error_m"] == pytest.approx(2.65 * MM, rel=0.15)
-    assert second["steady_yaw_rate_radps"] == pytest.approx(-3.527, abs=0.01)
+    assert second["max_position_error_m"] == pytest.approx(2.71 * MM, rel=0.15)
+    assert second["steady_yaw_rate_radps"] == pytest.approx(-3.528, abs=0.01)
     assert first["diagnosis_delay_s"] == pytest.approx(0.038, abs=0.01)
-    assert second["diagnosis_delay_s"] == pytest.approx(0.94, abs=0.3)
+    assert second["diagnosis_delay_s"] == pytest.approx(0.15, abs=0.06)  # 0.94 s before the thrust weight
 
 
 @pytest.mark.parametrize(
@@ -293,7 +293,7 @@ def test_fig4_imu160_row_in_process():
         ("mass+10", "{mass_kg: 0.8987}", 0, -4.210, -4.171),
         ("mass-10", "{mass_kg: 0.7353}", 0, -2.852, -2.783),
         ("inertia+20", "{inertia_kgm2: {xx: 0.00516, yy: 0.0054, zz: 0.00828}}", 2, -3.522, -3.473),
-        ("yaw-20", "{torque_coefficient_m: 0.00704}", 4, None, None),
+        ("yaw-20", "{torque_coefficient_m: 0.00704}", 3, None, None),
     ],
 )
 def test_fig4_noisy_with_a_mismatched_plant(tmp_path, tag, overrides, false_alarms, yaw_rate_radps, equilibrium_radps):
@@ -312,7 +312,7 @@ def test_fig4_noisy_with_a_mismatched_plant(tmp_path, tag, overrides, false_alar
         assert second["steady_yaw_rate_radps"] == pytest.approx(yaw_rate_radps, abs=0.01)
         assert second["equilibrium_yaw_rate_radps"] == pytest.approx(equilibrium_radps, abs=0.002)
     else:  # a torque-row error is not a common mode: m_hat_4 off by about 0.2 after the second fault
-        assert second["diagnosis_steady_error"][3] == pytest.approx(0.22, abs=0.05)
+        assert second["diagnosis_steady_error"][3] == pytest.approx(0.20, abs=0.05)
 
 
 def test_fig4_imu160_and_imu100_over_sitl(tmp_path):
