@@ -131,6 +131,10 @@ FAILSAFE_PARAMS = ("COM_OF_LOSS_T", "COM_OBL_RC_ACT")
 SAFE_LOSS_ACTIONS = {4: "Land", 5: "Hold"}  # PX4 COM_OBL_RC_ACT values safe when the companion drives the motors
 MAX_SAFE_LOSS_TIMEOUT_S = 1.0
 HISTORY_SIZE = 200_000  # latencies and IMU intervals kept (about 17 minutes at 200 Hz)
+#: a command sent later than this many control periods after its sample arrived (the process starved,
+#: the NMPC's budget spent) leaves the previous command acting for that part of the interval the next
+#: sample closes: the diagnosis, which compares the thrust with the command sent, does not learn from it
+LATE_COMMAND_PERIODS = 0.5
 
 
 @runtime_checkable
@@ -197,6 +201,7 @@ class AppSummary:
     latency_median_ms: float | None = None
     latency_p99_ms: float | None = None
     cycles_over_period: int = 0  # engaged cycles whose latency exceeded the control period
+    late_commands: int = 0  # engaged cycles later than LATE_COMMAND_PERIODS: a gap for the diagnosis
     imu_skipped: int = 0  # stale HIGHRES_IMU samples skipped because a newer one was already queued
     imu_interval_median_ms: float | None = None
     imu_rate_hz: float | None = None  # the last measured HIGHRES_IMU rate (over IMU_RATE_WINDOW_S)
@@ -747,9 +752,7 @@ class CompanionApp:
                 self._predicted_since_measured = False
                 # the last sample the diagnosis saw was predicted: the rate step from it to this
                 # measured one is the prediction's error, no angular acceleration
-                mark_gap = getattr(getattr(self.controller, "diagnosis", None), "mark_gap", None)
-                if mark_gap is not None:
-                    mark_gap()
+                self._mark_diagnosis_gap()
             command = self._controller_command(imu, *propagated(self._attitude, self._position, imu, self.settings.vehicle.gravity_mps2))
             self._controller_time_s = imu.time_s
             self._check_solver_health(imu.time_s)
@@ -761,8 +764,17 @@ class CompanionApp:
             self.latencies_s.append(latency)
             if latency > self.settings.control_period_s:
                 self.summary.cycles_over_period += 1
+            if latency > LATE_COMMAND_PERIODS * self.settings.control_period_s:
+                self.summary.late_commands += 1
+                self._mark_diagnosis_gap()
         self.summary.cycles += 1
         self._window_cycles += 1
+
+    def _mark_diagnosis_gap(self) -> None:
+        """The controller's diagnosis (if it has one) does not learn from the next sample."""
+        mark_gap = getattr(getattr(self.controller, "diagnosis", None), "mark_gap", None)
+        if mark_gap is not None:
+            mark_gap()
 
     def _engage(self, position_m: np.ndarray, peer) -> None:
         """Engage the controller to hold ``position_m`` (inertial, z up, m); after a telemetry loss keeping its diagnosis."""

@@ -463,6 +463,26 @@ def test_a_stall_of_the_companion_while_telemetry_keeps_arriving_is_no_telemetry
     assert app.summary.imu_skipped >= 50  # the queued samples: one cycle on the newest
 
 
+def test_a_command_sent_late_is_a_gap_for_the_diagnosis():
+    """A cycle that sends its command more than half a period after its sample left the previous
+    command acting for part of the interval: the next sample is not learnt from (a starved process
+    read that as a fault before: m_hat up to 1.7 on healthy rotors in a 10-minute soak)."""
+
+    class Slow(_Controller):
+        def update(self, imu, attitude, position):
+            if len(self.seen) == 20:
+                time.sleep(0.6 * PERIOD)
+            return super().update(imu, attitude, position)
+
+    controller = Slow()
+    app = _app(controller)
+    t = 0.0
+    for _ in range(40):
+        t += PERIOD
+        _period(app, t)
+    assert controller.gaps_marked == [21] and app.summary.late_commands == 1
+
+
 def test_a_lockstep_autopilot_faster_than_real_time_gets_no_predictions():
     app = _app(_Controller())
     t = 0.0
