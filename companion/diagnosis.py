@@ -24,6 +24,8 @@ stamps, never assumed (a PX4 link may deliver 50-180 Hz instead of 200 Hz). A sa
 after a gap (more than GAP_INTERVALS of the last interval: lost samples, a link outage; or
 one the caller marks, :meth:`FaultDiagnosis.mark_gap`: the first measured sample after
 predicted ones) is not learnt from: the gyro difference over a gap is not an angular acceleration.
+Nor is an interval that begins or ends on a saturated gyro sample (an axis at the end of the
+vehicle's ``gyro_limit_radps``, :data:`GYRO_SATURATED_FRACTION`): the gyro then reads its range.
 The interval after a gap is measured afresh: a gap judged against one short interval (a sample
 stamped late, the next on time) must not make every later interval a gap, which would freeze m_hat.
 
@@ -58,11 +60,15 @@ from firmware_bridge.samples import ImuSample, check_finite
 
 from .config import DiagnosisSettings, Vehicle
 
-__all__ = ["FaultEvent", "ThrustEstimator", "FaultDiagnosis", "GAP_INTERVALS"]
+__all__ = ["FaultEvent", "ThrustEstimator", "FaultDiagnosis", "GAP_INTERVALS", "GYRO_SATURATED_FRACTION"]
 
 GAP_INTERVALS = 3.0
 """A sample more than this many of the last intervals after the previous one follows a gap: it
 restarts the difference quotient instead of entering it."""
+
+GYRO_SATURATED_FRACTION = 0.999
+"""A gyro axis reading at least this fraction of the vehicle's ``gyro_limit_radps`` is saturated: an
+interval that begins or ends on such a sample is not learnt from."""
 
 
 @dataclass(frozen=True)
@@ -124,6 +130,7 @@ class FaultDiagnosis:
         self.settings = settings
         self._estimator = ThrustEstimator(vehicle)
         self._informative_n = settings.informative_thrust_fraction * vehicle.hover_thrust_n
+        self._saturated_radps = GYRO_SATURATED_FRACTION * vehicle.gyro_limit_radps
         self.reset()
 
     def reset(self) -> None:
@@ -140,6 +147,7 @@ class FaultDiagnosis:
         self.mass_kg = self.vehicle.mass_kg
         self.sample_interval_s = math.nan  # the last interval learnt from, s
         self.gaps = 0  # samples skipped after a gap
+        self.saturated = 0  # samples skipped with a gyro axis at the end of its range (this or the last sample)
         self._gap_marked = False
 
     def mark_gap(self) -> None:
@@ -185,6 +193,12 @@ class FaultDiagnosis:
             self.sample_interval_s = math.nan  # the next interval is measured afresh, not judged against this one
             return self.effectiveness
         self.sample_interval_s = dt
+        if max(abs(float(v)) for v in (*rate, *rate_prev)) >= self._saturated_radps:
+            # a gyro at the end of its range reads the range, not the rate: its difference is no
+            # angular acceleration (seen as m_hat 0.78 .. 1.36 on healthy rotors in a tumbling descent)
+            self.saturated += 1
+            self._since = [None] * 4
+            return self.effectiveness
         # the difference quotient is the interval mean: evaluate rate terms at the midpoint
         f_hat = self._estimator.estimate(force[2], 0.5 * (rate + rate_prev), (rate - rate_prev) / dt, self.mass_kg)
         # f_hat is linear in the measurements, so filtering it is the LPF of Fig. 2

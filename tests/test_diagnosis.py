@@ -33,10 +33,13 @@ DIFFERENCING_TOL = 1e-4
 
 
 def _open_loop(faults, command, seconds, imu_period_s=0.005):
-    """Feed the diagnosis noise-free IMU samples of a plant held at constant commands."""
-    plant = Plant(VEHICLE, faults=faults)
+    """Feed the diagnosis noise-free IMU samples of a plant held at constant commands. The samples are
+    the plant's true rates, which an open-loop tumble takes past the paper's 4.36 rad/s gyro: the
+    diagnosis is given a gyro range they stay within (saturated samples are not learnt from)."""
+    wide = dataclasses.replace(VEHICLE, gyro_limit_radps=100.0)
+    plant = Plant(wide, faults=faults)
     plant.reset(0.0, model.hover_state((0, 0, 1)))
-    diag = FaultDiagnosis(VEHICLE, SETTINGS)
+    diag = FaultDiagnosis(wide, SETTINGS)
     history = []
     for k in range(int(round(seconds / imu_period_s)) + 1):
         t = k * imu_period_s
@@ -132,3 +135,23 @@ def test_a_rotor_run_near_u_min_keeps_its_m_hat_under_noise():
     spread_unweighted = np.max(np.abs(unweighted[late, 1] - 1.0))
     assert spread_weighted < 0.05 and spread_weighted < 0.2 * spread_unweighted, (spread_weighted, spread_unweighted)
 
+
+
+def test_an_interval_on_a_saturated_gyro_sample_is_not_learnt_from():
+    """A gyro at the end of its range reads the range: the difference to it is no angular acceleration."""
+    diag = FaultDiagnosis(VEHICLE, SETTINGS)
+    hover = np.full(4, VEHICLE.hover_thrust_n)
+    force = np.array([0.0, 0.0, VEHICLE.gravity_mps2])
+    limit = VEHICLE.gyro_limit_radps
+    for k in range(20):
+        diag.update(ImuSample(k * 0.005, force, np.zeros(3)), hover)
+    before = diag.effectiveness
+    # a real roll acceleration would read as a large departure of the rotors' thrust: here the axis is clipped
+    diag.update(ImuSample(20 * 0.005, force, np.array([limit, 0.0, 0.0])), hover)
+    diag.update(ImuSample(21 * 0.005, force, np.array([limit, 0.0, 0.0])), hover)
+    assert diag.saturated == 2
+    np.testing.assert_array_equal(diag.effectiveness, before)
+    diag.update(ImuSample(22 * 0.005, force, np.array([0.5 * limit, 0.0, 0.0])), hover)  # leaves the range end
+    assert diag.saturated == 3
+    diag.update(ImuSample(23 * 0.005, force, np.array([0.5 * limit, 0.0, 0.0])), hover)  # in range again: learnt from
+    assert diag.saturated == 3 and diag.sample_interval_s == pytest.approx(0.005)
