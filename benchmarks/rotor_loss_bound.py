@@ -37,7 +37,9 @@ peak 0.031 / 0.087 / 0.225 m at delays 0 / 0.05 / 0.1 s, the same with the free 
 equilibrium end; u_min = 0 instead of 0.141 N: 0.025 / 0.081 / 0.217 m. The optimum flips the
 vehicle to 2.1-2.7 rad of tilt at body rates up to 28 rad/s with rotors at u_max. Tilt kept
 below 1 rad: 0.079 / 0.250 / 0.805 m; below 0.5 rad: 0.117 m at delay 0, and IPOPT found no
-feasible schedule at 0.05 or 0.1 s.
+feasible schedule at 0.05 or 0.1 s. At the delays of the controller's own reaction
+(``--delays 0.0125,0.025 --ends equilibrium --floors vehicle``): 0.041 / 0.050 m; tilt below
+1 rad 0.126 / 0.168 m; below 0.5 rad 0.250 / 0.593 m.
 
 Frames: the paper's (inertial z up, body x fwd y left z up); thrusts N, positions m, rates rad/s.
 Prints a table and, last, one JSON object of the figures (units in the keys).
