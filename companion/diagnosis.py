@@ -112,13 +112,15 @@ class _LowPass:
         self.tau_s = 1.0 / (2.0 * math.pi * cutoff_hz)
         self.value = None
 
-    def update(self, x, dt_s: float, weight=1.0):
-        """Step towards ``x`` over ``dt_s``; ``weight`` (scalar or per element, 0..1) scales the rate."""
+    def update(self, x, dt_s: float, weight=None):
+        """Step towards ``x`` over ``dt_s``; ``weight`` (an array, per element, 0..1) scales the rate."""
         x = np.asarray(x, dtype=float)
         if self.value is None:
             self.value = x.copy()
         else:
-            self.value = self.value + (1.0 - np.exp(-dt_s * np.asarray(weight) / self.tau_s)) * (x - self.value)
+            # math.exp for the unweighted filters: np.exp costs ~1 us more per call in the cycle
+            gain = 1.0 - (math.exp(-dt_s / self.tau_s) if weight is None else np.exp(-dt_s * weight / self.tau_s))
+            self.value = self.value + gain * (x - self.value)
         return self.value
 
 
