@@ -134,6 +134,7 @@ HISTORY_SIZE = 200_000  # latencies and IMU intervals kept (about 17 minutes at 
 #: a command sent later than this many control periods after its sample arrived (the process starved,
 #: the NMPC's budget spent) leaves the previous command acting for that part of the interval the next
 #: sample closes: the diagnosis, which compares the thrust with the command sent, does not learn from it
+#: (an autopilot in real time only: a lockstep simulator's clock waits for the command)
 LATE_COMMAND_PERIODS = 0.5
 
 
@@ -461,8 +462,7 @@ class CompanionApp:
         period = self.settings.control_period_s
         if age < PREDICTION_START_PERIODS * period:
             return
-        ratio = self.autopilot_clock_ratio()
-        if ratio is None or ratio > REALTIME_CLOCK_RATIO_MAX:
+        if not self._autopilot_in_real_time():
             # a lockstep simulator: its clock stops while it (or this process) is descheduled, so a
             # wall-clock gap is no gap of the vehicle's time and a prediction would run ahead of it
             return
@@ -651,6 +651,12 @@ class CompanionApp:
             return None
         return (stamps[-1] - stamps[0]) / (walls[-1] - walls[0])
 
+    def _autopilot_in_real_time(self) -> bool:
+        """The autopilot's clock runs at wall pace (a vehicle, or a simulator in real time); False for
+        a lockstep simulator, whose clock waits for the command, and before the ratio is known."""
+        ratio = self.autopilot_clock_ratio()
+        return ratio is not None and ratio <= REALTIME_CLOCK_RATIO_MAX
+
     def imu_rate_hz(self) -> float | None:
         """The HIGHRES_IMU rate (Hz) over the sample time stamps of the last IMU_RATE_WINDOW_S; None before two samples."""
         stamps = self._imu_stamps_s
@@ -764,7 +770,7 @@ class CompanionApp:
             self.latencies_s.append(latency)
             if latency > self.settings.control_period_s:
                 self.summary.cycles_over_period += 1
-            if latency > LATE_COMMAND_PERIODS * self.settings.control_period_s:
+            if latency > LATE_COMMAND_PERIODS * self.settings.control_period_s and self._autopilot_in_real_time():
                 self.summary.late_commands += 1
                 self._mark_diagnosis_gap()
         self.summary.cycles += 1

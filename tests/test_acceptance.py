@@ -95,8 +95,9 @@ def test_fig4_without_des_and_penalty_exceeds_the_rate_limit_for_8_8_s(fig4):
     m = fig4["no-des-no-penalty"]
     assert not m["diverged"]
     second = m["faults"][1]
-    # its gyro saturates at 4.36 rad/s from 10.5 s on: the paper's -5.11 needs a gyro that reads beyond its range
-    assert second["steady_yaw_rate_radps"] == pytest.approx(-4.945, abs=0.005)
+    # its gyro saturates at 4.36 rad/s from 10.5 s on (the diagnosis keeps its m_hat meanwhile): the
+    # paper's -5.11 needs a gyro that reads beyond its range
+    assert second["steady_yaw_rate_radps"] == pytest.approx(-5.209, abs=0.005)
     assert m["time_above_rate_limit_s"] == pytest.approx(8.785, abs=0.05)
 
 

@@ -476,11 +476,15 @@ def test_a_command_sent_late_is_a_gap_for_the_diagnosis():
 
     controller = Slow()
     app = _app(controller)
+    _fly_real_time(app, 0.3)  # at wall pace: a lockstep simulator's clock would wait for the command
+    # (a loaded machine may make another cycle late too: each is one gap)
+    assert 21 in controller.gaps_marked and app.summary.late_commands == len(controller.gaps_marked)
+    app = _app(Slow())
     t = 0.0
-    for _ in range(40):
+    for _ in range(40):  # the autopilot's clock far ahead of the wall clock: no gap
         t += PERIOD
         _period(app, t)
-    assert controller.gaps_marked == [21] and app.summary.late_commands == 1
+    assert app.summary.late_commands == 0 and app.controller.gaps_marked == []
 
 
 def test_a_lockstep_autopilot_faster_than_real_time_gets_no_predictions():
