@@ -250,8 +250,11 @@ def test_forged_commands_and_telemetry_during_a_signed_flight_are_refused_and_ch
         assert m["rmse_m"] == pytest.approx(quiet["rmse_m"], abs=1e-4), name
     rejected = results["commands"]["sitl"]["autopilot"]["rejected_by_signing"]
     assert rejected["unsigned"] > 100 and rejected["bad_signature"] > 50
-    counts = dict(kv.split("=") for kv in _summary(tmp_path / "telemetry")["rejected_by_kind"].split())
-    assert int(counts["unsigned"]) > 100 and int(counts["bad_signature"]) > 50
+    counts = {k: int(v) for k, v in (kv.split("=") for kv in _summary(tmp_path / "telemetry")["rejected_by_kind"].split())}
+    # unsigned and wrongly signed frames are refused as such until the autopilot is heard and pinned
+    # (how long that takes varies: 74 .. 492 of each measured), from another address afterwards
+    assert counts["unsigned"] > 0 and counts["bad_signature"] > 0, counts
+    assert counts["unsigned"] + counts["bad_signature"] + counts["wrong_source"] > 1000, counts
     # every frame either side sent was signed
     for name in ("companion.tlog", "autopilot.tlog"):
         raw = (tmp_path / "quiet" / name).read_bytes()
