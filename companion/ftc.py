@@ -43,7 +43,7 @@ for :data:`DESCENT_CONFIRM_S` and the vehicle is seen tumbling (roll/pitch rate 
 command and against flying the table's borrowed best effort (docs/fault-envelope.md): the
 vertical speed at touchdown is free fall's whatever is done, the tilt at touchdown depends on the
 height fallen (a rotation that only the dead rotors could stop), and cutting leaves the least
-body rate (3.8-4.2 rad/s from 3, 5 and 8 m against 9.1-11.8 holding and 15.0-20.3 flying on) and
+body rate (3.8-4.2 rad/s from 3, 5 and 8 m against 9.0-11.9 holding and 10.0-13.9 flying on) and
 the least horizontal speed. :attr:`motors_cut_s` says when (None: not cut).
 
 Variants, for the paper's comparison (Sec. IV-B, Table IV): ``proposed`` (DES
