@@ -70,6 +70,7 @@ from .equilibrium import Reference, ReferenceTable, load_table
 from .fallback import EquilibriumLqr
 from .nmpc import NmpcController, NmpcParameters
 from .records import CONTROLLER_RECORDS
+from .rotor_loss import TransitionTracker, load_transitions
 
 __all__ = ["VARIANTS", "CycleRecord", "Descent", "FaultTolerantController", "equilibrium_parameters", "rate_penalty_gain"]
 
@@ -101,6 +102,12 @@ DESCENT_LEAD_MPS = 0.1
 # the degraded mode's LQR of a descent is linearised at gravity g - a (where the descent is an
 # equilibrium); a new one (~2 ms) when the table's a moves this far (m/s^2) from its own
 _DESCENT_LQR_STEP_MPS2 = 0.25
+#: the planned rotor-loss manoeuvre starts when one rotor's m_hat is below LOSS_START and every
+#: other one above LOSS_OTHERS (the paper's partial faults reach 0.1), and ends when that rotor's
+#: m_hat is back above LOSS_END or another's below LOSS_OTHERS
+LOSS_START = 0.05
+LOSS_END = 0.3
+LOSS_OTHERS = 0.6
 
 
 @dataclass
@@ -195,7 +202,13 @@ class FaultTolerantController:
         variant: one of :data:`VARIANTS`.
     """
 
-    def __init__(self, nmpc: NmpcController, table: ReferenceTable | None, variant: str = "proposed"):
+    def __init__(
+        self,
+        nmpc: NmpcController,
+        table: ReferenceTable | None,
+        variant: str = "proposed",
+        trackers: dict[int, TransitionTracker] | None = None,
+    ):
         if variant not in VARIANTS:
             raise ValueError(f"unknown controller variant {variant!r}; expected one of {', '.join(VARIANTS)}")
         if variant == "proposed" and table is None:
@@ -233,6 +246,9 @@ class FaultTolerantController:
         self._command = np.full(4, self.vehicle.hover_thrust_n)
         self._rotor_thrust = self._command.copy()  # the lag model's thrusts, N
         self._t_prev = None
+        self.trackers = trackers or {}  # rotor -> its planned loss manoeuvre
+        self.manoeuvre: TransitionTracker | None = None  # the one being flown
+        self.manoeuvres = 0  # started since engage
         self.last: CycleRecord | None = None
         self.recording = False  # keep every CycleRecord (for save_records)
         self.records: list[CycleRecord] = []
@@ -250,7 +266,8 @@ class FaultTolerantController:
         vehicle = vehicle or load_vehicle()
         nmpc = NmpcController.build(vehicle, controller or load_controller(), solver or load_solver())
         table = load_table(vehicle, progress=progress) if variant == "proposed" else None
-        return cls(nmpc, table, variant)
+        trackers = {r: TransitionTracker(p, vehicle) for r, p in load_transitions(vehicle).items()} if variant == "proposed" else {}
+        return cls(nmpc, table, variant, trackers)
 
     @property
     def cycle_budget_s(self) -> float:
@@ -289,6 +306,8 @@ class FaultTolerantController:
         self._none_since_s = None
         self.motors_cut_s = None
         self._lqr, self._lqr_descent_mps2 = self._hover_lqr, 0.0
+        self.manoeuvre = None
+        self.manoeuvres = 0
 
     def update(self, imu: ImuSample, attitude: AttitudeSample, position: PositionSample) -> np.ndarray:
         """One control cycle; returns the rotor thrusts (4, N, PX4 motor order) to command.
@@ -321,6 +340,13 @@ class FaultTolerantController:
         # once the motors are cut no descent starts: with every rotor at u_min the diagnosis reads noise
         if self._ref is not None and self.motors_cut_s is None and (self.descent is not None or self._descent_confirmed(t, x)):
             params, trajectory = self._descent_reference(t, x, params)
+        if self._manoeuvre_flown(t, x, m_hat):
+            u = self._safe_command(self.manoeuvre.command(t, x[: model.STATE_SIZE]))
+            self._command = u
+            self.last = CycleRecord(t, x[: model.STATE_SIZE], m_hat, u.copy(), params, class_letter, float("nan"), 0.0)
+            if self.recording:
+                self.records.append(self.last)
+            return u.copy()
         self._prepare_fallback(params)
         start = time.perf_counter()
         if self._budget_s > 0.0:
@@ -348,6 +374,31 @@ class FaultTolerantController:
         if self.recording:
             self.records.append(self.last)
         return u.copy()
+
+    # ------------------------------------------------------------------ rotor-loss manoeuvre
+    def _manoeuvre_flown(self, t: float, x, m_hat) -> bool:
+        """Start, continue or end the planned manoeuvre of a lost rotor; True while it is flown."""
+        m = np.asarray(m_hat, dtype=float)
+        if self.manoeuvre is not None:
+            rotor = self.manoeuvre.transition.rotor
+            others = np.delete(m, rotor - 1)
+            if m[rotor - 1] <= LOSS_END and np.all(others >= LOSS_OTHERS):
+                return True
+            log.warning("t=%.3f s: rotor-loss manoeuvre ended: m_hat %s", t, np.round(m, 3).tolist())
+            self.manoeuvre = None
+            self._needs_reset = True
+            return False
+        if not self.trackers or self.descent is not None or self.motors_cut_s is not None:
+            return False
+        low = np.flatnonzero(m < LOSS_START)
+        if low.size != 1 or np.any(np.delete(m, low[0]) < LOSS_OTHERS) or int(low[0]) + 1 not in self.trackers:
+            return False
+        tracker = self.trackers[int(low[0]) + 1]
+        offset = tracker.start(t, x[: model.STATE_SIZE], self._target[0])
+        self.manoeuvre = tracker
+        self.manoeuvres += 1
+        log.warning("t=%.3f s: rotor %d lost: planned manoeuvre into the relaxed hover (plan time %.3f s)", t, low[0] + 1, offset)
+        return True
 
     # ------------------------------------------------------------------ emergency descent
     def _descent_confirmed(self, t: float, x) -> bool:
@@ -528,4 +579,5 @@ class FaultTolerantController:
             "faults": [(e.time_s, e.rotor, round(e.effectiveness, 3)) for e in self.diagnosis.events],
             **({"emergency_descent": self.descent.acceleration_mps2} if self.descent is not None else {}),
             **({"motors_cut": self.motors_cut_s} if self.motors_cut_s is not None else {}),
+            **({"rotor_loss_manoeuvre": self.manoeuvre.transition.rotor} if self.manoeuvre is not None else {}),
         }

@@ -1,0 +1,435 @@
+"""The manoeuvre after the complete loss of one rotor: a planned transition from hover into the
+relaxed hover (a spin about a vertical axis, Mueller and D'Andrea), tracked by a time-varying LQR.
+
+Why a plan: a lost rotor leaves its diagonal partner pressed against u_min, whose torque nothing
+cancels until the spin has built up (the yaw drag time constant J_zz / d_3, 0.69 s on the Clover);
+until then the vehicle must tilt and move in a way that only a long look ahead finds. The NMPC's
+horizon and its continuation solver (C/GMRES follows a solution from cycle to cycle; it cannot find
+one from hover when the optimum is seconds away) do not, and the measured flight drifted 2 m.
+
+:func:`plan_transition` (offline, casadi + IPOPT, RK4 multiple shooting of the shared model
+:func:`companion.model.rk4_step`, thrusts held over each interval) starts in hover at rest with the
+rotor dead, the thrusts held at the hover thrust for the diagnosis delay, then free in
+[u_min, u_max]; it minimises the peak position deviation over the horizon and ends exactly on the
+table's equilibrium for the loss (its body rates and thrusts, spin axis vertical) on a circle centred
+on the hold point. Body rates stay within ``rate_fraction`` of the gyro range and the tilt below
+``tilt_limit_rad`` at every node.
+
+:class:`TransitionTracker` regulates the error to the plan with a discrete time-varying LQR (the
+Riccati recursion along the plan's linearisation, from the infinite-horizon solution of the final
+equilibrium) and then stays on that final LQR: the equilibrium continued in time (the attitude and
+the centre of mass turning about the circle's centre) is tracked for as long as the manoeuvre lasts.
+Errors are taken in the plan's body frame (position, velocity, attitude as 2 vec(q_ref* q), body
+rates), where the final equilibrium is time-invariant.
+
+Frames: the paper's (inertial z up; body x forward, y left, z up); SI units.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+from scipy.linalg import solve_discrete_are
+
+from . import model
+from .cache import cache_dir, content_hash
+from .config import EquilibriumObjective, Vehicle, config_hash
+from .rotations import quaternion_multiply, rotation_matrix
+
+__all__ = ["PLAN_SETTINGS", "Transition", "TransitionTracker", "load_transitions", "lost_rotors_with_hover", "plan_transition"]
+
+log = logging.getLogger(__name__)
+
+ERROR_SIZE = 12  # position, velocity (plan body frame), attitude, body rate
+
+
+@dataclass(frozen=True)
+class Transition:
+    """A planned manoeuvre after the loss of ``rotor`` (1..4) at time 0 from hover at the origin, yaw 0.
+
+    ``states`` (N+1, 13) at ``dt_s`` spacing, ``thrust_n`` (N, 4) held over each interval; the first
+    ``hold_intervals`` hold the hover thrust (the diagnosis delay). The last state with the last
+    thrusts is the equilibrium ``rate_radps`` / ``thrust_n[-1]``, spinning at ``spin_radps`` about the
+    inertial vertical through the origin. ``peak_m``: the largest position deviation at the nodes."""
+
+    rotor: int
+    dt_s: float
+    hold_intervals: int
+    states: np.ndarray
+    thrust_n: np.ndarray
+    rate_radps: np.ndarray
+    spin_radps: float
+    peak_m: float
+    status: str
+
+    @property
+    def duration_s(self) -> float:
+        return self.dt_s * len(self.thrust_n)
+
+    def as_arrays(self) -> dict:
+        """For np.savez (no pickle)."""
+        return {k: np.asarray(getattr(self, k)) for k in self.__dataclass_fields__}
+
+    @classmethod
+    def from_arrays(cls, arrays) -> Transition:
+        return cls(
+            rotor=int(arrays["rotor"]), dt_s=float(arrays["dt_s"]), hold_intervals=int(arrays["hold_intervals"]),
+            states=np.asarray(arrays["states"]), thrust_n=np.asarray(arrays["thrust_n"]),
+            rate_radps=np.asarray(arrays["rate_radps"]), spin_radps=float(arrays["spin_radps"]),
+            peak_m=float(arrays["peak_m"]), status=str(arrays["status"]),
+        )
+
+
+def _rotate(q, v):
+    """Q(q) v for casadi or numpy q (scalar first)."""
+    q0, q1, q2, q3 = q[0], q[1], q[2], q[3]
+    return [
+        (1 - 2 * (q2 * q2 + q3 * q3)) * v[0] + 2 * (q1 * q2 - q0 * q3) * v[1] + 2 * (q1 * q3 + q0 * q2) * v[2],
+        2 * (q1 * q2 + q0 * q3) * v[0] + (1 - 2 * (q1 * q1 + q3 * q3)) * v[1] + 2 * (q2 * q3 - q0 * q1) * v[2],
+        2 * (q1 * q3 - q0 * q2) * v[0] + 2 * (q2 * q3 + q0 * q1) * v[1] + (1 - 2 * (q1 * q1 + q2 * q2)) * v[2],
+    ]
+
+
+def plan_transition(
+    vehicle: Vehicle,
+    rotor: int,
+    *,
+    delay_s: float = 0.025,
+    tilt_limit_rad: float = 1.0,
+    rate_fraction: float = 0.9,
+    horizon_s: float = 2.5,
+    intervals: int = 200,
+    max_iter: int = 3000,
+) -> Transition:
+    """The least-peak-deviation manoeuvre from hover into a relaxed hover of ``rotor`` lost; see the
+    module docstring. ``delay_s`` must be a whole number of intervals. Raises RuntimeError when
+    IPOPT finds no plan."""
+    if vehicle.motor_time_constant_s > 0.0:
+        raise NotImplementedError("the planned transition is written for motor_time_constant_s = 0")
+    n = intervals
+    dt = horizon_s / n
+    hold = int(round(delay_s / dt))
+    if abs(hold * dt - delay_s) > 1e-9:
+        raise ValueError(f"delay {delay_s} s is not a whole number of intervals of {dt} s")
+    m = np.ones(4)
+    m[rotor - 1] = 0.0
+    wmax = rate_fraction * vehicle.gyro_limit_radps
+    opti = ca.Opti()
+    xs, us, s2 = opti.variable(model.STATE_SIZE, n + 1), opti.variable(4, n), opti.variable()
+    opti.subject_to(xs[:, 0] == model.hover_state())
+    for k in range(n):
+        opti.subject_to(xs[:, k + 1] == model.rk4_step(xs[:, k], us[:, k], m, dt, vehicle))
+        opti.subject_to(ca.sumsqr(xs[model.POSITION, k + 1]) <= s2)
+        if k < hold:
+            opti.subject_to(us[:, k] == vehicle.hover_thrust_n)
+        else:
+            opti.subject_to(opti.bounded(vehicle.thrust_min_n, us[:, k], vehicle.thrust_max_n))
+            opti.subject_to(us[rotor - 1, k] == vehicle.thrust_min_n)  # a dead rotor's command does nothing
+    opti.subject_to(opti.bounded(-wmax, ca.vec(xs[model.RATE, :]), wmax))
+    opti.subject_to(ca.vec(xs[10, :] ** 2 + xs[11, :] ** 2) <= (1.0 - math.cos(tilt_limit_rad)) / 2.0)
+    # the end, with the last thrusts held: an equilibrium spinning about the vertical, on a circle
+    # about the origin (p = -a / psi^2, v = -(e_z x a) / psi, a the horizontal acceleration)
+    x_end, u_end = xs[:, n], us[:, n - 1]
+    xdot = model.state_derivative(x_end, u_end, m, vehicle)
+    spin = _rotate(x_end[model.QUATERNION], x_end[model.RATE])
+    acc, psi = xdot[model.VELOCITY], spin[2]
+    opti.subject_to(xdot[model.RATE] == 0)
+    opti.subject_to(ca.vertcat(spin[0], spin[1], x_end[2], xs[5, n], acc[2]) == 0)
+    opti.subject_to(psi * psi >= 1.0)
+    opti.subject_to(x_end[0] * psi * psi == -acc[0])
+    opti.subject_to(x_end[1] * psi * psi == -acc[1])
+    opti.subject_to(xs[3, n] * psi == acc[1])
+    opti.subject_to(xs[4, n] * psi == -acc[0])
+    radius2 = ca.sumsqr(x_end[0:2])
+    du = us[:, hold + 1:] - us[:, hold:-1]
+    opti.minimize(s2 + radius2 + 1e-6 * ca.sumsqr(du))
+    xg, ug = _initial_guess(vehicle, m, rotor, hold, n, dt)
+    opti.set_initial(xs, xg)
+    opti.set_initial(us, ug)
+    opti.set_initial(s2, 0.1)
+    opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "max_iter": max_iter, "tol": 1e-8, "acceptable_tol": 1e-6, "sb": "yes"})
+    try:
+        sol = opti.solve()
+    except RuntimeError as exc:
+        raise RuntimeError(f"no feasible transition for rotor {rotor} lost: {exc}") from exc
+    states = np.asarray(sol.value(xs), dtype=float).T
+    thrust = np.asarray(sol.value(us), dtype=float).T
+    peak = float(np.sqrt(np.max(np.sum(states[:, model.POSITION] ** 2, axis=1))))
+    spin_end = float(np.asarray(rotation_matrix(states[-1, model.QUATERNION]) @ states[-1, model.RATE])[2])
+    return Transition(rotor, dt, hold, states, thrust, states[-1, model.RATE].copy(), spin_end, peak, "ok")
+
+
+def _initial_guess(vehicle: Vehicle, m, rotor: int, hold: int, n: int, dt: float):
+    """Hover nodes with the yaw spin growing at the yaw drag time constant, the diagonal partner at
+    u_min and the other two sharing the weight."""
+    ug = np.full((4, n), vehicle.hover_thrust_n)
+    partner = {1: 2, 2: 1, 3: 4, 4: 3}[rotor]
+    ug[[rotor - 1, partner - 1], hold:] = vehicle.thrust_min_n
+    others = [i for i in range(4) if i not in (rotor - 1, partner - 1)]
+    ug[others, hold:] = (vehicle.mass_kg * vehicle.gravity_mps2 - vehicle.thrust_min_n) / 2
+    yaw_torque = float(np.dot(np.asarray(vehicle.torque_map())[2] * m, ug[:, -1]))
+    w3_end = yaw_torque / vehicle.drag_diag[2]
+    tc = vehicle.inertia_diag[2] / vehicle.drag_diag[2]
+    tf = np.maximum(np.arange(n + 1) * dt - hold * dt, 0.0)
+    xg = np.repeat(model.hover_state()[:, None], n + 1, axis=1)
+    xg[8] = w3_end * (1 - np.exp(-tf / tc))
+    yaw = w3_end * (tf - tc * (1 - np.exp(-tf / tc)))
+    xg[9], xg[12] = np.cos(yaw / 2), np.sin(yaw / 2)
+    return xg, ug
+
+
+# ---------------------------------------------------------------------------------------------- tracking
+def _quaternion_about_z(angle_rad: float) -> np.ndarray:
+    return np.array([math.cos(angle_rad / 2), 0.0, 0.0, math.sin(angle_rad / 2)])
+
+
+def _error_functions(vehicle: Vehicle, m):
+    """casadi: (x, x_ref) -> error (12), and (x_ref, u_ref, x_ref_next, dt) -> (A, B) of the error's
+    one-step dynamics about the reference."""
+    x, xr, xn = ca.SX.sym("x", 13), ca.SX.sym("xr", 13), ca.SX.sym("xn", 13)
+    d, du, ur, dt = ca.SX.sym("d", ERROR_SIZE), ca.SX.sym("du", 4), ca.SX.sym("ur", 4), ca.SX.sym("dt")
+
+    def conj(q):
+        return ca.vertcat(q[0], -q[1], -q[2], -q[3])
+
+    def mul(a, b):
+        return ca.vertcat(
+            a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
+            a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
+            a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
+            a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0],
+        )
+
+    def body(q, v):  # Q(q)^T v
+        return ca.vertcat(*_rotate(conj(q), v))
+
+    def error(x, xr):
+        qr = xr[model.QUATERNION]
+        qe = mul(conj(qr), x[model.QUATERNION])
+        return ca.vertcat(
+            body(qr, x[model.POSITION] - xr[model.POSITION]),
+            body(qr, x[model.VELOCITY] - xr[model.VELOCITY]),
+            2 * ca.sign(qe[0] + 1e-12) * qe[1:4],
+            x[model.RATE] - xr[model.RATE],
+        )
+
+    def compose(xr, d):
+        qr = xr[model.QUATERNION]
+        q = mul(qr, ca.vertcat(1, d[6:9] / 2))
+        q = q / ca.norm_2(q)
+        return ca.vertcat(
+            xr[model.POSITION] + ca.vertcat(*_rotate(qr, d[0:3])),
+            xr[model.VELOCITY] + ca.vertcat(*_rotate(qr, d[3:6])),
+            xr[model.RATE] + d[9:12],
+            q,
+        )
+
+    nxt = error(model.rk4_step(compose(xr, d), ur + du, m, dt, vehicle), xn)
+    jac = ca.Function("transition_jacobians", [xr, ur, xn, dt, d, du], [ca.jacobian(nxt, d), ca.jacobian(nxt, du)])
+    zero_d, zero_u = np.zeros(ERROR_SIZE), np.zeros(4)
+    err = ca.Function("transition_error", [x, xr], [error(x, xr)])
+    return err, lambda *a: tuple(np.asarray(v) for v in jac(*a, zero_d, zero_u))
+
+
+class TransitionTracker:
+    """The time-varying LQR along a :class:`Transition`, then the LQR of its final equilibrium.
+
+    Args:
+        transition: the plan.
+        vehicle: the model.
+        position_m, velocity_mps, attitude_rad, attitude_yaw_rad, rate_radps, thrust_n: Bryson
+            scales of the weights (the error of each that costs as much as the others); the
+            attitude's yaw component weighs little (yaw is free once the rotor is lost).
+    """
+
+    def __init__(
+        self,
+        transition: Transition,
+        vehicle: Vehicle,
+        position_m: float = 0.05,
+        velocity_mps: float = 0.3,
+        attitude_rad: float = 0.2,
+        attitude_yaw_rad: float = 3.0,
+        rate_radps: float = 2.0,
+        thrust_n: float = 1.0,
+    ):
+        self.transition, self.vehicle = transition, vehicle
+        m = np.ones(4)
+        m[transition.rotor - 1] = 0.0
+        self._error, jacobians = _error_functions(vehicle, m)
+        q = np.diag(np.array([position_m] * 3 + [velocity_mps] * 3 + [attitude_rad] * 2 + [attitude_yaw_rad] + [rate_radps] * 3) ** -2.0)
+        r = np.eye(4) * thrust_n ** -2.0
+        tr, dt = transition, transition.dt_s
+        # the final equilibrium: time-invariant in the plan's body frame
+        a_f, b_f = jacobians(tr.states[-1], tr.thrust_n[-1], self._continued(tr.duration_s + dt), dt)
+        p = solve_discrete_are(a_f, b_f, q, r)
+        self.final_gain = np.linalg.solve(r + b_f.T @ p @ b_f, b_f.T @ p @ a_f)
+        gains = np.zeros((len(tr.thrust_n), 4, ERROR_SIZE))
+        for k in range(len(tr.thrust_n) - 1, -1, -1):
+            a, b = jacobians(tr.states[k], tr.thrust_n[k], tr.states[k + 1], dt)
+            gains[k] = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
+            p = q + a.T @ p @ (a - b @ gains[k])
+            p = 0.5 * (p + p.T)
+        self.gains = gains
+        self._start = None  # (t0_s, node time offset s, yaw offset rad, hold point m)
+
+    def _continued(self, tau_s: float) -> np.ndarray:
+        """The plan's reference state at ``tau_s`` (plan time; beyond the end, the final equilibrium
+        continued: turned about the vertical through the origin at the spin rate)."""
+        tr = self.transition
+        if tau_s <= tr.duration_s:
+            s = min(max(tau_s / tr.dt_s, 0.0), len(tr.thrust_n) - 1e-9)
+            k = int(s)
+            f = s - k
+            x = (1 - f) * tr.states[k] + f * tr.states[k + 1]
+            x[model.QUATERNION] /= np.linalg.norm(x[model.QUATERNION])
+            return x
+        turn = _quaternion_about_z(tr.spin_radps * (tau_s - tr.duration_s))
+        rz = rotation_matrix(turn)
+        x = tr.states[-1].copy()
+        x[model.POSITION] = rz @ x[model.POSITION]
+        x[model.VELOCITY] = rz @ x[model.VELOCITY]
+        x[model.QUATERNION] = quaternion_multiply(turn, x[model.QUATERNION])
+        return x
+
+    def start(self, t_s: float, x, hold_position_m) -> float:
+        """Align the plan with the vehicle at ``t_s``: the plan time whose body rates (the fault's
+        signature) best match the measured ones (at most twice the planned delay in), the plan
+        turned to the measured yaw and centred on ``hold_position_m``. Returns that plan time (s)."""
+        x = np.asarray(x, dtype=float)
+        tr = self.transition
+        last = min(2 * tr.hold_intervals + 2, len(tr.states) - 1)
+        k = int(np.argmin(np.linalg.norm(tr.states[: last + 1, model.RATE] - x[model.RATE], axis=1)))
+        qm = x[model.QUATERNION]
+        yaw = math.atan2(2 * (qm[0] * qm[3] + qm[1] * qm[2]), 1 - 2 * (qm[2] ** 2 + qm[3] ** 2))
+        qr = tr.states[k, model.QUATERNION]
+        yaw_ref = math.atan2(2 * (qr[0] * qr[3] + qr[1] * qr[2]), 1 - 2 * (qr[2] ** 2 + qr[3] ** 2))
+        self._start = (float(t_s), k * tr.dt_s, yaw - yaw_ref, np.asarray(hold_position_m, dtype=float))
+        return k * tr.dt_s
+
+    @property
+    def started(self) -> bool:
+        return self._start is not None
+
+    def plan_time_s(self, t_s: float) -> float:
+        t0, offset, _, _ = self._start
+        return t_s - t0 + offset
+
+    def reference(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """The reference state (13, inertial, hold point and yaw applied) and thrusts (4, N) at ``t_s``."""
+        _, _, yaw, hold = self._start
+        tau = self.plan_time_s(t_s)
+        x = self._continued(tau)
+        turn = _quaternion_about_z(yaw)
+        rz = rotation_matrix(turn)
+        x[model.POSITION] = hold + rz @ x[model.POSITION]
+        x[model.VELOCITY] = rz @ x[model.VELOCITY]
+        x[model.QUATERNION] = quaternion_multiply(turn, x[model.QUATERNION])
+        tr = self.transition
+        k = int(tau / tr.dt_s)
+        u = tr.thrust_n[min(max(k, 0), len(tr.thrust_n) - 1)]
+        return x, u
+
+    def command(self, t_s: float, x) -> np.ndarray:
+        """Rotor thrusts (4, N, within the bounds) for the measured state ``x`` (13) at ``t_s``."""
+        if self._start is None:
+            raise RuntimeError("TransitionTracker.command before start()")
+        x_ref, u_ref = self.reference(t_s)
+        tau = self.plan_time_s(t_s)
+        k = int(tau / self.transition.dt_s)
+        gain = self.gains[k] if 0 <= k < len(self.gains) else self.final_gain
+        e = np.asarray(self._error(np.asarray(x, dtype=float), x_ref)).ravel()
+        u = u_ref - gain @ e
+        return np.clip(u, self.vehicle.thrust_min_n, self.vehicle.thrust_max_n)
+
+
+# ---------------------------------------------------------------------------------------------- cache
+#: what the plans are solved with (changing any of it plans afresh)
+PLAN_SETTINGS = {"delay_s": 0.02, "tilt_limit_rad": 1.0, "rate_fraction": 0.9, "horizon_s": 2.5, "intervals": 125}
+
+
+def _plan_key(vehicle: Vehicle, rotor: int) -> str:
+    # the plan depends on the physics alone, not on the name or the table's equilibrium objective
+    physics = dataclasses.replace(vehicle, name="", source="", equilibrium=EquilibriumObjective())
+    return content_hash("rotor-loss-plan", config_hash(physics), rotor, PLAN_SETTINGS,
+                        Path(__file__).read_bytes(), Path(model.__file__).read_bytes())
+
+
+def _plan_rotor(args) -> Transition:
+    vehicle, rotor = args
+    return plan_transition(vehicle, rotor, **PLAN_SETTINGS)
+
+
+def lost_rotors_with_hover(vehicle: Vehicle) -> list[int]:
+    """The rotors (1..4) whose complete loss leaves a hover equilibrium within the gyro range."""
+    from .equilibrium.solver import solve_equilibrium
+
+    out = []
+    for rotor in range(1, 5):
+        m = [1.0] * 4
+        m[rotor - 1] = 0.0
+        if solve_equilibrium(m, vehicle).class_letter in ("a", "b"):
+            out.append(rotor)
+    return out
+
+
+def _half_turn_partners(vehicle: Vehicle) -> dict[int, int] | None:
+    """Rotor i -> the rotor at -position_i spinning the same way, for every rotor; None if the
+    vehicle is not symmetric under a half turn about body z (then each loss is planned)."""
+    out = {}
+    for i, a in enumerate(vehicle.rotors):
+        for j, b in enumerate(vehicle.rotors):
+            if a.spin == b.spin and np.allclose(np.asarray(b.position_m), -np.asarray(a.position_m), atol=1e-9):
+                out[i + 1] = j + 1
+    return out if len(out) == len(vehicle.rotors) else None
+
+
+def half_turned(plan: Transition, partners: dict[int, int]) -> Transition:
+    """The plan of the partner rotor's loss: everything turned by pi about the vertical (world
+    and body alike: positions, velocities and body rates (-x, -y, z), q -> (q0, -q1, -q2, q3)),
+    each rotor's thrust given to its partner. Exact for a vehicle that is symmetric under that
+    turn (diagonal inertia and drag, :func:`_half_turn_partners`)."""
+    flip = np.array([-1.0, -1.0, 1.0])
+    x = plan.states.copy()
+    for part in (model.POSITION, model.VELOCITY, model.RATE):
+        x[:, part] *= flip
+    x[:, 10:12] *= -1.0
+    order = [partners[k + 1] - 1 for k in range(4)]  # the new rotor k sits where old partner(k) sat
+    return Transition(partners[plan.rotor], plan.dt_s, plan.hold_intervals, x, plan.thrust_n[:, order].copy(),
+                      plan.rate_radps * flip, plan.spin_radps, plan.peak_m, plan.status)
+
+
+def load_transitions(vehicle: Vehicle, *, workers: int = 2) -> dict[int, Transition]:
+    """The planned manoeuvre of each rotor whose loss the vehicle can hover through (none with a
+    motor lag, which the plan does not model), from the cache, planned first (IPOPT, ~20 s each;
+    one of each half-turn-symmetric pair) if missing or stale."""
+    if vehicle.motor_time_constant_s > 0.0:
+        return {}
+    rotors = lost_rotors_with_hover(vehicle)
+    partners = _half_turn_partners(vehicle) or {}
+    solve = [r for r in rotors if not (partners.get(r, r) < r and partners[r] in rotors)]
+    folder = cache_dir("rotor_loss")
+    paths = {r: folder / f"plan-{_plan_key(vehicle, r)[:20]}.npz" for r in solve}
+    missing = [r for r in solve if not paths[r].exists()]
+    if missing:
+        log.info("planning the rotor-loss manoeuvres of rotors %s (IPOPT, ~20 s each)", missing)
+        with ProcessPoolExecutor(max_workers=max(1, min(workers, len(missing)))) as pool:
+            for rotor, plan in zip(missing, pool.map(_plan_rotor, [(vehicle, r) for r in missing])):
+                tmp = paths[rotor].with_name(paths[rotor].name + f".{os.getpid()}.tmp.npz")
+                np.savez(tmp, **plan.as_arrays())
+                os.replace(tmp, paths[rotor])
+    out = {}
+    for rotor in solve:
+        with np.load(paths[rotor], allow_pickle=False) as data:
+            out[rotor] = Transition.from_arrays(data)
+        if partners.get(rotor, rotor) != rotor and partners[rotor] in rotors:
+            out[partners[rotor]] = half_turned(out[rotor], partners)
+    return dict(sorted(out.items()))

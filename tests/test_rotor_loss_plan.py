@@ -1,0 +1,102 @@
+"""The planned manoeuvre after a complete rotor loss (companion/rotor_loss.py): the plans obey the
+shared model and their limits, end on the least-circle relaxed hover, and the tracker flies them."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from companion import model
+from companion.equilibrium.solver import circle_radius, solve_equilibrium
+from companion.rotations import rotation_matrix
+from companion.rotor_loss import PLAN_SETTINGS, TransitionTracker, load_transitions, lost_rotors_with_hover
+from sim.plant import Fault, Plant
+from sim.scenario import load_scenario
+
+
+@pytest.fixture(scope="module")
+def wide():
+    return load_scenario("rotor_loss_1").vehicle  # the 2000 deg/s Clover
+
+
+@pytest.fixture(scope="module")
+def plans(wide):
+    return load_transitions(wide)
+
+
+def dead(rotor):
+    m = np.ones(4)
+    m[rotor - 1] = 0.0
+    return m
+
+
+def test_every_single_loss_of_the_2000dps_clover_has_a_plan_and_the_paper_s_vehicle_none(plans, wide, vehicle):
+    assert sorted(plans) == [1, 2, 3, 4] and all(plans[r].rotor == r for r in plans)
+    assert lost_rotors_with_hover(vehicle) == []  # 250 deg/s: the spin is beyond its gyro (a descent)
+    assert load_transitions(dataclasses.replace(wide, motor_time_constant_s=0.03))  # the plan has no lag model == {}
+
+
+@pytest.mark.parametrize("rotor", [1, 2, 3, 4])
+def test_a_plan_obeys_the_model_and_its_limits(plans, wide, rotor):
+    p = plans[rotor]  # rotors 2 and 4 are half-turned copies of 1 and 3: they must obey the model too
+    steps = [np.asarray(model.rk4_step(p.states[k], p.thrust_n[k], dead(rotor), p.dt_s, wide)).ravel() - p.states[k + 1]
+             for k in range(len(p.thrust_n))]
+    assert np.max(np.abs(steps)) < 1e-6
+    assert np.all(p.thrust_n >= wide.thrust_min_n - 1e-6) and np.all(p.thrust_n <= wide.thrust_max_n + 1e-6)
+    hold = p.hold_intervals
+    assert hold * p.dt_s == pytest.approx(PLAN_SETTINGS["delay_s"])
+    assert np.allclose(p.thrust_n[:hold], wide.hover_thrust_n)
+    assert np.max(np.abs(p.states[:, model.RATE])) <= PLAN_SETTINGS["rate_fraction"] * wide.gyro_limit_radps + 1e-6
+    tilt = np.arccos(np.clip(1 - 2 * (p.states[:, 10] ** 2 + p.states[:, 11] ** 2), -1, 1))
+    assert np.max(tilt) <= PLAN_SETTINGS["tilt_limit_rad"] + 1e-6
+    assert p.peak_m == pytest.approx(np.max(np.linalg.norm(p.states[:, model.POSITION], axis=1)))
+    assert p.peak_m < 0.2  # measured 0.153 m
+
+
+@pytest.mark.parametrize("rotor", [1, 3])
+def test_a_plan_ends_on_the_least_circle_relaxed_hover_about_the_hold_point(plans, wide, rotor):
+    p = plans[rotor]
+    x, u = p.states[-1], p.thrust_n[-1]
+    xdot = np.asarray(model.state_derivative(x, u, dead(rotor), wide)).ravel()
+    assert np.max(np.abs(xdot[model.RATE])) < 1e-6 and abs(xdot[5]) < 1e-6  # rates and height held
+    spin = rotation_matrix(x[model.QUATERNION]) @ x[model.RATE]
+    assert np.hypot(spin[0], spin[1]) < 1e-6 and spin[2] == pytest.approx(p.spin_radps)
+    a = xdot[model.VELOCITY][:2]
+    centre = x[:2] + a / p.spin_radps**2
+    assert np.hypot(*centre) < 1e-6
+    least = solve_equilibrium(dead(rotor), wide, circle_radius_weight=1e7)
+    r = circle_radius(least.roll_rad, least.pitch_rad, least.yaw_rate_radps, wide.gravity_mps2)
+    assert r == pytest.approx(0.0276, abs=2e-4)  # g tan(0.135 rad) / 6.94^2: u_min on the diagonal partner
+    assert np.hypot(*x[:2]) == pytest.approx(r, rel=0.01)
+    assert abs(p.spin_radps) == pytest.approx(abs(least.yaw_rate_radps), rel=0.01)
+
+
+@pytest.mark.parametrize("start_s", [0.02, 0.03])
+def test_the_tracker_flies_the_plan_from_its_start_and_holds_the_circle(plans, wide, start_s):
+    p = plans[1]
+    tracker = TransitionTracker(p, wide)
+    plant = Plant(wide, rate_hz=1000.0, faults=(Fault(0.0, 1, 0.0),))
+    hold = np.array([0.0, 0.0, 1.0])
+    plant.reset(0.0, model.hover_state(hold))
+    u, t, errors = np.full(4, wide.hover_thrust_n), 0.0, []
+    while t < 6.0 - 1e-9:
+        x = plant.state
+        if t >= start_s - 1e-9:
+            if not tracker.started:
+                tracker.start(t, x, hold)
+            u = tracker.command(t, x)
+            assert np.all(np.isfinite(u)) and np.all(u >= wide.thrust_min_n) and np.all(u <= wide.thrust_max_n)
+        for _ in range(5):
+            plant.step(u, 0.001)
+        t += 0.005
+        errors.append((t, float(np.linalg.norm(plant.state[model.POSITION] - hold))))
+    e = np.array(errors)
+    peak = e[:, 1].max()
+    # measured 0.154 m on time against the plan's 0.153; 0.263 m when the hover thrust was held open loop
+    # 10 ms longer than planned (the tilt it leaves is what the plan must then undo)
+    assert peak <= (p.peak_m + 0.005 if start_s == 0.02 else 0.3)
+    last = e[e[:, 0] > 4.0, 1]
+    assert math.sqrt(np.mean(last**2)) == pytest.approx(np.hypot(*p.states[-1, :2]), abs=0.002)
