@@ -63,7 +63,9 @@ its acceleration, m/s^2; the status line says EMERGENCY DESCENT); any other keys
 Emergency descent: a controller with a ``descent`` attribute (:class:`companion.ftc.FaultTolerantController`)
 is watched after every cycle; when a descent starts, a STATUSTEXT of severity EMERGENCY says so,
 once per descent, and ``AppSummary.emergency_descents`` counts it. Likewise a controller's
-``motors_cut_s`` (no equilibrium at all: motors cut), once, ``AppSummary.motors_cut_time_s``.
+``motors_cut_s`` (no equilibrium at all: motors cut), once, ``AppSummary.motors_cut_time_s``,
+and its ``manoeuvre`` (a rotor lost completely: the planned manoeuvre into the relaxed hover), a
+STATUSTEXT of severity CRITICAL when it starts, counted in ``AppSummary.rotor_loss_manoeuvres``.
 """
 
 from __future__ import annotations
@@ -218,6 +220,7 @@ class AppSummary:
     emergency_descents: int = 0  # emergency descents started (no hover for the diagnosed faults)
     emergency_descent_time_s: float | None = None  # autopilot time (s) the first one started
     motors_cut_time_s: float | None = None  # autopilot time (s) the controller cut the motors (no equilibrium at all)
+    rotor_loss_manoeuvres: int = 0  # planned manoeuvres started (a rotor lost completely)
     autopilot_params: dict[str, float] = field(default_factory=dict)  # COM_OF_LOSS_T, COM_OBL_RC_ACT as read
     failsafe_warnings: int = 0  # unsafe or unreadable offboard-loss failsafe parameters
     wall_time_s: float = 0.0
@@ -338,6 +341,7 @@ class CompanionApp:
         self._fallback_run = 0
         self._budget_seen = 0
         self._descent_seen = None  # the controller's descent last announced
+        self._manoeuvre_seen = None  # the controller's rotor-loss manoeuvre last announced
         self._params_asked: dict[str, tuple[int, float]] = {}  # name -> (attempts, monotonic time of the last)
         self._params_checked = not settings.read_failsafe_params
 
@@ -588,10 +592,11 @@ class CompanionApp:
 
     # ------------------------------------------------------------------ solver health
     def _check_solver_health(self, time_s: float) -> None:
-        """Count NMPC fallback episodes and budget-cut updates of a controller that has an ``nmpc``."""
+        """Count NMPC fallback episodes and budget-cut updates of a controller that has an ``nmpc``
+        (not while it flies a rotor-loss manoeuvre: the NMPC is then idle)."""
         nmpc = getattr(self.controller, "nmpc", None)
         info = getattr(nmpc, "last", None)
-        if info is None:
+        if info is None or getattr(self.controller, "manoeuvre", None) is not None:
             return
         budget = int(getattr(nmpc, "budget_count", 0))
         if budget > self._budget_seen:
@@ -617,6 +622,14 @@ class CompanionApp:
             self.summary.motors_cut_time_s = float(cut)
             log.warning("no equilibrium at all at t=%.3f s: the controller cut the motors", cut)
             self._status_text(mavlink.MAV_SEVERITY_EMERGENCY, f"FTC NO EQUILIBRIUM: MOTORS CUT t={float(cut):.1f}s")
+        manoeuvre = getattr(self.controller, "manoeuvre", None)
+        if manoeuvre is not self._manoeuvre_seen:
+            self._manoeuvre_seen = manoeuvre
+            if manoeuvre is not None:
+                self.summary.rotor_loss_manoeuvres += 1
+                rotor = manoeuvre.transition.rotor
+                log.warning("rotor %d lost: the controller flies its planned manoeuvre into the relaxed hover", rotor)
+                self._status_text(mavlink.MAV_SEVERITY_CRITICAL, f"FTC ROTOR {rotor} LOST: SPIN-UP MANOEUVRE")
         descent = getattr(self.controller, "descent", None)
         if descent is self._descent_seen:
             return
@@ -906,6 +919,7 @@ def format_status(status: Mapping) -> list[str]:
         "equilibrium": lambda v: f"eq {v}",
         "emergency_descent": lambda v: f"EMERGENCY DESCENT a={float(v):.2f} m/s^2",
         "motors_cut": lambda v: f"NO EQUILIBRIUM: MOTORS CUT at t={float(v):.2f} s",
+        "rotor_loss_manoeuvre": lambda v: f"ROTOR {int(v)} LOST: planned manoeuvre",
     }
     for key, fmt in known.items():
         if key in status:

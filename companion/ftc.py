@@ -397,6 +397,7 @@ class FaultTolerantController:
         offset = tracker.start(t, x[: model.STATE_SIZE], self._target[0])
         self.manoeuvre = tracker
         self.manoeuvres += 1
+        self.degraded = False  # the NMPC is idle while the manoeuvre is flown
         log.warning("t=%.3f s: rotor %d lost: planned manoeuvre into the relaxed hover (plan time %.3f s)", t, low[0] + 1, offset)
         return True
 

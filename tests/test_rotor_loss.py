@@ -70,3 +70,18 @@ def test_a_weak_rotor_that_is_not_lost_is_flown_by_the_nmpc():
     f = hold_figures(run)
     assert controller.manoeuvres == 0
     assert f["flown"] and f["max_error_m"] < 0.1
+
+
+def test_a_lost_rotor_is_flown_over_mavlink_and_announced(tmp_path):
+    from pymavlink import mavutil
+
+    from sim.sitl import fly_sitl
+
+    m = fly_sitl("rotor_loss_1", tmp_path, echo=lambda *_: None, timeout_s=120.0)
+    assert not m["diverged"] and m["sitl"]["autopilot"]["lockstep_timeouts"] == 0
+    assert m["faults"][0]["max_position_error_m"] <= 0.3  # measured 0.206 m
+    log = mavutil.mavlink_connection(str(tmp_path / "companion.tlog"))
+    texts = []
+    while (msg := log.recv_match(type="STATUSTEXT")) is not None:
+        texts.append((msg.severity, msg.text))
+    assert (mavutil.mavlink.MAV_SEVERITY_CRITICAL, "FTC ROTOR 1 LOST: SPIN-UP MANOEUVRE") in texts
