@@ -7,7 +7,9 @@ Flies, in one process (``sim.runner``), the scenarios where the solver has the h
 * ``fig4_lag30``: noise and a 30 ms motor lag known to the controller;
 * ``fig4_lag30`` with the lag unknown to the controller (its model: instant thrust), the
   failure a user meets who has not set ``motor_time_constant_s``;
-* ``fig4_lag50``: a 50 ms lag, known.
+* ``fig4_lag50``: a 50 ms lag, known;
+* ``rotor_loss_1``: rotor 1 lost on the 2000 deg/s Clover, most of the flight on the planned
+  rotor-loss manoeuvre (its time-varying LQR instead of the NMPC).
 
 Each is flown with the cycle budget (``cycle_budget_fraction`` of the 5 ms period) and, as the
 baseline measured in the same run, unbounded (fraction 0). The cycle time is the whole
@@ -37,7 +39,7 @@ def _cases():
         lag30, name="fig4_lag30 (lag unknown to the controller)",
         vehicle=override_vehicle(lag30.vehicle, {"motor_time_constant_s": 0.0}, "benchmark"),
     )
-    return [lag30, unmodelled, load_scenario("fig4_lag50")]
+    return [lag30, unmodelled, load_scenario("fig4_lag50"), load_scenario("rotor_loss_1")]
 
 
 def fly(scenario, fraction: float) -> dict:

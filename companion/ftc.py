@@ -341,7 +341,7 @@ class FaultTolerantController:
         if self._ref is not None and self.motors_cut_s is None and (self.descent is not None or self._descent_confirmed(t, x)):
             params, trajectory = self._descent_reference(t, x, params)
         if self._manoeuvre_flown(t, x, m_hat):
-            u = self._safe_command(self.manoeuvre.command(t, x[: model.STATE_SIZE]))
+            u = self._safe_command(self.manoeuvre.command(t, x))
             self._command = u
             self.last = CycleRecord(t, x[: model.STATE_SIZE], m_hat, u.copy(), params, class_letter, float("nan"), 0.0)
             if self.recording:

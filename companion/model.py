@@ -46,6 +46,7 @@ __all__ = [
     "body_torque",
     "tilt_measure",
     "rk4_step",
+    "actuated_rk4_step",
     "actuated_state_derivative",
     "lagged_thrust",
     "mean_lagged_thrust",
@@ -151,6 +152,15 @@ def rk4_step(x, thrust_n, effectiveness, dt_s: float, vehicle: Vehicle):
     k2 = state_derivative(x + 0.5 * dt_s * k1, thrust_n, effectiveness, vehicle)
     k3 = state_derivative(x + 0.5 * dt_s * k2, thrust_n, effectiveness, vehicle)
     k4 = state_derivative(x + dt_s * k3, thrust_n, effectiveness, vehicle)
+    return x + (dt_s / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def actuated_rk4_step(x, command_n, effectiveness, dt_s: float, vehicle: Vehicle):
+    """:func:`rk4_step` of the actuated state (17, the motor lag's thrusts last), the commands held."""
+    k1 = actuated_state_derivative(x, command_n, effectiveness, vehicle)
+    k2 = actuated_state_derivative(x + 0.5 * dt_s * k1, command_n, effectiveness, vehicle)
+    k3 = actuated_state_derivative(x + 0.5 * dt_s * k2, command_n, effectiveness, vehicle)
+    k4 = actuated_state_derivative(x + dt_s * k3, command_n, effectiveness, vehicle)
     return x + (dt_s / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 

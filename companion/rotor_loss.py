@@ -8,19 +8,25 @@ horizon and its continuation solver (C/GMRES follows a solution from cycle to cy
 one from hover when the optimum is seconds away) do not, and the measured flight drifted 2 m.
 
 :func:`plan_transition` (offline, casadi + IPOPT, RK4 multiple shooting of the shared model
-:func:`companion.model.rk4_step`, thrusts held over each interval) starts in hover at rest with the
-rotor dead, the thrusts held at the hover thrust for the diagnosis delay, then free in
-[u_min, u_max]; it minimises the peak position deviation over the horizon and ends exactly on the
-table's equilibrium for the loss (its body rates and thrusts, spin axis vertical) on a circle centred
-on the hold point. Body rates stay within ``rate_fraction`` of the gyro range and the tilt below
-``tilt_limit_rad`` at every node.
+:func:`companion.model.rk4_step`, or :func:`~companion.model.actuated_rk4_step` with the motor lag,
+commands held over each interval) starts in hover at rest with the rotor dead, the commands held
+at the hover thrust for the diagnosis delay, then free in [u_min, u_max]. It minimises the peak
+position deviation over the horizon and ends, with the last commands held, exactly on a relaxed
+hover: body rates constant, spin axis vertical, height held, the centre of mass on a circle
+about the hold point (of least radius: :data:`CIRCLE_WEIGHT`). Body rates stay within
+``rate_fraction`` of the gyro range and the tilt below ``tilt_limit_rad`` at every node.
+:func:`load_transitions` plans each loss that has a hover within the gyro range once per vehicle
+(cached; rotors related by a half turn share one plan, :func:`half_turned`).
+
+The manoeuvre starts once the diagnosis reads the rotor as lost (``companion.ftc``), so it is
+planned to start after a delay; the controller flies the NMPC until then.
 
 :class:`TransitionTracker` regulates the error to the plan with a discrete time-varying LQR (the
 Riccati recursion along the plan's linearisation, from the infinite-horizon solution of the final
 equilibrium) and then stays on that final LQR: the equilibrium continued in time (the attitude and
 the centre of mass turning about the circle's centre) is tracked for as long as the manoeuvre lasts.
 Errors are taken in the plan's body frame (position, velocity, attitude as 2 vec(q_ref* q), body
-rates), where the final equilibrium is time-invariant.
+rates, and the rotors' thrusts of a motor lag), where the final equilibrium is time-invariant.
 
 Frames: the paper's (inertial z up; body x forward, y left, z up); SI units.
 """
@@ -49,13 +55,15 @@ __all__ = ["PLAN_SETTINGS", "Transition", "TransitionTracker", "load_transitions
 log = logging.getLogger(__name__)
 
 ERROR_SIZE = 12  # position, velocity (plan body frame), attitude, body rate
+#: the plan's cost of the final circle's squared radius against the squared peak deviation
+CIRCLE_WEIGHT = 1.0
 
 
 @dataclass(frozen=True)
 class Transition:
     """A planned manoeuvre after the loss of ``rotor`` (1..4) at time 0 from hover at the origin, yaw 0.
 
-    ``states`` (N+1, 13) at ``dt_s`` spacing, ``thrust_n`` (N, 4) held over each interval; the first
+    ``states`` (N+1, 13; 17 with a motor lag, the rotors' thrusts last) at ``dt_s`` spacing, ``thrust_n`` (N, 4) held over each interval; the first
     ``hold_intervals`` hold the hover thrust (the diagnosis delay). The last state with the last
     thrusts is the equilibrium ``rate_radps`` / ``thrust_n[-1]``, spinning at ``spin_radps`` about the
     inertial vertical through the origin. ``peak_m``: the largest position deviation at the nodes."""
@@ -108,12 +116,12 @@ def plan_transition(
     horizon_s: float = 2.5,
     intervals: int = 200,
     max_iter: int = 3000,
+    guess: Transition | None = None,
 ) -> Transition:
     """The least-peak-deviation manoeuvre from hover into a relaxed hover of ``rotor`` lost; see the
-    module docstring. ``delay_s`` must be a whole number of intervals. Raises RuntimeError when
-    IPOPT finds no plan."""
-    if vehicle.motor_time_constant_s > 0.0:
-        raise NotImplementedError("the planned transition is written for motor_time_constant_s = 0")
+    module docstring. ``delay_s`` must be a whole number of intervals. ``guess``: a plan to start
+    from (its 13 states; with a motor lag the rotors' thrusts start at its commands). Raises
+    RuntimeError when IPOPT finds no plan."""
     n = intervals
     dt = horizon_s / n
     hold = int(round(delay_s / dt))
@@ -122,11 +130,12 @@ def plan_transition(
     m = np.ones(4)
     m[rotor - 1] = 0.0
     wmax = rate_fraction * vehicle.gyro_limit_radps
+    lag = vehicle.motor_time_constant_s > 0.0
     opti = ca.Opti()
-    xs, us, s2 = opti.variable(model.STATE_SIZE, n + 1), opti.variable(4, n), opti.variable()
-    opti.subject_to(xs[:, 0] == model.hover_state())
+    xs, us, s2 = opti.variable(_state_size(vehicle), n + 1), opti.variable(4, n), opti.variable()
+    opti.subject_to(xs[:, 0] == _hover(vehicle))
     for k in range(n):
-        opti.subject_to(xs[:, k + 1] == model.rk4_step(xs[:, k], us[:, k], m, dt, vehicle))
+        opti.subject_to(xs[:, k + 1] == _step(xs[:, k], us[:, k], m, dt, vehicle))
         opti.subject_to(ca.sumsqr(xs[model.POSITION, k + 1]) <= s2)
         if k < hold:
             opti.subject_to(us[:, k] == vehicle.hover_thrust_n)
@@ -138,7 +147,11 @@ def plan_transition(
     # the end, with the last thrusts held: an equilibrium spinning about the vertical, on a circle
     # about the origin (p = -a / psi^2, v = -(e_z x a) / psi, a the horizontal acceleration)
     x_end, u_end = xs[:, n], us[:, n - 1]
-    xdot = model.state_derivative(x_end, u_end, m, vehicle)
+    if lag:  # the rotors have reached their commands
+        opti.subject_to(x_end[model.THRUST] == u_end)
+    # the relaxed hover of least circle holds the diagonal partner at u_min (the faster spins do not)
+    opti.subject_to(u_end[_diagonal_partner(vehicle, rotor) - 1] == vehicle.thrust_min_n)
+    xdot = model.state_derivative(x_end[: model.STATE_SIZE], u_end, m, vehicle)
     spin = _rotate(x_end[model.QUATERNION], x_end[model.RATE])
     acc, psi = xdot[model.VELOCITY], spin[2]
     opti.subject_to(xdot[model.RATE] == 0)
@@ -148,10 +161,13 @@ def plan_transition(
     opti.subject_to(x_end[1] * psi * psi == -acc[1])
     opti.subject_to(xs[3, n] * psi == acc[1])
     opti.subject_to(xs[4, n] * psi == -acc[0])
-    radius2 = ca.sumsqr(x_end[0:2])
     du = us[:, hold + 1:] - us[:, hold:-1]
-    opti.minimize(s2 + radius2 + 1e-6 * ca.sumsqr(du))
+    opti.minimize(s2 + CIRCLE_WEIGHT * ca.sumsqr(x_end[0:2]) + 1e-6 * ca.sumsqr(du))
     xg, ug = _initial_guess(vehicle, m, rotor, hold, n, dt)
+    if guess is not None:
+        xg[: model.STATE_SIZE], ug = guess.states[:, : model.STATE_SIZE].T, guess.thrust_n.T
+        if lag:
+            xg[model.THRUST, 1:] = ug
     opti.set_initial(xs, xg)
     opti.set_initial(us, ug)
     opti.set_initial(s2, 0.1)
@@ -167,11 +183,17 @@ def plan_transition(
     return Transition(rotor, dt, hold, states, thrust, states[-1, model.RATE].copy(), spin_end, peak, "ok")
 
 
+def _diagonal_partner(vehicle: Vehicle, rotor: int) -> int:
+    """The rotor (1..4) across the centre from ``rotor``."""
+    p = np.array([r.position_m for r in vehicle.rotors])
+    return int(np.argmin(np.linalg.norm(p + p[rotor - 1], axis=1))) + 1
+
+
 def _initial_guess(vehicle: Vehicle, m, rotor: int, hold: int, n: int, dt: float):
     """Hover nodes with the yaw spin growing at the yaw drag time constant, the diagonal partner at
     u_min and the other two sharing the weight."""
     ug = np.full((4, n), vehicle.hover_thrust_n)
-    partner = {1: 2, 2: 1, 3: 4, 4: 3}[rotor]
+    partner = _diagonal_partner(vehicle, rotor)
     ug[[rotor - 1, partner - 1], hold:] = vehicle.thrust_min_n
     others = [i for i in range(4) if i not in (rotor - 1, partner - 1)]
     ug[others, hold:] = (vehicle.mass_kg * vehicle.gravity_mps2 - vehicle.thrust_min_n) / 2
@@ -179,11 +201,30 @@ def _initial_guess(vehicle: Vehicle, m, rotor: int, hold: int, n: int, dt: float
     w3_end = yaw_torque / vehicle.drag_diag[2]
     tc = vehicle.inertia_diag[2] / vehicle.drag_diag[2]
     tf = np.maximum(np.arange(n + 1) * dt - hold * dt, 0.0)
-    xg = np.repeat(model.hover_state()[:, None], n + 1, axis=1)
+    xg = np.repeat(_hover(vehicle)[:, None], n + 1, axis=1)
+    if vehicle.motor_time_constant_s > 0.0:
+        xg[model.THRUST, 1:] = ug
     xg[8] = w3_end * (1 - np.exp(-tf / tc))
     yaw = w3_end * (tf - tc * (1 - np.exp(-tf / tc)))
     xg[9], xg[12] = np.cos(yaw / 2), np.sin(yaw / 2)
     return xg, ug
+
+
+def _state_size(vehicle: Vehicle) -> int:
+    """13, or 17 with a motor lag (the rotors' thrusts last)."""
+    return model.ACTUATED_STATE_SIZE if vehicle.motor_time_constant_s > 0.0 else model.STATE_SIZE
+
+
+def _hover(vehicle: Vehicle) -> np.ndarray:
+    x = model.hover_state()
+    return np.concatenate([x, np.full(4, vehicle.hover_thrust_n)]) if vehicle.motor_time_constant_s > 0.0 else x
+
+
+def _step(x, u, m, dt, vehicle: Vehicle):
+    """One RK4 step of the state (13) or, with a motor lag, of the actuated state (17); u the commands."""
+    if vehicle.motor_time_constant_s > 0.0:
+        return model.actuated_rk4_step(x, u, m, dt, vehicle)
+    return model.rk4_step(x, u, m, dt, vehicle)
 
 
 # ---------------------------------------------------------------------------------------------- tracking
@@ -192,10 +233,12 @@ def _quaternion_about_z(angle_rad: float) -> np.ndarray:
 
 
 def _error_functions(vehicle: Vehicle, m):
-    """casadi: (x, x_ref) -> error (12), and (x_ref, u_ref, x_ref_next, dt) -> (A, B) of the error's
-    one-step dynamics about the reference."""
-    x, xr, xn = ca.SX.sym("x", 13), ca.SX.sym("xr", 13), ca.SX.sym("xn", 13)
-    d, du, ur, dt = ca.SX.sym("d", ERROR_SIZE), ca.SX.sym("du", 4), ca.SX.sym("ur", 4), ca.SX.sym("dt")
+    """casadi: (x, x_ref) -> error (12, or 16 with the rotor thrusts of a motor lag), and
+    (x_ref, u_ref, x_ref_next, dt) -> (A, B) of the error's one-step dynamics about the reference."""
+    nx = _state_size(vehicle)
+    ne = ERROR_SIZE + nx - model.STATE_SIZE
+    x, xr, xn = ca.SX.sym("x", nx), ca.SX.sym("xr", nx), ca.SX.sym("xn", nx)
+    d, du, ur, dt = ca.SX.sym("d", ne), ca.SX.sym("du", 4), ca.SX.sym("ur", 4), ca.SX.sym("dt")
 
     def conj(q):
         return ca.vertcat(q[0], -q[1], -q[2], -q[3])
@@ -219,6 +262,7 @@ def _error_functions(vehicle: Vehicle, m):
             body(qr, x[model.VELOCITY] - xr[model.VELOCITY]),
             2 * ca.sign(qe[0] + 1e-12) * qe[1:4],
             x[model.RATE] - xr[model.RATE],
+            x[model.STATE_SIZE:] - xr[model.STATE_SIZE:],
         )
 
     def compose(xr, d):
@@ -230,11 +274,12 @@ def _error_functions(vehicle: Vehicle, m):
             xr[model.VELOCITY] + ca.vertcat(*_rotate(qr, d[3:6])),
             xr[model.RATE] + d[9:12],
             q,
+            xr[model.STATE_SIZE:] + d[ERROR_SIZE:],
         )
 
-    nxt = error(model.rk4_step(compose(xr, d), ur + du, m, dt, vehicle), xn)
+    nxt = error(_step(compose(xr, d), ur + du, m, dt, vehicle), xn)
     jac = ca.Function("transition_jacobians", [xr, ur, xn, dt, d, du], [ca.jacobian(nxt, d), ca.jacobian(nxt, du)])
-    zero_d, zero_u = np.zeros(ERROR_SIZE), np.zeros(4)
+    zero_d, zero_u = np.zeros(ne), np.zeros(4)
     err = ca.Function("transition_error", [x, xr], [error(x, xr)])
     return err, lambda *a: tuple(np.asarray(v) for v in jac(*a, zero_d, zero_u))
 
@@ -265,14 +310,16 @@ class TransitionTracker:
         m = np.ones(4)
         m[transition.rotor - 1] = 0.0
         self._error, jacobians = _error_functions(vehicle, m)
-        q = np.diag(np.array([position_m] * 3 + [velocity_mps] * 3 + [attitude_rad] * 2 + [attitude_yaw_rad] + [rate_radps] * 3) ** -2.0)
+        scales = [position_m] * 3 + [velocity_mps] * 3 + [attitude_rad] * 2 + [attitude_yaw_rad] + [rate_radps] * 3
+        scales += [thrust_n] * (_state_size(vehicle) - model.STATE_SIZE)  # the rotors' thrusts of a motor lag
+        q = np.diag(np.array(scales) ** -2.0)
         r = np.eye(4) * thrust_n ** -2.0
         tr, dt = transition, transition.dt_s
         # the final equilibrium: time-invariant in the plan's body frame
         a_f, b_f = jacobians(tr.states[-1], tr.thrust_n[-1], self._continued(tr.duration_s + dt), dt)
         p = solve_discrete_are(a_f, b_f, q, r)
         self.final_gain = np.linalg.solve(r + b_f.T @ p @ b_f, b_f.T @ p @ a_f)
-        gains = np.zeros((len(tr.thrust_n), 4, ERROR_SIZE))
+        gains = np.zeros((len(tr.thrust_n), 4, len(scales)))
         for k in range(len(tr.thrust_n) - 1, -1, -1):
             a, b = jacobians(tr.states[k], tr.thrust_n[k], tr.states[k + 1], dt)
             gains[k] = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
@@ -339,7 +386,8 @@ class TransitionTracker:
         return x, u
 
     def command(self, t_s: float, x) -> np.ndarray:
-        """Rotor thrusts (4, N, within the bounds) for the measured state ``x`` (13) at ``t_s``."""
+        """Rotor thrusts (4, N, within the bounds) for the measured state ``x`` at ``t_s`` (13; 17 with a
+        motor lag, the controller's lag-model thrusts last)."""
         if self._start is None:
             raise RuntimeError("TransitionTracker.command before start()")
         x_ref, u_ref = self.reference(t_s)
@@ -363,9 +411,13 @@ def _plan_key(vehicle: Vehicle, rotor: int) -> str:
                         Path(__file__).read_bytes(), Path(model.__file__).read_bytes())
 
 
-def _plan_rotor(args) -> Transition:
-    vehicle, rotor = args
-    return plan_transition(vehicle, rotor, **PLAN_SETTINGS)
+def _plan_rotor(args) -> Transition | str:
+    """The plan, or why there is none (IPOPT's message)."""
+    vehicle, rotor, guess = args
+    try:
+        return plan_transition(vehicle, rotor, guess=guess, **PLAN_SETTINGS)
+    except RuntimeError as exc:
+        return str(exc).splitlines()[-1]
 
 
 def lost_rotors_with_hover(vehicle: Vehicle) -> list[int]:
@@ -403,16 +455,17 @@ def half_turned(plan: Transition, partners: dict[int, int]) -> Transition:
         x[:, part] *= flip
     x[:, 10:12] *= -1.0
     order = [partners[k + 1] - 1 for k in range(4)]  # the new rotor k sits where old partner(k) sat
+    if x.shape[1] > model.STATE_SIZE:  # the rotors' thrusts of a motor lag
+        x[:, model.THRUST] = x[:, [model.STATE_SIZE + i for i in order]]
     return Transition(partners[plan.rotor], plan.dt_s, plan.hold_intervals, x, plan.thrust_n[:, order].copy(),
                       plan.rate_radps * flip, plan.spin_radps, plan.peak_m, plan.status)
 
 
 def load_transitions(vehicle: Vehicle, *, workers: int = 2) -> dict[int, Transition]:
-    """The planned manoeuvre of each rotor whose loss the vehicle can hover through (none with a
-    motor lag, which the plan does not model), from the cache, planned first (IPOPT, ~20 s each;
-    one of each half-turn-symmetric pair) if missing or stale."""
-    if vehicle.motor_time_constant_s > 0.0:
-        return {}
+    """The planned manoeuvre of each rotor whose loss the vehicle can hover through, from the
+    cache, planned first (IPOPT, ~20 s each; one of each half-turn-symmetric pair) if missing or
+    stale. With a motor lag each plan starts from the lag-free one. A loss that IPOPT finds no plan
+    for is left to the NMPC (logged; the failure is cached too)."""
     rotors = lost_rotors_with_hover(vehicle)
     partners = _half_turn_partners(vehicle) or {}
     solve = [r for r in rotors if not (partners.get(r, r) < r and partners[r] in rotors)]
@@ -420,15 +473,21 @@ def load_transitions(vehicle: Vehicle, *, workers: int = 2) -> dict[int, Transit
     paths = {r: folder / f"plan-{_plan_key(vehicle, r)[:20]}.npz" for r in solve}
     missing = [r for r in solve if not paths[r].exists()]
     if missing:
+        guesses = {}
+        if vehicle.motor_time_constant_s > 0.0:
+            guesses = load_transitions(dataclasses.replace(vehicle, motor_time_constant_s=0.0), workers=workers)
         log.info("planning the rotor-loss manoeuvres of rotors %s (IPOPT, ~20 s each)", missing)
         with ProcessPoolExecutor(max_workers=max(1, min(workers, len(missing)))) as pool:
-            for rotor, plan in zip(missing, pool.map(_plan_rotor, [(vehicle, r) for r in missing])):
+            for rotor, plan in zip(missing, pool.map(_plan_rotor, [(vehicle, r, guesses.get(r)) for r in missing])):
                 tmp = paths[rotor].with_name(paths[rotor].name + f".{os.getpid()}.tmp.npz")
-                np.savez(tmp, **plan.as_arrays())
+                np.savez(tmp, **(plan.as_arrays() if isinstance(plan, Transition) else {"failed": np.array(plan)}))
                 os.replace(tmp, paths[rotor])
     out = {}
     for rotor in solve:
         with np.load(paths[rotor], allow_pickle=False) as data:
+            if "failed" in data:
+                log.warning("no planned manoeuvre for the loss of rotor %d (%s): the NMPC flies it", rotor, data["failed"])
+                continue
             out[rotor] = Transition.from_arrays(data)
         if partners.get(rotor, rotor) != rotor and partners[rotor] in rotors:
             out[partners[rotor]] = half_turned(out[rotor], partners)

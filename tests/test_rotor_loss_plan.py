@@ -3,7 +3,6 @@ shared model and their limits, end on the least-circle relaxed hover, and the tr
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -36,7 +35,6 @@ def dead(rotor):
 def test_every_single_loss_of_the_2000dps_clover_has_a_plan_and_the_paper_s_vehicle_none(plans, wide, vehicle):
     assert sorted(plans) == [1, 2, 3, 4] and all(plans[r].rotor == r for r in plans)
     assert lost_rotors_with_hover(vehicle) == []  # 250 deg/s: the spin is beyond its gyro (a descent)
-    assert load_transitions(dataclasses.replace(wide, motor_time_constant_s=0.03)) == {}  # the plan has no lag model
 
 
 @pytest.mark.parametrize("rotor", [1, 2, 3, 4])
