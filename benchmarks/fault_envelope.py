@@ -2,8 +2,8 @@
 
     python benchmarks/fault_envelope.py [SCENARIO ...]
 
-Default: the four complete single-rotor losses and the lost diagonal pair on the 2000 deg/s
-Clover, the weak adjacent pairs hit at once and three and four degraded rotors on the paper's
+Default: the four complete single-rotor losses (and rotor 1's with a 20 and a 30 ms motor lag)
+and the lost diagonal pair on the 2000 deg/s Clover, the weak adjacent pairs hit at once and three and four degraded rotors on the paper's
 vehicle (``sim/scenarios/``: every fault at once at 1 s out of a noisy hover, 8 s). In process,
 the proposed controller, no wall-clock budget (the flights are the same on any machine). The bar
 of a flown fault: max position error after it <= 0.3 m, RMS <= 2 cm over the last 2 s, every body
@@ -30,7 +30,7 @@ from sim.metrics import hold_figures
 from sim.runner import run_scenario
 from sim.scenario import load_scenario
 
-DEFAULT = ("rotor_loss_1", "rotor_loss_2", "rotor_loss_3", "rotor_loss_4", "diagonal_pair_loss",
+DEFAULT = ("rotor_loss_1", "rotor_loss_2", "rotor_loss_3", "rotor_loss_4", "rotor_loss_1_lag20", "rotor_loss_1_lag30", "diagonal_pair_loss",
            "adjacent_weak_13", "adjacent_weak_31", "three_degraded", "four_degraded")
 BAR_MAX_ERROR_M = 0.3
 BAR_RMS_M = 0.02

@@ -1,0 +1,16 @@
+# Complete loss of rotor 1 at once in noisy hover, on the Clover 4.2 with a 2000 deg/s gyro
+# (34.9 rad/s) and a 20 ms first-order motor lag, known to the controller (its plan models it).
+schema: scenario
+version: 1
+name: rotor_loss_1_lag20
+description: "2000 deg/s Clover with a 20 ms motor lag (known to the controller), noisy hover; rotor 1 -> 0 at 1 s; 8 s"
+duration_s: 8.0
+seed: 11
+vehicle: ../../companion/defaults/clover42_2000dps.yaml
+vehicle_overrides: {motor_time_constant_s: 0.02, equilibrium: {circle_radius_weight: 1.0e+4}}  # plant and controller
+control_period_s: 0.005
+plant: {rate_hz: 1000.0}
+initial: {position_m: [0.0, 0.0, 1.0]}
+faults:
+  - {time_s: 1.0, rotor: 1, effectiveness: 0.0}
+sensors: {enabled: true}
