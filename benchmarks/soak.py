@@ -4,7 +4,9 @@ The mock autopilot (``python -m sim run --realtime``) runs in its own process; t
 loop (:class:`companion.app.CompanionApp` with the fault-tolerant controller) runs here. Rotor
 faults (one rotor at 0.5-0.9, restored after 10-20 s) come at seeded random times. Measured:
 the companion's resident memory (after the first window, when everything is loaded and
-cached), the loop latency p99 of each window (HIGHRES_IMU received -> command sent), fault
+cached), the loop latency p99 of each window (HIGHRES_IMU received -> command sent; and the
+loop thread's CPU time over the same span, which leaves out the time the machine gave others, and
+the hypervisor's steal time of the window: what separates the companion from the machine), fault
 alarms, NMPC fallback episodes, telemetry losses, the autopilot's missed cycles and stalls
 (its process starved: the plant catches up with the wall clock, the telemetry of that time is
 not sent, see ``sim.autopilot``; when no command arrived meanwhile the whole machine was frozen
@@ -81,6 +83,14 @@ def resident_mb() -> float:
     raise RuntimeError("no VmRSS in /proc/self/status")
 
 
+def cpu_jiffies() -> tuple[int, int]:
+    """(steal, total) jiffies of all CPUs since boot, from /proc/stat: the time the hypervisor gave
+    this virtual machine's CPUs to others (0 on bare metal)."""
+    fields = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    steal = fields[7] if len(fields) > 7 else 0
+    return steal, sum(fields[:8])
+
+
 def realtime_permitted(priority: int) -> bool:
     """Can this process run under SCHED_FIFO at ``priority``? Tried and undone at once."""
     try:
@@ -145,6 +155,7 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
                            realtime_priority=applied)
     app = CompanionApp(settings, controller)
     marks = []  # (wall s since start, latencies counted, resident MB) at each window's end
+    steals = [cpu_jiffies()]  # (steal, total) jiffies at the start and at each window's end
     loads = [load_start[0]]  # 1-minute load average at the start and at each window's end
     interval_start = []  # IMU intervals counted when the first window starts (the flight, after start-up)
     done = threading.Event()
@@ -157,6 +168,7 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
             if elapsed >= STARTUP_S + k * window_s:
                 marks.append((elapsed, app.latencies_s.count, resident_mb()))
                 loads.append(os.getloadavg()[0])
+                steals.append(cpu_jiffies())
                 if k == 0:
                     interval_start.append(app.imu_intervals_s.count)
                 k += 1
@@ -176,11 +188,14 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         autopilot.terminate()
         autopilot.wait(timeout=30)
     ap = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-    p99 = []
+    p99, cpu_p99 = [], []
     for (_, a, _), (_, b, _) in zip(marks, marks[1:]):
         lat = app.latencies_s.since(a)[: b - a] * 1e3
         if lat.size:
             p99.append(float(np.percentile(lat, 99)))
+            cpu_p99.append(float(np.percentile(app.cycle_cpu_s.since(a)[: b - a] * 1e3, 99)))
+    # the share of the machine's CPU time the hypervisor stole, per window (the first: start-up)
+    steal = [(s1 - s0) / max(t1 - t0, 1) for (s0, t0), (s1, t1) in zip(steals, steals[1:])]
     rss = [r for _, _, r in marks]
     # IMU sample intervals over the windows (the autopilot's time stamps: the gaps it left)
     intervals = app.imu_intervals_s.since(interval_start[0]) if interval_start else np.empty(0)
@@ -206,6 +221,9 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         "memory_growth_mb": growth,
         "p99_ms_per_window": [round(v, 3) for v in p99],
         "p99_worst_ratio": max(p99) / p99[0] if p99 else float("nan"),
+        "cpu_p99_ms_per_window": [round(v, 3) for v in cpu_p99],
+        "cpu_p99_worst_ratio": max(cpu_p99) / cpu_p99[0] if cpu_p99 else float("nan"),
+        "steal_fraction_per_window": [round(v, 4) for v in steal[1:]],
         "latency_median_ms": summary.latency_median_ms,
         "nmpc_fallback_episodes": summary.nmpc_fallback_episodes,
         "nmpc_budget_cycles": summary.nmpc_budget_cycles,
@@ -251,10 +269,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         f = soak(args.minutes, args.window, args.healthy, args.seed, Path(tmp), args.rt_priority)
-    print(f"{'window':>6} {'p99 ms':>8} {'load':>6}")
+    print(f"{'window':>6} {'p99 ms':>8} {'CPU p99 ms':>10} {'steal %':>7} {'load':>6}")
     for i, v in enumerate(f["p99_ms_per_window"]):
         load = f["load_average_per_window"][i + 1] if i + 1 < len(f["load_average_per_window"]) else float("nan")
-        print(f"{i + 1:>6} {v:>8.3f} {load:>6.2f}")
+        steal = f["steal_fraction_per_window"][i] * 100 if i < len(f["steal_fraction_per_window"]) else float("nan")
+        print(f"{i + 1:>6} {v:>8.3f} {f['cpu_p99_ms_per_window'][i]:>10.3f} {steal:>7.2f} {load:>6.2f}")
     if args.rt_priority is None:
         fifo = "not requested (normal scheduling)"
     elif f["sched_fifo_priority"] is None:
@@ -268,6 +287,7 @@ def main(argv=None) -> int:
         ("memory MB (first window -> end)", f"{f['resident_mb_first_window']} -> {f['resident_mb_end']} "
                                             f"(growth {f['memory_growth_mb']:.3f} MB, limit {MAX_MEMORY_GROWTH_MB:g})"),
         ("p99 worst / first window", f"{f['p99_worst_ratio']:.2f} (limit {MAX_P99_RATIO:g})"),
+        ("CPU-time p99 worst / first window (the companion's own)", f"{f['cpu_p99_worst_ratio']:.2f}"),
         ("fault changes / events / false alarms", f"{f['fault_changes']} / {f['fault_events']} / {f['false_alarms']}"),
         ("events re-reporting a faulty rotor (> 3 s after a change)", f"{f['fault_rereports']}"),
         ("NMPC fallback episodes / budget cut", f"{f['nmpc_fallback_episodes']} / {f['budget_cut_fraction']:.1%} of the cycles"),

@@ -314,6 +314,9 @@ class CompanionApp:
         self.rejected: Counter[str] = Counter()  # what this loop refused after decoding (the link counts its own)
         self.engaged = False
         self.latencies_s = _History()  # engaged cycles: HIGHRES_IMU received -> command sent, s
+        # engaged cycles: this thread's CPU time from the sample to its command sent, s (the latency
+        # without the time the machine gave to others: what the companion itself spends)
+        self.cycle_cpu_s = _History()
         self.imu_intervals_s = _History()
         self.summary = AppSummary()
         self._stop = False
@@ -736,6 +739,7 @@ class CompanionApp:
             print(f"disengaged ({peer.describe()})", file=self.out, flush=True)
 
     def _cycle(self, imu: ImuSample, time_usec: int, received: float) -> None:
+        cpu_start = time.thread_time()
         if self._last_imu_time_s is not None:
             self.imu_intervals_s.append(imu.time_s - self._last_imu_time_s)
         self._last_imu_time_s = imu.time_s
@@ -781,6 +785,7 @@ class CompanionApp:
         if self.engaged:
             latency = time.perf_counter() - received
             self.latencies_s.append(latency)
+            self.cycle_cpu_s.append(time.thread_time() - cpu_start)
             if latency > self.settings.control_period_s:
                 self.summary.cycles_over_period += 1
             if latency > LATE_COMMAND_PERIODS * self.settings.control_period_s and self._autopilot_in_real_time():
