@@ -15,8 +15,15 @@ first-order lag model on its own commands. Its rotor thrusts extend the NMPC's s
 NMPC plans through the lag) and its interval mean is what diagnosis compares the
 estimated thrust with.
 
-One fixed set of weights serves all faults; nothing switches. In classes (c) and (d)
-the table's best effort is flown and :meth:`status` flags it (``flagged``).
+One fixed set of weights serves all faults. In classes (c) and (d) the table's best effort
+is flown and :meth:`status` flags it (``flagged``).
+
+A rotor lost completely, with a hover in the gyro's range (``companion.rotor_loss``): once one
+rotor's m_hat is below :data:`LOSS_START` (the others above :data:`LOSS_OTHERS`), the planned
+manoeuvre into the relaxed hover is flown instead of the NMPC (whose continuation solver cannot
+find the spin-up from hover), by its time-varying LQR and then the LQR of the final relaxed hover,
+until that rotor's m_hat is back above :data:`LOSS_END` (the NMPC restarts from the measured
+state). :attr:`manoeuvre` is the one flown (None: none); :meth:`status` shows it.
 
 Emergency descent (classes c and d with a descending equilibrium, ``Reference.descent_mps2``
 > 0): the NMPC gets the descent's rates, thrusts and tilt and a vertical reference that

@@ -63,20 +63,19 @@ CIRCLE_WEIGHT = 1.0
 class Transition:
     """A planned manoeuvre after the loss of ``rotor`` (1..4) at time 0 from hover at the origin, yaw 0.
 
-    ``states`` (N+1, 13; 17 with a motor lag, the rotors' thrusts last) at ``dt_s`` spacing, ``thrust_n`` (N, 4) held over each interval; the first
-    ``hold_intervals`` hold the hover thrust (the diagnosis delay). The last state with the last
-    thrusts is the equilibrium ``rate_radps`` / ``thrust_n[-1]``, spinning at ``spin_radps`` about the
-    inertial vertical through the origin. ``peak_m``: the largest position deviation at the nodes."""
+    ``states`` (N+1, 13; 17 with a motor lag, the rotors' thrusts last) at ``dt_s`` spacing;
+    ``thrust_n`` (N, 4) the commands held over each interval, the first ``hold_intervals`` at the
+    hover thrust (the diagnosis delay). The last state with the last commands is a relaxed hover
+    spinning at ``spin_radps`` (inertial yaw rate) about the vertical through the origin.
+    ``peak_m``: the largest position deviation at the nodes."""
 
     rotor: int
     dt_s: float
     hold_intervals: int
     states: np.ndarray
     thrust_n: np.ndarray
-    rate_radps: np.ndarray
     spin_radps: float
     peak_m: float
-    status: str
 
     @property
     def duration_s(self) -> float:
@@ -91,8 +90,7 @@ class Transition:
         return cls(
             rotor=int(arrays["rotor"]), dt_s=float(arrays["dt_s"]), hold_intervals=int(arrays["hold_intervals"]),
             states=np.asarray(arrays["states"]), thrust_n=np.asarray(arrays["thrust_n"]),
-            rate_radps=np.asarray(arrays["rate_radps"]), spin_radps=float(arrays["spin_radps"]),
-            peak_m=float(arrays["peak_m"]), status=str(arrays["status"]),
+            spin_radps=float(arrays["spin_radps"]), peak_m=float(arrays["peak_m"]),
         )
 
 
@@ -110,11 +108,11 @@ def plan_transition(
     vehicle: Vehicle,
     rotor: int,
     *,
-    delay_s: float = 0.025,
+    delay_s: float = 0.02,
     tilt_limit_rad: float = 1.0,
     rate_fraction: float = 0.9,
     horizon_s: float = 2.5,
-    intervals: int = 200,
+    intervals: int = 125,
     max_iter: int = 3000,
     guess: Transition | None = None,
 ) -> Transition:
@@ -180,7 +178,7 @@ def plan_transition(
     thrust = np.asarray(sol.value(us), dtype=float).T
     peak = float(np.sqrt(np.max(np.sum(states[:, model.POSITION] ** 2, axis=1))))
     spin_end = float(np.asarray(rotation_matrix(states[-1, model.QUATERNION]) @ states[-1, model.RATE])[2])
-    return Transition(rotor, dt, hold, states, thrust, states[-1, model.RATE].copy(), spin_end, peak, "ok")
+    return Transition(rotor, dt, hold, states, thrust, spin_end, peak)
 
 
 def _diagonal_partner(vehicle: Vehicle, rotor: int) -> int:
@@ -458,7 +456,7 @@ def half_turned(plan: Transition, partners: dict[int, int]) -> Transition:
     if x.shape[1] > model.STATE_SIZE:  # the rotors' thrusts of a motor lag
         x[:, model.THRUST] = x[:, [model.STATE_SIZE + i for i in order]]
     return Transition(partners[plan.rotor], plan.dt_s, plan.hold_intervals, x, plan.thrust_n[:, order].copy(),
-                      plan.rate_radps * flip, plan.spin_radps, plan.peak_m, plan.status)
+                      plan.spin_radps, plan.peak_m)
 
 
 def load_transitions(vehicle: Vehicle, *, workers: int = 2) -> dict[int, Transition]:
