@@ -146,22 +146,23 @@ def tilt_measure(q):
     return q[1] * q[1] + q[2] * q[2]
 
 
+def _rk4(derivative, x, dt_s: float):
+    """One classical Runge-Kutta step of dx/dt = derivative(x)."""
+    k1 = derivative(x)
+    k2 = derivative(x + 0.5 * dt_s * k1)
+    k3 = derivative(x + 0.5 * dt_s * k2)
+    k4 = derivative(x + dt_s * k3)
+    return x + (dt_s / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
 def rk4_step(x, thrust_n, effectiveness, dt_s: float, vehicle: Vehicle):
     """One classical Runge-Kutta step of length dt_s with the input held (zero-order hold)."""
-    k1 = state_derivative(x, thrust_n, effectiveness, vehicle)
-    k2 = state_derivative(x + 0.5 * dt_s * k1, thrust_n, effectiveness, vehicle)
-    k3 = state_derivative(x + 0.5 * dt_s * k2, thrust_n, effectiveness, vehicle)
-    k4 = state_derivative(x + dt_s * k3, thrust_n, effectiveness, vehicle)
-    return x + (dt_s / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return _rk4(lambda s: state_derivative(s, thrust_n, effectiveness, vehicle), x, dt_s)
 
 
 def actuated_rk4_step(x, command_n, effectiveness, dt_s: float, vehicle: Vehicle):
     """:func:`rk4_step` of the actuated state (17, the motor lag's thrusts last), the commands held."""
-    k1 = actuated_state_derivative(x, command_n, effectiveness, vehicle)
-    k2 = actuated_state_derivative(x + 0.5 * dt_s * k1, command_n, effectiveness, vehicle)
-    k3 = actuated_state_derivative(x + 0.5 * dt_s * k2, command_n, effectiveness, vehicle)
-    k4 = actuated_state_derivative(x + dt_s * k3, command_n, effectiveness, vehicle)
-    return x + (dt_s / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return _rk4(lambda s: actuated_state_derivative(s, command_n, effectiveness, vehicle), x, dt_s)
 
 
 def actuated_state_derivative(x, command_n, effectiveness, vehicle: Vehicle, mass_kg=None):
