@@ -48,7 +48,7 @@ from scipy.linalg import solve_discrete_are
 from . import model
 from .cache import cache_dir, content_hash
 from .config import EquilibriumObjective, Vehicle, config_hash
-from .rotations import quaternion_multiply, rotation_matrix
+from .rotations import euler_from_quaternion, quaternion_multiply, rotation_matrix
 
 __all__ = ["PLAN_SETTINGS", "Transition", "TransitionTracker", "load_transitions", "lost_rotors_with_hover", "plan_transition"]
 
@@ -353,11 +353,8 @@ class TransitionTracker:
         tr = self.transition
         last = min(2 * tr.hold_intervals + 2, len(tr.states) - 1)
         k = int(np.argmin(np.linalg.norm(tr.states[: last + 1, model.RATE] - x[model.RATE], axis=1)))
-        qm = x[model.QUATERNION]
-        yaw = math.atan2(2 * (qm[0] * qm[3] + qm[1] * qm[2]), 1 - 2 * (qm[2] ** 2 + qm[3] ** 2))
-        qr = tr.states[k, model.QUATERNION]
-        yaw_ref = math.atan2(2 * (qr[0] * qr[3] + qr[1] * qr[2]), 1 - 2 * (qr[2] ** 2 + qr[3] ** 2))
-        self._start = (float(t_s), k * tr.dt_s, yaw - yaw_ref, np.asarray(hold_position_m, dtype=float))
+        yaw = euler_from_quaternion(x[model.QUATERNION])[2] - euler_from_quaternion(tr.states[k, model.QUATERNION])[2]
+        self._start = (float(t_s), k * tr.dt_s, float(yaw), np.asarray(hold_position_m, dtype=float))
         return k * tr.dt_s
 
     @property
@@ -369,7 +366,8 @@ class TransitionTracker:
         return t_s - t0 + offset
 
     def reference(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """The reference state (13, inertial, hold point and yaw applied) and thrusts (4, N) at ``t_s``."""
+        """The reference state (as the plan's, inertial, hold point and yaw applied) and the commands
+        (4, N) at ``t_s``."""
         _, _, yaw, hold = self._start
         tau = self.plan_time_s(t_s)
         x = self._continued(tau)
