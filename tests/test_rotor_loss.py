@@ -85,3 +85,13 @@ def test_a_lost_rotor_is_flown_over_mavlink_and_announced(tmp_path):
     while (msg := log.recv_match(type="STATUSTEXT")) is not None:
         texts.append((msg.severity, msg.text))
     assert (mavutil.mavlink.MAV_SEVERITY_CRITICAL, "FTC ROTOR 1 LOST: SPIN-UP MANOEUVRE") in texts
+
+
+@pytest.mark.parametrize("name", ["adjacent_weak_13", "adjacent_weak_31"])
+def test_weak_adjacent_pairs_hit_at_once_are_flown_to_the_bar_once_they_have_climbed_back(name):
+    f = fly(name)  # 14 s: with a 1 % weight margin the climb back from the sag takes seconds
+    scenario, run = f["scenario"], f["run"]
+    assert not run.diverged and run.time_s[-1] == pytest.approx(scenario.duration_s, abs=0.01)
+    assert f["max_error_m"] <= 0.3  # measured 0.225 / 0.255 m
+    assert f["rms_last_2s_m"] <= 0.02  # measured 2.1 / 2.9 mm
+    assert f["max_rate_radps"] < scenario.vehicle.gyro_limit_radps  # 3.56 rad/s against 4.36

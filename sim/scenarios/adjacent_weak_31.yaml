@@ -3,8 +3,11 @@
 schema: scenario
 version: 1
 name: adjacent_weak_31
-description: "noisy hover; rotor 1 -> 0.3 and rotor 3 -> 0.1 at once at 1 s; 8 s"
-duration_s: 8.0
+description: "noisy hover; rotor 1 -> 0.3 and rotor 3 -> 0.1 at once at 1 s; 14 s"
+# 14 s, not 8: the vehicle sinks ~0.19 m while the spin builds up, and the heaviest weight any
+# equilibrium carries is only 1 % above its own (vertical margin 0.095 m/s^2), so climbing back
+# takes at least 2 sqrt(0.19 / 0.095) = 2.8 s; measured, it has settled ~7 s after the fault
+duration_s: 14.0
 seed: 11
 vehicle_overrides: {motor_time_constant_s: 0.0, equilibrium: {circle_radius_weight: 1.0e+4}}
 control_period_s: 0.005
