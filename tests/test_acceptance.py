@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -331,12 +332,15 @@ def test_fig4_imu160_and_imu100_over_sitl(tmp_path):
     load = os.getloadavg()[0]
     m = fly_sitl("fig4_imu100", tmp_path / "imu100", echo=lambda *_: None, timeout_s=300.0)
     assert not m["diverged"] and m["false_alarms"] == []  # it diverged at 2.0 s on the uniform grid
-    # measured 4 / 24 mm at load average 1; 104-177 / 277 mm at load average 2-5, where the budget
-    # cuts updates and the degraded mode flies them: the tight band only on a quiet machine
+    # measured 4.5 / 19 mm with 1 update cut by the budget (load average 0.5-1); 104-177 / 277 mm at
+    # load average 2-5, and 4.5 / 237 mm once at load average 1.1 (a fresh clone's first run), where
+    # the budget cuts updates and the degraded mode flies them: the tight band only when the
+    # companion's own summary shows (almost) no cut
+    cuts = int(re.search(r"nmpc_budget_cycles\s+(\d+)", (tmp_path / "imu100" / "companion.log").read_text()).group(1))
     first, second = (f["max_position_error_m"] for f in m["faults"])
-    if load <= 1.5:
-        assert first < 0.02 and second < 0.06, (load, first, second)
+    if load <= 1.5 and cuts <= 5:
+        assert first < 0.02 and second < 0.06, (load, cuts, first, second)
     else:
-        assert first < 0.5 and second < 0.5, (load, first, second)
+        assert first < 0.5 and second < 0.5, (load, cuts, first, second)
     assert m["faults"][1]["steady_yaw_rate_radps"] == pytest.approx(-3.5, abs=0.05)
     assert m["sitl"]["autopilot"]["lockstep_timeouts"] == 0
