@@ -16,9 +16,17 @@ and the simulated time slips instead), the machine's load average and the larges
 SCHED_FIFO at priority N where the system permits it (root or CAP_SYS_NICE); the table says
 whether it was applied.
 
+The machine itself is measured alongside: ``benchmarks/machine_probe.py`` runs in a third process
+at normal priority and times the same controller's update on a fixed, seeded noisy hover, once
+every 50 ms. Its p99 per window says how fast this machine ran the same work in that window;
+``p99_worst_ratio_to_machine`` is each window's p99 ratio to the first's, divided by the probe's
+(the companion's own drift, what a leak or growing work would show). Windows are full windows:
+the last, partial one (the autopilot ending its flight) is left out.
+
 Pass: no crash, the flight held (position error <= 0.5 m), memory growth <= 5 MB, every
 window's p99 within 20 % of the first's; with ``--healthy`` (no faults: a noisy hover) also
-zero fault alarms. ``budget_cut_fraction`` (NMPC updates the wall-clock budget cut short, of
+zero fault alarms. ``passed_relative_to_machine`` is the same with the p99 criterion on
+``p99_worst_ratio_to_machine``. ``budget_cut_fraction`` (NMPC updates the wall-clock budget cut short, of
 all cycles) says how much CPU the loop got: on a machine whose cores are taken by others it
 is most of them, and the flight measures the machine.
 
@@ -44,9 +52,13 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.app import AppSettings, CompanionApp
-from companion.config import load_vehicle
-from firmware_bridge.link import free_udp_port
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import machine_probe  # noqa: E402
+
+from companion.app import AppSettings, CompanionApp  # noqa: E402
+from companion.config import load_vehicle  # noqa: E402
+from firmware_bridge.link import free_udp_port  # noqa: E402
 
 MAX_MEMORY_GROWTH_MB = 5.0
 MAX_P99_RATIO = 1.2
@@ -144,6 +156,11 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
     scenario = write_scenario(folder, STARTUP_S + flight_s, faults, seed)  # the companion flies to its end
     port = free_udp_port()
     summary_path = folder / "autopilot.json"
+    probe_path = folder / "machine_probe.npy"
+    probe = subprocess.Popen(  # the machine's speed meanwhile, at normal priority: it takes no time from the loop
+        [sys.executable, machine_probe.__file__, "--out", str(probe_path), "--minutes", str((STARTUP_S + flight_s + 60.0) / 60.0)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
     autopilot = subprocess.Popen(
         [sys.executable, "-m", "sim", "run", "--realtime", "--scenario", str(scenario), "--connect", f"udpout:127.0.0.1:{port}",
          "--summary-json", str(summary_path), "--wait-for-companion", "30",
@@ -154,7 +171,7 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
                            max_duration_s=STARTUP_S + flight_s + 10.0, exit_when_peer_lost=True,
                            realtime_priority=applied)
     app = CompanionApp(settings, controller)
-    marks = []  # (wall s since start, latencies counted, resident MB) at each window's end
+    marks = []  # (monotonic s, latencies counted, resident MB) at each window's end
     steals = [cpu_jiffies()]  # (steal, total) jiffies at the start and at each window's end
     loads = [load_start[0]]  # 1-minute load average at the start and at each window's end
     interval_start = []  # IMU intervals counted when the first window starts (the flight, after start-up)
@@ -166,7 +183,7 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         while not done.wait(0.2):
             elapsed = time.monotonic() - start
             if elapsed >= STARTUP_S + k * window_s:
-                marks.append((elapsed, app.latencies_s.count, resident_mb()))
+                marks.append((start + elapsed, app.latencies_s.count, resident_mb()))
                 loads.append(os.getloadavg()[0])
                 steals.append(cpu_jiffies())
                 if k == 0:
@@ -183,17 +200,27 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
     finally:
         done.set()
         sampler.join(timeout=5)
-        if marks and app.latencies_s.count > marks[-1][1]:
-            marks.append((float("nan"), app.latencies_s.count, resident_mb()))  # the last, partial window
         autopilot.terminate()
         autopilot.wait(timeout=30)
+        probe.terminate()
+        probe.wait(timeout=30)
     ap = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-    p99, cpu_p99 = [], []
-    for (_, a, _), (_, b, _) in zip(marks, marks[1:]):
+    p99, cpu_p99, cpu_slow, window_starts = [], [], [], []
+    cpu_all = app.cycle_cpu_s.since(marks[0][1]) if marks else np.empty(0)
+    slow_cpu_s = machine_probe.SLOW_FACTOR * float(np.median(cpu_all)) if cpu_all.size else float("nan")
+    for (t, a, _), (_, b, _) in zip(marks, marks[1:]):
         lat = app.latencies_s.since(a)[: b - a] * 1e3
         if lat.size:
+            cpu = app.cycle_cpu_s.since(a)[: b - a]
             p99.append(float(np.percentile(lat, 99)))
-            cpu_p99.append(float(np.percentile(app.cycle_cpu_s.since(a)[: b - a] * 1e3, 99)))
+            cpu_p99.append(float(np.percentile(cpu * 1e3, 99)))
+            cpu_slow.append(float(np.mean(cpu > slow_cpu_s)))
+            window_starts.append(t)
+    probe_samples = np.load(probe_path) if probe_path.exists() else np.empty((0, 2))
+    machine = machine_probe.window_figures(probe_samples, window_starts, window_s)
+    machine_p99 = [w["p99_ms"] for w in machine]
+    # each window's p99 ratio to the first's over the machine's (the probe's same work) in that window
+    relative = [(v / p99[0]) / (m / machine_p99[0]) for v, m in zip(p99, machine_p99)] if machine_p99 and machine_p99[0] > 0 else []
     # the share of the machine's CPU time the hypervisor stole, per window (the first: start-up)
     steal = [(s1 - s0) / max(t1 - t0, 1) for (s0, t0), (s1, t1) in zip(steals, steals[1:])]
     rss = [r for _, _, r in marks]
@@ -223,6 +250,14 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         "p99_worst_ratio": max(p99) / p99[0] if p99 else float("nan"),
         "cpu_p99_ms_per_window": [round(v, 3) for v in cpu_p99],
         "cpu_p99_worst_ratio": max(cpu_p99) / cpu_p99[0] if cpu_p99 else float("nan"),
+        # cycles whose CPU time was over SLOW_FACTOR x the median, and the same of the machine probe's
+        # fixed computation in the same window: what the machine did to the same work meanwhile
+        "cpu_slow_fraction_per_window": [round(v, 4) for v in cpu_slow],
+        "machine_p99_ms_per_window": [round(v, 3) for v in machine_p99],
+        "machine_p99_worst_ratio": max(machine_p99) / machine_p99[0] if machine_p99 and machine_p99[0] > 0 else float("nan"),
+        "machine_slow_fraction_per_window": [round(w["slow_fraction"], 4) for w in machine],
+        "machine_probe_updates": int(probe_samples.shape[0]),
+        "p99_worst_ratio_to_machine": max(relative) if relative and all(np.isfinite(relative)) else float("nan"),
         "steal_fraction_per_window": [round(v, 4) for v in steal[1:]],
         "latency_median_ms": summary.latency_median_ms,
         "nmpc_fallback_episodes": summary.nmpc_fallback_episodes,
@@ -251,10 +286,9 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
     }
     held = ap.get("max_position_error_m") is not None and ap["max_position_error_m"] <= MAX_POSITION_ERROR_M
     figures["budget_cut_fraction"] = summary.nmpc_budget_cycles / max(summary.cycles, 1)
-    figures["passed"] = bool(
-        error is None and ap and held and growth <= MAX_MEMORY_GROWTH_MB and p99
-        and figures["p99_worst_ratio"] <= MAX_P99_RATIO and (not healthy or not events)
-    )
+    others_pass = bool(error is None and ap and held and growth <= MAX_MEMORY_GROWTH_MB and p99 and (not healthy or not events))
+    figures["passed"] = others_pass and figures["p99_worst_ratio"] <= MAX_P99_RATIO
+    figures["passed_relative_to_machine"] = others_pass and figures["p99_worst_ratio_to_machine"] <= MAX_P99_RATIO
     return figures
 
 
@@ -269,11 +303,14 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         f = soak(args.minutes, args.window, args.healthy, args.seed, Path(tmp), args.rt_priority)
-    print(f"{'window':>6} {'p99 ms':>8} {'CPU p99 ms':>10} {'steal %':>7} {'load':>6}")
+    print(f"{'window':>6} {'p99 ms':>8} {'CPU p99 ms':>10} {'slow %':>7} {'machine p99 ms':>14} {'machine slow %':>14} "
+          f"{'steal %':>7} {'load':>6}")
     for i, v in enumerate(f["p99_ms_per_window"]):
         load = f["load_average_per_window"][i + 1] if i + 1 < len(f["load_average_per_window"]) else float("nan")
         steal = f["steal_fraction_per_window"][i] * 100 if i < len(f["steal_fraction_per_window"]) else float("nan")
-        print(f"{i + 1:>6} {v:>8.3f} {f['cpu_p99_ms_per_window'][i]:>10.3f} {steal:>7.2f} {load:>6.2f}")
+        print(f"{i + 1:>6} {v:>8.3f} {f['cpu_p99_ms_per_window'][i]:>10.3f} {100 * f['cpu_slow_fraction_per_window'][i]:>7.2f} "
+              f"{f['machine_p99_ms_per_window'][i]:>14.3f} {100 * f['machine_slow_fraction_per_window'][i]:>14.2f} "
+              f"{steal:>7.2f} {load:>6.2f}")
     if args.rt_priority is None:
         fifo = "not requested (normal scheduling)"
     elif f["sched_fifo_priority"] is None:
@@ -288,6 +325,8 @@ def main(argv=None) -> int:
                                             f"(growth {f['memory_growth_mb']:.3f} MB, limit {MAX_MEMORY_GROWTH_MB:g})"),
         ("p99 worst / first window", f"{f['p99_worst_ratio']:.2f} (limit {MAX_P99_RATIO:g})"),
         ("CPU-time p99 worst / first window (the companion's own)", f"{f['cpu_p99_worst_ratio']:.2f}"),
+        ("machine probe p99 worst / first window (the same work throughout)", f"{f['machine_p99_worst_ratio']:.2f}"),
+        ("p99 worst / first window, over the machine's", f"{f['p99_worst_ratio_to_machine']:.2f} (limit {MAX_P99_RATIO:g})"),
         ("fault changes / events / false alarms", f"{f['fault_changes']} / {f['fault_events']} / {f['false_alarms']}"),
         ("events re-reporting a faulty rotor (> 3 s after a change)", f"{f['fault_rereports']}"),
         ("NMPC fallback episodes / budget cut", f"{f['nmpc_fallback_episodes']} / {f['budget_cut_fraction']:.1%} of the cycles"),
@@ -303,6 +342,7 @@ def main(argv=None) -> int:
         ("failsafe", f"{f['failsafe_at_s']}"),
         ("error", f"{f['error']}"),
         ("result", "PASS" if f["passed"] else "FAIL"),
+        ("result relative to the machine", "PASS" if f["passed_relative_to_machine"] else "FAIL"),
     ]
     width = max(len(k) for k, _ in rows)
     for k, v in rows:
