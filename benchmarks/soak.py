@@ -31,7 +31,7 @@ all cycles) says how much CPU the loop got: on a machine whose cores are taken b
 is most of them, and the flight measures the machine.
 
     python benchmarks/soak.py --minutes 10 [--rt-priority 50]
-    python benchmarks/soak.py --minutes 10 --healthy [--rt-priority 50]
+    python benchmarks/soak.py --minutes 10 --healthy [--rt-priority 50] [--pin 1,0]
     python benchmarks/soak.py --minutes 0.5 --window 10      # the suite's 30-second version
 
 The last line printed is one JSON object of figures.
@@ -139,11 +139,13 @@ def write_scenario(folder: Path, duration_s: float, faults, seed: int) -> Path:
     return path
 
 
-def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path, rt_priority: int | None = None) -> dict:
+def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path, rt_priority: int | None = None,
+         cpus: tuple[int, int] | None = None) -> dict:
     """Fly ``minutes`` of real time; returns the figures (see the module docstring).
 
     ``rt_priority``: SCHED_FIFO priority for both processes where permitted (None: normal
-    scheduling); the calling thread keeps it after the run."""
+    scheduling); the calling thread keeps it after the run. ``cpus``: (the companion loop's CPU, the
+    autopilot's), each pinned to its own (None: wherever the scheduler puts them)."""
     from companion.ftc import FaultTolerantController
 
     applied = rt_priority if rt_priority is not None and realtime_permitted(rt_priority) else None
@@ -164,12 +166,13 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
     autopilot = subprocess.Popen(
         [sys.executable, "-m", "sim", "run", "--realtime", "--scenario", str(scenario), "--connect", f"udpout:127.0.0.1:{port}",
          "--summary-json", str(summary_path), "--wait-for-companion", "30",
-         *(["--rt-priority", str(applied)] if applied is not None else [])],
+         *(["--rt-priority", str(applied)] if applied is not None else []),
+         *(["--cpu", str(cpus[1])] if cpus is not None else [])],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
     settings = AppSettings(vehicle=vehicle, connect_url=f"udpin:127.0.0.1:{port}", status_period_s=0.0,
                            max_duration_s=STARTUP_S + flight_s + 10.0, exit_when_peer_lost=True,
-                           realtime_priority=applied)
+                           realtime_priority=applied, cpu=cpus[0] if cpus is not None else None)
     app = CompanionApp(settings, controller)
     marks = []  # (monotonic s, latencies counted, resident MB) at each window's end
     steals = [cpu_jiffies()]  # (steal, total) jiffies at the start and at each window's end
@@ -280,6 +283,7 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         "max_position_error_m": ap.get("max_position_error_m"),
         "sched_fifo_priority": applied,
         "sched_fifo_requested": rt_priority,
+        "pinned_cpus": list(cpus) if cpus is not None else None,
         "load_average_start": [round(v, 2) for v in load_start],
         "load_average_per_window": [round(v, 2) for v in loads],
         "load_average_max": round(max(loads), 2),
@@ -300,9 +304,14 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=7, help="seed of the fault times and the sensor noise")
     parser.add_argument("--rt-priority", type=int, default=None, metavar="N",
                         help="run both processes under SCHED_FIFO at priority N (1..99) where permitted (root or CAP_SYS_NICE)")
+    parser.add_argument("--pin", default=None, metavar="LOOP,AUTOPILOT",
+                        help="pin the companion loop and the autopilot each to one CPU, e.g. 1,0")
     args = parser.parse_args(argv)
+    cpus = tuple(int(v) for v in args.pin.split(",")) if args.pin else None
+    if cpus is not None and len(cpus) != 2:
+        parser.error(f"--pin {args.pin!r}: two CPUs, LOOP,AUTOPILOT")
     with tempfile.TemporaryDirectory() as tmp:
-        f = soak(args.minutes, args.window, args.healthy, args.seed, Path(tmp), args.rt_priority)
+        f = soak(args.minutes, args.window, args.healthy, args.seed, Path(tmp), args.rt_priority, cpus)
     print(f"{'window':>6} {'p99 ms':>8} {'CPU p99 ms':>10} {'slow %':>7} {'machine p99 ms':>14} {'machine slow %':>14} "
           f"{'steal %':>7} {'load':>6}")
     for i, v in enumerate(f["p99_ms_per_window"]):
@@ -319,6 +328,7 @@ def main(argv=None) -> int:
         fifo = f"applied, priority {f['sched_fifo_priority']}, both processes"
     rows = [
         ("SCHED_FIFO", fifo),
+        ("pinned (loop, autopilot)", f"{tuple(f['pinned_cpus'])}" if f["pinned_cpus"] else "no"),
         ("load average (1 min) start / max", f"{f['load_average_start'][0]:.2f} / {f['load_average_max']:.2f}"),
         ("cycles (companion / autopilot)", f"{f['cycles']} / {f['autopilot_cycles']}"),
         ("memory MB (first window -> end)", f"{f['resident_mb_first_window']} -> {f['resident_mb_end']} "

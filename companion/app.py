@@ -95,7 +95,7 @@ from firmware_bridge.contract import DEFAULT_COMPANION_URL
 from firmware_bridge.link import SIGNING_REJECTION_KINDS, LinkError, load_signing_key
 from firmware_bridge.motors import MotorCommandError, ThrustModel, actuator_message
 from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample
-from firmware_bridge.scheduling import set_realtime_priority
+from firmware_bridge.scheduling import pin_to_cpu, set_realtime_priority
 from firmware_bridge.transport import is_dds_url, open_link
 from firmware_bridge.validation import TelemetryLimits, TelemetryValidator
 
@@ -175,6 +175,7 @@ class AppSettings:
     max_duration_s: float | None = None  # stop after this wall time (tests, benchmarks)
     exit_when_peer_lost: bool = False  # stop once a heard autopilot falls silent (tests)
     realtime_priority: int | None = None  # SCHED_FIFO priority (1..99) for the loop; None: normal scheduling
+    cpu: int | None = None  # the one CPU the loop runs on; None: wherever the scheduler puts it
     min_imu_rate_hz: float = DEFAULT_MIN_IMU_RATE_HZ  # refuse to engage below this measured HIGHRES_IMU rate (0: none)
     autopilot_system: int = contract.AUTOPILOT_SYSTEM_ID  # the only MAVLink source heard
     autopilot_component: int = contract.AUTOPILOT_COMPONENT_ID
@@ -360,6 +361,8 @@ class CompanionApp:
             handlers = {s: signal.signal(s, self.stop) for s in (signal.SIGINT, signal.SIGTERM)}
         if self.settings.realtime_priority is not None:
             set_realtime_priority(self.settings.realtime_priority)
+        if self.settings.cpu is not None:
+            pin_to_cpu(self.settings.cpu)
         start = time.monotonic()
         self.link.connect()
         # everything built so far (controller, compiled solver, table) lives for the whole run:
@@ -983,6 +986,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--exit-when-autopilot-lost", action="store_true", help="stop when the autopilot stops sending heartbeats")
     parser.add_argument("--status-period", type=float, default=1.0, help="seconds between status lines (0: none)")
     parser.add_argument("--rt-priority", type=int, default=None, help="run the loop under SCHED_FIFO at this priority (1..99; Linux, root)")
+    parser.add_argument("--cpu", type=int, default=None, help="run the loop on this CPU only (Linux; a core kept free of other work)")
     parser.add_argument("--min-imu-rate", type=float, default=DEFAULT_MIN_IMU_RATE_HZ, metavar="HZ",
                         help=f"refuse to engage while HIGHRES_IMU arrives slower than this (default {DEFAULT_MIN_IMU_RATE_HZ:g} Hz)")
     parser.add_argument("--autopilot-id", type=int, nargs=2, metavar=("SYSTEM", "COMPONENT"),
@@ -1042,6 +1046,7 @@ def run_from_args(args: argparse.Namespace, factory: ControllerFactory | None = 
         max_duration_s=args.duration,
         exit_when_peer_lost=args.exit_when_autopilot_lost,
         realtime_priority=args.rt_priority,
+        cpu=args.cpu,
         min_imu_rate_hz=args.min_imu_rate,
         autopilot_system=args.autopilot_id[0],
         autopilot_component=args.autopilot_id[1],

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["set_realtime_priority"]
+__all__ = ["pin_to_cpu", "set_realtime_priority"]
 
 
 def set_realtime_priority(priority: int) -> None:
@@ -23,3 +23,16 @@ def set_realtime_priority(priority: int) -> None:
         raise RuntimeError(
             f"cannot run under SCHED_FIFO priority {priority}: {exc} (Linux only; needs CAP_SYS_NICE or root)"
         ) from exc
+
+
+def pin_to_cpu(cpu: int) -> None:
+    """Run the calling thread on CPU ``cpu`` only (Linux).
+
+    A loop that the scheduler moves between cores starts each move on cold caches; pinned to a
+    core of its own (kept free of other work, e.g. with the kernel's ``isolcpus``), its cycle
+    costs the same every time.
+    """
+    available = os.sched_getaffinity(0)
+    if cpu not in available:
+        raise ValueError(f"CPU {cpu} is not one this process may run on: {sorted(available)}")
+    os.sched_setaffinity(0, {cpu})

@@ -96,7 +96,7 @@ from firmware_bridge.contract import (
 )
 from firmware_bridge.link import LinkError, load_signing_key, open_transport
 from firmware_bridge.motors import MotorCommandError, ThrustModel, decode_actuator_message
-from firmware_bridge.scheduling import set_realtime_priority
+from firmware_bridge.scheduling import pin_to_cpu, set_realtime_priority
 from firmware_bridge.transport import is_dds_url, open_link
 
 from .plant import Plant
@@ -1042,6 +1042,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--summary-json", type=Path, default=None, help="also write the summary here as JSON")
     parser.add_argument("--truth", type=Path, default=None, help="write the true plant history (npz) here")
     parser.add_argument("--rt-priority", type=int, default=None, help="run under SCHED_FIFO at this priority (1..99; Linux, root)")
+    parser.add_argument("--cpu", type=int, default=None, help="run on this CPU only (Linux)")
     parser.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
                         help="MAVLink 2 signing: 32-byte key file (raw or 64 hex digits); sign everything, apply only signed frames")
     parser.add_argument("--cut", nargs=3, action="append", default=[], metavar=("START_S", "DURATION_S", "DIRECTION"),
@@ -1082,6 +1083,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     )
     if args.rt_priority is not None:
         set_realtime_priority(args.rt_priority)
+    if args.cpu is not None:
+        pin_to_cpu(args.cpu)
     autopilot = MockAutopilot(scenario, settings)
     previous = {s: signal.signal(s, autopilot.stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:

@@ -11,6 +11,7 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 HERE = Path(__file__).resolve().parent
@@ -38,6 +39,9 @@ def test_thirty_seconds_of_real_time_sitl_with_faults(tmp_path):
         pytest.skip(f"machine too loaded to judge the real-time flight: load average {load:.1f}, "
                     f"{f['budget_cut_fraction']:.0%} of the NMPC updates cut by the budget (figures printed above)")
     assert f["cycles"] > 0.8 * 200 * 30 and len(f["p99_ms_per_window"]) >= 3
+    # the machine probe flew its paced hover beside the companion, once per 50 ms, in every window
+    assert f["machine_probe_updates"] > 0.5 * 30 / 0.05 and len(f["machine_p99_ms_per_window"]) == len(f["p99_ms_per_window"])
+    assert all(v > 0 for v in f["machine_p99_ms_per_window"])
     assert f["false_alarms"] == 0, f["false_alarm_events"]
     # a telemetry loss (this machine starved the processes for over 0.1 s) hands the vehicle to the
     # autopilot's hold of the last command, by design, until telemetry returns: its drift measures
@@ -53,3 +57,14 @@ def test_an_event_is_a_false_alarm_only_on_a_rotor_healthy_then_or_on_the_wrong_
     assert not soak.explained((587.3, 1, 1.2), faults)  # the faulty rotor, reported on the wrong side
     assert not soak.explained((600.0, 1, 0.85), faults)  # restored more than the margin before
     assert soak.true_effectiveness(faults, 1, 590.0) == 0.876 and soak.true_effectiveness(faults, 1, 596.0) == 1.0
+
+
+def test_machine_probe_windows_count_slow_updates_against_the_median_of_all():
+    t = np.arange(100) * 0.5  # monotonic s: 50 s, 2 updates per second
+    cpu = np.full(100, 1e-3)
+    cpu[[5, 85, 86]] = 3e-3  # three updates over 2x the median, one in the first window, two in the third
+    w = soak.machine_probe.window_figures(np.c_[t, cpu], [0.0, 20.0, 40.0], 20.0)
+    assert [x["updates"] for x in w] == [40, 40, 20]
+    assert [x["slow_fraction"] for x in w] == [1 / 40, 0.0, 2 / 20]
+    assert w[0]["median_ms"] == pytest.approx(1.0) and w[2]["p99_ms"] > 2.9
+    assert soak.machine_probe.window_figures(np.empty((0, 2)), [0.0], 20.0)[0]["updates"] == 0
