@@ -6,8 +6,10 @@ the rest of the stream; heartbeats, stream requests and the tlog of the link.
 """
 
 import math
+import os
 import socket
 import struct
+import threading
 
 import numpy as np
 import pytest
@@ -20,7 +22,7 @@ from firmware_bridge.contract import px4_custom_mode
 from firmware_bridge.link import LinkError, MavlinkLink, PeerState, free_udp_port, parse_url
 from firmware_bridge.motors import MotorCommandError, ThrustModel, actuator_message, decode_actuator_message
 from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample
-from firmware_bridge.scheduling import set_realtime_priority
+from firmware_bridge.scheduling import pin_to_cpu, set_realtime_priority
 
 VEHICLE = load_vehicle()
 G = VEHICLE.gravity_mps2
@@ -347,3 +349,20 @@ def test_corrupt_frames_and_fields_do_not_lose_the_rest_of_the_stream():
 def test_realtime_priority_outside_1_to_99_is_refused():
     with pytest.raises(ValueError, match="1..99"):
         set_realtime_priority(0)
+
+
+def test_pin_to_cpu_binds_the_calling_thread_only_and_names_a_cpu_it_may_not_use():
+    allowed = sorted(os.sched_getaffinity(0))
+    seen = {}
+
+    def pinned():
+        pin_to_cpu(allowed[-1])
+        seen["thread"] = os.sched_getaffinity(0)
+
+    worker = threading.Thread(target=pinned)
+    worker.start()
+    worker.join()
+    assert seen["thread"] == {allowed[-1]}
+    assert sorted(os.sched_getaffinity(0)) == allowed  # this thread was not moved
+    with pytest.raises(ValueError, match=f"CPU {max(allowed) + 1} is not one"):
+        pin_to_cpu(max(allowed) + 1)
