@@ -144,8 +144,8 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
     """Fly ``minutes`` of real time; returns the figures (see the module docstring).
 
     ``rt_priority``: SCHED_FIFO priority for both processes where permitted (None: normal
-    scheduling); the calling thread keeps it after the run. ``cpus``: (the companion loop's CPU, the
-    autopilot's), each pinned to its own (None: wherever the scheduler puts them)."""
+    scheduling). ``cpus``: (the companion loop's CPU, the autopilot's), each pinned to its own (None:
+    wherever the scheduler puts them). The calling thread keeps both after the run."""
     from companion.ftc import FaultTolerantController
 
     applied = rt_priority if rt_priority is not None and realtime_permitted(rt_priority) else None
@@ -253,8 +253,8 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         "p99_worst_ratio": max(p99) / p99[0] if p99 else float("nan"),
         "cpu_p99_ms_per_window": [round(v, 3) for v in cpu_p99],
         "cpu_p99_worst_ratio": max(cpu_p99) / cpu_p99[0] if cpu_p99 else float("nan"),
-        # cycles whose CPU time was over SLOW_FACTOR x the median, and the same of the machine probe's
-        # fixed computation in the same window: what the machine did to the same work meanwhile
+        # cycles whose CPU time was over SLOW_FACTOR x the median; the machine probe's p99 and slow
+        # updates in the same window: what the machine did to the same work meanwhile
         "cpu_slow_fraction_per_window": [round(v, 4) for v in cpu_slow],
         "machine_p99_ms_per_window": [round(v, 3) for v in machine_p99],
         "machine_p99_worst_ratio": max(machine_p99) / machine_p99[0] if machine_p99 and machine_p99[0] > 0 else float("nan"),
