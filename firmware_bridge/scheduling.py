@@ -29,8 +29,8 @@ def pin_to_cpu(cpu: int) -> None:
     """Run the calling thread on CPU ``cpu`` only (Linux).
 
     A loop that the scheduler moves between cores starts each move on cold caches; pinned to a
-    core of its own (kept free of other work, e.g. with the kernel's ``isolcpus``), its cycle
-    costs the same every time.
+    core of its own (kept free of other work, e.g. with the kernel's ``isolcpus``), it is never
+    moved (``benchmarks/soak.py --pin`` measures what that changes).
     """
     available = os.sched_getaffinity(0)
     if cpu not in available:
