@@ -8,8 +8,9 @@ when the SET_ACTUATOR_CONTROL_TARGET has been written to the socket:
 * from arrival: started by the kernel's receive time stamp of the HIGHRES_IMU datagram
   (SO_TIMESTAMPNS on the companion's socket, CLOCK_REALTIME), so it includes the time the
   datagram waited in the socket buffer, pymavlink's parsing and the loop's own handling;
-* from parsed: started when the link had the parsed frame (``MavlinkLink.last_receive_perf_s``,
-  what ``CompanionApp.latencies_s`` and the companion's status line report).
+* the companion's own: what ``CompanionApp.latencies_s`` and the status line report, started at
+  the same arrival (``MavlinkLink.last_arrival_perf_s``, the kernel stamp carried over to the
+  ``time.perf_counter`` clock) by the loop itself; the two agree within the clocks' conversion.
 
 On the autopilot's side: the round trip from sending the HIGHRES_IMU to receiving its
 command, and the periods whose command had not arrived when the next sample went out (the
@@ -162,9 +163,9 @@ def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int 
         autopilot.terminate()  # SIGTERM: the autopilot stops and writes its summary
         autopilot.wait(timeout=30)
     ap = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-    parsed_ms = np.array(app.latencies_s) * 1e3
+    own_ms = np.array(app.latencies_s) * 1e3
     arrival_ms = np.array(arrival.latencies_s) * 1e3
-    if parsed_ms.size == 0 or arrival_ms.size == 0:
+    if own_ms.size == 0 or arrival_ms.size == 0:
         raise RuntimeError(f"{label}: the controller never engaged (autopilot summary: {ap})")
     status = controller.status()
     return {
@@ -174,8 +175,8 @@ def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int 
         "median_ms": float(np.median(arrival_ms)),
         "p99_ms": float(np.percentile(arrival_ms, 99)),
         "max_ms": float(arrival_ms.max()),
-        "parsed_median_ms": float(np.median(parsed_ms)),
-        "parsed_p99_ms": float(np.percentile(parsed_ms, 99)),
+        "companion_median_ms": float(np.median(own_ms)),
+        "companion_p99_ms": float(np.percentile(own_ms, 99)),
         "over_5ms": int(np.sum(arrival_ms > 1e3 * settings.control_period_s)),
         "autopilot_cycles": int(ap.get("cycles", -1)),
         "autopilot_missed": int(ap.get("missed_cycles", -1)),
@@ -219,14 +220,14 @@ def main(argv=None) -> int:
         if args.transport == "dds":
             results["over DDS"] = measure(factory or HoverBaseline, args.seconds, folder, "dds", args.rt_priority, args.noise,
                                           transport="dds")
-    print("latency: HIGHRES_IMU datagram arrival (kernel stamp) -> command written; 'parsed': from the parsed frame")
-    print(f"{'run':<11} {'flight':<14} {'cycles':>7} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'parsed med/p99':>15} "
+    print("latency: HIGHRES_IMU datagram arrival (kernel stamp) -> command written; 'companion': the loop's own figure")
+    print(f"{'run':<11} {'flight':<14} {'cycles':>7} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'companion med/p99':>17} "
           f"{'>5 ms':>6} {'AP held':>8} {'RTT med/p99 ms':>15} {'max |dp| m':>11}")
     for name, r in results.items():
         rtt = f"{r['round_trip_median_ms'] or float('nan'):.2f}/{r['round_trip_p99_ms'] or float('nan'):.2f}"
-        parsed = f"{r['parsed_median_ms']:.3f}/{r['parsed_p99_ms']:.3f}"
+        own = f"{r['companion_median_ms']:.3f}/{r['companion_p99_ms']:.3f}"
         print(f"{name:<11} {r['flight']:<14} {r['cycles']:>7} {r['median_ms']:>10.3f} {r['p99_ms']:>8.3f} {r['max_ms']:>8.3f} "
-              f"{parsed:>15} {r['over_5ms']:>6} {r['autopilot_missed']:>3}/{r['autopilot_cycles']:<4} {rtt:>15} "
+              f"{own:>17} {r['over_5ms']:>6} {r['autopilot_missed']:>3}/{r['autopilot_cycles']:<4} {rtt:>15} "
               f"{r['max_position_error_m']:>11.4f}")
     if "fault case" in results:
         r = results["fault case"]
@@ -246,7 +247,7 @@ def main(argv=None) -> int:
         "latency_from_arrival_median_us": round(main_run["median_ms"] * 1e3, 1),
         "latency_from_arrival_p99_us": round(main_run["p99_ms"] * 1e3, 1),
         "latency_from_arrival_max_us": round(main_run["max_ms"] * 1e3, 1),
-        "latency_from_parsed_median_us": round(main_run["parsed_median_ms"] * 1e3, 1),
+        "latency_companion_report_median_us": round(main_run["companion_median_ms"] * 1e3, 1),
         "cycles_over_5ms": main_run["over_5ms"],
         "autopilot_missed_cycles": main_run["autopilot_missed"],
         "baseline_latency_from_arrival_median_us": round(base["median_ms"] * 1e3, 1),
@@ -274,7 +275,7 @@ def main(argv=None) -> int:
             "fault_latency_from_arrival_median_us": round(r["median_ms"] * 1e3, 1),
             "fault_latency_from_arrival_p99_us": round(r["p99_ms"] * 1e3, 1),
             "fault_latency_from_arrival_max_us": round(r["max_ms"] * 1e3, 1),
-            "fault_latency_from_parsed_median_us": round(r["parsed_median_ms"] * 1e3, 1),
+            "fault_latency_companion_report_median_us": round(r["companion_median_ms"] * 1e3, 1),
             "fault_latency_median_ratio_vs_baseline": round(r["median_ms"] / base["median_ms"], 3),
             "fault_autopilot_cycles": r["autopilot_cycles"],
             "fault_autopilot_missed_cycles": r["autopilot_missed"],

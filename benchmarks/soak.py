@@ -4,9 +4,10 @@ The mock autopilot (``python -m sim run --realtime``) runs in its own process; t
 loop (:class:`companion.app.CompanionApp` with the fault-tolerant controller) runs here. Rotor
 faults (one rotor at 0.5-0.9, restored after 10-20 s) come at seeded random times. Measured:
 the companion's resident memory (after the first window, when everything is loaded and
-cached), the loop latency p99 of each window (HIGHRES_IMU received -> command sent; and the
+cached), the loop latency p99 of each window (the HIGHRES_IMU datagram's arrival -> command sent; and the
 loop thread's CPU time over the same span, which leaves out the time the machine gave others, and
-the hypervisor's steal time of the window: what separates the companion from the machine), fault
+the hypervisor's steal time of the window, and the correlation of the windows' p99 with it: what
+separates the companion from the machine), fault
 alarms, NMPC fallback episodes, telemetry losses, the autopilot's missed cycles and stalls
 (its process starved: the plant catches up with the wall clock, the telemetry of that time is
 not sent, see ``sim.autopilot``; when no command arrived meanwhile the whole machine was frozen
@@ -262,6 +263,8 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         "machine_probe_updates": int(probe_samples.shape[0]),
         "p99_worst_ratio_to_machine": max(relative) if relative and all(np.isfinite(relative)) else float("nan"),
         "steal_fraction_per_window": [round(v, 4) for v in steal[1:]],
+        # near 1: the slow windows are those where the hypervisor took the CPUs away
+        "p99_steal_correlation": _correlation(p99, steal[1:]),
         "latency_median_ms": summary.latency_median_ms,
         "nmpc_fallback_episodes": summary.nmpc_fallback_episodes,
         "nmpc_budget_cycles": summary.nmpc_budget_cycles,
@@ -294,6 +297,14 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
     figures["passed"] = others_pass and figures["p99_worst_ratio"] <= MAX_P99_RATIO
     figures["passed_relative_to_machine"] = others_pass and figures["p99_worst_ratio_to_machine"] <= MAX_P99_RATIO
     return figures
+
+
+def _correlation(a, b) -> float | None:
+    """Pearson correlation of two per-window series (None below three windows or for a constant one)."""
+    n = min(len(a), len(b))
+    if n < 3 or np.ptp(a[:n]) == 0 or np.ptp(b[:n]) == 0:
+        return None
+    return round(float(np.corrcoef(a[:n], b[:n])[0, 1]), 3)
 
 
 def main(argv=None) -> int:
@@ -337,6 +348,7 @@ def main(argv=None) -> int:
         ("CPU-time p99 worst / first window (the companion's own)", f"{f['cpu_p99_worst_ratio']:.2f}"),
         ("machine probe p99 worst / first window (the same work throughout)", f"{f['machine_p99_worst_ratio']:.2f}"),
         ("p99 worst / first window, over the machine's", f"{f['p99_worst_ratio_to_machine']:.2f} (limit {MAX_P99_RATIO:g})"),
+        ("p99 per window against steal per window: correlation", f"{f['p99_steal_correlation']}"),
         ("fault changes / events / false alarms", f"{f['fault_changes']} / {f['fault_events']} / {f['false_alarms']}"),
         ("events re-reporting a faulty rotor (> 3 s after a change)", f"{f['fault_rereports']}"),
         ("NMPC fallback episodes / budget cut", f"{f['nmpc_fallback_episodes']} / {f['budget_cut_fraction']:.1%} of the cycles"),

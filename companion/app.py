@@ -314,7 +314,7 @@ class CompanionApp:
         self.validator = TelemetryValidator(settings.telemetry_limits)
         self.rejected: Counter[str] = Counter()  # what this loop refused after decoding (the link counts its own)
         self.engaged = False
-        self.latencies_s = _History()  # engaged cycles: HIGHRES_IMU received -> command sent, s
+        self.latencies_s = _History()  # engaged cycles: HIGHRES_IMU datagram arrived -> command sent, s
         # engaged cycles: this thread's CPU time from the sample to its command sent, s (the latency
         # without the time the machine gave to others: what the companion itself spends)
         self.cycle_cpu_s = _History()
@@ -412,7 +412,7 @@ class CompanionApp:
         """
         pending = None
         while msg is not None:
-            received = self.link.last_receive_perf_s  # when the link had the parsed frame
+            received = self.link.last_arrival_perf_s  # when its datagram arrived, before it waited to be read
             if msg.get_type() == "HIGHRES_IMU":
                 self._note_imu_stamp(msg.time_usec * 1e-6)
                 if pending is not None:

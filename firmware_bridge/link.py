@@ -485,8 +485,10 @@ class MavlinkLink:
         self._last_heartbeat_sent_s = -1e9
         self._last_flush_s = 0.0
         self._pending: dict[int, _PendingRequest] = {}
-        self.last_receive_perf_s = 0.0  # time.perf_counter() when the bytes of the last delivered message were read
-        self.last_arrival_ns = 0  # when its datagram arrived: the kernel's time stamp (time.time_ns() clock)
+        self.last_arrival_ns = 0  # when the last delivered message's datagram arrived: the kernel's time stamp (time.time_ns() clock)
+        # the same moment on the time.perf_counter() clock: the time it waited in the socket (this process
+        # busy or descheduled) counts, as it does for the command it gets
+        self.last_arrival_perf_s = 0.0
 
     # ------------------------------------------------------------------ life cycle
     @property
@@ -590,7 +592,8 @@ class MavlinkLink:
                 got = self._transport.recv(min(remaining, max(0.0, self._next_service_s() - time.monotonic())))
                 if got is None:
                     continue
-            self._ingest(*got, time.perf_counter())
+            read_perf_s, read_ns = time.perf_counter(), time.time_ns()
+            self._ingest(*got, read_perf_s - max(0, read_ns - got[2]) * 1e-9)
             if not self._inbox and time.monotonic() >= deadline:
                 return None  # a stream of refused datagrams must not hold the caller past its timeout
 
@@ -618,7 +621,7 @@ class MavlinkLink:
             self.stats.bad_frame += 1  # a datagram ending inside a frame: truncated
         return good
 
-    def _ingest(self, data: bytes, address, arrival_ns: int, read_perf_s: float) -> None:
+    def _ingest(self, data: bytes, address, arrival_ns: int, arrival_perf_s: float) -> None:
         """Parse received bytes and queue what the peer sent (counting the rest)."""
         transport = self._transport
         if self._pinned and self.source_filter and address != transport.peer_address:
@@ -637,7 +640,7 @@ class MavlinkLink:
             if self.source_filter and not (self._pinned and from_peer_ids):
                 self.stats.wrong_source += 1
                 continue
-            self._inbox.append((msg, arrival_ns, read_perf_s))
+            self._inbox.append((msg, arrival_ns, arrival_perf_s))
 
     def _signature_accepts(self, msg) -> bool:
         """Check ``msg``'s signature (sets ``msg._signed``); False, counted, when it is refused."""
@@ -656,7 +659,7 @@ class MavlinkLink:
         return self.signing is None or msg._signed
 
     def _deliver(self, item):
-        msg, self.last_arrival_ns, self.last_receive_perf_s = item
+        msg, self.last_arrival_ns, self.last_arrival_perf_s = item
         self._on_message(msg)
         return msg
 

@@ -5,7 +5,7 @@ Both kinds have the same face, the one :class:`firmware_bridge.link.MavlinkLink`
 (:mod:`firmware_bridge.contract`: HEARTBEAT, HIGHRES_IMU, ATTITUDE_QUATERNION,
 LOCAL_POSITION_NED, ...), ``send(msg)`` taking them (SET_ACTUATOR_CONTROL_TARGET from
 :func:`firmware_bridge.motors.actuator_message`), ``request_streams``, ``peer``
-(armed, offboard, connected), ``stats``, ``last_receive_perf_s`` and ``last_arrival_ns``.
+(armed, offboard, connected), ``stats``, ``last_arrival_perf_s`` and ``last_arrival_ns``.
 :mod:`firmware_bridge.telemetry` decodes what they deliver into the typed samples of
 :mod:`firmware_bridge.samples`, so nothing above the bridge knows which one runs.
 

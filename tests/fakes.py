@@ -10,7 +10,7 @@ class RecordingLink:
 
     def __init__(self):
         self.sent = []
-        self.last_receive_perf_s = 0.0
+        self.last_arrival_perf_s = 0.0
         self.stats = SimpleNamespace(wrong_source=0, bad_frame=0)
         self.peer = SimpleNamespace(armed=True, offboard=True, heartbeats=1, describe=lambda: "armed offboard")
         self.signing = None

@@ -190,7 +190,9 @@ def test_noisy_fig4_in_real_time_over_mavlink_is_flown():
     np.testing.assert_allclose(m_hat[:3], [0.6, 1.0, 0.1], atol=0.05)
     assert m_hat[3] == pytest.approx(1.0, abs=0.12)  # the noisiest estimate (1/u4 amplification)
     assert r["autopilot_missed"] <= 40, r  # <= 1 % of the periods held (README: 4 of 4000)
-    assert r["median_ms"] <= 2.5 and r["parsed_median_ms"] <= r["median_ms"], r
+    assert r["median_ms"] <= 2.5, r
+    # the companion's own latency starts at the same kernel arrival stamp as the benchmark's clock
+    assert r["companion_median_ms"] == pytest.approx(r["median_ms"], abs=0.1), r
 
 
 # ------------------------------------------------------------------ the shipped reference table

@@ -70,7 +70,7 @@ class QueueLink:
     def __init__(self, messages):
         self.queue = list(messages)
         self.sent = []
-        self.last_receive_perf_s = 0.0
+        self.last_arrival_perf_s = 0.0
 
         class Peer:
             armed = offboard = True

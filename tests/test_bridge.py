@@ -10,6 +10,7 @@ import os
 import socket
 import struct
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -344,6 +345,22 @@ def test_corrupt_frames_and_fields_do_not_lose_the_rest_of_the_stream():
         assert decoded == pytest.approx([0.005, 0.010])
         assert len(rejected) == 1 and "HIGHRES_IMU.xacc" in rejected[0]
         assert link.stats.bad_frame >= 1
+
+
+def test_a_datagram_that_waited_in_the_socket_is_stamped_with_its_arrival_not_its_read():
+    """The loop's latency and its late-command gap start when the sample arrived: time it waited
+    unread (the loop busy or descheduled) delays its command as much."""
+    port = free_udp_port()
+    sender = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    with MavlinkLink(f"udpin:127.0.0.1:{port}", heartbeat=None) as link:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            raw.sendto(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(sender), ("127.0.0.1", port))
+            sent = time.perf_counter()
+            time.sleep(0.2)  # unread meanwhile
+            msg = link.recv(0.5)
+        read = time.perf_counter()
+        assert msg is not None and msg.get_type() == "HEARTBEAT"
+        assert sent - 0.01 <= link.last_arrival_perf_s <= sent + 0.05 and read - link.last_arrival_perf_s >= 0.19
 
 
 def test_realtime_priority_outside_1_to_99_is_refused():

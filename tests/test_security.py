@@ -204,7 +204,7 @@ class _QueueLink:
 
     def __init__(self):
         self.sent = []
-        self.last_receive_perf_s = 0.0
+        self.last_arrival_perf_s = 0.0
         self.stats = type("S", (), {"wrong_source": 0, "bad_frame": 0})()
 
         class Peer:

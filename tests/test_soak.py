@@ -68,3 +68,10 @@ def test_machine_probe_windows_count_slow_updates_against_the_median_of_all():
     assert [x["slow_fraction"] for x in w] == [1 / 40, 0.0, 2 / 20]
     assert w[0]["median_ms"] == pytest.approx(1.0) and w[2]["p99_ms"] > 2.9
     assert soak.machine_probe.window_figures(np.empty((0, 2)), [0.0], 20.0)[0]["updates"] == 0
+
+
+def test_the_p99_steal_correlation_needs_three_windows_that_vary():
+    assert soak._correlation([2.0, 2.5, 3.0], [0.001, 0.002, 0.003]) == 1.0
+    assert soak._correlation([2.0, 2.5, 3.0], [0.003, 0.002, 0.001]) == -1.0
+    assert soak._correlation([2.0, 2.5], [0.001, 0.002]) is None
+    assert soak._correlation([2.0, 2.5, 3.0], [0.0, 0.0, 0.0]) is None

@@ -126,8 +126,8 @@ class _DdsLinkBase:
         self.tlog_path = Path(tlog_path) if tlog_path is not None else None
         self.peer = PeerState()
         self.stats = LinkStats()
-        self.last_receive_perf_s = 0.0  # time.perf_counter() when the last delivered message was taken
-        self.last_arrival_ns = 0  # the same moment on the time.time_ns() clock (DDS gives no kernel stamp)
+        self.last_arrival_perf_s = 0.0  # time.perf_counter() when the last delivered message was taken (DDS gives no kernel stamp)
+        self.last_arrival_ns = 0  # the same moment on the time.time_ns() clock
         self._dds: _Participant | None = None
         self._inbox: deque = deque()
         self._tlog = None
@@ -197,7 +197,7 @@ class _DdsLinkBase:
                 return None
 
     def _deliver(self, msg):
-        self.last_receive_perf_s = time.perf_counter()
+        self.last_arrival_perf_s = time.perf_counter()
         self.last_arrival_ns = time.time_ns()
         self.stats.received += 1
         self._record(msg, received=True)
