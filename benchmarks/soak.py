@@ -7,7 +7,8 @@ the companion's resident memory (after the first window, when everything is load
 cached), the loop latency p99 of each window (the HIGHRES_IMU datagram's arrival -> command sent; and the
 loop thread's CPU time over the same span, which leaves out the time the machine gave others, and
 the hypervisor's steal time of the window, and the correlation of the windows' p99 with it: what
-separates the companion from the machine), fault
+separates the companion from the machine; and the p99's least-squares trend over the windows,
+which a leak or growing work would push upwards), fault
 alarms, NMPC fallback episodes, telemetry losses, the autopilot's missed cycles and stalls
 (its process starved: the plant catches up with the wall clock, the telemetry of that time is
 not sent, see ``sim.autopilot``; when no command arrived meanwhile the whole machine was frozen
@@ -265,6 +266,8 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         "steal_fraction_per_window": [round(v, 4) for v in steal[1:]],
         # near 1: the slow windows are those where the hypervisor took the CPUs away
         "p99_steal_correlation": _correlation(p99, steal[1:]),
+        # a leak or growing work drifts upwards: the least-squares slope of the windows' p99
+        "p99_trend_ms_per_window": round(float(np.polyfit(np.arange(len(p99)), p99, 1)[0]), 4) if len(p99) >= 3 else None,
         "latency_median_ms": summary.latency_median_ms,
         "nmpc_fallback_episodes": summary.nmpc_fallback_episodes,
         "nmpc_budget_cycles": summary.nmpc_budget_cycles,
@@ -349,6 +352,7 @@ def main(argv=None) -> int:
         ("machine probe p99 worst / first window (the same work throughout)", f"{f['machine_p99_worst_ratio']:.2f}"),
         ("p99 worst / first window, over the machine's", f"{f['p99_worst_ratio_to_machine']:.2f} (limit {MAX_P99_RATIO:g})"),
         ("p99 per window against steal per window: correlation", f"{f['p99_steal_correlation']}"),
+        ("p99 trend (least-squares slope over the windows)", f"{f['p99_trend_ms_per_window']} ms per window"),
         ("fault changes / events / false alarms", f"{f['fault_changes']} / {f['fault_events']} / {f['false_alarms']}"),
         ("events re-reporting a faulty rotor (> 3 s after a change)", f"{f['fault_rereports']}"),
         ("NMPC fallback episodes / budget cut", f"{f['nmpc_fallback_episodes']} / {f['budget_cut_fraction']:.1%} of the cycles"),

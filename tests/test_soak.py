@@ -42,6 +42,7 @@ def test_thirty_seconds_of_real_time_sitl_with_faults(tmp_path):
     # the machine probe flew its paced hover beside the companion, once per 50 ms, in every window
     assert f["machine_probe_updates"] > 0.5 * 30 / 0.05 and len(f["machine_p99_ms_per_window"]) == len(f["p99_ms_per_window"])
     assert all(v > 0 for v in f["machine_p99_ms_per_window"])
+    assert np.isfinite(f["p99_trend_ms_per_window"])
     assert f["false_alarms"] == 0, f["false_alarm_events"]
     # a telemetry loss (this machine starved the processes for over 0.1 s) hands the vehicle to the
     # autopilot's hold of the last command, by design, until telemetry returns: its drift measures
