@@ -778,7 +778,7 @@ class CompanionApp:
                 self._predicted_since_measured = False
                 # the last sample the diagnosis saw was predicted: the rate step from it to this
                 # measured one is the prediction's error, no angular acceleration
-                self._mark_diagnosis_gap()
+                self._tell_diagnosis("mark_gap")
             command = self._controller_command(imu, *propagated(self._attitude, self._position, imu, self.settings.vehicle.gravity_mps2))
             self._controller_time_s = imu.time_s
             self._check_solver_health(imu.time_s)
@@ -793,15 +793,14 @@ class CompanionApp:
                 self.summary.cycles_over_period += 1
             if latency > LATE_COMMAND_PERIODS * self.settings.control_period_s and self._autopilot_in_real_time():
                 self.summary.late_commands += 1
-                self._mark_diagnosis_gap()
+                self._tell_diagnosis("skip_next")
         self.summary.cycles += 1
         self._window_cycles += 1
 
-    def _mark_diagnosis_gap(self) -> None:
-        """The controller's diagnosis (if it has one) does not learn from the next sample."""
-        mark_gap = getattr(getattr(self.controller, "diagnosis", None), "mark_gap", None)
-        if mark_gap is not None:
-            mark_gap()
+    def _tell_diagnosis(self, method: str) -> None:
+        """Call ``method`` of the controller's diagnosis, if it has one: ``mark_gap`` (the next sample
+        follows a gap in the evidence) or ``skip_next`` (the next sample's interval had a late command)."""
+        getattr(getattr(self.controller, "diagnosis", None), method, lambda: None)()
 
     def _engage(self, position_m: np.ndarray, peer) -> None:
         """Engage the controller to hold ``position_m`` (inertial, z up, m); after a telemetry loss keeping its diagnosis."""

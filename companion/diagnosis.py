@@ -28,6 +28,10 @@ Nor is an interval that begins or ends on a saturated gyro sample (an axis at th
 vehicle's ``gyro_limit_radps``, :data:`GYRO_SATURATED_FRACTION`): the gyro then reads its range.
 The interval after a gap is measured afresh: a gap judged against one short interval (a sample
 stamped late, the next on time) must not make every later interval a gap, which would freeze m_hat.
+An interval over which the command was not the one believed (it was sent late, so the previous one
+acted for part of it) is skipped the same way, :meth:`FaultDiagnosis.skip_next`, but it loses no
+time: a departing rotor's confirmation runs on, as it does when a loaded machine sends every few
+commands late.
 
 Actuators: the ratio is taken against the thrust the rotors are believed to have
 produced over the interval: the command when the motors do not lag, else the mean of
@@ -151,11 +155,18 @@ class FaultDiagnosis:
         self.gaps = 0  # samples skipped after a gap
         self.saturated = 0  # samples skipped with a gyro axis at the end of its range (this or the last sample)
         self._gap_marked = False
+        self.skipped = 0  # samples not learnt from because the command over their interval was sent late
+        self._skip_marked = False
 
     def mark_gap(self) -> None:
         """The next sample follows a gap the caller knows of (the samples since the last measured one
         were predicted, not measured): it restarts the difference quotient like a gap in time would."""
         self._gap_marked = True
+
+    def skip_next(self) -> None:
+        """The next sample closes an interval over which the command was not the one believed (it was
+        sent late): it is not learnt from, and a departing rotor's confirmation time runs on."""
+        self._skip_marked = True
 
     @property
     def effectiveness(self) -> np.ndarray:
@@ -195,6 +206,10 @@ class FaultDiagnosis:
             self.sample_interval_s = math.nan  # the next interval is measured afresh, not judged against this one
             return self.effectiveness
         self.sample_interval_s = dt
+        if self._skip_marked:
+            self._skip_marked = False
+            self.skipped += 1
+            return self.effectiveness
         if max(abs(float(v)) for v in (*rate, *rate_prev)) >= self._saturated_radps:
             # a gyro at the end of its range reads the range, not the rate: its difference is no
             # angular acceleration (seen as m_hat 0.78 .. 1.36 on healthy rotors in a tumbling descent)

@@ -67,6 +67,32 @@ def test_noise_free_diagnosis_converges_to_the_true_effectiveness():
     assert 0.2 + SETTINGS.fault_confirm_s <= event.time_s <= 0.2 + SETTINGS.fault_confirm_s + 0.1
 
 
+def _open_loop_telling(tell, every, seconds=0.6):
+    """_open_loop's rotor-2 fault at 0.2 s, ``tell(diag)`` before every ``every``-th sample after it."""
+    wide = dataclasses.replace(VEHICLE, gyro_limit_radps=100.0)
+    plant = Plant(wide, faults=(Fault(0.2, 2, 0.45),))
+    plant.reset(0.0, model.hover_state((0, 0, 1)))
+    diag, command = FaultDiagnosis(wide, SETTINGS), np.full(4, VEHICLE.hover_thrust_n)
+    for k in range(int(round(seconds / 0.005)) + 1):
+        if k * 0.005 > 0.2 and k % every == 0:
+            tell(diag)
+        diag.update(ImuSample(k * 0.005, plant.specific_force_mps2, plant.state[model.RATE]), command)
+        plant.step(command, 0.005)
+    return diag
+
+
+def test_a_sample_after_a_late_command_is_skipped_and_the_fault_is_still_confirmed_on_time():
+    """Every third command sent late (a loaded machine): those samples are not learnt from, but the
+    confirmation runs on; a gap every third sample would restart it each time and never confirm."""
+    diag = _open_loop_telling(FaultDiagnosis.skip_next, every=3)
+    assert diag.skipped >= 25 and diag.gaps == 0
+    assert [e.rotor for e in diag.events] == [2]
+    assert 0.2 + SETTINGS.fault_confirm_s <= diag.events[0].time_s <= 0.2 + SETTINGS.fault_confirm_s + 0.1
+    np.testing.assert_allclose(diag.effectiveness, [1.0, 0.45, 1.0, 1.0], atol=DIFFERENCING_TOL)
+    gapped = _open_loop_telling(FaultDiagnosis.mark_gap, every=3)
+    assert gapped.gaps >= 25 and gapped.events == []
+
+
 def test_diagnosis_measures_the_sample_interval_at_a_50_hz_imu():
     command = np.full(4, VEHICLE.hover_thrust_n)
     diag, history = _open_loop((Fault(0.2, 3, 0.7),), command, 1.0, imu_period_s=0.02)

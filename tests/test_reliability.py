@@ -325,9 +325,10 @@ class _Controller:
     """Hover thrust; records engagements (with their keywords) and the samples it is given."""
 
     def __init__(self):
-        self.engagements, self.seen, self.gaps_marked = [], [], []
+        self.engagements, self.seen, self.gaps_marked, self.skips_marked = [], [], [], []
         self.nmpc = SimpleNamespace(last=SimpleNamespace(fallback=False), budget_count=0)
-        self.diagnosis = SimpleNamespace(mark_gap=lambda: self.gaps_marked.append(len(self.seen)))
+        self.diagnosis = SimpleNamespace(mark_gap=lambda: self.gaps_marked.append(len(self.seen)),
+                                         skip_next=lambda: self.skips_marked.append(len(self.seen)))
 
     def engage(self, position_m, keep_diagnosis=False):
         self.engagements.append(keep_diagnosis)
@@ -466,10 +467,11 @@ def test_a_stall_of_the_companion_while_telemetry_keeps_arriving_is_no_telemetry
     assert app.summary.imu_skipped >= 50  # the queued samples: one cycle on the newest
 
 
-def test_a_command_sent_late_is_a_gap_for_the_diagnosis():
+def test_a_command_sent_late_is_skipped_by_the_diagnosis():
     """A cycle that sends its command more than half a period after its sample left the previous
     command acting for part of the interval: the next sample is not learnt from (a starved process
-    read that as a fault before: m_hat up to 1.7 on healthy rotors in a 10-minute soak)."""
+    read that as a fault before: m_hat up to 1.7 on healthy rotors in a 10-minute soak), but no
+    evidence was lost, so it is a skip, not a gap."""
 
     class Slow(_Controller):
         def update(self, imu, attitude, position):
@@ -480,14 +482,15 @@ def test_a_command_sent_late_is_a_gap_for_the_diagnosis():
     controller = Slow()
     app = _app(controller)
     _fly_real_time(app, 0.3)  # at wall pace: a lockstep simulator's clock would wait for the command
-    # (a loaded machine may make another cycle late too: each is one gap)
-    assert 21 in controller.gaps_marked and app.summary.late_commands == len(controller.gaps_marked)
+    # (a loaded machine may make another cycle late too: each is one skip)
+    assert 21 in controller.skips_marked and app.summary.late_commands == len(controller.skips_marked)
+    assert controller.gaps_marked == []
     app = _app(Slow())
     t = 0.0
     for _ in range(40):  # the autopilot's clock far ahead of the wall clock: no gap
         t += PERIOD
         _period(app, t)
-    assert app.summary.late_commands == 0 and app.controller.gaps_marked == []
+    assert app.summary.late_commands == 0 and app.controller.skips_marked == []
 
 
 def test_a_lockstep_autopilot_faster_than_real_time_gets_no_predictions():

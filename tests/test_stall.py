@@ -120,9 +120,9 @@ def test_a_stalled_autopilot_applies_the_commands_that_arrived_and_the_companion
     events = controller.diagnosis.events
     assert events and events[0].rotor == 1 and FAULT_AT_S < events[0].time_s < FAULT_AT_S + 0.3
     assert controller.diagnosis.effectiveness[0] == pytest.approx(0.55, abs=0.1)
-    # not asserted here: no event after the gap. With one core busy (as in the suite) 0-2 events on
-    # other rotors follow the re-engagement (measured; README "Safety"); in lockstep a gap raises none
-    # (tests/test_reliability.py)
+    # not asserted here: no event after the gap. With one core busy (as in the suite) an event on
+    # another rotor follows the re-engagement at times (measured: in 1 of 9 flights; README "Safety");
+    # in lockstep a gap raises none (tests/test_reliability.py)
     assert ap["max_position_error_m"] < 0.2, ap
 
 
