@@ -205,7 +205,7 @@ class AppSummary:
     latency_median_ms: float | None = None
     latency_p99_ms: float | None = None
     cycles_over_period: int = 0  # engaged cycles whose latency exceeded the control period
-    late_commands: int = 0  # engaged cycles later than LATE_COMMAND_PERIODS: a gap for the diagnosis
+    late_commands: int = 0  # engaged cycles later than LATE_COMMAND_PERIODS: the diagnosis skips their next sample
     imu_skipped: int = 0  # stale HIGHRES_IMU samples skipped because a newer one was already queued
     imu_interval_median_ms: float | None = None
     imu_rate_hz: float | None = None  # the last measured HIGHRES_IMU rate (over IMU_RATE_WINDOW_S)
