@@ -791,7 +791,12 @@ class CompanionApp:
             self.cycle_cpu_s.append(time.thread_time() - cpu_start)
             if latency > self.settings.control_period_s:
                 self.summary.cycles_over_period += 1
-            if latency > LATE_COMMAND_PERIODS * self.settings.control_period_s and self._autopilot_in_real_time():
+            real_time = self._autopilot_in_real_time()
+            if hasattr(self.controller, "command_delay_s"):
+                # the command acts from its arrival, about now: the controller's diagnosis models the
+                # previous one acting until then (a lockstep simulator's clock waits for it: 0)
+                self.controller.command_delay_s = latency if real_time else 0.0
+            if latency > LATE_COMMAND_PERIODS * self.settings.control_period_s and real_time:
                 self.summary.late_commands += 1
                 self._tell_diagnosis("skip_next")
         self.summary.cycles += 1

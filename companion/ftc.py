@@ -251,8 +251,13 @@ class FaultTolerantController:
         self._in_grid = True  # the last query's m_hat near the table's grid
         self._needs_reset = True
         self._command = np.full(4, self.vehicle.hover_thrust_n)
+        self._command_before = self._command.copy()  # the command before it, N: acting until the last one arrived
         self._rotor_thrust = self._command.copy()  # the lag model's thrusts, N
         self._t_prev = None
+        #: the time (s) the caller measured from the last sample to its command leaving for the motors:
+        #: over the next interval the diagnosis (and the lag model) take the command before it to act
+        #: until then (0: at once, as in lockstep and in-process flights, whose clocks wait for it)
+        self.command_delay_s = 0.0
         self.trackers = trackers or {}  # rotor -> its planned loss manoeuvre
         self.manoeuvre: TransitionTracker | None = None  # the one being flown
         self.manoeuvres = 0  # started since engage
@@ -302,8 +307,10 @@ class FaultTolerantController:
         if not keep_diagnosis:
             self.diagnosis.reset()
         self._command = np.full(4, self.vehicle.hover_thrust_n)
+        self._command_before = self._command.copy()
         self._rotor_thrust = self._command.copy()
         self._t_prev = None
+        self.command_delay_s = 0.0
         self._lqr.forget()  # designed afresh: a flight does not depend on the previous one
         self._lqr_designed_at_s = -math.inf
         self.degraded = False
@@ -336,10 +343,11 @@ class FaultTolerantController:
         t = float(imu.time_s)
         tau = self.vehicle.motor_time_constant_s
         dt = t - self._t_prev if self._t_prev is not None and t > self._t_prev else 0.0
-        expected = model.mean_lagged_thrust(self._rotor_thrust, self._command, dt, tau)
+        expected, thrust_now = model.mean_delayed_thrust(self._rotor_thrust, self._command_before, self._command, dt,
+                                                         self.command_delay_s, tau)
         m_hat = self.diagnosis.update(imu, expected)
         if tau > 0.0:
-            self._rotor_thrust = model.lagged_thrust(self._rotor_thrust, self._command, dt, tau)
+            self._rotor_thrust = thrust_now
             x = np.concatenate([x, self._rotor_thrust])
         self._t_prev = t
         params, class_letter = self._parameters(m_hat)
@@ -349,7 +357,7 @@ class FaultTolerantController:
             params, trajectory = self._descent_reference(t, x, params)
         if self._manoeuvre_flown(t, x, m_hat):
             u = self._safe_command(self.manoeuvre.command(t, x))
-            self._command = u
+            self._command_before, self._command = self._command, u
             self.last = CycleRecord(t, x[: model.STATE_SIZE], m_hat, u.copy(), params, class_letter, float("nan"), 0.0)
             if self.recording:
                 self.records.append(self.last)
@@ -375,7 +383,7 @@ class FaultTolerantController:
         if self._ref is not None and (self.motors_cut_s is not None or self._no_equilibrium_confirmed(t, x)):
             u = self._cut_motors(t)
         u = self._safe_command(u)
-        self._command = u
+        self._command_before, self._command = self._command, u
         info = self.nmpc.last
         self.last = CycleRecord(t, x[: model.STATE_SIZE], m_hat, u.copy(), params, class_letter, info.residual if info else float("nan"), elapsed)
         if self.recording:

@@ -50,6 +50,7 @@ __all__ = [
     "actuated_state_derivative",
     "lagged_thrust",
     "mean_lagged_thrust",
+    "mean_delayed_thrust",
     "casadi_functions",
     "hover_state",
 ]
@@ -199,6 +200,21 @@ def mean_lagged_thrust(thrust_n, command_n, dt_s: float, time_constant_s: float)
         return u.copy()
     r = time_constant_s / dt_s * (1.0 - math.exp(-dt_s / time_constant_s))
     return u + r * (np.asarray(thrust_n, dtype=float) - u)
+
+
+def mean_delayed_thrust(thrust_n, previous_n, command_n, dt_s: float, delay_s: float, time_constant_s: float):
+    """Mean rotor thrusts (N) over the ``dt_s`` that start at ``thrust_n`` when ``command_n`` reaches
+    the motors ``delay_s`` into it (clipped to [0, dt]) and ``previous_n`` acts until then; and the
+    thrusts at its end. What a difference quotient of the gyro over that interval sees when the
+    command answering its first sample took ``delay_s`` to arrive. delay 0: :func:`mean_lagged_thrust`."""
+    d = min(max(float(delay_s), 0.0), dt_s) if dt_s > 0.0 else 0.0
+    if d <= 0.0:
+        return mean_lagged_thrust(thrust_n, command_n, dt_s, time_constant_s), lagged_thrust(thrust_n, command_n, dt_s, time_constant_s)
+    at_arrival = lagged_thrust(thrust_n, previous_n, d, time_constant_s)
+    rest = dt_s - d
+    mean = (d * mean_lagged_thrust(thrust_n, previous_n, d, time_constant_s)
+            + rest * mean_lagged_thrust(at_arrival, command_n, rest, time_constant_s)) / dt_s
+    return mean, lagged_thrust(at_arrival, command_n, rest, time_constant_s)
 
 
 def casadi_functions(vehicle: Vehicle) -> dict[str, ca.Function]:

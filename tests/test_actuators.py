@@ -42,6 +42,25 @@ def test_lagged_thrust_is_the_exact_solution_and_its_interval_mean():
     np.testing.assert_array_equal(model.lagged_thrust(f0, u, dt, 0.0), u)  # no lag: the command
 
 
+def test_a_command_that_arrives_late_is_averaged_from_its_arrival():
+    tau, dt, delay = 0.03, 0.005, 0.0018
+    f0, before, u = np.array([1.0, 2.0, 3.0, 4.0]), np.array([2.0, 2.0, 2.0, 2.0]), np.array([4.0, 1.0, 3.0, 0.5])
+
+    def rhs(t, f):
+        return ((before if t < delay else u) - f) / tau
+
+    sol = solve_ivp(rhs, (0.0, dt), f0, rtol=1e-12, atol=1e-12, dense_output=True, max_step=1e-5)
+    ts = np.linspace(0.0, dt, 5001)
+    mean, end = model.mean_delayed_thrust(f0, before, u, dt, delay, tau)
+    np.testing.assert_allclose(mean, np.trapezoid(sol.sol(ts), ts, axis=1) / dt, atol=1e-6)
+    np.testing.assert_allclose(end, sol.y[:, -1], atol=1e-9)
+    # no lag: the zero-order hold of each command for its share of the interval
+    np.testing.assert_allclose(model.mean_delayed_thrust(f0, before, u, dt, delay, 0.0)[0], (delay * before + (dt - delay) * u) / dt)
+    # no delay: mean_lagged_thrust; a delay past the interval: the command before it throughout
+    np.testing.assert_allclose(model.mean_delayed_thrust(f0, before, u, dt, 0.0, tau)[0], model.mean_lagged_thrust(f0, u, dt, tau))
+    np.testing.assert_allclose(model.mean_delayed_thrust(f0, before, u, dt, 1.0, tau)[0], model.mean_lagged_thrust(f0, before, dt, tau))
+
+
 def test_actuated_model_drives_the_body_by_the_rotor_thrusts_not_the_command():
     vehicle = dataclasses.replace(load_vehicle(), motor_time_constant_s=0.04)
     x = np.concatenate([model.hover_state(), np.full(4, vehicle.hover_thrust_n)])

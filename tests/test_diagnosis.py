@@ -93,6 +93,33 @@ def test_a_sample_after_a_late_command_is_skipped_and_the_fault_is_still_confirm
     assert gapped.gaps >= 25 and gapped.events == []
 
 
+def test_commands_that_reach_the_motors_late_read_healthy_when_the_delay_is_modelled():
+    """Each command acts from 1.8 ms after its sample (a companion's cycle latency), the one before
+    until then, while the commands rock the vehicle at 10 Hz: compared with the command alone the
+    healthy rotors' m_hat moves by up to 0.1 (the fault threshold); with the interval's mean over
+    the delay it stays at 1."""
+    hover, period, delay = VEHICLE.hover_thrust_n, 0.005, 0.0018
+    roll = np.array([1.0, -1.0, -1.0, 1.0]) * 0.8 * hover  # right rotors against left: no yaw torque
+
+    def worst_departure(modelled):
+        plant = Plant(VEHICLE)
+        plant.reset(0.0, model.hover_state((0, 0, 1)))
+        diag = FaultDiagnosis(VEHICLE, SETTINGS)
+        before = command = np.full(4, hover)
+        worst = 0.0
+        for k in range(200):
+            expected = model.mean_delayed_thrust(before, before, command, period, delay if modelled else 0.0, 0.0)[0]
+            m_hat = diag.update(ImuSample(k * period, plant.specific_force_mps2, plant.state[model.RATE]), expected)
+            worst = max(worst, float(np.max(np.abs(m_hat - 1.0))))
+            before, command = command, hover + roll * np.sin(2.0 * np.pi * 10.0 * (k + 1) * period)
+            plant.step(before, delay)  # the previous command until this one arrives
+            plant.step(command, period - delay)
+        return worst
+
+    assert worst_departure(modelled=True) < 1e-3
+    assert worst_departure(modelled=False) > 0.05  # measured 0.097
+
+
 def test_diagnosis_measures_the_sample_interval_at_a_50_hz_imu():
     command = np.full(4, VEHICLE.hover_thrust_n)
     diag, history = _open_loop((Fault(0.2, 3, 0.7),), command, 1.0, imu_period_s=0.02)

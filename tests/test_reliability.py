@@ -326,6 +326,7 @@ class _Controller:
 
     def __init__(self):
         self.engagements, self.seen, self.gaps_marked, self.skips_marked = [], [], [], []
+        self.command_delay_s = None  # what the companion measured from the sample to its command sent
         self.nmpc = SimpleNamespace(last=SimpleNamespace(fallback=False), budget_count=0)
         self.diagnosis = SimpleNamespace(mark_gap=lambda: self.gaps_marked.append(len(self.seen)),
                                          skip_next=lambda: self.skips_marked.append(len(self.seen)))
@@ -485,12 +486,14 @@ def test_a_command_sent_late_is_skipped_by_the_diagnosis():
     # (a loaded machine may make another cycle late too: each is one skip)
     assert 21 in controller.skips_marked and app.summary.late_commands == len(controller.skips_marked)
     assert controller.gaps_marked == []
+    assert 0.0 < controller.command_delay_s < PERIOD  # the last cycle's, for the diagnosis' next interval
     app = _app(Slow())
     t = 0.0
     for _ in range(40):  # the autopilot's clock far ahead of the wall clock: no gap
         t += PERIOD
         _period(app, t)
     assert app.summary.late_commands == 0 and app.controller.skips_marked == []
+    assert app.controller.command_delay_s == 0.0  # a lockstep clock waits for the command
 
 
 def test_a_lockstep_autopilot_faster_than_real_time_gets_no_predictions():
