@@ -11,8 +11,11 @@ flight is seeded and restarts identically, so the work is the same in every minu
 the companion's work: same code, same memory. It runs at normal priority, so a SCHED_FIFO loop
 preempts it and it takes no time from the loop. Its per-window figures say how fast the machine
 ran the companion's work meanwhile; ``benchmarks/soak.py`` runs it next to the companion.
+``--cpu`` pins it to one CPU: the soak, when it pins the loop, puts the probe on the loop's own
+core at the loop's own period, so that it shares what the loop shares (the core's caches, its
+hyperthread sibling, the host's slowing of that virtual CPU) and runs in the loop's idle time.
 
-    python benchmarks/machine_probe.py --minutes 10 [--window 60]
+    python benchmarks/machine_probe.py --minutes 10 [--window 60] [--cpu 1 --period 0.005]
     python benchmarks/machine_probe.py --out samples.npy --minutes 11   # (monotonic s, CPU s) per update
 
 The last line printed is one JSON object of figures.
@@ -29,6 +32,7 @@ import time
 import numpy as np
 
 from companion.ftc import FaultTolerantController
+from firmware_bridge.scheduling import pin_to_cpu
 from sim.runner import run_scenario
 from sim.scenario import load_scenario
 
@@ -41,10 +45,12 @@ class _Stopped(Exception):
     pass
 
 
-def run(duration_s: float, period_s: float = PERIOD_S) -> np.ndarray:
+def run(duration_s: float, period_s: float = PERIOD_S, cpu: int | None = None) -> np.ndarray:
     """Fly SCENARIO over and over, one controller update every ``period_s``, for ``duration_s`` (or
-    until SIGTERM/SIGINT); returns (updates, 2): the monotonic time each update started (s) and its
-    thread CPU time (s)."""
+    until SIGTERM/SIGINT), on CPU ``cpu`` only if given; returns (updates, 2): the monotonic time
+    each update started (s) and its thread CPU time (s)."""
+    if cpu is not None:
+        pin_to_cpu(cpu)
     stop = []
     for s in (signal.SIGTERM, signal.SIGINT):
         signal.signal(s, lambda *_: stop.append(True))
@@ -101,9 +107,10 @@ def main(argv=None) -> int:
     parser.add_argument("--minutes", type=float, default=10.0, help="how long to run (default 10)")
     parser.add_argument("--window", type=float, default=60.0, help="seconds per window of the table (default 60)")
     parser.add_argument("--period", type=float, default=PERIOD_S, help=f"seconds between updates (default {PERIOD_S:g})")
+    parser.add_argument("--cpu", type=int, default=None, help="run on this CPU only (default: wherever the scheduler puts it)")
     parser.add_argument("--out", default=None, help="write the samples (monotonic s, CPU s) to this .npy and print nothing")
     args = parser.parse_args(argv)
-    samples = run(60.0 * args.minutes, args.period)
+    samples = run(60.0 * args.minutes, args.period, args.cpu)
     if args.out is not None:
         np.save(args.out, samples)
         return 0

@@ -20,7 +20,8 @@ whether it was applied.
 
 The machine itself is measured alongside: ``benchmarks/machine_probe.py`` runs in a third process
 at normal priority and times the same controller's update on a fixed, seeded noisy hover, once
-every 50 ms. Its p99 per window says how fast this machine ran the same work in that window;
+every 50 ms; with ``--pin``, on the loop's own CPU once every control period (5 ms), in the
+loop's idle time, so that it feels what that core feels. Its p99 per window says how fast this machine ran the same work in that window;
 ``p99_worst_ratio_to_machine`` is each window's p99 ratio to the first's, divided by the probe's
 (the companion's own drift, what a leak or growing work would show). Windows are full windows:
 the last, partial one (the autopilot ending its flight) is left out.
@@ -142,12 +143,15 @@ def write_scenario(folder: Path, duration_s: float, faults, seed: int) -> Path:
 
 
 def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path, rt_priority: int | None = None,
-         cpus: tuple[int, int] | None = None) -> dict:
+         cpus: tuple[int, int] | None = None, drift_ms_per_minute: float = 0.0) -> dict:
     """Fly ``minutes`` of real time; returns the figures (see the module docstring).
 
     ``rt_priority``: SCHED_FIFO priority for both processes where permitted (None: normal
     scheduling). ``cpus``: (the companion loop's CPU, the autopilot's), each pinned to its own (None:
-    wherever the scheduler puts them). The calling thread keeps both after the run."""
+    wherever the scheduler puts them). The calling thread keeps both after the run.
+    ``drift_ms_per_minute``: a check of the check: each control update first busy-waits this
+    much longer per minute of flight, the growing work a leak would make, which the p99
+    criterion must catch and the machine probe must not share."""
     from companion.ftc import FaultTolerantController
 
     applied = rt_priority if rt_priority is not None and realtime_permitted(rt_priority) else None
@@ -161,8 +165,13 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
     port = free_udp_port()
     summary_path = folder / "autopilot.json"
     probe_path = folder / "machine_probe.npy"
+    settings = AppSettings(vehicle=vehicle, connect_url=f"udpin:127.0.0.1:{port}", status_period_s=0.0,
+                           max_duration_s=STARTUP_S + flight_s + 10.0, exit_when_peer_lost=True,
+                           realtime_priority=applied, cpu=cpus[0] if cpus is not None else None)
+    probe_where = ["--cpu", str(cpus[0]), "--period", str(settings.control_period_s)] if cpus is not None else []
     probe = subprocess.Popen(  # the machine's speed meanwhile, at normal priority: it takes no time from the loop
-        [sys.executable, machine_probe.__file__, "--out", str(probe_path), "--minutes", str((STARTUP_S + flight_s + 60.0) / 60.0)],
+        [sys.executable, machine_probe.__file__, "--out", str(probe_path), "--minutes", str((STARTUP_S + flight_s + 60.0) / 60.0),
+         *probe_where],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
     autopilot = subprocess.Popen(
@@ -172,10 +181,9 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
          *(["--cpu", str(cpus[1])] if cpus is not None else [])],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
-    settings = AppSettings(vehicle=vehicle, connect_url=f"udpin:127.0.0.1:{port}", status_period_s=0.0,
-                           max_duration_s=STARTUP_S + flight_s + 10.0, exit_when_peer_lost=True,
-                           realtime_priority=applied, cpu=cpus[0] if cpus is not None else None)
     app = CompanionApp(settings, controller)
+    if drift_ms_per_minute:
+        _add_growing_work(controller, drift_ms_per_minute * 1e-3 / 60.0, time.monotonic() + STARTUP_S)
     marks = []  # (monotonic s, latencies counted, resident MB) at each window's end
     steals = [cpu_jiffies()]  # (steal, total) jiffies at the start and at each window's end
     loads = [load_start[0]]  # 1-minute load average at the start and at each window's end
@@ -290,6 +298,7 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         "sched_fifo_priority": applied,
         "sched_fifo_requested": rt_priority,
         "pinned_cpus": list(cpus) if cpus is not None else None,
+        "drift_ms_per_minute": drift_ms_per_minute,
         "load_average_start": [round(v, 2) for v in load_start],
         "load_average_per_window": [round(v, 2) for v in loads],
         "load_average_max": round(max(loads), 2),
@@ -300,6 +309,20 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
     figures["passed"] = others_pass and figures["p99_worst_ratio"] <= MAX_P99_RATIO
     figures["passed_relative_to_machine"] = others_pass and figures["p99_worst_ratio_to_machine"] <= MAX_P99_RATIO
     return figures
+
+
+def _add_growing_work(controller, rate: float, start_s: float) -> None:
+    """Make each ``controller.update`` first busy-wait ``rate`` (s per s) x the time since
+    ``start_s`` (monotonic s)."""
+    update = controller.update
+
+    def slower(*args):
+        end = time.perf_counter() + rate * max(0.0, time.monotonic() - start_s)
+        while time.perf_counter() < end:
+            pass
+        return update(*args)
+
+    controller.update = slower
 
 
 def _correlation(a, b) -> float | None:
@@ -320,12 +343,14 @@ def main(argv=None) -> int:
                         help="run both processes under SCHED_FIFO at priority N (1..99) where permitted (root or CAP_SYS_NICE)")
     parser.add_argument("--pin", default=None, metavar="LOOP,AUTOPILOT",
                         help="pin the companion loop and the autopilot each to one CPU, e.g. 1,0")
+    parser.add_argument("--drift-ms-per-minute", type=float, default=0.0, metavar="MS",
+                        help="check the check: add this much busy work per control update per minute of flight")
     args = parser.parse_args(argv)
     cpus = tuple(int(v) for v in args.pin.split(",")) if args.pin else None
     if cpus is not None and len(cpus) != 2:
         parser.error(f"--pin {args.pin!r}: two CPUs, LOOP,AUTOPILOT")
     with tempfile.TemporaryDirectory() as tmp:
-        f = soak(args.minutes, args.window, args.healthy, args.seed, Path(tmp), args.rt_priority, cpus)
+        f = soak(args.minutes, args.window, args.healthy, args.seed, Path(tmp), args.rt_priority, cpus, args.drift_ms_per_minute)
     print(f"{'window':>6} {'p99 ms':>8} {'CPU p99 ms':>10} {'slow %':>7} {'machine p99 ms':>14} {'machine slow %':>14} "
           f"{'steal %':>7} {'load':>6}")
     for i, v in enumerate(f["p99_ms_per_window"]):

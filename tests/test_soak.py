@@ -9,6 +9,8 @@ not asserted (on a shared machine another process' load moves it).
 import importlib.util
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -76,3 +78,35 @@ def test_the_p99_steal_correlation_needs_three_windows_that_vary():
     assert soak._correlation([2.0, 2.5, 3.0], [0.003, 0.002, 0.001]) == -1.0
     assert soak._correlation([2.0, 2.5], [0.001, 0.002]) is None
     assert soak._correlation([2.0, 2.5, 3.0], [0.0, 0.0, 0.0]) is None
+
+
+def test_the_check_of_the_check_adds_work_growing_with_the_flight_time():
+    class Fake:
+        def update(self, *args):
+            return args
+
+    c = Fake()
+    soak._add_growing_work(c, rate=0.01, start_s=soak.time.monotonic() - 2.0)  # 2 s into the flight: 20 ms more
+    begin = soak.time.perf_counter()
+    assert c.update(1, 2) == (1, 2)
+    assert soak.time.perf_counter() - begin >= 0.02
+    later = Fake()
+    soak._add_growing_work(later, rate=0.01, start_s=soak.time.monotonic() + 60.0)  # before the flight: nothing added
+    begin = soak.time.perf_counter()
+    later.update()
+    assert soak.time.perf_counter() - begin < 0.02
+
+
+def test_the_machine_probe_runs_pinned_at_the_period_asked(tmp_path):
+    out = tmp_path / "probe.npy"
+    script = (f"import os, sys; sys.argv = ['probe']; sys.path.insert(0, {str(HERE.parent / 'benchmarks')!r}); "
+              "import machine_probe, numpy as np; "
+              f"s = machine_probe.run(1.0, 0.005, cpu=0); np.save({str(out)!r}, s); print(sorted(os.sched_getaffinity(0)))")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[0]"
+    samples = np.load(out)
+    spacing = np.diff(samples[:, 0])
+    # paced: never faster than one update per period (slower only when an update outlasts it)
+    assert 20 < samples.shape[0] <= 201 and np.median(spacing) >= 0.0045
+    assert np.all(samples[:, 1] > 0.0)
