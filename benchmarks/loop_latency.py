@@ -29,6 +29,7 @@ Targets: median <= 1 ms, p99 <= 2.5 ms, no missed cycle.
     python benchmarks/loop_latency.py --ftc proposed --scenario fig4_noisy --seconds 20   # and the fault case
     python benchmarks/loop_latency.py --seconds 10 --controller my.module:factory
     python benchmarks/loop_latency.py --rt-priority 50        # both processes under SCHED_FIFO (root)
+    python benchmarks/loop_latency.py --rt-priority 50 --pin 1,0   # and each on a CPU of its own
 
 The factory takes the :class:`companion.config.Vehicle` and returns a
 :class:`companion.app.Controller`. The last line printed is one JSON object of figures.
@@ -126,8 +127,12 @@ class ArrivalClock:
 
 
 def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int | None = None, noise: bool = True,
-            scenario: str | None = None, transport: str = "mavlink") -> dict:
+            scenario: str | None = None, transport: str = "mavlink", cpus: tuple[int, int] | None = None) -> dict:
     """Fly ``seconds`` of real time (or ``scenario`` to its end) with the controller from ``factory``; returns figures.
+
+    ``cpus``: (the companion loop's CPU, the autopilot's), each pinned to its own (None: wherever
+    the scheduler puts them). The calling thread's CPUs and scheduling are restored after the
+    run: the next flight's autopilot inherits them.
 
     A scenario ends when the autopilot does (the companion stops when its heartbeats do; the
     30 s margin only bounds a hung autopilot).
@@ -144,17 +149,19 @@ def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int 
     else:
         autopilot_url, companion_url = f"udpout:127.0.0.1:{port}", f"udpin:127.0.0.1:{port}"
     summary_path = folder / f"{label}_autopilot.json"
+    affinity, policy, param = os.sched_getaffinity(0), os.sched_getscheduler(0), os.sched_getparam(0)
     autopilot = subprocess.Popen(
         [sys.executable, "-m", "sim", "run", "--realtime", "--scenario", str(scenario_path),
          "--connect", autopilot_url, "--summary-json", str(summary_path), "--wait-for-companion", "20"]
-        + (["--rt-priority", str(rt_priority)] if rt_priority is not None else []),
+        + (["--rt-priority", str(rt_priority)] if rt_priority is not None else [])
+        + (["--cpu", str(cpus[1])] if cpus is not None else []),
         stdout=subprocess.DEVNULL,
     )
     try:
         settings = AppSettings(
             vehicle=vehicle, connect_url=companion_url, status_period_s=0.0,
             max_duration_s=seconds + _STARTUP_S + (30.0 if scenario else 0.0), exit_when_peer_lost=True,
-            realtime_priority=rt_priority,
+            realtime_priority=rt_priority, cpu=cpus[0] if cpus is not None else None,
         )
         app = CompanionApp(settings, controller)
         arrival = ArrivalClock(app)
@@ -162,6 +169,8 @@ def measure(factory, seconds: float, folder: Path, label: str, rt_priority: int 
     finally:
         autopilot.terminate()  # SIGTERM: the autopilot stops and writes its summary
         autopilot.wait(timeout=30)
+        os.sched_setaffinity(0, affinity)
+        os.sched_setscheduler(0, policy, param)
     ap = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     own_ms = np.array(app.latencies_s) * 1e3
     arrival_ms = np.array(arrival.latencies_s) * 1e3
@@ -205,21 +214,26 @@ def main(argv=None) -> int:
                         help="dds: also fly the controller over PX4's DDS topics (the [dds] extra), beside MAVLink")
     parser.add_argument("--rt-priority", type=int, default=None,
                         help="run companion and autopilot under SCHED_FIFO at this priority (Linux, root)")
+    parser.add_argument("--pin", default=None, metavar="LOOP,AUTOPILOT",
+                        help="pin the companion loop and the autopilot each to one CPU, e.g. 1,0")
     args = parser.parse_args(argv)
+    cpus = tuple(int(v) for v in args.pin.split(",")) if args.pin else None
+    if cpus is not None and len(cpus) != 2:
+        parser.error(f"--pin {args.pin!r}: two CPUs, LOOP,AUTOPILOT")
     baseline_s = args.baseline_seconds if args.baseline_seconds is not None else min(args.seconds, 20.0)
     factory = _ftc_factory(args.ftc) if args.ftc else load_factory(args.controller) if args.controller else None
     if args.scenario is not None and factory is None:
         parser.error("--scenario needs --ftc or --controller (the hover baseline cannot fly faults)")
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        results = {"baseline": measure(HoverBaseline, baseline_s, folder, "baseline", args.rt_priority, args.noise)}
+        results = {"baseline": measure(HoverBaseline, baseline_s, folder, "baseline", args.rt_priority, args.noise, cpus=cpus)}
         if factory is not None:
-            results["controller"] = measure(factory, args.seconds, folder, "controller", args.rt_priority, args.noise)
+            results["controller"] = measure(factory, args.seconds, folder, "controller", args.rt_priority, args.noise, cpus=cpus)
         if args.scenario is not None:
-            results["fault case"] = measure(factory, args.seconds, folder, "fault", args.rt_priority, args.noise, args.scenario)
+            results["fault case"] = measure(factory, args.seconds, folder, "fault", args.rt_priority, args.noise, args.scenario, cpus=cpus)
         if args.transport == "dds":
             results["over DDS"] = measure(factory or HoverBaseline, args.seconds, folder, "dds", args.rt_priority, args.noise,
-                                          transport="dds")
+                                          transport="dds", cpus=cpus)
     print("latency: HIGHRES_IMU datagram arrival (kernel stamp) -> command written; 'companion': the loop's own figure")
     print(f"{'run':<11} {'flight':<14} {'cycles':>7} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'companion med/p99':>17} "
           f"{'>5 ms':>6} {'AP held':>8} {'RTT med/p99 ms':>15} {'max |dp| m':>11}")
@@ -242,6 +256,7 @@ def main(argv=None) -> int:
         "controller": f"companion.ftc {args.ftc}" if args.ftc else args.controller or "baseline (hover constant)",
         "hover_seconds": args.seconds,
         "sched_fifo_priority": args.rt_priority,
+        "pinned_cpus": list(cpus) if cpus is not None else None,
         "sensor_noise": args.noise,
         "cycles": main_run["cycles"],
         "latency_from_arrival_median_us": round(main_run["median_ms"] * 1e3, 1),
