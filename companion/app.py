@@ -751,12 +751,13 @@ class CompanionApp:
         if self._attitude is None or self._position is None:
             return  # no complete telemetry yet: nothing to stream
         self._last_imu_wall_s, self._last_imu = time.monotonic(), imu
-        self._predicted_state = self._predicted_time_s = None
         if self.engaged and self._controller_time_s is not None and imu.time_s <= self._controller_time_s + 1e-9:
-            # the controller has already been driven past this sample by the prediction
+            # the controller has already been driven past this sample by the prediction; a gap after
+            # it is predicted on from the prediction's own state and time, never from this older one
             self.summary.imu_held_after_prediction += 1
             self.link.send(actuator_message(self._last_command, time_usec))
             return
+        self._predicted_state = self._predicted_time_s = None
         peer = self.link.peer
         wanted = self.settings.engage_immediately or (peer.armed and peer.offboard)
         if not wanted:

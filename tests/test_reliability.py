@@ -403,6 +403,25 @@ def test_a_short_gap_is_flown_on_the_prediction_and_a_long_one_stops_the_command
     assert "telemetry back" in app.out.getvalue()
 
 
+def test_a_sample_older_than_the_prediction_is_held_and_the_prediction_goes_on_from_where_it_was():
+    """A starved autopilot catching up sends samples the prediction has already passed. Each is
+    answered with the last command; a gap after it is predicted on from the prediction's own time,
+    never from the older sample (measured in a soak: the NMPC refused the earlier time, 'time went
+    backwards', and flew its fallback for 8 cycles)."""
+    controller = _Controller()
+    app = _app(controller)
+    t = _fly_real_time(app, 0.2)
+    app._watch_telemetry(app._last_imu_wall_s + 0.0251)  # five predicted cycles: the controller at t + 5 periods
+    assert app.summary.predicted_cycles == 5
+    _period(app, t + 2 * PERIOD)  # a measured sample from inside the predicted stretch
+    assert app.summary.imu_held_after_prediction == 1
+    app._watch_telemetry(app._last_imu_wall_s + 0.0251)  # another gap
+    times = [s[0].time_s for s in controller.seen]
+    assert all(b > a for a, b in zip(times, times[1:])), times[-8:]
+    assert times[-1] == pytest.approx(t + 7 * PERIOD)  # on from t + 5 periods, one per period of the gap's age
+    assert app.summary.predicted_cycles == 7
+
+
 def test_after_a_loss_it_re_engages_at_once_on_the_first_sample_with_attitude_and_position_measured_after_the_gap():
     """No standby hover thrust to a flying vehicle meanwhile, no IMU rate judged across the gap (150 Hz
     minimum here: over the last second, gap included, the stamps give about 60 Hz), no stale state."""
