@@ -21,10 +21,12 @@ whether it was applied.
 The machine itself is measured alongside: ``benchmarks/machine_probe.py`` runs in a third process
 at normal priority and times the same controller's update on a fixed, seeded noisy hover, once
 every 50 ms; with ``--pin``, on the loop's own CPU once every control period (5 ms), in the
-loop's idle time, so that it feels what that core feels. Its p99 per window says how fast this machine ran the same work in that window;
-``p99_worst_ratio_to_machine`` is each window's p99 ratio to the first's, divided by the probe's
-(the companion's own drift, what a leak or growing work would show). Windows are full windows:
-the last, partial one (the autopilot ending its flight) is left out.
+loop's idle time, so that it feels what that core feels. Its p99 per window says how fast this
+machine ran the same work in that window; ``p99_worst_ratio_to_machine`` is each window's p99
+ratio to the first's, divided by the probe's (the companion's own drift, what a leak or growing
+work would show). Windows are full windows: the last, partial one (the autopilot ending its
+flight) is left out. ``--drift-ms-per-minute`` checks the check: growing work added to every
+control update, which the p99 criteria must catch.
 
 Pass: no crash, the flight held (position error <= 0.5 m), memory growth <= 5 MB, every
 window's p99 within 20 % of the first's; with ``--healthy`` (no faults: a noisy hover) also
