@@ -510,8 +510,11 @@ class CompanionApp:
         """One cycle on the model's prediction, one period past the last (measured or predicted) state.
 
         The model is eq. (10) (:mod:`companion.model`) driven by the last command, with the
-        controller's m_hat and mass when its status gives them (a prediction that agrees with
-        the diagnosis' own model, so the diagnosis learns nothing false from it)."""
+        controller's m_hat and mass when its status gives them. The diagnosis skips the sample:
+        a prediction carries no evidence, and it holds the last command over the whole period
+        where the diagnosis models the command's measured delay and the motors' lag, so learning
+        from it reads the difference as a fault (seen: rotor 3 at m_hat 1.14 within 60 ms of the
+        prediction that ends a flight)."""
         vehicle = self.settings.vehicle
         if self._predicted_state is None:
             attitude, position = propagated(self._attitude, self._position, self._last_imu, vehicle.gravity_mps2)
@@ -532,6 +535,7 @@ class CompanionApp:
         imu = ImuSample(t, force, x[model.RATE].copy())
         attitude = AttitudeSample(t, x[model.QUATERNION].copy(), x[model.RATE].copy())
         position = PositionSample(t, x[model.POSITION].copy(), x[model.VELOCITY].copy())
+        self._tell_diagnosis("skip_next")
         command = self._controller_command(imu, attitude, position)
         self._controller_time_s = t
         self.link.send(actuator_message(command, int(round(t * 1e6))))

@@ -386,6 +386,8 @@ def test_a_short_gap_is_flown_on_the_prediction_and_a_long_one_stops_the_command
     imu, attitude, position = controller.seen[-1]
     assert position.position_m[2] == pytest.approx(1.0, abs=1e-6)  # hover thrust: the model holds the hover
     assert controller.gaps_marked == []
+    # the diagnosis learns nothing from a predicted sample: each is a skip
+    assert controller.skips_marked[-5:] == list(range(len(controller.seen) - 5, len(controller.seen)))
     # a measured sample after the predicted ones is a gap for the diagnosis
     _period(app, t + 6 * PERIOD)
     assert controller.gaps_marked == [len(controller.seen) - 1]
@@ -503,7 +505,8 @@ def test_a_command_sent_late_is_skipped_by_the_diagnosis():
     app = _app(controller)
     _fly_real_time(app, 0.3)  # at wall pace: a lockstep simulator's clock would wait for the command
     # (a loaded machine may make another cycle late too: each is one skip)
-    assert 21 in controller.skips_marked and app.summary.late_commands == len(controller.skips_marked)
+    assert 21 in controller.skips_marked
+    assert len(controller.skips_marked) == app.summary.late_commands + app.summary.predicted_cycles
     assert controller.gaps_marked == []
     assert 0.0 < controller.command_delay_s < PERIOD  # the last cycle's, for the diagnosis' next interval
     app = _app(Slow())
