@@ -809,7 +809,8 @@ class CompanionApp:
 
     def _tell_diagnosis(self, method: str) -> None:
         """Call ``method`` of the controller's diagnosis, if it has one: ``mark_gap`` (the next sample
-        follows a gap in the evidence) or ``skip_next`` (the next sample's interval had a late command)."""
+        follows a gap in the evidence) or ``skip_next`` (the next sample is not learnt from: its interval
+        had a late command, or it is predicted)."""
         getattr(getattr(self.controller, "diagnosis", None), method, lambda: None)()
 
     def _engage(self, position_m: np.ndarray, peer) -> None:

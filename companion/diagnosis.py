@@ -164,8 +164,9 @@ class FaultDiagnosis:
         self._gap_marked = True
 
     def skip_next(self) -> None:
-        """The next sample closes an interval over which the command was not the one believed (it was
-        sent late): it is not learnt from, and a departing rotor's confirmation time runs on."""
+        """The next sample is not learnt from, and a departing rotor's confirmation time runs on: it
+        closes an interval over which the command was not the one believed (it was sent late), or
+        it is the companion's prediction over a telemetry gap, which carries no evidence."""
         self._skip_marked = True
 
     @property
