@@ -48,11 +48,15 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.app import AppSettings, CompanionApp, load_factory
-from companion.config import load_vehicle
-from firmware_bridge import contract
-from firmware_bridge.link import free_udp_port
-from sim.scenario import load_scenario
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import machine_probe  # noqa: E402
+
+from companion.app import AppSettings, CompanionApp, load_factory  # noqa: E402
+from companion.config import load_vehicle  # noqa: E402
+from firmware_bridge import contract  # noqa: E402
+from firmware_bridge.link import free_udp_port  # noqa: E402
+from sim.scenario import load_scenario  # noqa: E402
 
 TARGET_MEDIAN_MS = 1.0
 TARGET_P99_MS = 2.5
@@ -214,12 +218,10 @@ def main(argv=None) -> int:
                         help="dds: also fly the controller over PX4's DDS topics (the [dds] extra), beside MAVLink")
     parser.add_argument("--rt-priority", type=int, default=None,
                         help="run companion and autopilot under SCHED_FIFO at this priority (Linux, root)")
-    parser.add_argument("--pin", default=None, metavar="LOOP,AUTOPILOT",
+    parser.add_argument("--pin", type=machine_probe.cpu_pair, default=None, metavar="LOOP,AUTOPILOT",
                         help="pin the companion loop and the autopilot each to one CPU, e.g. 1,0")
     args = parser.parse_args(argv)
-    cpus = tuple(int(v) for v in args.pin.split(",")) if args.pin else None
-    if cpus is not None and len(cpus) != 2:
-        parser.error(f"--pin {args.pin!r}: two CPUs, LOOP,AUTOPILOT")
+    cpus = args.pin
     baseline_s = args.baseline_seconds if args.baseline_seconds is not None else min(args.seconds, 20.0)
     factory = _ftc_factory(args.ftc) if args.ftc else load_factory(args.controller) if args.controller else None
     if args.scenario is not None and factory is None:

@@ -45,6 +45,15 @@ class _Stopped(Exception):
     pass
 
 
+def cpu_pair(text: str) -> tuple[int, int]:
+    """The argparse type of ``--pin LOOP,AUTOPILOT``: the companion loop's CPU and the autopilot's."""
+    try:
+        loop, autopilot = (int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: two CPUs, LOOP,AUTOPILOT (e.g. 1,0)") from None
+    return loop, autopilot
+
+
 def run(duration_s: float, period_s: float = PERIOD_S, cpu: int | None = None) -> np.ndarray:
     """Fly SCENARIO over and over, one controller update every ``period_s``, for ``duration_s`` (or
     until SIGTERM/SIGINT), on CPU ``cpu`` only if given; returns (updates, 2): the monotonic time

@@ -343,14 +343,12 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=7, help="seed of the fault times and the sensor noise")
     parser.add_argument("--rt-priority", type=int, default=None, metavar="N",
                         help="run both processes under SCHED_FIFO at priority N (1..99) where permitted (root or CAP_SYS_NICE)")
-    parser.add_argument("--pin", default=None, metavar="LOOP,AUTOPILOT",
+    parser.add_argument("--pin", type=machine_probe.cpu_pair, default=None, metavar="LOOP,AUTOPILOT",
                         help="pin the companion loop and the autopilot each to one CPU, e.g. 1,0")
     parser.add_argument("--drift-ms-per-minute", type=float, default=0.0, metavar="MS",
                         help="check the check: add this much busy work per control update per minute of flight")
     args = parser.parse_args(argv)
-    cpus = tuple(int(v) for v in args.pin.split(",")) if args.pin else None
-    if cpus is not None and len(cpus) != 2:
-        parser.error(f"--pin {args.pin!r}: two CPUs, LOOP,AUTOPILOT")
+    cpus = args.pin
     with tempfile.TemporaryDirectory() as tmp:
         f = soak(args.minutes, args.window, args.healthy, args.seed, Path(tmp), args.rt_priority, cpus, args.drift_ms_per_minute)
     print(f"{'window':>6} {'p99 ms':>8} {'CPU p99 ms':>10} {'slow %':>7} {'machine p99 ms':>14} {'machine slow %':>14} "

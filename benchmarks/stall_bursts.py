@@ -61,7 +61,7 @@ def fly(seconds: float, every_s: float, seed: int, folder: Path) -> dict:
     def stall():
         at = FIRST_BURST_S
         while at < seconds - 1.0:
-            while (app._last_imu_time_s or 0.0) < at:
+            while (app.last_imu_time_s or 0.0) < at:
                 if autopilot.poll() is not None:
                     return
                 time.sleep(0.0005)

@@ -127,16 +127,21 @@ IMU_RATE_WINDOW_S = 1.0  # the HIGHRES_IMU rate is measured over the sample time
 DEFAULT_TELEMETRY_TIMEOUT_S = 0.1  # newest telemetry older than this (wall time): stop commanding
 PREDICTION_START_PERIODS = 3.0  # no HIGHRES_IMU for this many control periods: predicted cycles
 REALTIME_CLOCK_RATIO_MAX = 1.5  # autopilot clock / wall clock above this: a lockstep simulator, no predictions
+#: how fast (s per s of HIGHRES_IMU time stamps) the floor of the samples' arrival - stamp rises on top of
+#: the autopilot's clock falling behind the wall clock: a sample sent late shows as late for ~ its
+#: lateness / this, and clocks that drift apart by up to this rate are not taken for lateness
+OFFSET_FLOOR_RISE = 0.02
 PARAM_RETRY_S = 1.0
 PARAM_ATTEMPTS = 5
 FAILSAFE_PARAMS = ("COM_OF_LOSS_T", "COM_OBL_RC_ACT")
 SAFE_LOSS_ACTIONS = {4: "Land", 5: "Hold"}  # PX4 COM_OBL_RC_ACT values safe when the companion drives the motors
 MAX_SAFE_LOSS_TIMEOUT_S = 1.0
 HISTORY_SIZE = 200_000  # latencies and IMU intervals kept (about 17 minutes at 200 Hz)
-#: a command sent later than this many control periods after its sample arrived (the process starved,
-#: the NMPC's budget spent) leaves the previous command acting for that part of the interval the next
-#: sample closes: the diagnosis, which compares the thrust with the command sent, does not learn from it
-#: (an autopilot in real time only: a lockstep simulator's clock waits for the command)
+#: a command that reaches the autopilot later than this many control periods after its sample (the
+#: companion's latency, its process starved or the NMPC's budget spent, plus the autopilot's lateness in
+#: sending the sample) leaves the previous command acting for that part of the interval the next sample
+#: closes: the diagnosis, which compares the thrust with the command sent, does not learn from it (an
+#: autopilot in real time only: a lockstep simulator's clock waits for the command)
 LATE_COMMAND_PERIODS = 0.5
 
 
@@ -205,7 +210,7 @@ class AppSummary:
     latency_median_ms: float | None = None
     latency_p99_ms: float | None = None
     cycles_over_period: int = 0  # engaged cycles whose latency exceeded the control period
-    late_commands: int = 0  # engaged cycles later than LATE_COMMAND_PERIODS: the diagnosis skips their next sample
+    late_commands: int = 0  # engaged cycles whose command came later than LATE_COMMAND_PERIODS after the sample: the diagnosis skips their next sample
     imu_skipped: int = 0  # stale HIGHRES_IMU samples skipped because a newer one was already queued
     imu_interval_median_ms: float | None = None
     imu_rate_hz: float | None = None  # the last measured HIGHRES_IMU rate (over IMU_RATE_WINDOW_S)
@@ -330,7 +335,10 @@ class CompanionApp:
         self._window_start = time.monotonic()
         self._heard_peer = False
         self._imu_stamps_s: deque[float] = deque()  # HIGHRES_IMU time stamps of the last IMU_RATE_WINDOW_S
-        self._imu_walls_s: deque[float] = deque()  # and the monotonic times they arrived
+        self._imu_walls_s: deque[float] = deque()  # and the times they arrived (perf_counter s)
+        # the floor of arrival - stamp over the HIGHRES_IMU samples (s), and the last sample's (stamp, lateness)
+        self._imu_offset_floor_s: float | None = None
+        self._imu_lateness: tuple[float, float] = (math.nan, 0.0)
         self._controller_time_s: float | None = None  # the latest sample time the controller has been driven to
         self._refusal_printed_at: float | None = None
         self._last_imu_wall_s: float | None = None  # monotonic time of the last HIGHRES_IMU cycle
@@ -352,6 +360,11 @@ class CompanionApp:
     def stop(self, *_args) -> None:
         """Ask the loop to finish after the current message (signal-handler safe)."""
         self._stop = True
+
+    @property
+    def last_imu_time_s(self) -> float | None:
+        """Time stamp of the latest accepted HIGHRES_IMU sample, s on the autopilot's clock (None before one)."""
+        return self._last_imu_time_s
 
     # ------------------------------------------------------------------ loop
     def run(self) -> AppSummary:
@@ -414,7 +427,7 @@ class CompanionApp:
         while msg is not None:
             received = self.link.last_arrival_perf_s  # when its datagram arrived, before it waited to be read
             if msg.get_type() == "HIGHRES_IMU":
-                self._note_imu_stamp(msg.time_usec * 1e-6)
+                self._note_imu_stamp(msg.time_usec * 1e-6, received)
                 if pending is not None:
                     self.summary.imu_skipped += 1
                 pending = (msg, received)
@@ -653,18 +666,38 @@ class CompanionApp:
         log.warning("emergency descent at t=%.3f s: %.2f m/s^2", descent.start_time_s, a)
         self._status_text(mavlink.MAV_SEVERITY_EMERGENCY, f"FTC EMERGENCY DESCENT a={a:.1f}m/s2 t={descent.start_time_s:.1f}s")
 
-    def _note_imu_stamp(self, time_s: float) -> None:
+    def _note_imu_stamp(self, time_s: float, arrival_s: float | None = None) -> None:
+        """Note a HIGHRES_IMU time stamp (s, the autopilot's clock), when its datagram arrived
+        (perf_counter s; default: now), and how late the autopilot sent it (:meth:`_sample_lateness_s`)."""
         stamps, walls = self._imu_stamps_s, self._imu_walls_s
         if stamps and time_s <= stamps[-1]:
             if time_s == stamps[-1]:
                 return  # the same sample again
             stamps.clear()  # the autopilot's clock restarted
             walls.clear()
+            self._imu_offset_floor_s = None
+        arrival_s = time.perf_counter() if arrival_s is None else arrival_s
+        offset, floor = arrival_s - time_s, self._imu_offset_floor_s
+        ratio = self.autopilot_clock_ratio()
+        if floor is not None and ratio is not None:
+            # the floor rises as fast as the autopilot's clock falls behind the wall clock (a simulator
+            # below real time, a slip), and a little faster: it follows the clocks, not a late sample
+            floor += (max(0.0, 1.0 / ratio - 1.0) + OFFSET_FLOOR_RISE) * (time_s - stamps[-1])
+        self._imu_offset_floor_s = offset if floor is None or ratio is None else min(offset, floor)
+        self._imu_lateness = (time_s, offset - self._imu_offset_floor_s)
         stamps.append(time_s)
-        walls.append(time.monotonic())
+        walls.append(arrival_s)
         while time_s - stamps[0] > IMU_RATE_WINDOW_S:
             stamps.popleft()
             walls.popleft()
+
+    def _sample_lateness_s(self, time_s: float) -> float:
+        """How much later after its time stamp the sample stamped ``time_s`` arrived than the promptest
+        samples before it (s; 0 for any but the last noted): the autopilot sent it late (its telemetry
+        thread runs after the sampling; a simulator's process starved). The command answering it
+        reaches the motors that much later after the sample than the companion's own latency says."""
+        stamp, lateness = self._imu_lateness
+        return lateness if abs(stamp - time_s) < 1e-6 else 0.0  # HIGHRES_IMU stamps are whole microseconds
 
     def autopilot_clock_ratio(self) -> float | None:
         """How fast the autopilot's clock runs against the wall clock over the last IMU_RATE_WINDOW_S
@@ -797,11 +830,14 @@ class CompanionApp:
             if latency > self.settings.control_period_s:
                 self.summary.cycles_over_period += 1
             real_time = self._autopilot_in_real_time()
+            # the command acts from its arrival, about now: this long after the sample on the
+            # autopilot's clock, the autopilot's own lateness in sending the sample included
+            delay = latency + self._sample_lateness_s(imu.time_s)
             if hasattr(self.controller, "command_delay_s"):
-                # the command acts from its arrival, about now: the controller's diagnosis models the
-                # previous one acting until then (a lockstep simulator's clock waits for it: 0)
-                self.controller.command_delay_s = latency if real_time else 0.0
-            if latency > LATE_COMMAND_PERIODS * self.settings.control_period_s and real_time:
+                # the controller's diagnosis models the previous command acting until then (a lockstep
+                # simulator's clock waits for the command: 0)
+                self.controller.command_delay_s = delay if real_time else 0.0
+            if delay > LATE_COMMAND_PERIODS * self.settings.control_period_s and real_time:
                 self.summary.late_commands += 1
                 self._tell_diagnosis("skip_next")
         self.summary.cycles += 1

@@ -349,13 +349,15 @@ def _app(controller, min_imu_rate_hz=0.0):
     return app
 
 
-def _period(app, t):
+def _period(app, t, arrival_s=None):
+    """One period of telemetry stamped ``t`` (s), arrived at ``arrival_s`` (perf_counter s; default now)."""
     for msg in (telemetry.encode_local_position_ned(PositionSample(t, np.array([0.0, 0.0, 1.0]), np.zeros(3))),
                 telemetry.encode_attitude_quaternion(AttitudeSample(t, np.array([1.0, 0, 0, 0]), np.zeros(3))),
                 telemetry.encode_highres_imu(ImuSample(t, np.array([0.0, 0.0, G]), np.zeros(3)))):
+        arrival = time.perf_counter() if arrival_s is None else arrival_s
         if msg.get_type() == "HIGHRES_IMU":
-            app._note_imu_stamp(t)
-        app._on_message(msg, time.perf_counter())
+            app._note_imu_stamp(t, arrival)
+        app._on_message(msg, arrival)
 
 
 def _fly_real_time(app, seconds, t0=0.0):
@@ -516,6 +518,29 @@ def test_a_command_sent_late_is_skipped_by_the_diagnosis():
         _period(app, t)
     assert app.summary.late_commands == 0 and app.controller.skips_marked == []
     assert app.controller.command_delay_s == 0.0  # a lockstep clock waits for the command
+
+
+def test_a_sample_the_autopilot_sent_late_delays_its_command_by_as_much_for_the_diagnosis():
+    """A HIGHRES_IMU time stamp is the sample's time. An autopilot that sends a sample late (its
+    telemetry thread behind the sampling, a simulator's process starved) delays the command that
+    answers it by as much on its own clock, however fast the companion: the diagnosis must model
+    the previous command acting that much longer. The lateness is measured against the promptest
+    sample of the last second (seen in a soak: samples sent 4-7 ms late, each command believed to act
+    1.5 ms after its sample, the ratio read as m_hat 0.90 and 1.24 on healthy rotors)."""
+    controller = _Controller()
+    app = _app(controller)
+    start = time.perf_counter()
+    delays = []
+    for k in range(1, 41):  # at wall pace; sample 30 arrives 3 ms late, the companion as fast as ever
+        time.sleep(PERIOD)
+        arrival = time.perf_counter()
+        t = arrival - start - (0.6 * PERIOD if k == 30 else 0.0)
+        _period(app, t, arrival)
+        delays.append(controller.command_delay_s)
+    assert delays[29] >= 0.6 * PERIOD
+    assert 30 in controller.skips_marked  # more than half a period: the next sample is not learnt from
+    assert len(controller.skips_marked) == app.summary.late_commands
+    assert app._sample_lateness_s(t) == pytest.approx(0.0, abs=1e-4)  # the last, on time
 
 
 def test_a_lockstep_autopilot_faster_than_real_time_gets_no_predictions():

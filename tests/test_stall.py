@@ -87,9 +87,9 @@ def test_a_stalled_autopilot_applies_the_commands_that_arrived_and_the_companion
 
     def stall():  # SIGSTOP once the companion has seen the autopilot's clock reach STALL_AT_S
         deadline = time.monotonic() + 30.0
-        while (app._last_imu_time_s or 0.0) < STALL_AT_S and time.monotonic() < deadline:
+        while (app.last_imu_time_s or 0.0) < STALL_AT_S and time.monotonic() < deadline:
             time.sleep(0.0005)
-        stalled["at_s"] = app._last_imu_time_s
+        stalled["at_s"] = app.last_imu_time_s
         os.kill(autopilot.pid, signal.SIGSTOP)
         time.sleep(STALL_S)
         os.kill(autopilot.pid, signal.SIGCONT)
