@@ -631,7 +631,7 @@ class CompanionApp:
             if self._fallback_run == 1:
                 self.summary.nmpc_fallback_episodes += 1
                 n = self.summary.nmpc_fallback_episodes
-                log.warning("NMPC fallback episode %d at t=%.3f s: flying the last accepted plan", n, time_s)
+                log.warning("NMPC fallback episode %d at t=%.3f s: no solution accepted, the controller's fallback flies", n, time_s)
                 self._status_text(mavlink.MAV_SEVERITY_WARNING, f"FTC NMPC fallback #{n} t={time_s:.2f}s")
         elif self._fallback_run:
             log.warning("NMPC solution accepted again at t=%.3f s after %d fallback cycles", time_s, self._fallback_run)

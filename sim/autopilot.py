@@ -11,7 +11,8 @@ MAVSDK discovers it and reads its telemetry.
 Telemetry is sampled at the times of a :class:`~sim.streams.TelemetrySchedule`: each
 stream at its rate with the scenario's jitter (``telemetry`` in the scenario; by default
 all three once per control period). Between samples the plant integrates at its own rate
-and holds the last command (zero-order hold, as an ESC does).
+and holds the last command (zero-order hold, as an ESC does). In real time a scenario's
+``send_delay_max_s`` sends each HIGHRES_IMU up to that long after its sampling, as PX4 does.
 
 Two clocks:
 - lockstep: the plant advances to the next sample time; there it sends the messages due
@@ -888,6 +889,8 @@ class MockAutopilot:
         t_wall0 = time.perf_counter() - core.now_us / 1e6  # the wall time (perf_counter s) of simulated time 0
         last_imu_usec = None
         pending = None  # (message, arrival us) received but arrived after the sample time due
+        send_delay_max_s = core.scenario.telemetry.send_delay_max_s
+        send_rng = np.random.default_rng((core.scenario.seed, 0x5E4D))
 
         def wall_us():
             return round((time.perf_counter() - t_wall0) * 1e6)
@@ -950,6 +953,8 @@ class MockAutopilot:
                 self._imu_sent.pop(last_imu_usec)
                 self._unanswered_usec.append(last_imu_usec)  # not answered before the next sample
             if due:
+                if "HIGHRES_IMU" in due and send_delay_max_s > 0.0:
+                    time.sleep(send_rng.uniform(0.0, send_delay_max_s))  # sent late, stamped at its sampling
                 usec = self._send_telemetry(due)
                 if usec is not None:
                     last_imu_usec = usec

@@ -54,12 +54,16 @@ class TelemetrySettings:
     companion requests). A rate set here is what the link carries: in real time the
     autopilot streams min(requested, this). ``jitter_s``: each sample time is its nominal
     time plus a uniform offset in [-jitter_s, +jitter_s] (seeded from the scenario seed).
+    ``send_delay_max_s`` (real time only): each HIGHRES_IMU is sent a uniform random time in
+    [0, send_delay_max_s] after it was sampled, its stamp the sample's time, as PX4's telemetry
+    thread sends it after the sensor's sampling (seeded; the autopilot's loop waits meanwhile).
     """
 
     imu_rate_hz: float | None = None
     attitude_rate_hz: float | None = None
     position_rate_hz: float | None = None
     jitter_s: float = 0.0
+    send_delay_max_s: float = 0.0
 
     def _check(self, err):
         for key in ("imu_rate_hz", "attitude_rate_hz", "position_rate_hz"):
@@ -71,6 +75,8 @@ class TelemetrySettings:
             raise err("jitter_s", f"must be >= 0, got {self.jitter_s}")
         if fastest is not None and self.jitter_s >= 0.5 / fastest:
             raise err("jitter_s", f"must be below half the shortest interval ({0.5 / fastest:g} s), got {self.jitter_s}")
+        if not 0.0 <= self.send_delay_max_s <= 0.05:
+            raise err("send_delay_max_s", f"must be in [0, 0.05] s, got {self.send_delay_max_s}")
 
 
 @dataclass(frozen=True)

@@ -55,8 +55,11 @@ def test_telemetry_keys_are_validated_by_name(tmp_path):
         _scenario(tmp_path, "{jitter_s: -0.001}")
     with pytest.raises(ConfigError, match="key 'telemetry.jitter_s': must be below half the shortest interval"):
         _scenario(tmp_path, "{imu_rate_hz: 200, jitter_s: 0.003}")
+    with pytest.raises(ConfigError, match=r"key 'telemetry.send_delay_max_s': must be in \[0, 0.05\] s"):
+        _scenario(tmp_path, "{send_delay_max_s: -0.001}")
     with pytest.raises(ConfigError, match="key 'telemetry.imu_rate': unknown key"):
         _scenario(tmp_path, "{imu_rate: 100}")
+    assert _scenario(tmp_path, "{send_delay_max_s: 0.002}").telemetry.send_delay_max_s == 0.002
 
 
 def test_default_telemetry_is_every_message_once_per_control_period(tmp_path):
