@@ -144,6 +144,20 @@ def write_scenario(folder: Path, duration_s: float, faults, seed: int) -> Path:
     return path
 
 
+def start_autopilot(scenario: Path, port: int, summary_path: Path, rt_priority: int | None = None,
+                    cpu: int | None = None) -> subprocess.Popen:
+    """The mock autopilot flying ``scenario`` in real time in a process of its own, sending to
+    ``udpout:127.0.0.1:port`` and writing its summary to ``summary_path`` (under SCHED_FIFO at
+    ``rt_priority`` and on CPU ``cpu`` if given)."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "sim", "run", "--realtime", "--scenario", str(scenario), "--connect", f"udpout:127.0.0.1:{port}",
+         "--summary-json", str(summary_path), "--wait-for-companion", "30",
+         *(["--rt-priority", str(rt_priority)] if rt_priority is not None else []),
+         *(["--cpu", str(cpu)] if cpu is not None else [])],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+
+
 def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path, rt_priority: int | None = None,
          cpus: tuple[int, int] | None = None, drift_ms_per_minute: float = 0.0) -> dict:
     """Fly ``minutes`` of real time; returns the figures (see the module docstring).
@@ -176,13 +190,7 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
          *probe_where],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
-    autopilot = subprocess.Popen(
-        [sys.executable, "-m", "sim", "run", "--realtime", "--scenario", str(scenario), "--connect", f"udpout:127.0.0.1:{port}",
-         "--summary-json", str(summary_path), "--wait-for-companion", "30",
-         *(["--rt-priority", str(applied)] if applied is not None else []),
-         *(["--cpu", str(cpus[1])] if cpus is not None else [])],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )
+    autopilot = start_autopilot(scenario, port, summary_path, applied, cpus[1] if cpus is not None else None)
     app = CompanionApp(settings, controller)
     if drift_ms_per_minute:
         _add_growing_work(controller, drift_ms_per_minute * 1e-3 / 60.0, time.monotonic() + STARTUP_S)

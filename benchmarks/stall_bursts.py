@@ -21,7 +21,6 @@ import argparse
 import json
 import os
 import signal
-import subprocess
 import sys
 import tempfile
 import threading
@@ -48,11 +47,7 @@ def fly(seconds: float, every_s: float, seed: int, folder: Path) -> dict:
     controller = FaultTolerantController.build("proposed", vehicle=vehicle, progress=False)
     port = free_udp_port()
     scenario = soak.write_scenario(folder, seconds, [], seed)
-    autopilot = subprocess.Popen(
-        [sys.executable, "-m", "sim", "run", "--realtime", "--scenario", str(scenario), "--connect", f"udpout:127.0.0.1:{port}",
-         "--summary-json", str(folder / "autopilot.json"), "--wait-for-companion", "30"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )
+    autopilot = soak.start_autopilot(scenario, port, folder / "autopilot.json")
     app = CompanionApp(AppSettings(vehicle=vehicle, connect_url=f"udpin:127.0.0.1:{port}", status_period_s=0.0,
                                    max_duration_s=seconds + 30.0, exit_when_peer_lost=True),
                        controller, out=open(os.devnull, "w"))

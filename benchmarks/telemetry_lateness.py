@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -47,11 +46,7 @@ def fly(seconds: float, send_delay_max_s: float, seed: int, folder: Path) -> dic
     port = free_udp_port()
     scenario = soak.write_scenario(folder, SETTLE_S + seconds, [], seed)
     scenario.write_text(scenario.read_text() + f"telemetry: {{send_delay_max_s: {send_delay_max_s}}}\n")
-    autopilot = subprocess.Popen(
-        [sys.executable, "-m", "sim", "run", "--realtime", "--scenario", str(scenario), "--connect", f"udpout:127.0.0.1:{port}",
-         "--summary-json", str(folder / "autopilot.json"), "--wait-for-companion", "30"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )
+    autopilot = soak.start_autopilot(scenario, port, folder / "autopilot.json")
     app = CompanionApp(AppSettings(vehicle=vehicle, connect_url=f"udpin:127.0.0.1:{port}", status_period_s=0.0,
                                    max_duration_s=SETTLE_S + seconds + 30.0, exit_when_peer_lost=True),
                        controller, out=open(os.devnull, "w"))

@@ -136,6 +136,7 @@ PARAM_ATTEMPTS = 5
 FAILSAFE_PARAMS = ("COM_OF_LOSS_T", "COM_OBL_RC_ACT")
 SAFE_LOSS_ACTIONS = {4: "Land", 5: "Hold"}  # PX4 COM_OBL_RC_ACT values safe when the companion drives the motors
 MAX_SAFE_LOSS_TIMEOUT_S = 1.0
+FREEZE_PERIOD_S = 1.0  # how often what survived joins the collector's permanent generation (see run)
 HISTORY_SIZE = 200_000  # latencies and IMU intervals kept (about 17 minutes at 200 Hz)
 #: a command that reaches the autopilot later than this many control periods after its sample (the
 #: companion's latency, its process starved or the NMPC's budget spent, plus the autopilot's lateness in
@@ -386,6 +387,7 @@ class CompanionApp:
         try:
             self.link.request_streams(self.settings.stream_rates_hz)
             next_status = start + self.settings.status_period_s
+            next_freeze = start + FREEZE_PERIOD_S
             while not self._stop:
                 now = time.monotonic()
                 if self.settings.max_duration_s is not None and now - start >= self.settings.max_duration_s:
@@ -396,6 +398,15 @@ class CompanionApp:
                 if self.settings.status_period_s > 0 and now >= next_status:
                     self._print_status()
                     next_status = now + self.settings.status_period_s
+                if now >= next_freeze:
+                    # what a flight keeps (the controller's cycle records with --record) grows for the whole
+                    # run; frozen, a full collection never walks it (measured with the records kept: full
+                    # collections every ~49 s, their pauses growing from 20 to 290 ms over 10 minutes, the
+                    # last one long enough to set a healthy hover rocking); the young generations are
+                    # collected first, so that no cyclic garbage is frozen with it
+                    gc.collect(1)
+                    gc.freeze()
+                    next_freeze = now + FREEZE_PERIOD_S
                 self._service_params(now)
                 self._drain_arrived()
                 now = time.monotonic()
