@@ -159,7 +159,7 @@ def start_autopilot(scenario: Path, port: int, summary_path: Path, rt_priority: 
 
 
 def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path, rt_priority: int | None = None,
-         cpus: tuple[int, int] | None = None, drift_ms_per_minute: float = 0.0) -> dict:
+         cpus: tuple[int, int] | None = None, drift_ms_per_minute: float = 0.0, record: Path | None = None) -> dict:
     """Fly ``minutes`` of real time; returns the figures (see the module docstring).
 
     ``rt_priority``: SCHED_FIFO priority for both processes where permitted (None: normal
@@ -167,7 +167,9 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
     wherever the scheduler puts them). The calling thread keeps both after the run.
     ``drift_ms_per_minute``: a check of the check: each control update first busy-waits this
     much longer per minute of flight, the growing work a leak would make, which the p99
-    criterion must catch and the machine probe must not share."""
+    criterion must catch and the machine probe must not share. ``record``: write the controller's
+    cycle records (npz, ``companion.records.CONTROLLER_RECORDS``) here, to find what a false alarm
+    came from (the app freezes what survives each second: the growing records cost no collector pauses)."""
     from companion.ftc import FaultTolerantController
 
     applied = rt_priority if rt_priority is not None and realtime_permitted(rt_priority) else None
@@ -175,6 +177,7 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
 
     vehicle = load_vehicle()
     controller = FaultTolerantController.build("proposed", vehicle=vehicle, progress=False)
+    controller.recording = record is not None
     flight_s = 60.0 * minutes
     faults = [] if healthy else fault_schedule(STARTUP_S + flight_s, seed, STARTUP_S)
     scenario = write_scenario(folder, STARTUP_S + flight_s, faults, seed)  # the companion flies to its end
@@ -227,6 +230,8 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         autopilot.wait(timeout=30)
         probe.terminate()
         probe.wait(timeout=30)
+        if record is not None:
+            controller.save_records(record)
     ap = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     p99, cpu_p99, cpu_slow, window_starts = [], [], [], []
     cpu_all = app.cycle_cpu_s.since(marks[0][1]) if marks else np.empty(0)
@@ -315,7 +320,10 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
     }
     held = ap.get("max_position_error_m") is not None and ap["max_position_error_m"] <= MAX_POSITION_ERROR_M
     figures["budget_cut_fraction"] = summary.nmpc_budget_cycles / max(summary.cycles, 1)
-    others_pass = bool(error is None and ap and held and growth <= MAX_MEMORY_GROWTH_MB and p99 and (not healthy or not events))
+    # kept records grow by design (about 0.4 MB per second of flight): then memory is not judged
+    figures["memory_judged"] = record is None
+    memory_kept = growth <= MAX_MEMORY_GROWTH_MB or record is not None
+    others_pass = bool(error is None and ap and held and memory_kept and p99 and (not healthy or not events))
     figures["passed"] = others_pass and figures["p99_worst_ratio"] <= MAX_P99_RATIO
     figures["passed_relative_to_machine"] = others_pass and figures["p99_worst_ratio_to_machine"] <= MAX_P99_RATIO
     return figures
@@ -355,10 +363,13 @@ def main(argv=None) -> int:
                         help="pin the companion loop and the autopilot each to one CPU, e.g. 1,0")
     parser.add_argument("--drift-ms-per-minute", type=float, default=0.0, metavar="MS",
                         help="check the check: add this much busy work per control update per minute of flight")
+    parser.add_argument("--record", type=Path, default=None, metavar="FILE",
+                        help="write the controller's cycle records (npz) here")
     args = parser.parse_args(argv)
     cpus = args.pin
     with tempfile.TemporaryDirectory() as tmp:
-        f = soak(args.minutes, args.window, args.healthy, args.seed, Path(tmp), args.rt_priority, cpus, args.drift_ms_per_minute)
+        f = soak(args.minutes, args.window, args.healthy, args.seed, Path(tmp), args.rt_priority, cpus, args.drift_ms_per_minute,
+                 args.record)
     print(f"{'window':>6} {'p99 ms':>8} {'CPU p99 ms':>10} {'slow %':>7} {'machine p99 ms':>14} {'machine slow %':>14} "
           f"{'steal %':>7} {'load':>6}")
     for i, v in enumerate(f["p99_ms_per_window"]):
@@ -379,7 +390,8 @@ def main(argv=None) -> int:
         ("load average (1 min) start / max", f"{f['load_average_start'][0]:.2f} / {f['load_average_max']:.2f}"),
         ("cycles (companion / autopilot)", f"{f['cycles']} / {f['autopilot_cycles']}"),
         ("memory MB (first window -> end)", f"{f['resident_mb_first_window']} -> {f['resident_mb_end']} "
-                                            f"(growth {f['memory_growth_mb']:.3f} MB, limit {MAX_MEMORY_GROWTH_MB:g})"),
+                                            f"(growth {f['memory_growth_mb']:.3f} MB, limit {MAX_MEMORY_GROWTH_MB:g}"
+                                            f"{'' if f['memory_judged'] else '; not judged: the cycle records are kept'})"),
         ("p99 worst / first window", f"{f['p99_worst_ratio']:.2f} (limit {MAX_P99_RATIO:g})"),
         ("CPU-time p99 worst / first window (the companion's own)", f"{f['cpu_p99_worst_ratio']:.2f}"),
         ("machine probe p99 worst / first window (the same work throughout)", f"{f['machine_p99_worst_ratio']:.2f}"),

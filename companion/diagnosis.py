@@ -39,6 +39,24 @@ the first-order lag model over the interval (the caller passes it; see
 :func:`companion.model.mean_lagged_thrust`). Comparing with the raw command would read a
 lag as a fault whenever the command moves.
 
+Isolation (what a fault event needs): a rotor's yaw torque is k f (k = 0.0088 m on the Clover), an
+order of magnitude weaker than its roll and pitch torque (arm 0.083 m), so the yaw row of the least
+squares amplifies the gyro's noise about tenfold. Measured in ten minutes of real-time healthy hover:
+m_hat - 1 along the yaw direction (rotors 1 and 2 up, 3 and 4 down) had a standard deviation of
+0.044, along roll and pitch 0.006, in common 0.014; the largest departure held 50 ms (0.098, against
+the 0.1 threshold) was one along it. No single rotor's fault departs along the yaw direction alone.
+So the faults are fitted to the thrust deficit r = (m_hat - 1) u (N, u the filtered command) with
+the yaw direction a free nuisance, the generalized likelihood-ratio test's fit when the yaw noise is
+unbounded: r = sum_i -delta_i u_i e_i + beta v, v = A^-1 e_yaw (A the rows of the least squares; v
+the thrusts a yaw torque alone moves, where the yaw noise of f_hat goes; in m_hat it is v / u). The
+rotors are taken greedily among those departed past ``fault_threshold``: the one whose depth
+delta_i, fitted with those already taken, is largest beyond the threshold on its own side, until
+none is. A single fault of depth d gives delta = d exactly and takes no other rotor (by itself, with
+the nuisance free, its partners would read d / 3); a pair's depths are fitted together. Replayed on
+that flight's records, no rotor was taken; the largest single-rotor depth held 50 ms beside a
+departure on its side was 0.018. Only a rotor so taken departs. The
+controller still flies m_hat itself (eq. 6): isolation only decides what is reported.
+
 Collective scale: a wrong mass (payload, battery), a wrong thrust constant or battery sag
 changes all four ratios alike. In hover only their common ratio, thrust per command
 over mass, is observable from the specific force; splitting it into mass and thrust
@@ -77,7 +95,7 @@ interval that begins or ends on such a sample is not learnt from."""
 
 @dataclass(frozen=True)
 class FaultEvent:
-    """A rotor whose effectiveness departed from 1 for the confirmation time."""
+    """A rotor whose effectiveness departed from 1, isolated from the yaw direction, for the confirmation time."""
 
     time_s: float
     rotor: int  # 1..4, PX4 motor number
@@ -108,6 +126,12 @@ class ThrustEstimator:
         ])
         return self._pinv @ b
 
+    @property
+    def yaw_direction(self) -> np.ndarray:
+        """Unit vector (4) of the thrusts a yaw torque alone moves: where the gyro's yaw noise goes."""
+        v = self._pinv[:, 3]
+        return v / np.linalg.norm(v)
+
 
 class _LowPass:
     """First-order low-pass with cutoff fc (Hz), exact discretisation for a variable step."""
@@ -137,6 +161,9 @@ class FaultDiagnosis:
         self._estimator = ThrustEstimator(vehicle)
         self._informative_n = settings.informative_thrust_fraction * vehicle.hover_thrust_n
         self._saturated_radps = GYRO_SATURATED_FRACTION * vehicle.gyro_limit_radps
+        # the thrusts a yaw torque alone moves (the yaw column of the least squares' inverse): the
+        # isolation's nuisance (see the module docstring)
+        self._yaw = [float(x) for x in self._estimator.yaw_direction]
         self.reset()
 
     def reset(self) -> None:
@@ -238,7 +265,7 @@ class FaultDiagnosis:
         common_mode = float(m_hat.max() - m_hat.min()) <= self.settings.collective_spread
         if common_mode:
             self._calibrate(t, dt, m_hat)
-        self._detect(t, m_hat, common_mode)
+        self._detect(t, m_hat, u_filtered, common_mode)
         return m_hat.copy()
 
     def _calibrate(self, t, dt, m_hat):
@@ -264,10 +291,48 @@ class FaultDiagnosis:
         self._m.value = self._m.value / scale
         self._thrust.value = self._thrust.value / scale
 
-    def _detect(self, t, m_hat, common_mode):
+    def isolated_fault(self, m_hat, thrust_n) -> np.ndarray:
+        """Each rotor's fault depth (4; 1 - m, a loss positive; 0 for a rotor no fault explains): the
+        thrust deficit (m_hat - 1) ``thrust_n`` (N, the thrust believed commanded) fitted by faults of
+        the departed rotors with the yaw direction a free nuisance (see the module docstring)."""
+        threshold = self.settings.fault_threshold
+        departure = [m - 1.0 for m in np.asarray(m_hat, dtype=float).tolist()]
+        candidates = [i for i in range(4) if abs(departure[i]) > threshold]
+        depth = np.zeros(4)
+        if not candidates:
+            return depth
+        u = [max(x, 1e-6) for x in np.asarray(thrust_n, dtype=float).tolist()]
+        faulty: list[int] = []
+        while candidates:
+            best = None
+            for j in candidates:
+                rotors = faulty + [j]
+                fit = self._fault_fit(rotors, departure, u)
+                if fit[-1] * math.copysign(1.0, -departure[j]) > threshold and (best is None or abs(fit[-1]) > abs(best[1][-1])):
+                    best = (j, fit)
+            if best is None:
+                break
+            faulty.append(best[0])
+            candidates.remove(best[0])
+            depth[:] = 0.0
+            depth[faulty] = best[1]
+        return depth
+
+    def _fault_fit(self, rotors, departure, u) -> list[float]:
+        """Depths of ``rotors`` fitting the deficit r = departure u with the yaw direction v free: each
+        of them explains its own component of r, so v's coefficient is the least squares over the
+        others' components (none with four rotors faulty: then v lies in their span)."""
+        v = self._yaw
+        others = [k for k in range(4) if k not in rotors]
+        vv = sum(v[k] * v[k] for k in others)
+        beta = sum(v[k] * departure[k] * u[k] for k in others) / vv if vv > 1e-12 else 0.0
+        return [-(departure[i] * u[i] - beta * v[i]) / u[i] for i in rotors]
+
+    def _detect(self, t, m_hat, thrust_n, common_mode):
         s = self.settings
+        depth = self.isolated_fault(m_hat, thrust_n)
         for i in range(4):
-            departed = abs(m_hat[i] - 1.0) > s.fault_threshold and not common_mode
+            departed = depth[i] != 0.0 and not common_mode  # departed, and explained as this rotor's fault
             if not departed:
                 self._since[i] = None
                 self._reported[i] = False

@@ -208,3 +208,31 @@ def test_an_interval_on_a_saturated_gyro_sample_is_not_learnt_from():
     assert diag.saturated == 3
     diag.update(ImuSample(23 * 0.005, force, np.array([0.5 * limit, 0.0, 0.0])), hover)  # in range again: learnt from
     assert diag.saturated == 3 and diag.sample_interval_s == pytest.approx(0.005)
+
+
+def test_a_departure_along_the_yaw_direction_alone_is_no_rotor_fault():
+    """The yaw row amplifies torque errors tenfold: a plant whose yaw coefficient is 40 % below the
+    XX on all four rotors (1 and 2 down, 3 and
+    4 up) for the whole flight. Every rotor departs past the threshold, which the test on |m_hat - 1|
+    alone reported as four faults; isolated from the yaw direction none is one. A rotor's fault of
+    the same flight is still reported, as that rotor's alone."""
+    weak_yaw = dataclasses.replace(VEHICLE, torque_coefficient_m=0.6 * VEHICLE.torque_coefficient_m)
+    command = VEHICLE.hover_thrust_n + np.array([0.8, 0.8, -0.8, -0.8])  # rotors 1, 2 (ccw) yaw the vehicle
+
+    def fly(faults):
+        plant = Plant(weak_yaw, faults=faults)
+        plant.reset(0.0, model.hover_state((0, 0, 1)))
+        diag, history = FaultDiagnosis(VEHICLE, SETTINGS), []
+        for k in range(121):
+            history.append(diag.update(ImuSample(k * 0.005, plant.specific_force_mps2, plant.state[model.RATE]), command))
+            plant.step(command, 0.005)
+        return diag, np.array(history)
+
+    diag, history = fly(())
+    departed = np.all(np.abs(history - 1.0) > SETTINGS.fault_threshold, axis=1)
+    assert departed[40:].all(), history[40]  # every rotor, from 0.2 s to the end (0.4 s: 8 confirmation times)
+    assert np.all(history[-1, :2] < 0.9) and np.all(history[-1, 2:] > 1.1), history[-1]
+    assert np.max(np.abs(diag.isolated_fault(history[-1], command))) < 0.02
+    assert diag.events == []
+    faulty, _ = fly((Fault(0.3, 4, 0.5),))
+    assert [e.rotor for e in faulty.events] == [4]
