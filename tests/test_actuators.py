@@ -145,5 +145,5 @@ def test_fig4_with_a_50ms_lag_is_flown_through_the_degraded_mode():
 def test_a_lag_50_percent_slower_than_believed_is_flown():
     m, _ = _fly_mismatched("fig4_lag30", plant_lag_s=0.045)
     assert not m["diverged"]
-    assert max(f["max_position_error_m"] for f in m["faults"]) < 0.1  # measured 1.0 / 86 mm
+    assert max(f["max_position_error_m"] for f in m["faults"]) < 0.1  # measured 1.0 / 73 mm
     assert math.isclose(m["faults"][1]["steady_yaw_rate_radps"], -3.53, rel_tol=0.05)

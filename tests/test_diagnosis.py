@@ -212,10 +212,11 @@ def test_an_interval_on_a_saturated_gyro_sample_is_not_learnt_from():
 
 def test_a_departure_along_the_yaw_direction_alone_is_no_rotor_fault():
     """The yaw row amplifies torque errors tenfold: a plant whose yaw coefficient is 40 % below the
-    XX on all four rotors (1 and 2 down, 3 and
-    4 up) for the whole flight. Every rotor departs past the threshold, which the test on |m_hat - 1|
-    alone reported as four faults; isolated from the yaw direction none is one. A rotor's fault of
-    the same flight is still reported, as that rotor's alone."""
+    model's, yawed by the commands, reads m_hat off by 0.11-0.27 on all four rotors (1 and 2 down, 3
+    and 4 up) for the whole flight. Every rotor departs past the threshold, which the test on
+    |m_hat - 1| alone reported as four faults; isolated from the yaw direction none is one. A rotor's
+    fault in the same flight is still reported, as that rotor's alone (its neighbours' departures,
+    which that fault explains, are not)."""
     weak_yaw = dataclasses.replace(VEHICLE, torque_coefficient_m=0.6 * VEHICLE.torque_coefficient_m)
     command = VEHICLE.hover_thrust_n + np.array([0.8, 0.8, -0.8, -0.8])  # rotors 1, 2 (ccw) yaw the vehicle
 
@@ -236,3 +237,18 @@ def test_a_departure_along_the_yaw_direction_alone_is_no_rotor_fault():
     assert diag.events == []
     faulty, _ = fly((Fault(0.3, 4, 0.5),))
     assert [e.rotor for e in faulty.events] == [4]
+
+
+@pytest.mark.parametrize(
+    ("m_hat", "thrust_n", "depth"),
+    [
+        ((0.5, 1.0, 1.0, 1.0), (2.0, 2.0, 2.0, 2.0), (0.5, 0.0, 0.0, 0.0)),  # one rotor: exact, its partners not taken
+        ((0.6, 1.0, 0.1, 1.0), (3.0, 2.0, 6.0, 2.0), (0.4, 0.0, 0.9, 0.0)),  # Fig. 4's pair, unequal thrusts
+        ((0.5, 0.5, 1.0, 1.0), (2.0, 2.0, 2.0, 2.0), (0.5, 0.5, 0.0, 0.0)),  # a diagonal pair, fitted together
+        ((0.86, 0.86, 1.0, 1.0), (2.0, 2.0, 2.0, 2.0), (0.0, 0.0, 0.0, 0.0)),  # ... but its first rotor alone reads 2d/3
+        ((1.15, 1.15, 0.88, 0.88), (2.0, 2.0, 2.0, 2.0), (0.0, 0.0, 0.0, 0.0)),  # the yaw direction alone
+    ],
+)
+def test_isolation_fits_the_departed_rotors_faults_beside_the_yaw_direction(m_hat, thrust_n, depth):
+    diag = FaultDiagnosis(VEHICLE, SETTINGS)
+    np.testing.assert_allclose(diag.isolated_fault(np.array(m_hat), np.array(thrust_n)), depth, atol=1e-12)
