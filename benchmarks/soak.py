@@ -9,7 +9,8 @@ loop thread's CPU time over the same span, which leaves out the time the machine
 the hypervisor's steal time of the window, and the correlation of the windows' p99 with it: what
 separates the companion from the machine; and the p99's least-squares trend over the windows,
 which a leak or growing work would push upwards), fault
-alarms, NMPC fallback episodes, telemetry losses, the autopilot's missed cycles and stalls
+alarms, the faults reported within FAULT_MARGIN_S of their onset (shown, not judged: a fault of 0.9
+sits on the 0.1 threshold), NMPC fallback episodes, telemetry losses, the autopilot's missed cycles and stalls
 (its process starved: the plant catches up with the wall clock, the telemetry of that time is
 not sent, see ``sim.autopilot``; when no command arrived meanwhile the whole machine was frozen
 and the simulated time slips instead), the machine's load average and the largest position error.
@@ -257,6 +258,10 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
     changes = [t for t, _, _ in faults]
     events = [(e.time_s, e.rotor, e.effectiveness) for e in controller.diagnosis.events]
     false = [e for e in events if not explained(e, faults)]
+    # each fault's onset reported on its rotor, on its side, within FAULT_MARGIN_S: a diagnosis that stopped
+    # reporting would otherwise pass
+    onsets = [(t, r) for t, r, m in faults if m < 1.0]
+    detected = [(t, r) for t, r in onsets if any(e[1] == r and 0.0 <= e[0] - t <= FAULT_MARGIN_S and e[2] < 1.0 for e in events)]
     rereports = [e for e in events if explained(e, faults) and not any(0.0 <= e[0] - c <= FAULT_MARGIN_S for c in changes)]
     growth = rss[-1] - rss[1] if len(rss) > 2 else float("nan")
     figures = {
@@ -268,6 +273,8 @@ def soak(minutes: float, window_s: float, healthy: bool, seed: int, folder: Path
         "fault_changes": len(faults),
         "fault_events": len(events),
         "false_alarms": len(false),
+        "faults_onset": len(onsets),
+        "faults_detected": len(detected),
         "fault_rereports": len(rereports),  # events on a rotor faulty then, later than FAULT_MARGIN_S after a change
         "false_alarm_events": [(round(t, 3), r, round(m, 3)) for t, r, m in false],  # (time s, rotor, m_hat)
         "fault_schedule": faults,
@@ -399,6 +406,7 @@ def main(argv=None) -> int:
         ("p99 per window against steal per window: correlation", f"{f['p99_steal_correlation']}"),
         ("p99 trend (least-squares slope over the windows)", f"{f['p99_trend_ms_per_window']} ms per window"),
         ("fault changes / events / false alarms", f"{f['fault_changes']} / {f['fault_events']} / {f['false_alarms']}"),
+        (f"faults reported within {FAULT_MARGIN_S:g} s of their onset", f"{f['faults_detected']} of {f['faults_onset']}"),
         ("events re-reporting a faulty rotor (> 3 s after a change)", f"{f['fault_rereports']}"),
         ("NMPC fallback episodes / budget cut", f"{f['nmpc_fallback_episodes']} / {f['budget_cut_fraction']:.1%} of the cycles"),
         ("telemetry losses / predicted cycles", f"{f['telemetry_losses']} / {f['predicted_cycles']}"),

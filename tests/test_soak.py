@@ -46,6 +46,7 @@ def test_thirty_seconds_of_real_time_sitl_with_faults(tmp_path):
     assert all(v > 0 for v in f["machine_p99_ms_per_window"])
     assert np.isfinite(f["p99_trend_ms_per_window"])
     assert f["false_alarms"] == 0, f["false_alarm_events"]
+    assert f["faults_onset"] >= 1 and f["faults_detected"] == f["faults_onset"], f["fault_schedule"]
     # a telemetry loss (this machine starved the processes for over 0.1 s) hands the vehicle to the
     # autopilot's hold of the last command, by design, until telemetry returns: its drift measures
     # the machine (measured once from a fresh clone at load 1.3: one loss, 0.111 m)
