@@ -55,10 +55,10 @@ none is. A single fault of depth d gives delta = d exactly and takes no other ro
 the nuisance free, its partners would read d / 3); a pair's depths are fitted together once one of
 them is taken. The one case this costs: an equal loss d on a diagonal pair lies partly along the yaw
 direction, and its first rotor is fitted alone as 2 d / 3, so a pair loss below 0.15 is not
-reported (the controller, flying m_hat, still flies it). Replayed on
-that flight's records, no rotor was taken; the largest single-rotor depth held 50 ms beside a
-departure on its side was 0.018. Only a rotor so taken departs. The
-controller still flies m_hat itself (eq. 6): isolation only decides what is reported.
+reported (the controller, flying m_hat, still flies it). Replayed on that flight's records, no
+rotor was taken; the largest single-rotor depth held 50 ms beside a departure on its side was
+0.018. Only a rotor so taken departs. The controller still flies m_hat itself (eq. 6): isolation
+only decides what is reported.
 
 Collective scale: a wrong mass (payload, battery), a wrong thrust constant or battery sag
 changes all four ratios alike. In hover only their common ratio, thrust per command
