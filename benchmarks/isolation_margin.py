@@ -28,7 +28,7 @@ import sys
 import numpy as np
 
 from companion.config import load_controller, load_vehicle
-from companion.diagnosis import FaultDiagnosis, ThrustEstimator
+from companion.diagnosis import FaultDiagnosis
 from companion.records import CONTROLLER_RECORDS
 
 SETTLE_S = 2.0  # the start-up transient left out
@@ -65,16 +65,12 @@ def main(argv=None) -> int:
     std = {k: float(np.std(departure @ (np.array(v) / 2.0))) for k, v in directions.items()}
     samples = max(1, round(settings.fault_confirm_s / float(np.median(np.diff(t)))))
     plain, plain_row, plain_rotor = held(np.abs(departure), samples)
-    yaw = ThrustEstimator(vehicle).yaw_direction
     single = np.zeros_like(departure)
     taken = 0
     for n in range(len(t)):
         u = np.maximum(filtered[n], 1e-6)
-        deficit = departure[n] * u
         for j in range(4):
-            others = [k for k in range(4) if k != j]
-            beta = float(yaw[others] @ deficit[others]) / float(yaw[others] @ yaw[others])
-            single[n, j] = -(deficit[j] - beta * yaw[j]) / u[j]
+            single[n, j] = diag.fault_depths([j], departure[n].tolist(), u.tolist())[0]
         taken += bool(np.any(diag.isolated_fault(m_hat[n], u)))
     beside = np.where(np.sign(single) == np.sign(-departure), np.minimum(np.abs(single), np.abs(departure)), 0.0)
     isolated, iso_row, iso_rotor = held(beside, samples)

@@ -310,7 +310,7 @@ class FaultDiagnosis:
             best = None
             for j in candidates:
                 rotors = faulty + [j]
-                fit = self._fault_fit(rotors, departure, u)
+                fit = self.fault_depths(rotors, departure, u)
                 if fit[-1] * math.copysign(1.0, -departure[j]) > threshold and (best is None or abs(fit[-1]) > abs(best[1][-1])):
                     best = (j, fit)
             if best is None:
@@ -321,9 +321,10 @@ class FaultDiagnosis:
             depth[faulty] = best[1]
         return depth
 
-    def _fault_fit(self, rotors, departure, u) -> list[float]:
-        """Depths of ``rotors`` fitting the deficit r = departure u with the yaw direction v free: each
-        of them explains its own component of r, so v's coefficient is the least squares over the
+    def fault_depths(self, rotors, departure, u) -> list[float]:
+        """Fault depths (1 - m) of ``rotors`` (indices 0..3) fitting the thrust deficit r = departure u
+        (``departure`` = m_hat - 1 and ``u`` N, sequences of 4) with the yaw direction v free: each of
+        them explains its own component of r, so v's coefficient is the least squares over the
         others' components (none with four rotors faulty: then v lies in their span)."""
         v = self._yaw
         others = [k for k in range(4) if k not in rotors]
