@@ -334,9 +334,10 @@ class FaultDiagnosis:
 
     def _detect(self, t, m_hat, thrust_n, common_mode):
         s = self.settings
-        depth = self.isolated_fault(m_hat, thrust_n)
+        # a common mode raises no event: no isolation to compute on the loop's hot path then
+        depth = np.zeros(4) if common_mode else self.isolated_fault(m_hat, thrust_n)
         for i in range(4):
-            departed = depth[i] != 0.0 and not common_mode  # departed, and explained as this rotor's fault
+            departed = depth[i] != 0.0  # departed, and explained as this rotor's fault
             if not departed:
                 self._since[i] = None
                 self._reported[i] = False
