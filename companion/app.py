@@ -500,13 +500,12 @@ class CompanionApp:
             # a lockstep simulator: its clock stops while it (or this process) is descheduled, so a
             # wall-clock gap is no gap of the vehicle's time and a prediction would run ahead of it
             return
-        # one predicted cycle per period of wall time since the last sample, on the autopilot's time line
+        # a predicted cycle at each period of wall time since the last sample, on the autopilot's time line;
+        # periods this loop did not wake for get none: their commands would reach the motors only now
         elapsed_periods = math.floor(age / period + 1e-9)
-        while not self._stop:
-            done = 0 if self._predicted_time_s is None else round((self._predicted_time_s - self._last_imu.time_s) / period)
-            if done >= elapsed_periods:
-                break
-            self._predicted_cycle(period)
+        done = 0 if self._predicted_time_s is None else round((self._predicted_time_s - self._last_imu.time_s) / period)
+        if elapsed_periods > done:
+            self._predicted_cycle((elapsed_periods - done) * period)
 
     def _telemetry_lost(self, age_s: float) -> None:
         self.engaged = False
@@ -530,32 +529,47 @@ class CompanionApp:
         print(message, file=self.out, flush=True)
         self._status_text(mavlink.MAV_SEVERITY_NOTICE, f"FTC telemetry back after {gap:.2f}s")
 
-    def _predicted_cycle(self, period_s: float) -> None:
-        """One cycle on the model's prediction, one period past the last (measured or predicted) state.
+    def _predicted_cycle(self, span_s: float) -> None:
+        """One cycle on the model's prediction, ``span_s`` (whole periods) past the last measured or predicted state.
 
-        The model is eq. (10) (:mod:`companion.model`) driven by the last command, with the
-        controller's m_hat and mass when its status gives them. The diagnosis skips the sample:
-        a prediction carries no evidence, and it holds the last command over the whole period
-        where the diagnosis models the command's measured delay and the motors' lag, so learning
-        from it reads the difference as a fault (seen: rotor 3 at m_hat 1.14 within 60 ms of the
-        prediction that ends a flight)."""
+        The model is eq. (10) (:mod:`companion.model`; with the vehicle's motor lag, the lagged rotor
+        thrusts from the controller's status when it gives them) driven by the last command sent, which
+        is what the motors flew since: over a span of several periods (the first prediction of a gap, or
+        this process woken late) no other command reached them. Predicting with commands that were
+        never sent in time put the prediction tenths of a rad/s off after a 20 ms gap (records of the
+        stall-burst benchmark: roll rate 0.08 predicted, 0.82 rad/s measured), and the NMPC's
+        answer to that step rocked the vehicle. The controller's m_hat and mass are used when its
+        status gives them. The diagnosis skips the sample: a prediction carries no evidence, and it
+        holds the last command over the whole span where the diagnosis models the command's measured
+        delay and the motors' lag, so learning from it reads the difference as a fault (seen: rotor 3
+        at m_hat 1.14 within 60 ms of the prediction that ends a flight)."""
         vehicle = self.settings.vehicle
+        status = self.controller.status() if hasattr(self.controller, "status") else {}
+        lagged = vehicle.motor_time_constant_s > 0.0
+        thrust = self.thrust_model.thrust_n(self._last_command)
         if self._predicted_state is None:
             attitude, position = propagated(self._attitude, self._position, self._last_imu, vehicle.gravity_mps2)
             x = np.concatenate([position.position_m, position.velocity_mps, self._last_imu.rate_radps, attitude.quaternion])
+            if lagged:
+                x = np.concatenate([x, np.asarray(status.get("rotor_thrust_n", thrust), dtype=float)])
             t = self._last_imu.time_s
         else:
             x, t = self._predicted_state, self._predicted_time_s
-        status = self.controller.status() if hasattr(self.controller, "status") else {}
         m_hat = np.asarray(status.get("effectiveness", np.ones(4)), dtype=float)
         mass_kg = float(status.get("mass_kg", vehicle.mass_kg))
-        thrust = self.thrust_model.thrust_n(self._last_command)
-        x = _rk4(x, thrust, m_hat, period_s, vehicle, mass_kg)
+        steps = max(1, round(span_s / self.settings.control_period_s))
+        for _ in range(steps):
+            if lagged:
+                x = model.actuated_rk4_step(x, thrust, m_hat, span_s / steps, vehicle, mass_kg)
+            else:
+                x = model.rk4_step(x, thrust, m_hat, span_s / steps, vehicle, mass_kg)
+        x = np.asarray(x, dtype=float).ravel()
         x[model.QUATERNION] = normalized(x[model.QUATERNION])
-        t += period_s
+        t += span_s
         self._predicted_state, self._predicted_time_s = x, t
         self._predicted_since_measured = True
-        force = np.asarray(model.specific_force_body(thrust, m_hat, vehicle), dtype=float) * (vehicle.mass_kg / mass_kg)
+        acting = x[model.STATE_SIZE:] if lagged else thrust
+        force = np.asarray(model.specific_force_body(acting, m_hat, vehicle), dtype=float) * (vehicle.mass_kg / mass_kg)
         imu = ImuSample(t, force, x[model.RATE].copy())
         attitude = AttitudeSample(t, x[model.QUATERNION].copy(), x[model.RATE].copy())
         position = PositionSample(t, x[model.POSITION].copy(), x[model.VELOCITY].copy())
@@ -960,18 +974,6 @@ def propagated(attitude: AttitudeSample, position: PositionSample, imu: ImuSampl
             position.velocity_mps + accel * dt_p,
         )
     return attitude, position
-
-
-def _rk4(x, thrust_n, effectiveness, dt_s: float, vehicle: Vehicle, mass_kg: float) -> np.ndarray:
-    """One Runge-Kutta step of eq. (10) (:func:`companion.model.state_derivative`) for ``mass_kg``, input held."""
-    def f(state):
-        return np.asarray(model.state_derivative(state, thrust_n, effectiveness, vehicle, mass_kg), dtype=float)
-
-    k1 = f(x)
-    k2 = f(x + 0.5 * dt_s * k1)
-    k3 = f(x + 0.5 * dt_s * k2)
-    k4 = f(x + dt_s * k3)
-    return x + (dt_s / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
 def format_status(status: Mapping) -> list[str]:

@@ -589,6 +589,7 @@ class FaultTolerantController:
             "effectiveness": r.effectiveness.round(3).tolist(),
             "equilibrium": r.class_letter,
             "mass_kg": round(self.diagnosis.mass_kg, 4),
+            **({"rotor_thrust_n": self._rotor_thrust.tolist()} if self.vehicle.motor_time_constant_s > 0.0 else {}),
             "degraded": self.degraded,
             "degraded_cycles": self.degraded_cycles,
             "flagged": r.class_letter in ("c", "d"),

@@ -156,14 +156,15 @@ def _rk4(derivative, x, dt_s: float):
     return x + (dt_s / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-def rk4_step(x, thrust_n, effectiveness, dt_s: float, vehicle: Vehicle):
-    """One classical Runge-Kutta step of length dt_s with the input held (zero-order hold)."""
-    return _rk4(lambda s: state_derivative(s, thrust_n, effectiveness, vehicle), x, dt_s)
+def rk4_step(x, thrust_n, effectiveness, dt_s: float, vehicle: Vehicle, mass_kg=None):
+    """One classical Runge-Kutta step of length dt_s with the input held (zero-order hold);
+    ``mass_kg`` as in :func:`state_derivative`."""
+    return _rk4(lambda s: state_derivative(s, thrust_n, effectiveness, vehicle, mass_kg), x, dt_s)
 
 
-def actuated_rk4_step(x, command_n, effectiveness, dt_s: float, vehicle: Vehicle):
+def actuated_rk4_step(x, command_n, effectiveness, dt_s: float, vehicle: Vehicle, mass_kg=None):
     """:func:`rk4_step` of the actuated state (17, the motor lag's thrusts last), the commands held."""
-    return _rk4(lambda s: actuated_state_derivative(s, command_n, effectiveness, vehicle), x, dt_s)
+    return _rk4(lambda s: actuated_state_derivative(s, command_n, effectiveness, vehicle, mass_kg), x, dt_s)
 
 
 def actuated_state_derivative(x, command_n, effectiveness, vehicle: Vehicle, mass_kg=None):

@@ -334,9 +334,11 @@ class _Controller:
     def engage(self, position_m, keep_diagnosis=False):
         self.engagements.append(keep_diagnosis)
 
+    command = np.full(4, VEHICLE.hover_thrust_n)  # what every update returns, N
+
     def update(self, imu, attitude, position):
         self.seen.append((imu, attitude, position))
-        return np.full(4, VEHICLE.hover_thrust_n)
+        return self.command.copy()
 
     def status(self):
         return {"effectiveness": [1.0, 1.0, 1.0, 1.0], "mass_kg": VEHICLE.mass_kg}
@@ -380,18 +382,22 @@ def test_a_short_gap_is_flown_on_the_prediction_and_a_long_one_stops_the_command
     last = app._last_imu_wall_s
     app._watch_telemetry(last + 0.0149)  # under three periods: nothing yet
     assert len(app.link.commands()) == n
-    app._watch_telemetry(last + 0.0251)  # five periods: five predicted cycles, on the autopilot's time line
+    # woken five periods on: one predicted cycle, at t + 5 periods on the autopilot's time line (the periods
+    # this loop slept through get none: their commands would reach the motors only now), then one per period
+    app._watch_telemetry(last + 0.0251)
+    app._watch_telemetry(last + 0.0301)
+    app._watch_telemetry(last + 0.0302)
     predicted = app.link.commands()[n:]
-    assert [c.time_usec for c in predicted] == [round((t + PERIOD * k) * 1e6) for k in range(1, 6)]
-    assert app.summary.predicted_cycles == 5 and [s[0].time_s for s in controller.seen[-5:]] == pytest.approx(
-        [t + PERIOD * k for k in range(1, 6)])
+    assert [c.time_usec for c in predicted] == [round((t + PERIOD * k) * 1e6) for k in (5, 6)]
+    assert app.summary.predicted_cycles == 2 and [s[0].time_s for s in controller.seen[-2:]] == pytest.approx(
+        [t + PERIOD * k for k in (5, 6)])
     imu, attitude, position = controller.seen[-1]
     assert position.position_m[2] == pytest.approx(1.0, abs=1e-6)  # hover thrust: the model holds the hover
     assert controller.gaps_marked == []
     # the diagnosis learns nothing from a predicted sample: each is a skip
-    assert controller.skips_marked[-5:] == list(range(len(controller.seen) - 5, len(controller.seen)))
+    assert controller.skips_marked[-2:] == list(range(len(controller.seen) - 2, len(controller.seen)))
     # a measured sample after the predicted ones is a gap for the diagnosis
-    _period(app, t + 6 * PERIOD)
+    _period(app, t + 7 * PERIOD)
     assert controller.gaps_marked == [len(controller.seen) - 1]
     last = app._last_imu_wall_s
     app._watch_telemetry(last + 0.101)  # past the limit: commanding stops
@@ -407,6 +413,28 @@ def test_a_short_gap_is_flown_on_the_prediction_and_a_long_one_stops_the_command
     assert "telemetry back" in app.out.getvalue()
 
 
+def test_a_gap_is_predicted_with_the_command_the_motors_flew_meanwhile():
+    """The loop wakes five periods into a gap: no command has reached the motors since the last
+    sample's. The prediction flies that one over the whole span; predicting with commands sent only
+    now put it 0.74 rad/s off the measured roll rate after a 20 ms autopilot stall (stall-burst
+    records), and the NMPC's answer to the step rocked the vehicle."""
+    controller = _Controller()
+    roll = VEHICLE.hover_thrust_n + np.array([-0.2, 0.2, 0.2, -0.2])  # left rotors (2, 3) up: +x torque
+    controller.command = roll
+    app = _app(controller)
+    t = _fly_real_time(app, 0.2)
+    controller.command = np.full(4, VEHICLE.hover_thrust_n)  # what the predicted cycles answer
+    app._watch_telemetry(app._last_imu_wall_s + 0.0251)
+    x = np.concatenate([[0.0, 0.0, 1.0], np.zeros(6), [1.0, 0.0, 0.0, 0.0]])
+    for _ in range(5):
+        x = np.asarray(model.rk4_step(x, roll, np.ones(4), PERIOD, VEHICLE), dtype=float).ravel()
+    imu, attitude, position = controller.seen[-1]
+    assert imu.time_s == pytest.approx(t + 5 * PERIOD)
+    assert x[6] > 0.3  # 25 ms of 0.066 N m about x
+    np.testing.assert_allclose(imu.rate_radps, x[model.RATE], rtol=1e-3, atol=1e-6)
+    np.testing.assert_allclose(attitude.quaternion, x[model.QUATERNION], atol=1e-6)
+
+
 def test_a_sample_older_than_the_prediction_is_held_and_the_prediction_goes_on_from_where_it_was():
     """A starved autopilot catching up sends samples the prediction has already passed. Each is
     answered with the last command; a gap after it is predicted on from the prediction's own time,
@@ -415,15 +443,15 @@ def test_a_sample_older_than_the_prediction_is_held_and_the_prediction_goes_on_f
     controller = _Controller()
     app = _app(controller)
     t = _fly_real_time(app, 0.2)
-    app._watch_telemetry(app._last_imu_wall_s + 0.0251)  # five predicted cycles: the controller at t + 5 periods
-    assert app.summary.predicted_cycles == 5
+    app._watch_telemetry(app._last_imu_wall_s + 0.0251)  # a predicted cycle: the controller at t + 5 periods
+    assert app.summary.predicted_cycles == 1 and controller.seen[-1][0].time_s == pytest.approx(t + 5 * PERIOD)
     _period(app, t + 2 * PERIOD)  # a measured sample from inside the predicted stretch
     assert app.summary.imu_held_after_prediction == 1
     app._watch_telemetry(app._last_imu_wall_s + 0.0251)  # another gap
     times = [s[0].time_s for s in controller.seen]
     assert all(b > a for a, b in zip(times, times[1:])), times[-8:]
-    assert times[-1] == pytest.approx(t + 7 * PERIOD)  # on from t + 5 periods, one per period of the gap's age
-    assert app.summary.predicted_cycles == 7
+    assert times[-1] == pytest.approx(t + 7 * PERIOD)  # on from t + 5 periods by the gap's age
+    assert app.summary.predicted_cycles == 2
 
 
 def test_after_a_loss_it_re_engages_at_once_on_the_first_sample_with_attitude_and_position_measured_after_the_gap():
