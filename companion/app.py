@@ -33,8 +33,9 @@ rate. Once engaged it keeps flying whatever the rate does.
 
 Link loss, autopilot to companion: every cycle is answered from the newest telemetry. When
 no HIGHRES_IMU has arrived for ``PREDICTION_START_PERIODS`` control periods, the companion
-predicts the state with the model (:mod:`companion.model`, the last command, the controller's
-m_hat and mass) and keeps commanding, one predicted cycle per period (not when the autopilot's
+predicts the state with the model (:mod:`companion.model`, the last command sent, what the
+motors flew since, the controller's m_hat and mass) and keeps commanding, a predicted cycle at
+each period it wakes for (not when the autopilot's
 clock runs faster than the wall clock: a lockstep simulator's gaps are its own stalls); once the newest
 telemetry is older than ``telemetry_timeout_s`` (0.1 s) it stops commanding altogether, so
 PX4's own offboard-loss failsafe takes over (COM_OF_LOSS_T, then COM_OBL_RC_ACT), and says

@@ -8,6 +8,7 @@ STATUSTEXT. The SITL tests cut and restore each direction, lose datagrams at ran
 bursts, in lockstep; one real-time flight shows the prediction over a short cut.
 """
 
+import dataclasses
 import io
 import os
 import socket
@@ -344,8 +345,8 @@ class _Controller:
         return {"effectiveness": [1.0, 1.0, 1.0, 1.0], "mass_kg": VEHICLE.mass_kg}
 
 
-def _app(controller, min_imu_rate_hz=0.0):
-    app = CompanionApp(AppSettings(vehicle=VEHICLE, engage_immediately=True, status_period_s=0.0, control_period_s=PERIOD,
+def _app(controller, min_imu_rate_hz=0.0, vehicle=VEHICLE):
+    app = CompanionApp(AppSettings(vehicle=vehicle, engage_immediately=True, status_period_s=0.0, control_period_s=PERIOD,
                                    min_imu_rate_hz=min_imu_rate_hz, read_failsafe_params=False), controller, out=io.StringIO())
     app.link = RecordingLink()
     return app
@@ -433,6 +434,28 @@ def test_a_gap_is_predicted_with_the_command_the_motors_flew_meanwhile():
     assert x[6] > 0.3  # 25 ms of 0.066 N m about x
     np.testing.assert_allclose(imu.rate_radps, x[model.RATE], rtol=1e-3, atol=1e-6)
     np.testing.assert_allclose(attitude.quaternion, x[model.QUATERNION], atol=1e-6)
+
+
+def test_a_lagged_vehicle_is_predicted_from_the_controllers_rotor_thrusts():
+    """With a motor lag the rotors fly toward the last command from the thrusts the controller's lag
+    model gives (its status' rotor_thrust_n), as the controller itself models them."""
+    lagged = dataclasses.replace(VEHICLE, motor_time_constant_s=0.03)
+    controller = _Controller()
+    roll = lagged.hover_thrust_n + np.array([-0.2, 0.2, 0.2, -0.2])
+    controller.command = roll
+    hover = np.full(4, lagged.hover_thrust_n)
+    controller.status = lambda: {"effectiveness": [1.0] * 4, "mass_kg": lagged.mass_kg, "rotor_thrust_n": hover.tolist()}
+    app = _app(controller, vehicle=lagged)
+    t = _fly_real_time(app, 0.2)
+    app._watch_telemetry(app._last_imu_wall_s + 0.0251)
+    x = np.concatenate([[0.0, 0.0, 1.0], np.zeros(6), [1.0, 0.0, 0.0, 0.0], hover])
+    for _ in range(5):
+        x = np.asarray(model.actuated_rk4_step(x, roll, np.ones(4), PERIOD, lagged), dtype=float).ravel()
+    imu = controller.seen[-1][0]
+    assert imu.time_s == pytest.approx(t + 5 * PERIOD)
+    assert 0.05 < x[6] < 0.2  # the rotors only part of the way to the roll command
+    np.testing.assert_allclose(imu.rate_radps, x[model.RATE], rtol=1e-3, atol=1e-6)
+    np.testing.assert_allclose(imu.specific_force_mps2, model.specific_force_body(x[13:], np.ones(4), lagged), rtol=1e-6)
 
 
 def test_a_sample_older_than_the_prediction_is_held_and_the_prediction_goes_on_from_where_it_was():
