@@ -141,10 +141,14 @@ FREEZE_PERIOD_S = 1.0  # how often what survived joins the collector's permanent
 HISTORY_SIZE = 200_000  # latencies and IMU intervals kept (about 17 minutes at 200 Hz)
 #: a command that reaches the autopilot later than this many control periods after its sample (the
 #: companion's latency, its process starved or the NMPC's budget spent, plus the autopilot's lateness in
-#: sending the sample) leaves the previous command acting for that part of the interval the next sample
-#: closes: the diagnosis, which compares the thrust with the command sent, does not learn from it (an
-#: autopilot in real time only: a lockstep simulator's clock waits for the command)
-LATE_COMMAND_PERIODS = 0.5
+#: sending the sample) arrives after the next sample: the command before it acted over the whole next
+#: interval and into the one after, which the diagnosis' delay model (the previous command until the
+#: measured delay, within one interval) does not represent; it learns from neither (an autopilot in real
+#: time only: a lockstep simulator's clock waits for the command). A delay within the interval is
+#: modelled, not skipped: every skip breaks the telescoping of the filtered gyro differences and lets two
+#: samples' noise in whole (benchmarks/command_delay.py: a 2.3-4.3 ms delay skipped above half a period
+#: took m_hat's standard deviation from 0.023 to 0.044, its largest 50 ms departure from 0.019 to 0.132)
+LATE_COMMAND_PERIODS = 1.0
 
 
 @runtime_checkable
@@ -212,7 +216,7 @@ class AppSummary:
     latency_median_ms: float | None = None
     latency_p99_ms: float | None = None
     cycles_over_period: int = 0  # engaged cycles whose latency exceeded the control period
-    late_commands: int = 0  # engaged cycles whose command came later than LATE_COMMAND_PERIODS after the sample: the diagnosis skips their next sample
+    late_commands: int = 0  # engaged cycles whose command came later than LATE_COMMAND_PERIODS after the sample: the diagnosis skips their next two samples
     imu_skipped: int = 0  # stale HIGHRES_IMU samples skipped because a newer one was already queued
     imu_interval_median_ms: float | None = None
     imu_rate_hz: float | None = None  # the last measured HIGHRES_IMU rate (over IMU_RATE_WINDOW_S)
@@ -348,6 +352,7 @@ class CompanionApp:
         self._predicted_state: np.ndarray | None = None  # the model's state (13) at _predicted_time_s during a gap
         self._predicted_time_s: float | None = None
         self._predicted_since_measured = False  # the controller's last sample was a predicted one
+        self._skip_after_late = False  # the interval after a late command's began on the command before it too
         self._lost_since_s: float | None = None  # monotonic time the telemetry was declared lost
         self._keep_diagnosis = _accepts_keyword(controller.engage, "keep_diagnosis")
         self._reengage_keeping_diagnosis = False
@@ -863,9 +868,13 @@ class CompanionApp:
                 # the controller's diagnosis models the previous command acting until then (a lockstep
                 # simulator's clock waits for the command: 0)
                 self.controller.command_delay_s = delay if real_time else 0.0
+            if self._skip_after_late:
+                self._skip_after_late = False
+                self._tell_diagnosis("skip_next")
             if delay > LATE_COMMAND_PERIODS * self.settings.control_period_s and real_time:
                 self.summary.late_commands += 1
                 self._tell_diagnosis("skip_next")
+                self._skip_after_late = True
         self.summary.cycles += 1
         self._window_cycles += 1
 

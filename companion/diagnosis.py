@@ -28,8 +28,8 @@ Nor is an interval that begins or ends on a saturated gyro sample (an axis at th
 vehicle's ``gyro_limit_radps``, :data:`GYRO_SATURATED_FRACTION`): the gyro then reads its range.
 The interval after a gap is measured afresh: a gap judged against one short interval (a sample
 stamped late, the next on time) must not make every later interval a gap, which would freeze m_hat.
-An interval over which the command was not the one believed (it was sent late, so the previous one
-acted for part of it) is skipped the same way, :meth:`FaultDiagnosis.skip_next`, but it loses no
+An interval over which the commands were not the ones believed (one arrived after the next sample,
+so the command before it acted beyond the interval that the delay model covers) is skipped the same way, :meth:`FaultDiagnosis.skip_next`, but it loses no
 time: a departing rotor's confirmation runs on, as it does when a loaded machine sends every few
 commands late.
 
@@ -195,7 +195,7 @@ class FaultDiagnosis:
 
     def skip_next(self) -> None:
         """The next sample is not learnt from, and a departing rotor's confirmation time runs on: it
-        closes an interval over which the command was not the one believed (it was sent late), or
+        closes an interval over which the commands were not the ones believed (one arrived too late), or
         it is the companion's prediction over a telemetry gap, which carries no evidence."""
         self._skip_marked = True
 

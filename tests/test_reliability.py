@@ -543,23 +543,25 @@ def test_a_stall_of_the_companion_while_telemetry_keeps_arriving_is_no_telemetry
 
 
 def test_a_command_sent_late_is_skipped_by_the_diagnosis():
-    """A cycle that sends its command more than half a period after its sample left the previous
-    command acting for part of the interval: the next sample is not learnt from (a starved process
-    read that as a fault before: m_hat up to 1.7 on healthy rotors in a 10-minute soak), but no
-    evidence was lost, so it is a skip, not a gap."""
+    """A cycle that sends its command more than a period after its sample left the command before it
+    acting over the whole next interval and into the one after, which the diagnosis' delay model (the
+    previous command until the measured delay, within one interval) does not represent: neither
+    sample is learnt from (a starved process read that as a fault before: m_hat up to 1.7 on healthy
+    rotors in a 10-minute soak), but no evidence was lost, so they are skips, not a gap."""
 
     class Slow(_Controller):
         def update(self, imu, attitude, position):
             if len(self.seen) == 20:
-                time.sleep(0.6 * PERIOD)
+                time.sleep(1.2 * PERIOD)
             return super().update(imu, attitude, position)
 
     controller = Slow()
     app = _app(controller)
     _fly_real_time(app, 0.3)  # at wall pace: a lockstep simulator's clock would wait for the command
-    # (a loaded machine may make another cycle late too: each is one skip)
-    assert 21 in controller.skips_marked
-    assert len(controller.skips_marked) == app.summary.late_commands + app.summary.predicted_cycles
+    # (a loaded machine may make another cycle late too: each skips up to two)
+    assert {21, 22} <= set(controller.skips_marked)
+    assert app.summary.late_commands >= 1
+    assert len(controller.skips_marked) <= 2 * app.summary.late_commands + app.summary.predicted_cycles
     assert controller.gaps_marked == []
     assert 0.0 < controller.command_delay_s < PERIOD  # the last cycle's, for the diagnosis' next interval
     app = _app(Slow())
@@ -589,8 +591,9 @@ def test_a_sample_the_autopilot_sent_late_delays_its_command_by_as_much_for_the_
         _period(app, t, arrival)
         delays.append(controller.command_delay_s)
     assert delays[29] >= 0.6 * PERIOD
-    assert 30 in controller.skips_marked  # more than half a period: the next sample is not learnt from
-    assert len(controller.skips_marked) == app.summary.late_commands
+    # within the interval: the delay model covers it, and every skip would cost evidence
+    assert 30 not in controller.skips_marked
+    assert len(controller.skips_marked) <= 2 * app.summary.late_commands
     assert app._sample_lateness_s(t) == pytest.approx(0.0, abs=1e-4)  # the last, on time
 
 
