@@ -33,13 +33,11 @@ import json
 import numpy as np
 
 from companion import model
-from companion.app import LATE_COMMAND_PERIODS, propagated
+from companion.app import LATE_COMMAND_PERIODS
 from companion.config import load_controller
 from companion.ftc import FaultTolerantController
-from sim.plant import Plant
+from sim.runner import run_scenario
 from sim.scenario import load_scenario
-from sim.sensors import SensorModel
-from sim.streams import TelemetrySchedule
 
 SETTLE_S = 2.0
 RULES = ("never", "half period", "companion")
@@ -59,63 +57,36 @@ def fly(rule: str, seconds: float, seed: int, delay_s: float, jitter_s: float) -
     """One noisy healthy hover with delayed commands under the skip ``rule``; returns its figures."""
     scenario = dataclasses.replace(load_scenario("hover_healthy_noisy"), duration_s=seconds + SETTLE_S, seed=seed)
     controller = FaultTolerantController.build("proposed", vehicle=scenario.vehicle, progress=False)
-    controller.cycle_budget_s = 0.0  # reproducible whatever the machine's load
     period = controller.settings.sampling_period_s
-    schedule = TelemetrySchedule.for_scenario(scenario)
-    flying = scenario.plant_vehicle
-    plant = Plant(flying, scenario.plant.rate_hz, flying.motor_time_constant_s, scenario.faults, scenario.ground_z_m)
-    plant.reset(0.0, scenario.initial_state)
-    sensors = SensorModel(scenario.sensors, scenario.seed, gyro_range_radps=flying.gyro_limit_radps)
-    target = scenario.initial_state[model.POSITION].copy()
-    controller.engage(target)
     delays = np.random.default_rng((seed, 0xDE1A))
-    before = command = np.full(4, scenario.vehicle.hover_thrust_n)
-    acting_until_s, after_late, skipped, learnt = 0.0, False, 0, 0
-    now_us, attitude, position = 0, None, None
-    t_all, m_all, u_all, x_all = [], [], [], []
-    end_us = round(scenario.duration_s * 1e6)
-    while (t_us := schedule.next_us()) is not None and t_us <= end_us:
-        if t_us > now_us:
-            span = (t_us - now_us) / 1e6
-            held = min(acting_until_s, span)  # the command before acts until the new one arrives
-            if held > 0.0:
-                plant.step(before, held)
-            plant.step(command, span - held)
-            acting_until_s = max(0.0, acting_until_s - span)
-            now_us = t_us
-        due = schedule.pop_due(t_us)
-        t, x = t_us / 1e6, plant.state
-        imu = sensors.imu(t, x, plant.specific_force_mps2) if "HIGHRES_IMU" in due else None
-        if "ATTITUDE_QUATERNION" in due:
-            attitude = sensors.attitude(t, x)
-        if "LOCAL_POSITION_NED" in due:
-            position = sensors.position(t, x)
-        if imu is None or attitude is None or position is None:
-            continue
-        new = controller.update(imu, *propagated(attitude, position, imu, scenario.vehicle.gravity_mps2))
+    state = {"after_late": False, "skipped": 0, "counted": 0}
+
+    def command_delay(t: float) -> float:
+        """This cycle's delay, told to the diagnosis as the companion measures it, and the rule's skips."""
         delay = delay_s + delays.uniform(0.0, jitter_s)
         controller.command_delay_s = delay
-        skip, after_late = _skips(rule, delay, period, after_late)
+        skip, state["after_late"] = _skips(rule, delay, period, state["after_late"])
         if skip:
             controller.diagnosis.skip_next()
         if t >= SETTLE_S:
-            skipped, learnt = skipped + skip, learnt + 1
-        before, command, acting_until_s = command, new, delay
-        t_all.append(t), m_all.append(controller.last.effectiveness), u_all.append(new), x_all.append(x[model.POSITION].copy())
-    t_all, m_all, u_all, x_all = map(np.array, (t_all, m_all, u_all, x_all))
-    k = t_all >= SETTLE_S
-    deviation = np.abs(m_all[k] - 1.0)
+            state["skipped"] += skip
+            state["counted"] += 1
+        return delay
+
+    run = run_scenario(scenario, controller, command_delay=command_delay)
+    k = run.time_s >= SETTLE_S
+    deviation = np.abs(run.effectiveness_hat[k] - 1.0)
     window = max(1, round(load_controller().diagnosis.fault_confirm_s / period))
     held = max(float(deviation[i:i + window].min(axis=0).max()) for i in range(deviation.shape[0] - window + 1))
     return {
         "rule": rule,
-        "skipped_fraction": skipped / max(learnt, 1),
-        "m_hat_std": float((m_all[k] - 1.0).std()),
+        "skipped_fraction": state["skipped"] / max(state["counted"], 1),
+        "m_hat_std": float((run.effectiveness_hat[k] - 1.0).std()),
         "m_hat_deviation_p999": float(np.percentile(deviation, 99.9)),
         "largest_held_departure": held,
-        "false_alarms": len(controller.diagnosis.events),
-        "thrust_change_rms_n": float(np.sqrt(np.mean(np.diff(u_all[k], axis=0) ** 2))),
-        "max_position_error_m": float(np.linalg.norm(x_all[k] - target, axis=1).max()),
+        "false_alarms": len(run.fault_events),
+        "thrust_change_rms_n": float(np.sqrt(np.mean(np.diff(run.thrust_n[k], axis=0) ** 2))),
+        "max_position_error_m": float(np.linalg.norm(run.state[k][:, model.POSITION] - run.target_position_m, axis=1).max()),
     }
 
 

@@ -68,10 +68,12 @@ class Run:
         RUN_TIMESERIES.write(path, **{name: getattr(self, name) for name in RUN_TIMESERIES.names})
 
 
-def run_scenario(scenario: Scenario, controller, progress=None, wall_clock_budget: bool = False) -> Run:
+def run_scenario(scenario: Scenario, controller, progress=None, wall_clock_budget: bool = False, command_delay=None) -> Run:
     """Fly ``scenario`` with ``controller`` (a :class:`companion.ftc.FaultTolerantController`).
 
-    ``progress``: optional callable(fraction) for long runs. A run stops early, with
+    ``progress``: optional callable(fraction) for long runs. ``command_delay``: optional
+    callable(time_s) -> s, called after each cycle: how long after its sample that cycle's command
+    reaches the motors, the previous command acting until then (default: at once, as in lockstep). A run stops early, with
     ``diverged`` set, at the first cycle :func:`sim.divergence.diverged` (a 10 m box, a 90 degree tilt);
     over a ground (``scenario.ground_z_m``) it goes on to the touchdown (``Run.touchdown``).
     The flight is seeded and reproducible: the controller's wall-clock cycle budget is off
@@ -82,12 +84,12 @@ def run_scenario(scenario: Scenario, controller, progress=None, wall_clock_budge
     if not wall_clock_budget:
         controller.cycle_budget_s = 0.0
     try:
-        return _fly(scenario, controller, progress)
+        return _fly(scenario, controller, progress, command_delay)
     finally:
         controller.cycle_budget_s = budget_s
 
 
-def _fly(scenario: Scenario, controller, progress) -> Run:
+def _fly(scenario: Scenario, controller, progress, command_delay) -> Run:
     schedule = TelemetrySchedule.for_scenario(scenario)
     end_us = round(scenario.duration_s * 1e6)
     flying = scenario.plant_vehicle
@@ -98,12 +100,18 @@ def _fly(scenario: Scenario, controller, progress) -> Run:
     controller.engage(target)
     rec = {k: [] for k in ("t", "x", "m", "mh", "u", "w", "ur", "tilt", "cls", "res", "cpu")}
     has_diverged = False
-    command = np.full(4, scenario.vehicle.hover_thrust_n)
+    command = before = np.full(4, scenario.vehicle.hover_thrust_n)
+    before_s = 0.0  # how much longer the command before acts: the last command's delay still to run
     attitude = position = None
     now_us = 0
     while (t_us := schedule.next_us()) is not None and t_us <= end_us:
         if t_us > now_us:
-            plant.step(command, (t_us - now_us) / 1e6)
+            span = (t_us - now_us) / 1e6
+            if before_s > 0.0:
+                plant.step(before, min(before_s, span))
+            if span > before_s:
+                plant.step(command, span - before_s)
+            before_s = max(0.0, before_s - span)
             if plant.touchdown is not None:
                 log.info("t=%.3f s: touchdown at %.2f m/s", plant.touchdown["time_s"], plant.touchdown["vertical_speed_mps"])
                 break
@@ -117,10 +125,13 @@ def _fly(scenario: Scenario, controller, progress) -> Run:
             position = sensors.position(t, x)
         if imu is None or attitude is None or position is None:
             continue
+        previous = command
         try:
             command = controller.update(imu, *propagated(attitude, position, imu, scenario.vehicle.gravity_mps2))
         except MeasurementError as exc:  # keep the previous command, as the companion does
             log.warning("t=%.3f s: %s; previous command held", t, exc)
+        if command_delay is not None:
+            before, before_s = previous, float(command_delay(t))
         r = controller.last
         for key, value in (
             ("t", t), ("x", x), ("m", plant.effectiveness), ("mh", r.effectiveness), ("u", command),
