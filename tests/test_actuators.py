@@ -61,6 +61,17 @@ def test_a_command_that_arrives_late_is_averaged_from_its_arrival():
     np.testing.assert_allclose(model.mean_delayed_thrust(f0, before, u, dt, 1.0, tau)[0], model.mean_lagged_thrust(f0, before, dt, tau))
 
 
+def test_an_in_process_command_delay_leaves_the_previous_command_acting_until_it():
+    """``run_scenario(..., command_delay=...)``: a zero delay is the flight without one, bit for bit;
+    a 3 ms delay changes the flight, which holds its position."""
+    scenario = dataclasses.replace(load_scenario("hover_healthy_noisy"), duration_s=2.0)
+    runs = [run_scenario(scenario, FaultTolerantController.build("no-des", progress=False), command_delay=delay)
+            for delay in (None, lambda t: 0.0, lambda t: 0.003)]
+    np.testing.assert_array_equal(runs[0].state, runs[1].state)
+    assert np.abs(runs[2].state - runs[0].state).max() > 1e-6
+    assert np.linalg.norm(runs[2].state[:, :3] - runs[2].target_position_m, axis=1).max() < 0.005
+
+
 def test_actuated_model_drives_the_body_by_the_rotor_thrusts_not_the_command():
     vehicle = dataclasses.replace(load_vehicle(), motor_time_constant_s=0.04)
     x = np.concatenate([model.hover_state(), np.full(4, vehicle.hover_thrust_n)])
