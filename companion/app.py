@@ -349,7 +349,7 @@ class CompanionApp:
         self._refusal_printed_at: float | None = None
         self._last_imu_wall_s: float | None = None  # monotonic time of the last HIGHRES_IMU cycle
         self._last_imu: ImuSample | None = None
-        self._predicted_state: np.ndarray | None = None  # the model's state (13) at _predicted_time_s during a gap
+        self._predicted_state: np.ndarray | None = None  # the model's state (13; 17 with a motor lag) at _predicted_time_s during a gap
         self._predicted_time_s: float | None = None
         self._predicted_since_measured = False  # the controller's last sample was a predicted one
         self._skip_after_late = False  # the interval after a late command's began on the command before it too

@@ -29,9 +29,9 @@ vehicle's ``gyro_limit_radps``, :data:`GYRO_SATURATED_FRACTION`): the gyro then 
 The interval after a gap is measured afresh: a gap judged against one short interval (a sample
 stamped late, the next on time) must not make every later interval a gap, which would freeze m_hat.
 An interval over which the commands were not the ones believed (one arrived after the next sample,
-so the command before it acted beyond the interval that the delay model covers) is skipped the same way, :meth:`FaultDiagnosis.skip_next`, but it loses no
-time: a departing rotor's confirmation runs on, as it does when a loaded machine sends every few
-commands late.
+so the command before it acted beyond the interval that the delay model covers) is skipped the same
+way, :meth:`FaultDiagnosis.skip_next`, but it loses no time: a departing rotor's confirmation runs on,
+as it does when a loaded machine sends every few commands late.
 
 Actuators: the ratio is taken against the thrust the rotors are believed to have
 produced over the interval: the command when the motors do not lag, else the mean of

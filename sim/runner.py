@@ -73,7 +73,8 @@ def run_scenario(scenario: Scenario, controller, progress=None, wall_clock_budge
 
     ``progress``: optional callable(fraction) for long runs. ``command_delay``: optional
     callable(time_s) -> s, called after each cycle: how long after its sample that cycle's command
-    reaches the motors, the previous command acting until then (default: at once, as in lockstep). A run stops early, with
+    reaches the motors, the previous command acting until then (default: at once, as in lockstep;
+    a delay over the sampling interval is cut at the next sample). A run stops early, with
     ``diverged`` set, at the first cycle :func:`sim.divergence.diverged` (a 10 m box, a 90 degree tilt);
     over a ground (``scenario.ground_z_m``) it goes on to the touchdown (``Run.touchdown``).
     The flight is seeded and reproducible: the controller's wall-clock cycle budget is off
