@@ -344,6 +344,7 @@ class CompanionApp:
         self._imu_walls_s: deque[float] = deque()  # and the times they arrived (perf_counter s)
         # the floor of arrival - stamp over the HIGHRES_IMU samples (s), and the last sample's (stamp, lateness)
         self._imu_offset_floor_s: float | None = None
+        self._lockstep_seen = False  # the autopilot's clock has run faster than REALTIME_CLOCK_RATIO_MAX x the wall clock
         self._imu_lateness: tuple[float, float] = (math.nan, 0.0)
         self._controller_time_s: float | None = None  # the latest sample time the controller has been driven to
         self._refusal_printed_at: float | None = None
@@ -707,6 +708,7 @@ class CompanionApp:
             stamps.clear()  # the autopilot's clock restarted
             walls.clear()
             self._imu_offset_floor_s = None
+            self._lockstep_seen = False
         arrival_s = time.perf_counter() if arrival_s is None else arrival_s
         offset, floor = arrival_s - time_s, self._imu_offset_floor_s
         ratio = self.autopilot_clock_ratio()
@@ -740,9 +742,16 @@ class CompanionApp:
 
     def _autopilot_in_real_time(self) -> bool:
         """The autopilot's clock runs at wall pace (a vehicle, or a simulator in real time); False for
-        a lockstep simulator, whose clock waits for the command, and before the ratio is known."""
+        a lockstep simulator, whose clock waits for the command, and before the ratio is known.
+
+        A clock once seen running faster than REALTIME_CLOCK_RATIO_MAX x the wall clock is a lockstep
+        simulator's until it restarts: on a loaded machine one slows below that (measured: a lockstep
+        flight at 0.6 x real time beside two busy processes), and taken for real time there its
+        flight gets the wall clock's delays modelled, its intervals skipped and gaps predicted."""
         ratio = self.autopilot_clock_ratio()
-        return ratio is not None and ratio <= REALTIME_CLOCK_RATIO_MAX
+        if ratio is not None and ratio > REALTIME_CLOCK_RATIO_MAX:
+            self._lockstep_seen = True
+        return ratio is not None and not self._lockstep_seen
 
     def imu_rate_hz(self) -> float | None:
         """The HIGHRES_IMU rate (Hz) over the sample time stamps of the last IMU_RATE_WINDOW_S; None before two samples."""

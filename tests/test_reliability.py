@@ -608,6 +608,19 @@ def test_a_lockstep_autopilot_faster_than_real_time_gets_no_predictions():
     n = len(app.link.commands())
     app._watch_telemetry(app._last_imu_wall_s + 0.05)
     assert len(app.link.commands()) == n and app.engaged
+    # slowed below real time by a loaded machine, it is still a lockstep simulator: no delay modelled,
+    # no prediction; until its clock restarts
+    for _ in range(300):
+        t += PERIOD
+        _period(app, t)
+        time.sleep(2 * PERIOD)
+    assert app.autopilot_clock_ratio() < 1.0
+    assert app.controller.command_delay_s == 0.0 and app.summary.late_commands == 0
+    n = len(app.link.commands())
+    app._watch_telemetry(app._last_imu_wall_s + 0.05)
+    assert len(app.link.commands()) == n
+    _fly_real_time(app, 0.3)  # the clock restarted at 0, now at wall pace: real time again
+    assert app._autopilot_in_real_time()
 
 
 def test_the_failsafe_parameters_are_judged_and_integers_decoded_as_px4_sends_them(tmp_path):
