@@ -563,7 +563,9 @@ def test_a_command_sent_late_is_skipped_by_the_diagnosis():
     assert app.summary.late_commands >= 1
     assert len(controller.skips_marked) <= 2 * app.summary.late_commands + app.summary.predicted_cycles
     assert controller.gaps_marked == []
-    assert 0.0 < controller.command_delay_s < PERIOD  # the last cycle's, for the diagnosis' next interval
+    # the last cycle's, for the diagnosis' next interval; this fake autopilot's clock stays 1.2 periods
+    # behind the wall clock after the slow cycle, so later samples read late until the lateness floor follows
+    assert 0.0 < controller.command_delay_s < 2.5 * PERIOD
     app = _app(Slow())
     t = 0.0
     for _ in range(40):  # the autopilot's clock far ahead of the wall clock: no gap
