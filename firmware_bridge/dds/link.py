@@ -29,6 +29,17 @@ nowhere to go. PX4 v1.14's bridge takes no direct motor commands at all (no
 OffboardControlMode.direct_actuator, no fmu/in/actuator_motors subscription): a ``release=1.14`` URL is
 refused when the link is made.
 
+The release is checked against the vehicle (:class:`DdsLink`): a wrong ``release=`` would only
+mean silence on the topics whose names differ. Until the release is confirmed the companion's end
+watches DDS discovery (Cyclone DDS's built-in DCPSPublication and DCPSSubscription topics, polled
+at most every RELEASE_POLL_S) for the participants that publish PX4's fmu/out topics under its
+namespace, and judges their topic names (:func:`~firmware_bridge.dds.releases.judge_vehicle`):
+names that only the configured release gives confirm it, and the watch stops; names it would not
+give (e.g. ``fmu/out/vehicle_status_v1`` with release=1.15), or a bridge that subscribes
+fmu/in/offboard_control_mode but not fmu/in/actuator_motors (v1.14's), make :meth:`DdsLink.recv`
+raise :class:`DdsReleaseError`, naming what was configured, what the vehicle publishes and the URL
+to use instead.
+
 No frame conversion happens here: both sides are FRD/NED, and :mod:`firmware_bridge.frames`
 turns them into the paper's frames. :class:`DdsLink` is the companion's end,
 :class:`DdsAutopilotLink` the mock autopilot's. QoS as PX4's: its writers BEST_EFFORT,
@@ -47,6 +58,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import cyclonedds as dds
+import cyclonedds.builtin
 import cyclonedds.core
 import cyclonedds.domain
 import cyclonedds.pub
@@ -59,7 +71,7 @@ from .. import contract
 from ..link import LinkError, LinkStats, MavlinkLink, PeerState, companion_heartbeat
 from ..link_protocol import LinkCapabilities, ParameterReadout, Severity, named_value_messages, statustext_message
 from ..motors import actuator_message
-from .releases import DdsEndpoint, parse_dds_url, topic_name
+from .releases import DdsEndpoint, judge_vehicle, parse_dds_url, parse_topic, release_mismatch_message, topic_name
 from .types import (
     ARMING_STATE_ARMED,
     ARMING_STATE_DISARMED,
@@ -69,18 +81,68 @@ from .types import (
     NAVIGATION_STATE_POSCTL,
 )
 
-__all__ = ["DdsLink", "DdsAutopilotLink", "PROOF_OF_LIFE_S", "HIGHRES_IMU_ACCEL_GYRO_BITS"]
+__all__ = ["DdsLink", "DdsAutopilotLink", "DdsReleaseError", "PROOF_OF_LIFE_S", "HIGHRES_IMU_ACCEL_GYRO_BITS",
+           "RELEASE_POLL_S", "DISCOVERY_SETTLE_S"]
 
 log = logging.getLogger(__name__)
 
 PROOF_OF_LIFE_S = 0.5  # OffboardControlMode at >= 2 Hz: an older one no longer counts
 HIGHRES_IMU_ACCEL_GYRO_BITS = 0b111111
 _READER_DEPTH = 16  # samples kept per topic between two takes (a lockstep cycle has one of each)
+RELEASE_POLL_S = 0.2  # discovery is looked at no more often than this until the release is confirmed
+DISCOVERY_SETTLE_S = 1.0  # a participant's PX4 endpoints unchanged this long: it is judged on what it has
+_DISCOVERY_TAKE = 64
 _MAIN_MODES = {  # nav_state -> (PX4 main mode, sub mode) in HEARTBEAT.custom_mode
     NAVIGATION_STATE_OFFBOARD: (contract.PX4_MAIN_MODE_OFFBOARD, 0),
     NAVIGATION_STATE_AUTO_LOITER: (contract.PX4_MAIN_MODE_AUTO, contract.PX4_AUTO_SUB_MODE_LOITER),
     NAVIGATION_STATE_POSCTL: (contract.PX4_MAIN_MODE_POSCTL, 0),
 }
+
+
+class DdsReleaseError(LinkError, ValueError):
+    """The vehicle's DDS topics are not those of the URL's ``release=``: the user's input, as a malformed
+    URL is (so the command line reports it in one line); the message names the URL to use instead."""
+
+
+class _ReleaseWatch:
+    """What DDS discovery says about the other participants: the PX4 fmu topics (of the namespace,
+    the ones the companion uses) each publishes and subscribes, and when that last changed."""
+
+    def __init__(self, participant, namespace: str):
+        builtin = dds.builtin
+        self.namespace = namespace
+        self.own = participant.guid
+        self.readers = (
+            ("published", builtin.BuiltinDataReader(participant, builtin.BuiltinTopicDcpsPublication)),
+            ("subscribed", builtin.BuiltinDataReader(participant, builtin.BuiltinTopicDcpsSubscription)),
+        )
+        self.endpoints: dict = {}  # endpoint key -> (participant key, "published" | "subscribed", topic name)
+        self.changed_s: dict = {}  # participant key -> time.monotonic() of its last endpoint seen or gone
+
+    def poll(self, now_s: float) -> None:
+        """Take in the endpoints discovered (and lost) since the last poll."""
+        for kind, reader in self.readers:
+            while True:
+                samples = reader.take(N=_DISCOVERY_TAKE)
+                for s in samples:
+                    if not s.sample_info.valid_data:  # the endpoint is gone
+                        gone = self.endpoints.pop(s.key, None)
+                        if gone is not None:
+                            self.changed_s[gone[0]] = now_s
+                    elif s.participant_key != self.own and parse_topic(s.topic_name, self.namespace) is not None:
+                        if self.endpoints.get(s.key) != (s.participant_key, kind, s.topic_name):
+                            self.endpoints[s.key] = (s.participant_key, kind, s.topic_name)
+                            self.changed_s[s.participant_key] = now_s
+                if len(samples) < _DISCOVERY_TAKE:
+                    break
+
+    def participants(self) -> dict:
+        """participant key -> (topics published, topics subscribed, time of the last change)."""
+        seen = {}
+        for participant, kind, name in self.endpoints.values():
+            published, subscribed, _ = seen.setdefault(participant, (set(), set(), self.changed_s[participant]))
+            (published if kind == "published" else subscribed).add(name)
+        return seen
 
 
 class _Participant:
@@ -246,6 +308,11 @@ class DdsLink(_DdsLinkBase):
     contract's SET_ACTUATOR_CONTROL_TARGET and COMMAND_LONG (VehicleCommand); anything else raises
     LinkError naming it. :meth:`close` writes ActuatorMotors all NaN (motors stopped) first, as PX4
     asks of an offboard actuator client that stops.
+
+    Release check (module docstring): :attr:`release_confirmed` turns True once a vehicle's topic
+    names are the configured release's and no other's (:attr:`vehicle_releases`: the releases its
+    names fit); a contradiction sets :attr:`release_error` and every later :meth:`recv` raises
+    DdsReleaseError with it. ``release_check=False``: no watch (a mismatch is then only silence).
     """
 
     inputs = ("vehicle_local_position", "vehicle_attitude", "sensor_combined", "vehicle_status")
@@ -261,9 +328,16 @@ class DdsLink(_DdsLinkBase):
         peer_component: int = contract.AUTOPILOT_COMPONENT_ID,
         tlog_path: str | Path | None = None,
         gcs_url: str | None = None,
+        release_check: bool = True,
     ):
         super().__init__(url, system_id=system_id, component_id=component_id, tlog_path=tlog_path)
         self.peer_system, self.peer_component = int(peer_system), int(peer_component)
+        self.release_check = bool(release_check)
+        self.release_confirmed = False
+        self.vehicle_releases: tuple[str, ...] = ()  # the releases the vehicle's topic names fit, as last judged
+        self.release_error: str | None = None
+        self._release_watch: _ReleaseWatch | None = None
+        self._next_release_poll_s = 0.0
         self._gyro_frd = (0.0, 0.0, 0.0)
         self._streaming = False
         self._unreadable: tuple[str, ...] = ()  # parameters asked for without a MAVLink endpoint
@@ -333,7 +407,16 @@ class DdsLink(_DdsLinkBase):
 
     # ------------------------------------------------------------------ life cycle
     def connect(self):
+        if self._dds is not None:
+            return self
         super().connect()
+        if self.release_check and not self.release_confirmed and self.release_error is None:
+            try:
+                self._release_watch = _ReleaseWatch(self._dds.participant, self.endpoint.namespace)
+            except Exception as exc:  # noqa: BLE001 - Cyclone DDS raises its own DDSException and others
+                super().close()
+                raise LinkError(f"cannot watch DDS discovery on {self.url!r}: {exc}") from exc
+            self._next_release_poll_s = 0.0
         if self.gcs is not None:
             try:
                 self.gcs.connect()
@@ -344,15 +427,50 @@ class DdsLink(_DdsLinkBase):
         return self
 
     def close(self) -> None:
+        self._release_watch = None
         super().close()
         if self.gcs is not None:
             self.gcs.close()
 
     def _service(self, now_s: float) -> None:
-        """Take in what the MAVLink endpoint received (PARAM_VALUE answers; its heartbeat goes out)."""
+        """Check the release until it is confirmed (raises DdsReleaseError on a mismatch); take in what the
+        MAVLink endpoint received (PARAM_VALUE answers; its heartbeat goes out)."""
+        if self._release_watch is not None and now_s >= self._next_release_poll_s:
+            self._check_release(now_s)
+        if self.release_error is not None:
+            raise DdsReleaseError(self.release_error)
         if self.gcs is not None and self.gcs.is_open:
             while self.gcs.recv(0.0) is not None:
                 pass
+
+    def _service_interval_s(self) -> float:
+        if self._release_watch is None:
+            return 0.5
+        return max(0.0, min(0.5, self._next_release_poll_s - time.monotonic()))
+
+    def _check_release(self, now_s: float) -> None:
+        """Judge every participant discovered so far; a confirmation or a mismatch ends the watch."""
+        self._next_release_poll_s = now_s + RELEASE_POLL_S
+        watch, release, namespace = self._release_watch, self.endpoint.release, self.endpoint.namespace
+        try:
+            watch.poll(now_s)
+        except Exception as exc:  # noqa: BLE001 - discovery failing must not stop the link: it is a check, not the data
+            log.warning("DDS link %s: reading DDS discovery failed (%s): the release is left unchecked", self.url, exc)
+            self._release_watch = None
+            return
+        mismatch = None
+        for published, subscribed, changed_s in watch.participants().values():
+            verdict = judge_vehicle(release, published, subscribed, namespace, settled=now_s - changed_s >= DISCOVERY_SETTLE_S)
+            if verdict.state == "confirmed":
+                self.release_confirmed, self.vehicle_releases, self._release_watch = True, verdict.releases, None
+                log.info("DDS link %s: the vehicle publishes PX4 v%s's topic names (release confirmed)", self.url, release.name)
+                return
+            if verdict.state == "mismatch" and mismatch is None:
+                mismatch = (verdict, published, subscribed)
+        if mismatch is not None:
+            verdict, published, subscribed = mismatch
+            self.vehicle_releases, self._release_watch = verdict.releases, None
+            self.release_error = release_mismatch_message(self.url, release, published, subscribed, namespace, verdict.releases)
 
     def _peer_ids(self):
         return self.peer_system, self.peer_component
