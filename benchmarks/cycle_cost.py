@@ -29,7 +29,7 @@ Method:
    :class:`firmware_bridge.link.MavlinkLink` ``recv`` (pymavlink's MAVLink 2 parser, over an
    in-memory transport: one datagram per message), ``firmware_bridge.telemetry.decode``,
    :class:`firmware_bridge.validation.TelemetryValidator` and
-   :class:`firmware_bridge.consistency.ConsistencyChecker`, ``companion.app.propagated``, the
+   :class:`firmware_bridge.consistency.ConsistencyChecker`, ``companion.gap_prediction.ImuHistory``, the
    controller's ``cycle`` (what the companion loop calls: ``update`` and the cycle's report),
    then :class:`firmware_bridge.motors.ThrustModel` ``command``,
    ``firmware_bridge.motors.actuator_message`` (SET_ACTUATOR_CONTROL_TARGET) and the link's
@@ -72,7 +72,7 @@ a C function of a small extension module compiled for this benchmark (into the b
   (``ftc_cc_encode``);
 * ``glue``: everything else counted: the rest of ``FaultTolerantController.cycle`` and
   ``update`` (state assembly, the lag model, references, descent and manoeuvre logic, the
-  cycle's record and report), ``propagated``,
+  cycle's record and report), ``ImuHistory.carried``,
   the replay loop and the markers' own calls (a few hundred instructions per call).
 
 No marker runs inside another (the module counts nested calls; the run fails if any).
@@ -438,14 +438,14 @@ def record_inputs(mode: Mode, cycles: int, path: Path) -> dict:
 
     The flight is flown on what the companion receives: each cycle's samples are encoded, packed,
     parsed and decoded (MAVLink's float32 fields, integer time stamps) and carried to the IMU time
-    (``propagated``) before the controller sees them, so that the replay of the same frames
+    (``ImuHistory.carried``) before the controller sees them, so that the replay of the same frames
     repeats the flight's cycles exactly (a rounding's difference is enough to change the course of
     a descent or a degraded episode)."""
     import numpy as np
     from pymavlink.dialects.v20 import common as mavlink
 
-    from companion.app import propagated
     from companion.ftc import FaultTolerantController
+    from companion.gap_prediction import ImuHistory
     from firmware_bridge import contract, telemetry
     from sim.runner import run_scenario
 
@@ -460,14 +460,14 @@ def record_inputs(mode: Mode, cycles: int, path: Path) -> dict:
     blobs = [bytes(heartbeat.pack(sender))]
     seen = []
     update = ctrl.update
-    gravity = sc.vehicle.gravity_mps2
+    history = ImuHistory(sc.vehicle.gravity_mps2)
 
     def received(imu, attitude, position):
         """The controller's command for the samples as the companion gets them; their frames kept."""
         frames = [bytes(m.pack(sender)) for m in (telemetry.encode_highres_imu(imu), telemetry.encode_attitude_quaternion(attitude),
                                                    telemetry.encode_local_position_ned(position))]
         imu, attitude, position = (telemetry.decode(parser.parse_buffer(f)[0]) for f in frames)
-        u = update(imu, *propagated(attitude, position, imu, gravity))
+        u = update(imu, *history.carried(attitude, position, imu))
         blobs.extend(frames)
         seen.append((imu.time_s, np.array(u, dtype=float)))
         return u
@@ -533,9 +533,9 @@ def replay_child(inputs: Path, mode_name: str, cycles: int, result: Path) -> Non
     """Replay the recorded flight: cycles before the window uncounted, then ``cycles`` counted under the replay marker."""
     import numpy as np
 
-    from companion.app import propagated
     from companion.equilibrium_lqr import EquilibriumLqr
     from companion.ftc import FaultTolerantController
+    from companion.gap_prediction import ImuHistory
     from companion.rotor_loss.tracker import TransitionTracker
     from firmware_bridge import telemetry
     from firmware_bridge.consistency import ConsistencyChecker
@@ -572,7 +572,7 @@ def replay_child(inputs: Path, mode_name: str, cycles: int, result: Path) -> Non
     validator = TelemetryValidator()
     checker = ConsistencyChecker(gravity_mps2=vehicle.gravity_mps2)
     thrust_model = ThrustModel(vehicle.thrust_max_n, vehicle.thrust_model_factor)
-    gravity = vehicle.gravity_mps2
+    history = ImuHistory(vehicle.gravity_mps2)
     state = {"attitude": None, "position": None, "refused": 0, "held": 0}
 
     def receive():
@@ -630,7 +630,7 @@ def replay_child(inputs: Path, mode_name: str, cycles: int, result: Path) -> Non
             if k == 0:
                 ctrl.engage(data["target_m"])
             try:
-                u = control(imu, *propagated(state["attitude"], state["position"], imu, gravity))
+                u = control(imu, *history.carried(state["attitude"], state["position"], imu))
             except MeasurementError:
                 state["held"] += 1
                 continue

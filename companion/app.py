@@ -118,7 +118,7 @@ from firmware_bridge.validation import TelemetryLimits, TelemetryValidator
 from .announcer import Announcer, format_report
 from .config import Vehicle, load_controller
 from .controller import Controller, CycleInputs, CycleReport
-from .gap_prediction import MAX_PROPAGATION_S, predicted, propagated
+from .gap_prediction import MAX_PROPAGATION_S, ImuHistory, predicted
 from .imu_clock import IMU_RATE_WINDOW_S, ImuClock
 
 __all__ = [
@@ -128,7 +128,7 @@ __all__ = [
     "CompanionApp",
     "failsafe_problems",
     "format_report",
-    "propagated",
+    "ImuHistory",
     "MAX_PROPAGATION_S",
     "LATE_COMMAND_PERIODS",
 ]
@@ -342,6 +342,7 @@ class CompanionApp:
         self._window_start = time.monotonic()
         self._heard_peer = False
         self.imu_clock = ImuClock()  # the HIGHRES_IMU samples' rate, pace and lateness
+        self.imu_history = ImuHistory(settings.vehicle.gravity_mps2)  # carries attitude and position to each IMU time
         self._clock_mismatch_warned = False
         self._controller_time_s: float | None = None  # the latest sample time the controller has been driven to
         self._refusal_printed_at: float | None = None
@@ -635,7 +636,7 @@ class CompanionApp:
         lagged = vehicle.motor_time_constant_s > 0.0
         thrust = self.thrust_model.thrust_n(self._last_command)
         if self._predicted_state is None:
-            attitude, position = propagated(self._attitude, self._position, self._last_imu, vehicle.gravity_mps2)
+            attitude, position = self.imu_history.carried(self._attitude, self._position, self._last_imu)
             x = np.concatenate([position.position_m, position.velocity_mps, self._last_imu.rate_radps, attitude.quaternion])
             if lagged:
                 rotors = report.rotor_thrust_n if report is not None and report.rotor_thrust_n is not None else thrust
@@ -834,7 +835,7 @@ class CompanionApp:
                 self.summary.cycles += 1
                 self._window_cycles += 1
                 return
-            _, fresh = propagated(self._attitude, self._position, imu, self.settings.vehicle.gravity_mps2)
+            _, fresh = self.imu_history.carried(self._attitude, self._position, imu)
             self._engage(np.array(fresh.position_m), peer)
         elif not self.engaged and wanted and self._rate_allows_engaging():
             self._engage(np.array(self._position.position_m), peer)
@@ -845,7 +846,7 @@ class CompanionApp:
             inputs = CycleInputs(self.command_delay_s, learn=not self._skip_next, after_gap=self._predicted_since_measured)
             self._predicted_since_measured = self._skip_next = False
             command, report = self._controller_command(
-                imu, *propagated(self._attitude, self._position, imu, self.settings.vehicle.gravity_mps2), inputs)
+                imu, *self.imu_history.carried(self._attitude, self._position, imu), inputs)
             self._controller_time_s = imu.time_s
             if report is not None:
                 self.announcer.measured(report)

@@ -5,7 +5,7 @@ plant alone knows the true faults. The telemetry streams sample the plant at the
 the scenario's :class:`~sim.streams.TelemetrySchedule` (by default all three once per
 control period), as the mock autopilot does; one control cycle per IMU sample, with the
 latest attitude and position carried to the IMU time as the companion carries them
-(:func:`companion.app.propagated`). The plant integrates at its own rate, holding the last
+(:class:`companion.gap_prediction.ImuHistory`). The plant integrates at its own rate, holding the last
 command between cycles (zero-order hold).
 """
 
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion import model
-from companion.app import propagated
+from companion.gap_prediction import ImuHistory
 from companion.records import RUN_TIMESERIES
 from firmware_bridge.samples import MeasurementError
 
@@ -104,6 +104,7 @@ def _fly(scenario: Scenario, controller, progress, command_delay) -> Run:
     command = before = np.full(4, scenario.vehicle.hover_thrust_n)
     before_s = 0.0  # how much longer the command before acts: the last command's delay still to run
     attitude = position = None
+    history = ImuHistory(scenario.vehicle.gravity_mps2)
     now_us = 0
     while (t_us := schedule.next_us()) is not None and t_us <= end_us:
         if t_us > now_us:
@@ -128,7 +129,7 @@ def _fly(scenario: Scenario, controller, progress, command_delay) -> Run:
             continue
         previous = command
         try:
-            command = controller.update(imu, *propagated(attitude, position, imu, scenario.vehicle.gravity_mps2))
+            command = controller.update(imu, *history.carried(attitude, position, imu))
         except MeasurementError as exc:  # keep the previous command, as the companion does
             log.warning("t=%.3f s: %s; previous command held", t, exc)
         if command_delay is not None:

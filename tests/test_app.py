@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 from fakes import RecordingLink
 
-from companion.app import AppSettings, CompanionApp, propagated
+from companion.app import AppSettings, CompanionApp
 from companion.config import load_vehicle
 from companion.controller import ThrustOnly
+from companion.gap_prediction import ImuHistory
 from companion.run_command import add_run_arguments, tlog_path
 from firmware_bridge import telemetry
 from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample
@@ -24,7 +25,7 @@ def test_attitude_and_position_are_carried_to_the_imu_time():
     pos = PositionSample(0.990, np.array([1.0, 2.0, 3.0]), np.array([0.5, 0.0, -1.0]))
     # yawing at 2 rad/s, level, thrusting 2 m/s^2 more than gravity
     imu = ImuSample(1.010, np.array([0, 0, 9.81 + 2.0]), np.array([0.0, 0.0, 2.0]))
-    a, p = propagated(att, pos, imu, 9.81)
+    a, p = ImuHistory(9.81).carried(att, pos, imu)
     # 10 ms at 2 rad/s about body z: yaw 0.02 rad
     np.testing.assert_allclose(a.quaternion, [math.cos(0.01), 0, 0, math.sin(0.01)], atol=1e-15)
     # 20 ms: v_z = -1 + 2 * 0.02; z = 3 - 1 * 0.02 + 0.5 * 2 * 0.02^2
@@ -32,8 +33,27 @@ def test_attitude_and_position_are_carried_to_the_imu_time():
     np.testing.assert_allclose(p.position_m, [1.01, 2.0, 3.0 - 0.02 + 0.0004], atol=1e-12)
     assert a.time_s == p.time_s == 1.010
     # a newer or much older sample is passed on unchanged
-    a2, p2 = propagated(att, pos, ImuSample(0.5, imu.specific_force_mps2, imu.rate_radps), 9.81)
+    a2, p2 = ImuHistory(9.81).carried(att, pos, ImuSample(0.5, imu.specific_force_mps2, imu.rate_radps))
     assert a2 is att and p2 is pos
+
+
+def test_each_imu_sample_since_the_position_carries_its_own_interval():
+    """Each accelerometer sample stands for the interval back to the one before it: a step in the newest
+    sample moves the velocity by the step times one IMU period, not times the position sample's age."""
+    g = 9.81
+    att = AttitudeSample(0.0, np.array([1.0, 0, 0, 0]), np.zeros(3))
+    pos = PositionSample(0.0, np.zeros(3), np.zeros(3))
+    history = ImuHistory(g)
+    hover = np.array([0.0, 0.0, g])
+    for k in (1, 2):  # two samples at hover (a = 0), 10 ms apart
+        history.carried(att, pos, ImuSample(0.01 * k, hover, np.zeros(3)))
+    _, p = history.carried(att, pos, ImuSample(0.03, hover + [0.0, 0.0, 30.0], np.array([0.0, 0.0, 1.0])))
+    np.testing.assert_allclose(p.velocity_mps, [0.0, 0.0, 30.0 * 0.01], atol=1e-12)  # not 30 * 0.03
+    np.testing.assert_allclose(p.position_m, [0.0, 0.0, 0.5 * 30.0 * 0.01**2], atol=1e-12)
+    # the same sample again replaces itself; the gyro too carries only its own interval
+    a, p2 = history.carried(att, pos, ImuSample(0.03, hover + [0.0, 0.0, 30.0], np.array([0.0, 0.0, 1.0])))
+    np.testing.assert_allclose(p2.velocity_mps, p.velocity_mps, atol=1e-15)
+    np.testing.assert_allclose(a.quaternion, [math.cos(0.005), 0, 0, math.sin(0.005)], atol=1e-15)
 
 
 def test_slow_position_stream_does_not_destabilise_the_controller():
@@ -52,6 +72,7 @@ def test_slow_position_stream_does_not_destabilise_the_controller():
     ctrl = FaultTolerantController.build("proposed", vehicle=sc.vehicle, progress=False)
     ctrl.engage(sc.initial_state[:3])
     worst = 0.0
+    history = ImuHistory(sc.vehicle.gravity_mps2)
     for k in range(400):  # 2 s, the fault at 1 s
         t, x = 0.005 * k, plant.state
         if k % 2 == 0:
@@ -59,7 +80,7 @@ def test_slow_position_stream_does_not_destabilise_the_controller():
         if k % 4 == 0:
             pos = sensors.position(t, x)
         imu = sensors.imu(t, x, plant.specific_force_mps2)
-        u = ctrl.update(imu, *propagated(att, pos, imu, sc.vehicle.gravity_mps2))
+        u = ctrl.update(imu, *history.carried(att, pos, imu))
         worst = max(worst, ctrl.last.residual)
         assert ctrl.nmpc.last.recovery == ""
         plant.step(u, 0.005)

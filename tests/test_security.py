@@ -379,9 +379,9 @@ def test_forged_frames_from_the_pinned_autopilot_address_are_refused_by_kind_and
 @pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")  # NaN arithmetic: what the control shows
 def test_without_validation_the_same_forged_frames_change_the_flight(scenario_file, quiet_flight, monkeypatch):
     """The negative control: the decoders' and the validator's checks off (a test-only bypass), the link's
-    filters on. The same frames now reach the code behind them: the first NaN quaternion ends the companion
-    (the attitude carried to the IMU's time cannot be normalised), the autopilot flies on without commands
-    and the vehicle ends far from the quiet flight."""
+    filters on. The same frames now reach the code behind them: non-finite values reach the controller
+    (which refuses the cycle and re-sends the last command, or the companion ends), out-of-range and
+    wrong-time ones are flown, and the vehicle ends tens of centimetres or more from the quiet flight."""
     monkeypatch.setattr(telemetry, "decode", hostile.lenient_decode)
     flight, plan = _attacked(scenario_file, prepare=lambda f: setattr(f.app, "validator", hostile.AcceptEverything()))
     refused = _extra_rejections(flight, quiet_flight)
@@ -389,7 +389,7 @@ def test_without_validation_the_same_forged_frames_change_the_flight(scenario_fi
     assert flight.crash is not None or flight.non_finite_inputs() > 0
     deviation = _deviation_m(flight, quiet_flight)
     difference, unanswered = _command_difference(flight, quiet_flight)
-    assert deviation > 1.0 and (difference > 0.1 or unanswered > 100), (deviation, difference, unanswered)
+    assert deviation > 0.3 and (difference > 0.1 or unanswered > 100), (deviation, difference, unanswered)
     print(json.dumps({"sent": plan.sent_by_kind(), "companion_crash": flight.crash, "deviation_m": deviation,
                       "command_difference": difference, "samples_unanswered": unanswered,
                       "non_finite_inputs": flight.non_finite_inputs()}))

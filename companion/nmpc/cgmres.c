@@ -824,10 +824,12 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
     fill_params(s->P1, params, n + 1);
     if (s->s.hold_above_s > 0.0 && elapsed > 0.0) {
         /* slow telemetry (the mean interval decides): the next command is held about as long as
-         * the last interval, so the first stage lasts that (measured: the last interval flies the
-         * 100 Hz Fig. 4 on four noise seeds of four, the mean interval on three of four) */
+         * the mean interval, so the first stage lasts that. Not the last interval: with the sample
+         * times jittered (+-1 ms at 100 Hz) that moves the grid by up to 2 ms every update, which
+         * the continuation does not follow (100 Hz Fig. 4, four seeds: 16-18 mm after the second
+         * fault with the last interval, 3.4-4.3 mm with the mean; 3.8-4.7 mm either way unjittered) */
         s->interval_s = s->interval_s > 0.0 ? 0.9 * s->interval_s + 0.1 * elapsed : elapsed;
-        s->hold_s = s->interval_s > s->s.hold_above_s ? elapsed : 0.0;
+        s->hold_s = s->interval_s > s->s.hold_above_s ? s->interval_s : 0.0;
     }
     int steps = s->s.steps_per_period;
     if (elapsed > 0.0 && s->s.nominal_step_s > 0.0) {
