@@ -144,7 +144,8 @@ SAFE_LOSS_ACTIONS = {4: "Land", 5: "Hold"}  # PX4 COM_OBL_RC_ACT values safe whe
 MAX_SAFE_LOSS_TIMEOUT_S = 1.0
 FREEZE_PERIOD_S = 1.0  # how often what survived joins the collector's permanent generation (see run)
 HISTORY_SIZE = 200_000  # latencies and IMU intervals kept (about 17 minutes at 200 Hz)
-#: a command that reaches the autopilot later than this many control periods after its sample (the
+#: a command that reaches the autopilot later than this many sample intervals (the control period, or the
+#: HIGHRES_IMU's measured interval when it streams slower) after its sample (the
 #: companion's latency, its process starved or the NMPC's budget spent, plus the autopilot's lateness in
 #: sending the sample) arrives after the next sample: the command before it acted over the whole next
 #: interval and into the one after, which the diagnosis' delay model (the previous command until the
@@ -868,7 +869,12 @@ class CompanionApp:
             if self._skip_after_late:
                 self._skip_after_late = False
                 self._skip_next = True
-            if delay > LATE_COMMAND_PERIODS * self.settings.control_period_s and real_time:
+            # at 100 Hz telemetry a 5-10 ms delay still acts within the interval, where it is modelled:
+            # skipping it (the control period's bound) skipped the diagnosis at a fault's onset, when the
+            # NMPC's work grows, and the fault was flown on a stale m_hat (real-time fig4_imu100)
+            rate = self.imu_clock.rate_hz()
+            interval = max(self.settings.control_period_s, 1.0 / rate if rate else 0.0)
+            if delay > LATE_COMMAND_PERIODS * interval and real_time:
                 self.summary.late_commands += 1
                 self._skip_next = True
                 self._skip_after_late = True

@@ -581,6 +581,31 @@ def test_a_stall_of_the_companion_while_telemetry_keeps_arriving_is_no_telemetry
 
 
 @pytest.mark.realtime
+@pytest.mark.parametrize("slow_periods, late", [(1.2, False), (2.4, True)])
+def test_at_100_hz_telemetry_a_command_is_late_only_after_the_next_sample(slow_periods, late):
+    """HIGHRES_IMU every two control periods (100 Hz at 5 ms): a command sent 1.2 periods (6 ms) after its
+    sample still acts within the 10 ms interval, where the diagnosis models its delay, so nothing is
+    skipped; one sent 2.4 periods (12 ms) after arrives after the next sample and is late."""
+
+    class Slow(_Controller):
+        def update(self, imu, attitude, position):
+            if len(self.seen) == 20:
+                time.sleep(slow_periods * PERIOD)
+            return super().update(imu, attitude, position)
+
+    controller = Slow()
+    app = _app(controller)
+    t, end = 0.0, time.monotonic() + 0.4
+    while time.monotonic() < end:
+        t += 2 * PERIOD
+        _period(app, t)
+        time.sleep(2 * PERIOD)
+    assert ({21, 22} <= set(controller.skips_marked)) == late, controller.skips_marked
+    if late:
+        assert app.summary.late_commands >= 1
+
+
+@pytest.mark.realtime
 def test_a_command_sent_late_is_skipped_by_the_diagnosis():
     """A cycle that sends its command more than a period after its sample left the command before it
     acting over the whole next interval and into the one after, which the diagnosis' delay model (the
