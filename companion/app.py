@@ -656,6 +656,7 @@ class CompanionApp:
         command, report = self._controller_command(imu, attitude, position, CycleInputs(self.command_delay_s, learn=False))
         self._controller_time_s = t
         self.link.send_motors(command, int(round(t * 1e6)))
+        self.controller.after_command()
         self._last_command = command
         self.summary.predicted_cycles += 1
         self.summary.cycles += 1
@@ -855,6 +856,7 @@ class CompanionApp:
         self._last_command = command
         if self.engaged:
             latency = time.perf_counter() - received
+            self.controller.after_command()
             self.latencies_s.append(latency)
             self.cycle_cpu_s.append(time.thread_time() - cpu_start)
             if latency > self.settings.control_period_s:

@@ -158,6 +158,10 @@ class Controller(Protocol):
               inputs: CycleInputs) -> tuple[np.ndarray, CycleReport]:
         """One control cycle: the four rotor thrusts (N, PX4 motor order) and the cycle's report."""
 
+    def after_command(self) -> None:
+        """Work that can wait until the cycle's command has left for the motors (the loop calls it after
+        each command it sends; what the next cycle needs is done by that cycle if it was not called)."""
+
 
 class ThrustOnly:
     """A base for controllers that compute thrusts alone (no diagnosis, NMPC or modes: bench and test
@@ -170,3 +174,6 @@ class ThrustOnly:
     def cycle(self, imu: ImuSample, attitude: AttitudeSample, position: PositionSample,
               inputs: CycleInputs) -> tuple[np.ndarray, CycleReport]:
         return self.update(imu, attitude, position), CycleReport(imu.time_s)
+
+    def after_command(self) -> None:
+        """Nothing waits."""

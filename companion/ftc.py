@@ -180,6 +180,7 @@ class FaultTolerantController:
         self._target = None
         self._ref: Reference | None = None  # the table's last answer (proposed variant)
         self.degraded_mode = DegradedMode(self.vehicle)
+        self._degraded_due: tuple | None = None  # (t, params) of the degraded mode's preparation still to do
         self.emergency_descent = EmergencyDescent(np.arange(nmpc.grid_points + 1) / nmpc.grid_points)
         self.motor_cut = MotorCut(self.vehicle.thrust_min_n)
         self.rotor_loss = RotorLossManoeuvre(trackers or {})
@@ -297,6 +298,7 @@ class FaultTolerantController:
         self._t_prev = None
         self.command_delay_s = 0.0
         self.degraded_mode.reset()
+        self._degraded_due = None
         self.emergency_descent.reset()
         self.motor_cut.reset()
         self.rotor_loss.reset()
@@ -401,7 +403,7 @@ class FaultTolerantController:
             if self.recording:
                 self.records.append(self.last)
             return u.copy()
-        self.degraded_mode.prepare(t, params)
+        self._prepare_degraded_mode()  # a preparation left by a caller that does not call after_command
         start = time.perf_counter()
         if self._budget_s > 0.0:
             # the budget is a fraction of the period, and the period is the measured interval when
@@ -414,9 +416,11 @@ class FaultTolerantController:
         else:
             u = self.nmpc.update(t, x, params, reference_trajectory=trajectory)
         if self.nmpc.last.unsolved:
+            self.degraded_mode.prepare(t, params)
             u = self.degraded_mode.command(t, x[: model.STATE_SIZE], params, u)
         else:
             self.degraded_mode.end(t)
+            self._degraded_due = (t, params)
         elapsed = time.perf_counter() - start
         if self._ref is not None and (self.motors_cut_s is not None or self.motor_cut.confirmed(t, x, self._ref, self._in_grid)):
             u = self.motor_cut.command(t, self.diagnosis.effectiveness)
@@ -427,6 +431,21 @@ class FaultTolerantController:
         if self.recording:
             self.records.append(self.last)
         return u.copy()
+
+    def after_command(self) -> None:
+        """What can wait until the cycle's command has left (:class:`companion.controller.Controller`):
+        the degraded mode's LQR kept designed for the current equilibrium. Its design (a Riccati
+        equation, 0.5-4 ms here) falls on a fault's first samples, the cycles whose NMPC update needs
+        its whole budget: designed before the update, it spent that budget at the second fault of the
+        real-time 100 Hz Fig. 4 (3.5-3.9 ms before the NMPC instead of 0.5), the update was cut, and the
+        LQR about the healthy equilibrium flew the fault's onset (17-60 mm off instead of 5 mm)."""
+        self._prepare_degraded_mode()
+
+    def _prepare_degraded_mode(self) -> None:
+        if self._degraded_due is not None:
+            t, params = self._degraded_due
+            self._degraded_due = None
+            self.degraded_mode.prepare(t, params)
 
     # ------------------------------------------------------------------ the modes' wiring
     def _manoeuvre_flown(self, t: float, x, m_hat) -> bool:

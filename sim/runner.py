@@ -130,6 +130,7 @@ def _fly(scenario: Scenario, controller, progress, command_delay) -> Run:
         previous = command
         try:
             command = controller.update(imu, *history.carried(attitude, position, imu))
+            controller.after_command()
         except MeasurementError as exc:  # keep the previous command, as the companion does
             log.warning("t=%.3f s: %s; previous command held", t, exc)
         if command_delay is not None:

@@ -158,6 +158,9 @@ class _DescendingController:
     def engage(self, position_m, keep_diagnosis=False):
         pass
 
+    def after_command(self):
+        pass
+
     def cycle(self, imu, attitude, position, inputs):
         t, events = imu.time_s, []
         if t >= self.start_s and not self.descent_started:

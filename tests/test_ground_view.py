@@ -31,6 +31,9 @@ class _FaultAtHalfSecond:
     def engage(self, position_m, keep_diagnosis=False):
         pass
 
+    def after_command(self):
+        pass
+
     def cycle(self, imu, attitude, position, inputs):
         t = imu.time_s
         faulty = t >= FAULT_S - 1e-9

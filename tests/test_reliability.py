@@ -362,6 +362,9 @@ class _Controller:
         self.seen.append((imu, attitude, position))
         return self.command.copy()
 
+    def after_command(self):
+        pass
+
     def cycle(self, imu, attitude, position, inputs):
         if inputs.after_gap:
             self.gaps_marked.append(len(self.seen))
