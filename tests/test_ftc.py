@@ -175,6 +175,44 @@ def test_each_cycle_reports_mode_m_hat_equilibrium_solver_health_and_the_fault_o
     assert at == pytest.approx(events[0].time_s)
 
 
+def test_the_degraded_modes_lqr_is_designed_after_the_command_not_in_the_nmpcs_budget():
+    """A fault's first samples move m_hat, which makes the degraded mode's LQR due (a Riccati equation,
+    0.5-4 ms); it is designed in after_command, once the command has left, so it costs the NMPC's update
+    nothing in the cycles that need it most. A caller that never calls after_command still gets it, at
+    the start of the next update."""
+    from companion.controller import CycleInputs
+    from sim.plant import Plant
+    from sim.sensors import SensorModel
+
+    sc = load_scenario("single_fault")  # rotor 1 at 0.6 from 1 s
+    sensors = SensorModel(dataclasses.replace(sc.sensors, enabled=False))
+    for call_after in (True, False):
+        plant = Plant(sc.vehicle, faults=sc.faults)
+        plant.reset(0.0, sc.initial_state)
+        ctrl = FaultTolerantController.build("proposed", vehicle=sc.vehicle, progress=False)
+        ctrl.cycle_budget_s = 0.0
+        ctrl.engage(sc.initial_state[:3])
+        in_cycle = after = 0
+        for k in range(round(1.4 / 0.005)):
+            t, x = 0.005 * k, plant.state
+            before = ctrl.degraded_mode.designs
+            u, report = ctrl.cycle(sensors.imu(t, x, plant.specific_force_mps2), sensors.attitude(t, x),
+                                   sensors.position(t, x), CycleInputs())
+            assert report.solver.accepted
+            in_cycle += ctrl.degraded_mode.designs - before
+            if call_after:
+                before = ctrl.degraded_mode.designs
+                ctrl.after_command()
+                after += ctrl.degraded_mode.designs - before
+            plant.step(u, 0.005)
+        m_designed = ctrl.degraded_mode.lqr.design_point[0]
+        assert abs(m_designed[0] - 0.6) < 0.1, m_designed  # the LQR follows the fault either way
+        if call_after:
+            assert in_cycle == 0 and after >= 2, (in_cycle, after)  # the engagement's and the fault's
+        else:
+            assert in_cycle >= 2
+
+
 def test_the_motors_cut_is_reported_once_with_the_mode_from_then_on():
     from companion.controller import Mode, MotorsCut
 
