@@ -7,7 +7,9 @@ same motion twice over, so such a sample contradicts the others:
 - gyro against the attitude stream's rates: HIGHRES_IMU ``xgyro..zgyro`` against ATTITUDE_QUATERNION
   ``rollspeed..yawspeed`` (both body FRD, here the paper's body frame), the attitude's rate carried to the IMU's
   time with the attitude stream's own angular acceleration (the difference of its rates over at least
-  ``derivative_baseline_s``);
+  ``derivative_baseline_s``), and only from an attitude sample within ``witness_window_s`` of the IMU's (at
+  50 Hz attitude and 100 Hz IMU, every other IMU sample has one); between witnesses, the gyro against its own
+  last accepted sample: a step beyond ``gyro_threshold_radps`` + ``gyro_step_radps2`` x their time apart;
 - the attitude stream against itself: its rates against its quaternion's derivative (the body rate that turns
   the quaternion of ``derivative_baseline_s`` earlier into this one, against the mean of its rates between);
   the attitude's rates witness for the gyro only while the stream agrees with itself;
@@ -70,14 +72,26 @@ class ConsistencySettings:
     accel_threshold_mps2: float = 1.5
     derivative_baseline_s: float = 0.02
     quaternion_baseline_s: float = 0.04
-    max_carry_s: float = 0.05  # a witness older than this (s) is none
+    max_carry_s: float = 0.05  # an attitude older than this (s) rotates no accelerometer sample
+    # the gyro is checked only against an attitude sample within this of it (s): the body rate moves by
+    # |alpha| x the carry, and the flights' own angular accelerations reach 20 rad/s^2 (p99; 59 at most) in
+    # the noisy 100 Hz Fig. 4, 0.4 rad/s over the 20 ms a 50 Hz attitude may be old: carried that far, the
+    # witness contradicted genuine samples 13-27 times a flight
+    witness_window_s: float = 0.005
+    # between witnesses, each gyro sample against the last accepted one: a step beyond gyro_threshold_radps
+    # + this x the time between them (rad/s^2) is a contradiction of the stream with itself. 200 rad/s^2 is
+    # more than the flights' own (59 at most in the noisy 100 Hz Fig. 4) and half of what the Clover's rotors
+    # can give about roll (4 x 0.083 m x 9.96 N / 2 / 0.0043 kg m^2 = 383); a forged sample 1 ms after a
+    # genuine one must be 0.35 rad/s off to be caught
+    gyro_step_radps2: float = 200.0
     persistence_s: float = 0.01
     persistence_samples: int = 2
     quiet_s: float = 0.25
 
     def __post_init__(self):
         for name in ("gyro_threshold_radps", "attitude_threshold_radps", "accel_threshold_mps2", "derivative_baseline_s",
-                     "quaternion_baseline_s", "max_carry_s", "persistence_s", "quiet_s"):
+                     "quaternion_baseline_s", "max_carry_s", "witness_window_s", "gyro_step_radps2", "persistence_s",
+                     "quiet_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"ConsistencySettings.{name} must be finite and > 0, got {value}")
@@ -153,6 +167,7 @@ class ConsistencyChecker:
         self._accels: deque[tuple[float, tuple[float, float, float]]] = deque(maxlen=200)
         self._reports: list[str] = []
         self.last_residuals: dict[str, float] = {}
+        self._last_gyro: tuple[float, list[float]] | None = None  # (time s, rate rad/s) of the last accepted IMU sample
 
     # ------------------------------------------------------------------ public
     def check(self, sample) -> None:
@@ -211,7 +226,7 @@ class ConsistencyChecker:
         if not atts:
             return None
         last_s, _, rate = atts[-1]
-        if abs(time_s - last_s) > self.settings.max_carry_s:
+        if abs(time_s - last_s) > self.settings.witness_window_s:
             return None
         baseline = self.settings.derivative_baseline_s
         for base_s, _, base_rate in reversed(atts):  # noqa: B007 - the loop stops at the base
@@ -229,14 +244,25 @@ class ConsistencyChecker:
     def _check_imu(self, imu: ImuSample) -> None:
         s = self.settings
         time_s = float(imu.time_s)
+        gyro = float_list(imu.rate_radps)
         witness = self._attitude_rate_at(time_s)
         if witness is not None and not self.checks["attitude"].active:
-            (g0, g1, g2), (w0, w1, w2) = float_list(imu.rate_radps), witness
+            (g0, g1, g2), (w0, w1, w2) = gyro, witness
             r = max(abs(g0 - w0), abs(g1 - w1), abs(g2 - w2))
             self.last_residuals["gyro"] = r
             if self.checks["gyro"].note(r, s.gyro_threshold_radps, time_s):
                 self._refuse(self.checks["gyro"], "HIGHRES_IMU", "gyro contradicts ATTITUDE_QUATERNION's rates",
                              r, s.gyro_threshold_radps, "rad/s", time_s, refuse=s.refuse_gyro)
+        elif self._last_gyro is not None and 0.0 < time_s - self._last_gyro[0] <= s.max_carry_s:
+            last_s, (l0, l1, l2) = self._last_gyro
+            g0, g1, g2 = gyro
+            r = max(abs(g0 - l0), abs(g1 - l1), abs(g2 - l2))
+            threshold = s.gyro_threshold_radps + s.gyro_step_radps2 * (time_s - last_s)
+            self.last_residuals["gyro_step"] = r
+            if self.checks["gyro"].note(r, threshold, time_s):
+                self._refuse(self.checks["gyro"], "HIGHRES_IMU", "gyro steps from its last sample beyond what the rotors give",
+                             r, threshold, "rad/s", time_s, refuse=s.refuse_gyro)
+        self._last_gyro = (time_s, gyro)
         atts, accels = self._attitudes, self._accels
         if atts and abs(time_s - atts[-1][0]) <= s.max_carry_s:
             ax, ay, az = rotate(atts[-1][1], float_list(imu.specific_force_mps2))
