@@ -354,11 +354,13 @@ def test_fig4_imu160_and_imu100_over_sitl(tmp_path):
     assert a["cycles"] == 3200 and a["lockstep_timeouts"] == 0
     m = fly_sitl("fig4_imu100", tmp_path / "imu100", echo=lambda *_: None, timeout_s=300.0)
     assert not m["diverged"] and m["false_alarms"] == []  # it diverged at 2.0 s on the uniform grid
-    # measured 4.5 / 20.9 mm, no update cut (before lockstep was declared, the wall-clock budget cut
+    # measured 4.0 / 4.6 mm, no update cut (before lockstep was declared, the wall-clock budget cut
     # updates on a loaded machine and the degraded mode flew them: 104-177 / 277 mm at load average 2-5)
-    cuts = int(re.search(r"nmpc_budget_cycles\s+(\d+)", (tmp_path / "imu100" / "companion.log").read_text()).group(1))
+    log = (tmp_path / "imu100" / "companion.log").read_text()
+    cuts = int(re.search(r"nmpc_budget_cycles\s+(\d+)", log).group(1))
+    inconsistencies = int(re.search(r"inconsistencies\s+(\d+)", log).group(1))  # 13-27 with a 20 ms carried witness
     first, second = (f["max_position_error_m"] for f in m["faults"])
     print(json.dumps({"imu100_budget_cuts": cuts, "imu100_max_error_after_faults_m": [first, second]}))
-    assert cuts == 0 and first < 0.02 and second < 0.06, (cuts, first, second)
+    assert cuts == 0 and inconsistencies == 0 and first < 0.008 and second < 0.01, (cuts, inconsistencies, first, second)
     assert m["faults"][1]["steady_yaw_rate_radps"] == pytest.approx(-3.5, abs=0.05)
     assert m["sitl"]["autopilot"]["lockstep_timeouts"] == 0

@@ -213,15 +213,17 @@ def test_companion_refuses_to_engage_below_the_minimum_imu_rate(rate_hz, engages
 def test_fig4_with_a_100hz_imu_jitter_and_noise_is_flown(seed):
     """fig4_imu100 as packaged (noise, IMU 100 Hz, attitude 50 Hz, position 30 Hz, +-1 ms), two noise seeds.
 
-    On the paper's uniform 3.3 ms grid it diverged at 2.4 s, before any fault; the first stage
-    lasting the measured interval (the command's hold) flies it."""
+    On the paper's uniform 3.3 ms grid it diverged at 2.4 s, before any fault; the first stage lasting
+    the mean interval (the command's hold) flies it, and the slower streams carried through every IMU
+    sample since them keep the thrust from chattering (with the last interval and the newest sample
+    alone: 2 / 15-17 mm after the faults, RMSE 3.9 mm)."""
     scenario = dataclasses.replace(load_scenario("fig4_imu100"), seed=seed)
     run = run_scenario(scenario, FaultTolerantController.build("proposed", vehicle=scenario.vehicle, progress=False))
     m = run_metrics(run)
     assert not m["diverged"]
     assert len(run.time_s) == pytest.approx(2000, abs=2)  # one cycle per IMU sample
     first, second = m["faults"]
-    assert first["max_position_error_m"] < 0.01 and second["max_position_error_m"] < 0.03  # measured 2 / 15-17 mm
-    assert max(m["rmse_m"].values()) < 6e-3, m["rmse_m"]  # measured 3.9 mm
+    assert first["max_position_error_m"] < 0.005 and second["max_position_error_m"] < 0.008  # measured 2.0 / 3.2-4.3 mm
+    assert max(m["rmse_m"].values()) < 2.5e-3, m["rmse_m"]  # measured 1.2-1.4 mm
     assert second["steady_yaw_rate_radps"] == pytest.approx(-3.53, rel=0.03)
     assert m["false_alarms"] == []
