@@ -62,11 +62,12 @@ class ConsistencySettings:
     """Thresholds (rad/s, m/s^2), windows (s on the autopilot's clock); see the module docstring for their derivation."""
 
     enabled: bool = True
-    # refuse the gyro samples that contradict the attitude stream (else report them only). Off by default:
-    # in lockstep SITL with 5 % of the telemetry lost, a rotor fault's transient made genuine samples
-    # contradict a carried attitude witness by 0.19-0.51 rad/s for 0.17-0.21 s, and their refusal went
-    # unanswered (6 lockstep timeouts); on, it defeats a forged 0.5 rad/s gyro offset (tests/test_consistency.py)
-    refuse_gyro: bool = False
+    # refuse the gyro samples that contradict the attitude stream or step beyond what the rotors give (else
+    # report them only); it defeats a forged 0.5 rad/s gyro offset (tests/test_consistency.py). It was off
+    # while the witness was the attitude's rates carried up to 50 ms: in lockstep SITL with 5 % of the
+    # telemetry lost, a rotor fault's transient made genuine samples contradict it by 0.19-0.51 rad/s for
+    # 0.17-0.21 s. Within witness_window_s, no genuine flight of the suite is contradicted
+    refuse_gyro: bool = True
     gyro_threshold_radps: float = 0.15
     attitude_threshold_radps: float = 0.3
     accel_threshold_mps2: float = 1.5
