@@ -7,8 +7,8 @@ same motion twice over, so such a sample contradicts the others:
 - gyro against the attitude stream's rates: HIGHRES_IMU ``xgyro..zgyro`` against ATTITUDE_QUATERNION
   ``rollspeed..yawspeed`` (both body FRD, here the paper's body frame), the attitude's rate carried to the IMU's
   time with the attitude stream's own angular acceleration (the difference of its rates over at least
-  ``derivative_baseline_s``), and only from an attitude sample within ``witness_window_s`` of the IMU's (at
-  50 Hz attitude and 100 Hz IMU, every other IMU sample has one); between witnesses, the gyro against its own
+  ``derivative_baseline_s``), and only from an attitude sample within ``witness_window_s`` of the IMU's (the same instant's, at
+  50 Hz attitude and 100 Hz IMU every other IMU sample has one); between witnesses, the gyro against its own
   last accepted sample: a step beyond ``gyro_threshold_radps`` + ``gyro_step_radps2`` x their time apart;
 - the attitude stream against itself: its rates against its quaternion's derivative (the body rate that turns
   the quaternion of ``derivative_baseline_s`` earlier into this one, against the mean of its rates between);
@@ -77,8 +77,10 @@ class ConsistencySettings:
     # the gyro is checked only against an attitude sample within this of it (s): the body rate moves by
     # |alpha| x the carry, and the flights' own angular accelerations reach 20 rad/s^2 (p99; 59 at most) in
     # the noisy 100 Hz Fig. 4, 0.4 rad/s over the 20 ms a 50 Hz attitude may be old: carried that far, the
-    # witness contradicted genuine samples 13-27 times a flight
-    witness_window_s: float = 0.005
+    # witness contradicted genuine samples 13-27 times a flight. Under a period (5 ms at 200 Hz): with the
+    # attitude sample of the same instant lost, the one before it is no witness (5 ms of a rotor fault's
+    # transient with lost commands moved the rate by 0.15-0.22 rad/s); same-instant samples jittered +-1 ms are
+    witness_window_s: float = 0.0025
     # between witnesses, each gyro sample against the last accepted one: a step beyond gyro_threshold_radps
     # + this x the time between them (rad/s^2) is a contradiction of the stream with itself. 200 rad/s^2 is
     # more than the flights' own (59 at most in the noisy 100 Hz Fig. 4) and half of what the Clover's rotors
