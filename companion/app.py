@@ -128,7 +128,6 @@ __all__ = [
     "CompanionApp",
     "failsafe_problems",
     "format_report",
-    "ImuHistory",
     "MAX_PROPAGATION_S",
     "LATE_COMMAND_PERIODS",
 ]
