@@ -247,10 +247,10 @@ class ConsistencyChecker:
     def _check_imu(self, imu: ImuSample) -> None:
         s = self.settings
         time_s = float(imu.time_s)
-        gyro = float_list(imu.rate_radps)
+        g0, g1, g2 = gyro = float_list(imu.rate_radps)
         witness = self._attitude_rate_at(time_s)
         if witness is not None and not self.checks["attitude"].active:
-            (g0, g1, g2), (w0, w1, w2) = gyro, witness
+            w0, w1, w2 = witness
             r = max(abs(g0 - w0), abs(g1 - w1), abs(g2 - w2))
             self.last_residuals["gyro"] = r
             if self.checks["gyro"].note(r, s.gyro_threshold_radps, time_s):
@@ -258,7 +258,6 @@ class ConsistencyChecker:
                              r, s.gyro_threshold_radps, "rad/s", time_s, refuse=s.refuse_gyro)
         elif self._last_gyro is not None and 0.0 < time_s - self._last_gyro[0] <= s.max_carry_s:
             last_s, (l0, l1, l2) = self._last_gyro
-            g0, g1, g2 = gyro
             r = max(abs(g0 - l0), abs(g1 - l1), abs(g2 - l2))
             threshold = s.gyro_threshold_radps + s.gyro_step_radps2 * (time_s - last_s)
             self.last_residuals["gyro_step"] = r
