@@ -19,13 +19,14 @@ from types import SimpleNamespace
 import harness
 import numpy as np
 
+from companion.controller import ThrustOnly
 from companion.ftc import VARIANTS, FaultTolerantController
 from sim.metrics import run_metrics
 from sim.runner import run_scenario
 from sim.scenario import load_scenario
 
 
-class HoverCommand:
+class HoverCommand(ThrustOnly):
     """Stands in for the controller: the hover thrust m g / 4 at once, nothing diagnosed."""
 
     variant = "hover command"
