@@ -111,7 +111,7 @@ from firmware_bridge.link import SIGNING_REJECTION_KINDS, LinkError, load_signin
 from firmware_bridge.link_protocol import AutopilotLink, ParameterReadout, Severity
 from firmware_bridge.motors import MotorCommandError, ThrustModel
 from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample
-from firmware_bridge.scheduling import pin_to_cpu, set_realtime_priority
+from firmware_bridge.scheduling import pin_to_cpu, set_realtime_priority, single_threaded_blas
 from firmware_bridge.transport import is_dds_url, open_link
 from firmware_bridge.validation import TelemetryLimits, TelemetryValidator
 
@@ -405,6 +405,7 @@ class CompanionApp:
             set_realtime_priority(self.settings.realtime_priority)
         if self.settings.cpu is not None:
             pin_to_cpu(self.settings.cpu)
+        blas = single_threaded_blas()
         start = time.monotonic()
         self.link.connect()
         self.announcer.announce_capabilities()
@@ -443,6 +444,7 @@ class CompanionApp:
                 self._drain(self.link.recv(self._receive_timeout_s(now)))
         finally:
             self.link.close()
+            blas.restore_original_limits()
             for s, h in handlers.items():
                 signal.signal(s, h)
         self.summary.wall_time_s = time.monotonic() - start

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["pin_to_cpu", "set_realtime_priority"]
+from threadpoolctl import threadpool_limits
+
+__all__ = ["pin_to_cpu", "set_realtime_priority", "single_threaded_blas"]
 
 
 def set_realtime_priority(priority: int) -> None:
@@ -36,3 +38,15 @@ def pin_to_cpu(cpu: int) -> None:
     if cpu not in available:
         raise ValueError(f"CPU {cpu} is not one this process may run on: {sorted(available)}")
     os.sched_setaffinity(0, {cpu})
+
+
+def single_threaded_blas() -> threadpool_limits:
+    """Limit this process's BLAS/LAPACK thread pools to one thread, until the returned object's
+    ``restore_original_limits()`` (or the end of its ``with`` block).
+
+    The loop's linear algebra is on matrices of 4 to 17 rows, where a second thread buys nothing.
+    OpenBLAS's pool, one thread per core by default, waits on the other cores; a core busy with
+    other work (the autopilot, a simulator) then stalls each call that wakes the pool, and the NMPC
+    runs out of its cycle budget (``benchmarks/blas_threads.py`` measures the flight both ways).
+    """
+    return threadpool_limits(limits=1, user_api="blas")

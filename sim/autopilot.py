@@ -97,7 +97,7 @@ from firmware_bridge.contract import (
 from firmware_bridge.link import LinkError, load_signing_key, open_transport
 from firmware_bridge.motors import MotorCommandError, ThrustModel, decode_actuator_message
 from firmware_bridge.rotations import rotation_matrix
-from firmware_bridge.scheduling import pin_to_cpu, set_realtime_priority
+from firmware_bridge.scheduling import pin_to_cpu, set_realtime_priority, single_threaded_blas
 from firmware_bridge.transport import is_dds_url, open_link
 
 from .plants import make_plant
@@ -770,6 +770,7 @@ class MockAutopilot:
     # ------------------------------------------------------------------ run
     def run(self) -> AutopilotSummary:
         """Connect, fly the scenario, close; returns the summary."""
+        blas = single_threaded_blas()  # the plant shares the machine with the companion's loop
         self.core.warm_up()
         # what is built so far lives for the whole run: out of the collector's sight, so that a full
         # collection does not walk it in the middle of a period (as the companion does)
@@ -788,6 +789,7 @@ class MockAutopilot:
                 self._run_realtime()
         finally:
             self.link.close()
+            blas.restore_original_limits()
             if self.settings.truth_path is not None:
                 self._save_truth(self.settings.truth_path)
         return self._summary(time.monotonic() - wall0)

@@ -11,6 +11,7 @@ command between cycles (zero-order hold).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from dataclasses import dataclass
 
@@ -20,6 +21,7 @@ from companion import model
 from companion.gap_prediction import ImuHistory
 from companion.records import RUN_TIMESERIES
 from firmware_bridge.samples import MeasurementError
+from firmware_bridge.scheduling import single_threaded_blas
 
 from .divergence import diverged
 from .plants import make_plant
@@ -85,7 +87,9 @@ def run_scenario(scenario: Scenario, controller, progress=None, wall_clock_budge
     if not wall_clock_budget:
         controller.cycle_budget_s = 0.0
     try:
-        return _fly(scenario, controller, progress, command_delay)
+        # timed as the companion's loop runs it: BLAS on one thread
+        with single_threaded_blas() if wall_clock_budget else contextlib.nullcontext():
+            return _fly(scenario, controller, progress, command_delay)
     finally:
         controller.cycle_budget_s = budget_s
 
