@@ -317,3 +317,39 @@ def test_a_spent_cycle_budget_sends_the_plan_and_keeps_the_work(vehicle, control
         u = nmpc.update(t, x_off, params)
     assert cut >= 1 and nmpc.budget_count >= cut and nmpc.unsolved_count == cut
     assert not nmpc.last.unsolved, "the work of the cut updates must add up to an accepted solution"
+
+
+def test_one_preempted_newton_iteration_does_not_forbid_newton_for_good(vehicle, controller_config):
+    """The budget's duration estimates are learned from the work they let run. The process is
+    stopped (SIGSTOP, as a preemption would) for 30 ms in the middle of a re-initialisation, so
+    one Newton iteration lasts that long; under a 3 ms budget the next re-initialisations refuse
+    Newton. The estimate must come down from refusals alone, or Newton never runs again."""
+    import os
+    import subprocess
+    import sys
+
+    nmpc = NmpcController.build(vehicle, controller_config)
+    params = NmpcParameters.hover(vehicle, controller_config)
+    hard = model.hover_state()
+    hard[6:9] = (20.0, 20.0, 20.0)  # Newton-GMRES iterates here for about 10 ms, none converges
+    start = model.hover_state()
+    start[6:9] = (0.5, -0.5, 0.2)  # converges in about 1.6 ms of Newton-GMRES
+    for _attempt in range(5):  # until the stop lands inside a Newton iteration (not in Python, between calls)
+        nmpc.set_cycle_budget(10.0)  # finite: the durations are learned, and nothing is cut
+        stopper = subprocess.Popen([sys.executable, "-c", (
+            "import os, signal, sys, time; pid = int(sys.argv[1]); time.sleep(0.05); "
+            "os.kill(pid, signal.SIGSTOP); time.sleep(0.03); os.kill(pid, signal.SIGCONT)"), str(os.getpid())])
+        while stopper.poll() is None:  # re-initialisations back to back, so that the stop lands inside one
+            nmpc.reset(0.0, hard, params)
+        nmpc.set_cycle_budget(0.003)
+        nmpc.reset(0.0, start, params)
+        if nmpc.last.gmres_iterations == 0:
+            break
+    assert nmpc.last.gmres_iterations == 0, "the 30 ms stop never lasted longer than the 3 ms budget's reserve"
+    runs = [0]
+    for _ in range(60):
+        nmpc.reset(0.0, start, params)
+        runs.append(nmpc.last.gmres_iterations)
+    first = next((k for k, n in enumerate(runs) if n > 0), None)
+    assert first is not None and first <= 40, f"Newton never ran again under the budget: GMRES iterations {runs}"
+    assert not nmpc.last.unsolved

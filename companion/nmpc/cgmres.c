@@ -88,11 +88,16 @@ static void start_clock(ftc_nmpc* s) {
     s->budget_spent = 0;
 }
 
-/* 1 (and the budget marked spent) if work estimated at estimate_s would end past the deadline.
- * The reserve is 1.5 estimates: a Newton iteration's line search takes 1 to 20 rollouts. */
-static int out_of_time(ftc_nmpc* s, double estimate_s) {
-    if (isinf(s->deadline_s) || now_s() + 1.5 * estimate_s <= s->deadline_s) return 0;
+/* 1 (and the budget marked spent) if work estimated at *estimate_s would end past the deadline.
+ * The reserve is 1.5 estimates: a Newton iteration's line search takes 1 to 20 rollouts.
+ * Each refusal lowers the estimate by 10 %: it is learned only from work it lets run, so one
+ * slow sample (the process preempted mid-iteration) would otherwise forbid that work for good,
+ * and the solver, refused every Newton iteration, would never recover (seen in a real-time
+ * flight: 1681 of 2000 updates cut, with a median cycle of 1.9 ms). */
+static int out_of_time(ftc_nmpc* s, double* estimate_s) {
+    if (isinf(s->deadline_s) || now_s() + 1.5 * *estimate_s <= s->deadline_s) return 0;
     s->budget_spent = 1;
+    *estimate_s *= 0.9;
     return 1;
 }
 
@@ -556,7 +561,7 @@ static double horizon_newton(ftc_nmpc* s, double T, const double* x0, int iterat
     double fn = norm(s->Fu1, dim);
     op_ctx c = {T, x0, s->Pa, NULL, NULL};
     for (int it = 0; it < iterations && fn > tol; ++it) {
-        if (out_of_time(s, s->newton_s)) break;
+        if (out_of_time(s, &s->newton_s)) break;
         const double start = started_s(s);
         gather(s, s->Fu1, s->Fu1g);
         for (int i = 0; i < s->gdim; ++i) {
@@ -796,7 +801,7 @@ static int recover(ftc_nmpc* s, double t, const double* x, const double* params,
             if (s->budget_spent) return out_of_budget(info);
         }
     }
-    if (out_of_time(s, s->newton_s)) { /* not even one Newton iteration of a re-initialisation fits */
+    if (out_of_time(s, &s->newton_s)) { /* not even one Newton iteration of a re-initialisation fits */
         report(s, t, x, u_out, info);
         info[FTC_INFO_GMRES_ITERATIONS] = gmres_it;
         info[FTC_INFO_STEPS] = steps;
@@ -846,7 +851,7 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
         double xs[NX], xsdot[NX];
         for (int j = 0; j < NX; ++j) xsdot[j] = (x[j] - s->x_prev[j]) / elapsed;
         for (int k = 0; k < steps; ++k) {
-            if (k > 0 && out_of_time(s, s->step_s)) break;
+            if (k > 0 && out_of_time(s, &s->step_s)) break;
             const double start = started_s(s);
             const double wa = (double)k / steps, wb = wa + h / elapsed;
             for (int j = 0; j < NX; ++j) xs[j] = s->x_prev[j] + wa * (x[j] - s->x_prev[j]);
