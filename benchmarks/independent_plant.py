@@ -28,7 +28,9 @@ Figures per flight, from the true state, position error e = position - the held 
 diverged (it left the 10 m box or tilted past 90 deg: the flight stops there); RMS |e| over
 1-3 s, before any fault (none if a fault comes earlier); the steady offset, |mean e| from 1 s to
 the first fault (to the end without faults); max |e| after each fault (to the next, or the end);
-RMS |e| over the last 2 s flown; rotor-loss manoeuvres started (``controller.manoeuvres``); fault
+RMS |e| over the last 2 s flown; after a rotor loss, the mean spin (inertial yaw rate) over the
+last 2 s and the least circle a relaxed hover spinning at it flies (the final RMS's floor, set by
+the air's yaw drag); rotor-loss manoeuvres started (``controller.manoeuvres``); fault
 events of the diagnosis and, of those, false alarms (``sim.metrics.run_metrics``: before the
 first fault or on a healthy rotor). Prints a table; the last line is one JSON object of the figures.
 
@@ -52,6 +54,7 @@ import numpy as np
 from companion import model
 from companion.config import override_vehicle
 from companion.ftc import FaultTolerantController
+from companion.rotor_loss.relaxed_hover import spin_rate_radps
 from sim.metrics import run_metrics
 from sim.plants import with_backend
 from sim.runner import run_scenario
@@ -107,10 +110,27 @@ def figures(run, controller) -> dict:
         "steady_offset_xyz_m": [float(v) for v in offset] if np.any(steady) else None,
         "max_error_after_fault_m": [f["max_position_error_m"] for f in metrics["faults"]],
         "rms_error_last_2s_m": float(np.sqrt(np.mean(distance[t >= t[-1] - LAST_S] ** 2))),
+        **_circle_floor(run, controller, t >= t[-1] - LAST_S),
         "manoeuvres": int(controller.manoeuvres),
         "fault_events": len(metrics["fault_events"]),
         "false_alarms": len(metrics["false_alarms"]),
     }
+
+
+def _circle_floor(run, controller, last) -> dict:
+    """After a rotor loss, the vehicle's spin over the last seconds and the least circle (m) a relaxed
+    hover spinning at it can fly (interpolated between the controller's solved relaxed hovers): the
+    floor of the final RMS error that no controller of three rotors goes below, since the spin is
+    set by the air's yaw drag, not by the controller. Empty without a manoeuvre flown to the end."""
+    tracker = controller.manoeuvre
+    if tracker is None or run.diverged:
+        return {}
+    spin = float(np.mean([spin_rate_radps(x) for x in run.state[last]]))
+    members = sorted(tracker.final.members, key=lambda h: abs(h.spin_radps))
+    speeds = [abs(h.spin_radps) for h in members]
+    radii = [float(np.linalg.norm(h.state[0:2])) for h in members]
+    inside = speeds[0] <= abs(spin) <= speeds[-1]
+    return {"spin_last_2s_radps": spin, "least_circle_at_spin_m": float(np.interp(abs(spin), speeds, radii)) if inside else None}
 
 
 def _quiet() -> None:
@@ -156,8 +176,8 @@ def _x(value) -> str:
 
 def table(rows: list[dict]) -> str:
     head = (f"{'flight':<22} {'seed':>4} {'plant':<14} {'diverged':<9} {'RMS 1-3 s':>9} {'offset':>7} "
-            f"{'max err after faults':>20} {'RMS last 2 s':>12} {'manoeuvres':>10} {'events':>6} {'false':>5}")
-    lines = [head, f"{'':<22} {'':>4} {'':<14} {'':<9} {'(mm)':>9} {'(mm)':>7} {'(mm)':>20} {'(mm)':>12}"]
+            f"{'max err after faults':>20} {'RMS last 2 s':>12} {'circle floor':>12} {'manoeuvres':>10} {'events':>6} {'false':>5}")
+    lines = [head, f"{'':<22} {'':>4} {'':<14} {'':<9} {'(mm)':>9} {'(mm)':>7} {'(mm)':>20} {'(mm)':>12} {'(mm)':>12}"]
     for r in rows:
         label = "RotorPy+air" if r["backend"] == "rotorpy" else "paper (base)"
         if r["diverged"]:
@@ -166,7 +186,8 @@ def table(rows: list[dict]) -> str:
             label_div = "no"
         faults = " / ".join(_mm(v) for v in r["max_error_after_fault_m"]) or "-"
         lines.append(f"{r['scenario']:<22} {r['seed']:>4} {label:<14} {label_div:<9} {_mm(r['rms_error_1_3s_m']):>9} "
-                     f"{_mm(r['steady_offset_m']):>7} {faults:>20} {_mm(r['rms_error_last_2s_m']):>12} {r['manoeuvres']:>10} "
+                     f"{_mm(r['steady_offset_m']):>7} {faults:>20} {_mm(r['rms_error_last_2s_m']):>12} "
+                     f"{_mm(r.get('least_circle_at_spin_m')):>12} {r['manoeuvres']:>10} "
                      f"{r['fault_events']:>6} {r['false_alarms']:>5}")
         if "ratio" in r:
             q = r["ratio"]
