@@ -229,18 +229,29 @@ def add_run(sub) -> None:
     add_run_arguments(p)
     p.add_argument("--variant", choices=("proposed", "no-des", "no-des-no-penalty"), default="proposed",
                    help="fault-tolerant controller variant (used when --controller is not given)")
+    p.add_argument("--controller-config", metavar="YAML", type=Path, default=None,
+                   help="controller file (schema: controller; weights, period, diagnosis, disturbance estimate; "
+                        "default: the packaged Table II settings; see docs/configuration.md)")
+    p.add_argument("--solver-config", metavar="YAML", type=Path, default=None,
+                   help="NMPC solver file (schema: nmpc_solver; default: the packaged Table III settings)")
     p.add_argument("--record", type=Path, default=None, help="also write the controller's cycle records (npz) here")
     p.set_defaults(handler=run_companion, controller=None)  # None: the fault-tolerant controller below
 
 
 def run_companion(args) -> int:
+    from .config import load_controller, load_solver
     from .ftc import FaultTolerantController
     from .run_command import run_from_args
 
+    if args.controller and (args.controller_config or args.solver_config):
+        raise ValueError("--controller-config and --solver-config configure the fault-tolerant controller; "
+                         f"the factory {args.controller!r} given with --controller reads its own settings")
+    # loaded before the link opens: a bad file fails at once, naming the file and the key
+    settings, solver = load_controller(args.controller_config), load_solver(args.solver_config)
     built = []
 
     def factory(vehicle):
-        ctrl = FaultTolerantController.build(args.variant, vehicle=vehicle, progress=False)
+        ctrl = FaultTolerantController.build(args.variant, vehicle=vehicle, controller=settings, solver=solver, progress=False)
         ctrl.recording = args.record is not None
         built.append(ctrl)
         return ctrl

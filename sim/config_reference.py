@@ -345,8 +345,8 @@ def render() -> str:
         "| file | schema | passed as | packaged |",
         "|---|---|---|---|",
         "| vehicle | `schema: vehicle`, `version: 1` | `--vehicle FILE` (companion commands), `vehicle:` in a scenario | `companion/defaults/clover42.yaml` (Coex Clover 4.2, Table I); also `clover42_2000dps.yaml`, `iris_sitl.yaml` |",
-        "| controller | `schema: controller`, `version: 1` | packaged only | `companion/defaults/controller.yaml` (Table II, Sec. IV-B) |",
-        "| NMPC solver | `schema: nmpc_solver`, `version: 1` | `--solver FILE` of `benchmarks/nmpc.py`; packaged otherwise | `companion/defaults/solver.yaml` (Table III) |",
+        "| controller | `schema: controller`, `version: 1` | `--controller-config FILE` of `python -m companion run`; packaged otherwise | `companion/defaults/controller.yaml` (Table II, Sec. IV-B) |",
+        "| NMPC solver | `schema: nmpc_solver`, `version: 1` | `--solver-config FILE` of `python -m companion run`, `--solver FILE` of `benchmarks/nmpc.py`; packaged otherwise | `companion/defaults/solver.yaml` (Table III) |",
         "| scenario | `schema: scenario`, `version: 1` | `python -m sim scenario FILE`, `sim sitl FILE`, `sim run --scenario FILE` (or a packaged name) | `sim/scenarios/*.yaml` |",
         "",
     ]

@@ -46,3 +46,32 @@ def test_both_commands_take_the_same_logging_option():
     for prog in ("companion", "sim"):
         result = _run(prog, "--help")
         assert result.returncode == 0 and "-v, --verbose" in result.stdout and "debug logging (default: info)" in result.stdout, result.stdout
+
+
+def test_companion_run_reports_a_bad_controller_or_solver_file_in_one_line_with_status_2(tmp_path):
+    controller = tmp_path / "my_controller.yaml"
+    controller.write_text("schema: controller\nversion: 1\nsampling_period_s: 0.005\nweigths: {}\n")
+    _assert_one_line_error(_run("companion", "run", "--controller-config", str(controller), "--duration", "0"), "my_controller.yaml")
+    _assert_one_line_error(_run("companion", "run", "--solver-config", str(tmp_path / "none.yaml"), "--duration", "0"), "none.yaml")
+    _assert_one_line_error(_run("companion", "run", "--controller", "companion.run_command:fault_tolerant_controller",
+                                "--solver-config", str(tmp_path / "none.yaml"), "--duration", "0"), "--controller")
+
+
+def test_companion_run_flies_the_controller_file_it_is_given(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    import yaml
+
+    import companion
+    import companion.run_command
+    from companion.__main__ import main
+    from companion.config import load_controller, load_vehicle
+
+    settings = yaml.safe_load((Path(companion.__file__).parent / "defaults" / "controller.yaml").read_text())
+    settings["disturbance"]["enabled"] = False
+    path = tmp_path / "no_observer.yaml"
+    path.write_text(yaml.safe_dump(settings))
+    built = []
+    monkeypatch.setattr(companion.run_command, "run_from_args", lambda args, factory: built.append(factory(load_vehicle())) or 0)
+    assert main(["run", "--controller-config", str(path)]) == 0
+    assert built[0].nmpc.controller == load_controller(path) != load_controller()
