@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import logging
 import multiprocessing
 import os
 import statistics
@@ -57,6 +58,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.flights < 1 or args.busy < 0:
         parser.error("--flights must be >= 1 and --busy >= 0")
+    logging.disable(logging.WARNING)  # the NMPC's per-episode warnings: the table counts them
     scenario = load_scenario(args.scenario)
     spinners = [multiprocessing.Process(target=_spin, daemon=True) for _ in range(args.busy)]
     for p in spinners:
