@@ -129,7 +129,7 @@ def _circle_floor(run, controller, last) -> dict:
     members = sorted(tracker.final.members, key=lambda h: abs(h.spin_radps))
     speeds = [abs(h.spin_radps) for h in members]
     radii = [float(np.linalg.norm(h.state[0:2])) for h in members]
-    inside = speeds[0] <= abs(spin) <= speeds[-1]
+    inside = 0.999 * speeds[0] <= abs(spin) <= 1.001 * speeds[-1]  # the plan's own spin is the fastest member's
     return {"spin_last_2s_radps": spin, "least_circle_at_spin_m": float(np.interp(abs(spin), speeds, radii)) if inside else None}
 
 
