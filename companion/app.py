@@ -405,10 +405,10 @@ class CompanionApp:
             set_realtime_priority(self.settings.realtime_priority)
         if self.settings.cpu is not None:
             pin_to_cpu(self.settings.cpu)
-        blas = single_threaded_blas()
         start = time.monotonic()
         self.link.connect()
         self.announcer.announce_capabilities()
+        blas = single_threaded_blas()  # after the link is open: nothing sent to it is lost meanwhile
         # everything built so far (controller, compiled solver, table) lives for the whole run:
         # out of the collector's sight, a full collection no longer walks it in the middle of a
         # cycle (measured: 46 ms stalls without)

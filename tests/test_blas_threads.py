@@ -18,8 +18,6 @@ from sim.autopilot import AutopilotSettings, MockAutopilot
 from sim.runner import run_scenario
 from sim.scenario import load_scenario
 
-pytestmark = pytest.mark.truth("regression", "a process setting, measured through threadpoolctl")
-
 
 def blas_threads() -> set[int]:
     return {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"}
@@ -78,6 +76,7 @@ def test_the_mock_autopilot_runs_blas_on_one_thread(two_threads):
     assert blas_threads() == {2}
 
 
+@pytest.mark.truth("regression", "a process setting, measured through threadpoolctl; the flight is a stand-in")
 def test_a_flight_timed_by_the_wall_clock_runs_blas_on_one_thread_and_a_seeded_one_leaves_it(two_threads):
     scenario = dataclasses.replace(load_scenario("fig4"), duration_s=0.02, faults=())
     timed, seeded = Hover(scenario.vehicle), Hover(scenario.vehicle)
