@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import io
-import socket
 
 import pytest
 from fakes import RecordingLink
@@ -14,6 +13,7 @@ from threadpoolctl import threadpool_info, threadpool_limits
 
 from companion.app import AppSettings, CompanionApp
 from companion.config import load_vehicle
+from firmware_bridge.link import free_udp_port
 from sim.autopilot import AutopilotSettings, MockAutopilot
 from sim.runner import run_scenario
 from sim.scenario import load_scenario
@@ -63,9 +63,7 @@ def test_the_companion_loop_runs_blas_on_one_thread(two_threads):
 
 
 def test_the_mock_autopilot_runs_blas_on_one_thread(two_threads):
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # a port nobody listens on
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_udp_port()  # nobody listens there
     scenario = dataclasses.replace(load_scenario("fig4"), duration_s=0.05)
     autopilot = MockAutopilot(scenario, AutopilotSettings(url=f"udpout:127.0.0.1:{port}", wait_for_companion_s=0.05))
     seen = []
