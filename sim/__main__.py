@@ -19,7 +19,6 @@ from companion.ftc import VARIANTS, FaultTolerantController
 from . import autopilot
 from .metrics import diagnosis_table, run_metrics, summary_table
 from .plants import with_backend
-from .plots import plot_run, plot_yaw_comparison
 from .runner import run_scenario
 from .scenario import PLANT_BACKENDS, load_scenario
 
@@ -51,6 +50,8 @@ def fly(scenario, variant: str, out: Path, progress: bool = True):
     metrics = run_metrics(run)
     run.save_npz(folder / "timeseries.npz")
     (folder / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    from .plots import plot_run  # matplotlib only once there is a flight to draw (~0.2 s to import)
+
     plot_run(run, folder / "flight.png")
     return run, metrics
 
@@ -76,6 +77,8 @@ def cmd_scenario(args) -> int:
         runs.append(run)
         metrics.append(m)
     if args.compare:
+        from .plots import plot_yaw_comparison
+
         plot_yaw_comparison(runs, args.out / "yaw_comparison.png")
     table = summary_table(metrics)
     (args.out / "table.txt").write_text(table + "\n")

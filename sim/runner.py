@@ -11,7 +11,6 @@ command between cycles (zero-order hold).
 
 from __future__ import annotations
 
-import contextlib
 import logging
 from dataclasses import dataclass
 
@@ -87,8 +86,10 @@ def run_scenario(scenario: Scenario, controller, progress=None, wall_clock_budge
     if not wall_clock_budget:
         controller.cycle_budget_s = 0.0
     try:
-        # timed as the companion's loop runs it: BLAS on one thread
-        with single_threaded_blas() if wall_clock_budget else contextlib.nullcontext():
+        # as the companion's loop runs it: BLAS on one thread. The results are the same either way
+        # (the matrices are too small to split), but an idle pool spins on the other cores: a seeded
+        # Fig. 4 flight took 1.4x its wall time in CPU with it
+        with single_threaded_blas():
             return _fly(scenario, controller, progress, command_delay)
     finally:
         controller.cycle_budget_s = budget_s

@@ -29,7 +29,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import lfilter
 
 __all__ = ["WindSettings", "WindProcess", "wind_rng"]
 
@@ -99,6 +98,8 @@ class WindProcess:
 
     def _after(self, rng, last, count) -> np.ndarray:
         """``count`` steps of g[k+1] = a g[k] + b n[k] after ``last`` (1, 3)."""
+        from scipy.signal import lfilter  # here, not at the top: importing scipy.signal takes ~0.3 s
+
         n = rng.standard_normal((count, 3))
         return lfilter([self._b], [1.0, -self._a], n, axis=0, zi=self._a * last)[0]
 

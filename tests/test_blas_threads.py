@@ -75,10 +75,10 @@ def test_the_mock_autopilot_runs_blas_on_one_thread(two_threads):
 
 
 @pytest.mark.truth("regression", "a process setting, measured through threadpoolctl; the flight is a stand-in")
-def test_a_flight_timed_by_the_wall_clock_runs_blas_on_one_thread_and_a_seeded_one_leaves_it(two_threads):
+def test_every_in_process_flight_runs_blas_on_one_thread_and_gives_the_pool_back(two_threads):
     scenario = dataclasses.replace(load_scenario("fig4"), duration_s=0.02, faults=())
     timed, seeded = Hover(scenario.vehicle), Hover(scenario.vehicle)
     run_scenario(scenario, timed, wall_clock_budget=True)
     run_scenario(scenario, seeded)
-    assert timed.seen == {1} and seeded.seen == {2}
+    assert timed.seen == {1} and seeded.seen == {1}
     assert blas_threads() == {2}

@@ -9,6 +9,7 @@ commands refused and counted.
 
 import hashlib
 import io
+import itertools
 import math
 import os
 import socket
@@ -476,9 +477,12 @@ def test_every_frame_a_signing_companion_sends_is_signed_with_its_key(tmp_path, 
     key = signing_key_file.read_bytes()
     start = signing_timestamp()
     app, controller, transport = _signing_companion(signing_key_file, tlog=tmp_path / "companion.tlog")
-    _give(app, transport, _signed_frame(hostile.heartbeat(), key))
+    # each frame its own time stamp: frames signed within one 10 us tick would share one, and all but
+    # the first be refused as replays (so on a fast machine fewer than 61 would be recorded)
+    stamp = itertools.count(start)
+    _give(app, transport, _signed_frame(hostile.heartbeat(), key, timestamp=next(stamp)))
     for k in range(1, 21):
-        _give(app, transport, *(_signed_frame(m, key) for m in _hover_set(0.005 * k)))
+        _give(app, transport, *(_signed_frame(m, key, timestamp=next(stamp)) for m in _hover_set(0.005 * k)))
     app.link.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1,))
     app._status_text(mavlink.MAV_SEVERITY_NOTICE, "signed")
     app.link.close()
