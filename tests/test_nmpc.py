@@ -73,6 +73,14 @@ def test_constraint_holds_exactly_on_the_thrust_bounds(vehicle, controller_confi
         np.testing.assert_allclose(np.asarray(prob.constraint(v)).ravel(), 0.0, atol=1e-12)
 
 
+def test_tanh_is_one_to_the_last_bit_where_the_compiled_solver_skips_the_call():
+    """The solver's translation unit returns copysign(1, x) for |x| >= 22 instead of calling tanh
+    (codegen.TANH_FAST_PATH): that is tanh's own value there, and not below it."""
+    x = np.concatenate([np.linspace(22.0, 60.0, 2001), np.logspace(np.log10(60.0), 300.0, 200), [np.inf]])
+    assert all(math.tanh(v) == 1.0 and math.tanh(-v) == -1.0 for v in x)
+    assert math.tanh(18.0) < 1.0
+
+
 def test_compiled_residual_agrees_with_symbolic(nmpc, vehicle, controller_config):
     prob = build_problem(vehicle, controller_config)
     n = nmpc.grid_points

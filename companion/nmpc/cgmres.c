@@ -163,17 +163,43 @@ static void eval_hv0(ftc_nmpc* s, const double* x, const double* v, const double
 
 static double dot(const double* a, const double* b, int n) {
     /* four independent partial sums: without -ffast-math the compiler may not reorder one
-     * sum, which would serialise every add on its latency */
+     * sum, which would serialise every add on its latency. Under GCC and clang the sums run
+     * as two 2-lane vectors (SSE2, NEON): the same products added in the same order, so the
+     * same result as the scalar form, in half the instructions. */
     double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
     int i = 0;
+#if defined(__GNUC__)
+    typedef double pair __attribute__((vector_size(16)));
+    pair s01 = {0.0, 0.0}, s23 = {0.0, 0.0};
+    for (; i + 4 <= n; i += 4) {
+        pair a01, a23, b01, b23;
+        memcpy(&a01, a + i, sizeof a01);
+        memcpy(&a23, a + i + 2, sizeof a23);
+        memcpy(&b01, b + i, sizeof b01);
+        memcpy(&b23, b + i + 2, sizeof b23);
+        s01 += a01 * b01;
+        s23 += a23 * b23;
+    }
+    s0 = s01[0], s1 = s01[1], s2 = s23[0], s3 = s23[1];
+#else
     for (; i + 4 <= n; i += 4) {
         s0 += a[i] * b[i];
         s1 += a[i + 1] * b[i + 1];
         s2 += a[i + 2] * b[i + 2];
         s3 += a[i + 3] * b[i + 3];
     }
+#endif
     for (; i < n; ++i) s0 += a[i] * b[i];
     return (s0 + s1) + (s2 + s3);
+}
+
+/* y -= a x and y += a x over n elements; y and x never overlap (restrict: so they vectorise) */
+static void subtract_scaled(double* restrict y, double a, const double* restrict x, int n) {
+    for (int i = 0; i < n; ++i) y[i] -= a * x[i];
+}
+
+static void add_scaled(double* restrict y, double a, const double* restrict x, int n) {
+    for (int i = 0; i < n; ++i) y[i] += a * x[i];
 }
 
 static double norm(const double* a, int n) { return sqrt(dot(a, a, n)); }
@@ -289,6 +315,17 @@ FTC_FLATTEN static void residual(ftc_nmpc* s, double T, const double* x0, const 
     for (int j = 0; j < NX; ++j) Fl[(n - 1) * NX + j] = hx[j] - L[(n - 1) * NX + j];
 }
 
+/* out = from + dtau * rate - r (r NULL: zero) over one stage's NX values; out overlaps none of
+ * the others (restrict: so it vectorises). The same operations in the same order as the two
+ * loops it replaces, so the same values. */
+static inline void next_stage(double* restrict out, const double* restrict from, double dtau, const double* restrict rate,
+                              const double* restrict r) {
+    if (r)
+        for (int j = 0; j < NX; ++j) out[j] = (from[j] + dtau * rate[j]) - r[j];
+    else
+        for (int j = 0; j < NX; ++j) out[j] = from[j] + dtau * rate[j];
+}
+
 /* States and costates that give residuals rx, rl (NULL: zero) for inputs U, and F_u there. */
 FTC_FLATTEN static void rollout(ftc_nmpc* s, double T, const double* x0, const double* P, const double* U, const double* rx,
                     const double* rl, double* X, double* L, double* Fu) {
@@ -298,10 +335,7 @@ FTC_FLATTEN static void rollout(ftc_nmpc* s, double T, const double* x0, const d
         const double* xi = i == 0 ? x0 : X + (i - 1) * NX;
         const double dtau = stage_s(s, T, i);
         eval_f(s, xi, U + i * NV, P + i * NP, xdot);
-        double* xn = X + i * NX;
-        for (int j = 0; j < NX; ++j) xn[j] = xi[j] + dtau * xdot[j];
-        if (rx)
-            for (int j = 0; j < NX; ++j) xn[j] -= rx[i * NX + j];
+        next_stage(X + i * NX, xi, dtau, xdot, rx ? rx + i * NX : NULL);
     }
     double* ln = L + (n - 1) * NX;
     eval_phix(s, X + (n - 1) * NX, P + n * NP, ln);
@@ -310,13 +344,8 @@ FTC_FLATTEN static void rollout(ftc_nmpc* s, double T, const double* x0, const d
     for (int i = n - 1; i >= 0; --i) {
         const double* xi = i == 0 ? x0 : X + (i - 1) * NX;
         eval_hxu(s, xi, U + i * NV, L + i * NX, P + i * NP, hx, Fu + i * NV);
-        if (i > 0) {
-            double* lp = L + (i - 1) * NX;
-            const double dtau = stage_s(s, T, i); /* lambda_i = lambda_{i+1} + dtau_i H_x(stage i) */
-            for (int j = 0; j < NX; ++j) lp[j] = L[i * NX + j] + dtau * hx[j];
-            if (rl)
-                for (int j = 0; j < NX; ++j) lp[j] -= rl[(i - 1) * NX + j];
-        }
+        if (i > 0) /* lambda_i = lambda_{i+1} + dtau_i H_x(stage i) */
+            next_stage(L + (i - 1) * NX, L + i * NX, stage_s(s, T, i), hx, rl ? rl + (i - 1) * NX : NULL);
     }
 }
 
@@ -365,8 +394,7 @@ static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double atol, double* r
         for (int j = 0; j <= k; ++j) { /* modified Gram-Schmidt */
             double hjk = dot(vk1, V + j * dim, dim);
             hk[j] = hjk;
-            const double* vj = V + j * dim;
-            for (int i = 0; i < dim; ++i) vk1[i] -= hjk * vj[i];
+            subtract_scaled(vk1, hjk, V + j * dim, dim);
         }
         double hn = norm(vk1, dim);
         hk[k + 1] = hn;
@@ -403,10 +431,7 @@ static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double atol, double* r
         s->y[i] = d != 0.0 ? acc / d : 0.0;
     }
     memset(s->z, 0, sizeof(double) * (size_t)dim);
-    for (int j = 0; j < k; ++j) {
-        const double* vj = V + j * dim;
-        for (int i = 0; i < dim; ++i) s->z[i] += s->y[j] * vj[i];
-    }
+    for (int j = 0; j < k; ++j) add_scaled(s->z, s->y[j], V + j * dim, dim);
     for (int i = 0; i < dim; ++i) x[i] += Minv[i] * s->z[i];
     return k;
 }

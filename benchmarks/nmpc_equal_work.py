@@ -1,0 +1,140 @@
+"""The compiled NMPC against its own baseline: the same updates, at equal work and at the defaults.
+
+    python benchmarks/nmpc_equal_work.py [--rounds 3] [--cpu 1]
+
+The closed loop of ``benchmarks/nmpc.py`` (a 3 s hover, rotor 1 losing 40 % at 1 s, the NMPC told
+the truth; ``sim.plant`` at 1 kHz, 5 ms period), flown by two solver libraries built here from the
+same generated problem functions:
+
+- current: this checkout's ``companion/nmpc`` (``codegen.solver_sources``);
+- baseline: the solver as it was at :data:`BASELINE_COMMIT` (its ``cgmres.c`` and ``cgmres.h``
+  read from git, the translation unit without the ``tanh`` fast path that came after it), so the
+  ratio is what the solver's code changed, on this machine, in this run.
+
+Two settings: equal work (the GMRES tolerances at 0, so every update runs k_max = 20 iterations, as
+AutoGenU does) and the packaged defaults (GMRES stops at its tolerance). Each round flies current
+then baseline (A B A B ...), after one unmeasured warm-up flight each; every update is timed
+(Python wrapper included) and the medians over all rounds are compared. The two fly the same
+updates: their thrusts must agree to the bit (the changes keep every operation and its order).
+``--cpu`` pins the process to one CPU (default: the last one).
+
+Targets: equal work <= 0.75 x the baseline's time, defaults <= 0.8 x. Needs git (the baseline is
+read from this checkout's history) and a C compiler.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import harness
+import numpy as np
+from nmpc import VEHICLE, fly  # benchmarks/nmpc.py
+
+from companion import model
+from companion.config import load_controller, load_solver
+from companion.nmpc import NmpcController, NmpcParameters
+from companion.nmpc import codegen
+from companion.nmpc.problem import build_problem
+from sim.plant import Fault
+
+#: the solver the issue of its speed was measured on: the baseline every run is compared with
+BASELINE_COMMIT = "e34209e5192bd5ab28f760b05e357658fd5b2ee7"
+TARGETS = {"equal_work": 0.75, "defaults": 0.8}
+FLIGHT_S = 3.0
+
+
+def baseline_sources(vehicle, controller) -> dict[str, str]:
+    """The solver sources at :data:`BASELINE_COMMIT` around today's generated problem functions."""
+    files = codegen.solver_sources(build_problem(vehicle, controller), controller.weights)
+    for name in ("cgmres.c", "cgmres.h"):
+        files[name] = _git_show(f"{BASELINE_COMMIT}:companion/nmpc/{name}")
+    unity = files[codegen.UNITY_NAME]
+    files[codegen.UNITY_NAME] = unity.replace(codegen.TANH_FAST_PATH, "").replace("#undef tanh\n", "")
+    return files
+
+
+def _git_show(spec: str) -> str:
+    try:
+        return subprocess.run(["git", "-C", str(harness.ROOT), "show", spec], capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError) as exc:
+        raise SystemExit(f"nmpc_equal_work: cannot read the baseline {spec} from git ({exc}); run it in a git checkout with its history")
+
+
+def flights(builds: dict, solver, rounds: int) -> dict[str, dict]:
+    """Per-update times (us), GMRES iterations and thrusts of every build's flights, interleaved."""
+    vehicle, controller = VEHICLE, load_controller()
+    hover = NmpcParameters.hover(vehicle, controller)
+    faulty = hover.replace(effectiveness=(0.6, 1.0, 1.0, 1.0))
+
+    def params_at(t):
+        return faulty if t >= 1.0 - 1e-9 else hover
+
+    ctrls = {name: NmpcController(build, vehicle, controller, solver) for name, build in builds.items()}
+    out = {name: {"us": [], "gmres": [], "u": None} for name in builds}
+    for ctrl in ctrls.values():
+        fly(ctrl, model.hover_state(), 0.3, params_at)  # warm-up: page faults, caches
+    for _ in range(rounds):
+        for name, ctrl in ctrls.items():
+            run = fly(ctrl, model.hover_state(), FLIGHT_S, params_at, (Fault(1.0, 1, 0.6),))
+            if "diverged_at_s" in run:
+                raise RuntimeError(f"{name}: the benchmark flight diverged at {run['diverged_at_s']:.3f} s")
+            out[name]["us"].append(run["us"])
+            out[name]["gmres"].append(run["gmres"])
+            out[name]["u"] = run["u"]
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--rounds", type=int, default=3, help="flights of each build per setting (default 3)")
+    parser.add_argument("--cpu", type=int, default=None, help="the CPU to pin to (default: the last)")
+    args = parser.parse_args()
+    if args.rounds < 1:
+        parser.error("--rounds must be at least 1")
+    cpu = args.cpu if args.cpu is not None else max(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {cpu})
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+    vehicle, controller = VEHICLE, load_controller()
+    with tempfile.TemporaryDirectory() as tmp:
+        builds = {
+            "current": codegen.build_solver_library(vehicle, controller, cache_root=Path(tmp)),
+            "baseline": codegen.build_sources(baseline_sources(vehicle, controller), vehicle, controller, cache_root=Path(tmp)),
+        }
+        defaults = load_solver()
+        settings = {"equal_work": dataclasses.replace(defaults, gmres_tolerance=0.0, gmres_absolute_tolerance=0.0), "defaults": defaults}
+        results = {label: flights(builds, solver, args.rounds) for label, solver in settings.items()}
+
+    figures: dict = {"baseline_commit": BASELINE_COMMIT, "rounds": args.rounds, "cpu": cpu,
+                     "updates_per_flight": int(round(FLIGHT_S / 0.005))}
+    print(f"C/GMRES NMPC, this checkout against the solver at {BASELINE_COMMIT[:10]}: the closed loop of benchmarks/nmpc.py, "
+          f"{args.rounds} interleaved flights each, pinned to CPU {cpu}")
+    print(f"{'setting':<11} {'GMRES it':>8} {'current us':>11} {'baseline us':>12} {'ratio':>6} {'target':>7} {'same thrusts':>13}")
+    for label, res in results.items():
+        cur, base = (float(np.median(np.concatenate(res[k]["us"]))) for k in ("current", "baseline"))
+        it = float(np.median(np.concatenate(res["current"]["gmres"])))
+        same = bool(np.array_equal(res["current"]["u"], res["baseline"]["u"]))
+        ratio = cur / base
+        print(f"{label:<11} {it:>8.0f} {cur:>11.1f} {base:>12.1f} {ratio:>6.3f} {TARGETS[label]:>7.2f} {str(same):>13}")
+        figures.update({
+            f"{label}_gmres_iterations_median": it,
+            f"{label}_update_median_us": round(cur, 2),
+            f"{label}_baseline_update_median_us": round(base, 2),
+            f"{label}_ratio_to_baseline": round(ratio, 4),
+            f"{label}_target_ratio": TARGETS[label],
+            f"{label}_meets_target": ratio <= TARGETS[label],
+            f"{label}_thrusts_bit_identical": same,
+        })
+    print(json.dumps(figures))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
