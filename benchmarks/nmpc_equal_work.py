@@ -1,4 +1,4 @@
-"""The compiled NMPC against its own baseline: the same updates, at equal work and at the defaults.
+"""The compiled NMPC against its own baseline: the same closed loop, at equal work and at the defaults.
 
     python benchmarks/nmpc_equal_work.py [--rounds 3] [--cpu 1]
 
@@ -7,19 +7,25 @@ the truth; ``sim.plant`` at 1 kHz, 5 ms period), flown by two solver libraries b
 same generated problem functions:
 
 - current: this checkout's ``companion/nmpc`` (``codegen.solver_sources``);
-- baseline: the solver as it was at :data:`BASELINE_COMMIT` (its ``cgmres.c`` and ``cgmres.h``
-  read from git, the translation unit without the ``tanh`` fast path that came after it), so the
-  ratio is what the solver's code changed, on this machine, in this run.
+- baseline: the solver as it was at :data:`BASELINE_COMMIT`: its ``cgmres.c`` and ``cgmres.h`` read
+  from git, the problem functions it called, the translation unit and header as it had them (no
+  ``tanh`` fast path, no sparsity patterns); its build is byte for byte that commit's (same hash).
 
-Two settings: equal work (the GMRES tolerances at 0, so every update runs k_max = 20 iterations, as
-AutoGenU does) and the packaged defaults (GMRES stops at its tolerance). Each round flies current
-then baseline (A B A B ...), after one unmeasured warm-up flight each; every update is timed
-(Python wrapper included) and the medians over all rounds are compared. The two fly the same
-updates: their thrusts must agree to the bit (the changes keep every operation and its order).
-``--cpu`` pins the process to one CPU (default: the last one).
+Settings, each flown by both (one warm-up flight each, then ``--rounds`` flights A B A B ...,
+every update timed with its Python wrapper, medians over all rounds):
 
-Targets: equal work <= 0.75 x the baseline's time, defaults <= 0.8 x. Needs git (the baseline is
-read from this checkout's history) and a C compiler.
+- equal work, diagonal: the GMRES tolerances at 0, so every update runs k_max = 20 iterations (as
+  AutoGenU does), the current solver with the diagonal preconditioner, the baseline's only one:
+  the cost of one iteration;
+- equal work, Riccati: the same with the current default preconditioner (an iteration costs a
+  rollout and a preconditioner solve, and 20 of them solve far more precisely than the baseline's);
+- defaults: the packaged solver settings (GMRES stops at its tolerance; the current solver's
+  Riccati preconditioner needs 1-2 iterations where the baseline's diagonal needs 5-19).
+
+Targets: equal work <= 0.75 x the baseline's time, defaults <= 0.8 x. The largest thrust
+difference between the two flights of each setting is reported (the solutions agree to the
+GMRES tolerance, not to the bit). Needs git (the baseline is read from this checkout's history)
+and a C compiler.
 """
 
 from __future__ import annotations
@@ -38,23 +44,28 @@ import numpy as np
 from nmpc import VEHICLE, fly  # benchmarks/nmpc.py
 
 from companion import model
+from companion.compiled import generate_c
 from companion.config import load_controller, load_solver
-from companion.nmpc import NmpcController, NmpcParameters
-from companion.nmpc import codegen
+from companion.nmpc import NmpcController, NmpcParameters, codegen
 from companion.nmpc.problem import build_problem
 from sim.plant import Fault
 
-#: the solver the issue of its speed was measured on: the baseline every run is compared with
+#: the solver before its speed-ups: the baseline every run is compared with
 BASELINE_COMMIT = "e34209e5192bd5ab28f760b05e357658fd5b2ee7"
-TARGETS = {"equal_work": 0.75, "defaults": 0.8}
+BASELINE_FUNCTIONS = 5  # the problem functions it called: f, hxu, phix, hv0, hv0_jac
+TARGETS = {"equal_work_diagonal": 0.75, "equal_work_riccati": 0.75, "defaults": 0.8}
 FLIGHT_S = 3.0
 
 
 def baseline_sources(vehicle, controller) -> dict[str, str]:
     """The solver sources at :data:`BASELINE_COMMIT` around today's generated problem functions."""
-    files = codegen.solver_sources(build_problem(vehicle, controller), controller.weights)
+    problem = build_problem(vehicle, controller)
+    files = codegen.solver_sources(problem, controller.weights)
+    files.update(generate_c(problem.generated()[:BASELINE_FUNCTIONS], codegen.MODEL_NAME))
     for name in ("cgmres.c", "cgmres.h"):
         files[name] = _git_show(f"{BASELINE_COMMIT}:companion/nmpc/{name}")
+    dims = files["ftc_nmpc_dims.h"].splitlines(keepends=True)
+    files["ftc_nmpc_dims.h"] = "".join(line for line in dims if not line.startswith(("#define FTC_FX_", "#define FTC_FU_")))
     unity = files[codegen.UNITY_NAME]
     files[codegen.UNITY_NAME] = unity.replace(codegen.TANH_FAST_PATH, "").replace("#undef tanh\n", "")
     return files
@@ -64,7 +75,7 @@ def _git_show(spec: str) -> str:
     try:
         return subprocess.run(["git", "-C", str(harness.ROOT), "show", spec], capture_output=True, text=True, check=True).stdout
     except (OSError, subprocess.CalledProcessError) as exc:
-        raise SystemExit(f"nmpc_equal_work: cannot read the baseline {spec} from git ({exc}); run it in a git checkout with its history")
+        raise SystemExit(f"nmpc_equal_work: cannot read the baseline {spec} from git ({exc}); run it in a git checkout with its history") from exc
 
 
 def flights(builds: dict, solver, rounds: int) -> dict[str, dict]:
@@ -109,28 +120,31 @@ def main() -> int:
             "baseline": codegen.build_sources(baseline_sources(vehicle, controller), vehicle, controller, cache_root=Path(tmp)),
         }
         defaults = load_solver()
-        settings = {"equal_work": dataclasses.replace(defaults, gmres_tolerance=0.0, gmres_absolute_tolerance=0.0), "defaults": defaults}
+        equal = dataclasses.replace(defaults, gmres_tolerance=0.0, gmres_absolute_tolerance=0.0)
+        settings = {"equal_work_diagonal": dataclasses.replace(equal, preconditioner="diagonal"),
+                    "equal_work_riccati": dataclasses.replace(equal, preconditioner="riccati"), "defaults": defaults}
         results = {label: flights(builds, solver, args.rounds) for label, solver in settings.items()}
 
     figures: dict = {"baseline_commit": BASELINE_COMMIT, "rounds": args.rounds, "cpu": cpu,
                      "updates_per_flight": int(round(FLIGHT_S / 0.005))}
     print(f"C/GMRES NMPC, this checkout against the solver at {BASELINE_COMMIT[:10]}: the closed loop of benchmarks/nmpc.py, "
           f"{args.rounds} interleaved flights each, pinned to CPU {cpu}")
-    print(f"{'setting':<11} {'GMRES it':>8} {'current us':>11} {'baseline us':>12} {'ratio':>6} {'target':>7} {'same thrusts':>13}")
+    print(f"{'setting':<20} {'GMRES it (cur/base)':>19} {'current us':>11} {'baseline us':>12} {'ratio':>6} {'target':>7} {'max du N':>9}")
     for label, res in results.items():
         cur, base = (float(np.median(np.concatenate(res[k]["us"]))) for k in ("current", "baseline"))
-        it = float(np.median(np.concatenate(res["current"]["gmres"])))
-        same = bool(np.array_equal(res["current"]["u"], res["baseline"]["u"]))
+        its = [float(np.median(np.concatenate(res[k]["gmres"]))) for k in ("current", "baseline")]
+        du = float(np.abs(res["current"]["u"] - res["baseline"]["u"]).max())
         ratio = cur / base
-        print(f"{label:<11} {it:>8.0f} {cur:>11.1f} {base:>12.1f} {ratio:>6.3f} {TARGETS[label]:>7.2f} {str(same):>13}")
+        print(f"{label:<20} {f'{its[0]:.0f} / {its[1]:.0f}':>19} {cur:>11.1f} {base:>12.1f} {ratio:>6.3f} {TARGETS[label]:>7.2f} {du:>9.2e}")
         figures.update({
-            f"{label}_gmres_iterations_median": it,
+            f"{label}_gmres_iterations_median": its[0],
+            f"{label}_baseline_gmres_iterations_median": its[1],
             f"{label}_update_median_us": round(cur, 2),
             f"{label}_baseline_update_median_us": round(base, 2),
             f"{label}_ratio_to_baseline": round(ratio, 4),
             f"{label}_target_ratio": TARGETS[label],
             f"{label}_meets_target": ratio <= TARGETS[label],
-            f"{label}_thrusts_bit_identical": same,
+            f"{label}_max_thrust_difference_n": du,
         })
     print(json.dumps(figures))
     return 0

@@ -384,6 +384,7 @@ class SolverSettings:
     corrector_iterations: int = 10  # Newton-GMRES iterations that replace a rejected update (0: re-initialise)
     cycle_budget_fraction: float = 0.6  # of the sampling period: the wall-clock time one update may take (0: unbounded)
     hold_first_stage_above_periods: float = 1.5  # a mean update interval above this many periods is the first stage (0: never)
+    preconditioner: str = "diagonal"  # of GMRES: "diagonal" (the stage's own curvature) or "riccati" (Gauss-Newton, eliminated dummies)
 
     def _check(self, err):
         _positive(err, "horizon_final_s", self.horizon_final_s)
@@ -417,6 +418,10 @@ class SolverSettings:
             raise err("dummy_inputs", f"must be 'continued' or 'eliminated', got {self.dummy_inputs!r}")
         if self.shooting not in ("multiple", "single"):
             raise err("shooting", f"must be 'multiple' or 'single', got {self.shooting!r}")
+        if self.preconditioner not in ("diagonal", "riccati"):
+            raise err("preconditioner", f"must be 'diagonal' or 'riccati', got {self.preconditioner!r}")
+        if self.preconditioner == "riccati" and self.dummy_inputs != "eliminated":
+            raise err("preconditioner", "'riccati' needs dummy_inputs: eliminated (it preconditions the thrusts alone)")
 
 
 # --------------------------------------------------------------------------- loading

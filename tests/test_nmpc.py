@@ -361,3 +361,75 @@ def test_one_preempted_newton_iteration_does_not_forbid_newton_for_good(vehicle,
     first = next((k for k, n in enumerate(runs) if n > 0), None)
     assert first is not None and first <= 40, f"Newton never ran again under the budget: GMRES iterations {runs}"
     assert not nmpc.last.unsolved
+
+
+def _closed_loop(ctrl, vehicle, controller_config):
+    """benchmarks/nmpc.py's closed loop: 3 s of hover, rotor 1 losing 40 % at 1 s, the NMPC told
+    the truth; per-update GMRES iterations, unsolved flags and positions."""
+    from sim.plant import Fault, Plant
+
+    hover = NmpcParameters.hover(vehicle, controller_config)
+    faulty = hover.replace(effectiveness=(0.6, 1.0, 1.0, 1.0))
+    plant = Plant(vehicle, rate_hz=1000.0, faults=(Fault(1.0, 1, 0.6),))
+    plant.reset(0.0, model.hover_state())
+    u = ctrl.reset(0.0, plant.state, hover)
+    iterations, unsolved, positions = [], [], []
+    for _ in range(600):
+        plant.step(u, 0.005)
+        u = ctrl.update(plant.time_s, plant.state, faulty if plant.time_s >= 1.0 - 1e-9 else hover)
+        iterations.append(ctrl.last.gmres_iterations)
+        unsolved.append(ctrl.last.unsolved)
+        positions.append(plant.state[model.POSITION].copy())
+    return np.array(iterations), np.array(unsolved), np.array(positions)
+
+
+@pytest.mark.truth("regression", "the same closed loop with either preconditioner; iteration counts measured")
+def test_the_riccati_preconditioner_solves_in_fewer_iterations_and_flies_the_same_loop(nmpc_build, vehicle, controller_config,
+                                                                                     solver_config):
+    """The Gauss-Newton (Riccati) preconditioner of cgmres.c: GMRES stops at the same tolerance in
+    1-2 iterations instead of 5-19 (measured median 1 against 9), and the loop is the same one."""
+    runs = {}
+    for name in ("diagonal", "riccati"):
+        ctrl = NmpcController(nmpc_build, vehicle, controller_config, dataclasses.replace(solver_config, preconditioner=name))
+        runs[name] = _closed_loop(ctrl, vehicle, controller_config)
+    (it_d, unsolved_d, pos_d), (it_r, unsolved_r, pos_r) = runs["diagonal"], runs["riccati"]
+    assert not unsolved_d.any() and not unsolved_r.any()
+    assert np.median(it_d) >= 5 and np.median(it_r) <= 2
+    assert np.abs(pos_r - pos_d).max() < 1e-4  # m; both hold within 0.02 mm of the hover point
+
+
+@pytest.mark.truth("regression", "a noisy hover in process; updates rejected counted")
+def test_the_riccati_preconditioned_solves_keep_every_update_of_a_noisy_hover():
+    """Each difference probe moves U by fd_step whatever the direction's length (cgmres.c apply_op).
+    With the step fixed, GMRES's first product (the previous solution rate, ~500 long in this hover)
+    and its preconditioned ones (~0.2) carried errors its residual estimate did not show: with the
+    Riccati preconditioner 1e-3 true against 5e-6 estimated, and most updates rejected."""
+    from companion.config import load_solver
+    from companion.ftc import FaultTolerantController
+    from sim.runner import run_scenario
+    from sim.scenario import load_scenario
+
+    scenario = dataclasses.replace(load_scenario("hover_healthy_noisy"), duration_s=1.0)
+    solver = dataclasses.replace(load_solver(), preconditioner="riccati")
+    ctrl = FaultTolerantController.build("proposed", vehicle=scenario.vehicle, solver=solver, progress=False)
+    infos = []
+    update = ctrl.nmpc.update
+
+    def recorded(*args, **kwargs):
+        u = update(*args, **kwargs)
+        infos.append(ctrl.nmpc.last)
+        return u
+
+    ctrl.nmpc.update = recorded
+    run = run_scenario(scenario, ctrl)
+    assert not run.diverged and len(infos) == 200
+    assert [i.recovery for i in infos].count("") == len(infos) and not any(i.unsolved for i in infos)
+    assert np.median([i.gmres_iterations for i in infos]) <= 6  # the diagonal: 17
+
+
+def test_the_riccati_preconditioner_needs_the_eliminated_dummies(solver_config):
+    from companion.config import ConfigError, SolverSettings, build
+
+    fields = {**dataclasses.asdict(solver_config), "preconditioner": "riccati", "dummy_inputs": "continued"}
+    with pytest.raises(ConfigError, match="preconditioner.*dummy_inputs: eliminated"):
+        build(SolverSettings, fields, "solver.yaml")

@@ -34,7 +34,7 @@
 #define NP FTC_NP
 #define NU 4
 
-enum { FN_F, FN_HXU, FN_PHIX, FN_HV0, FN_HV0JAC, FN_COUNT };
+enum { FN_F, FN_HXU, FN_PHIX, FN_HV0, FN_HV0JAC, FN_LIN, FN_PHIXX, FN_COUNT };
 
 struct ftc_nmpc {
     ftc_nmpc_settings s;
@@ -55,6 +55,13 @@ struct ftc_nmpc {
     double *Fut, *Ut, *Xr, *Lr;     /* scratch for matrix-vector products */
     double *V, *Hm, *cs, *sn, *g, *y, *b, *r;  /* GMRES */
     double *Minv, *z;               /* diagonal right preconditioner and its product */
+    /* the Riccati preconditioner (settings.preconditioner), per stage k: the nonzeros of dt_k f_x
+     * (A_k = I + dt_k f_x) and of B_k = dt_k f_u, P_{k+1} B_k (NX x NU), S_k^-1 (NU x NU),
+     * K_k (NU x NX); column-major */
+    double *RA, *RB, *RPB, *RSi, *RK;
+    int riccati_ready;              /* they hold a factorisation (else the diagonal is used) */
+    int riccati_age;                /* continuation steps since it was made */
+    int riccati_iterations;         /* GMRES iterations of the last continuation step with it */
     double *Ub, *Xb, *Lb;           /* the solution before the update, for the safeguard */
     double *Ug;                     /* the last accepted solution (its U): the plan */
     double t_good, T_good;          /* its time and horizon */
@@ -118,7 +125,9 @@ static void fn_work(int k, long long int* sa, long long int* sr, long long int* 
         case FN_HXU: ftc_nmpc_hxu_work(sa, sr, si, sw); break;
         case FN_PHIX: ftc_nmpc_phix_work(sa, sr, si, sw); break;
         case FN_HV0: ftc_nmpc_hv0_work(sa, sr, si, sw); break;
-        default: ftc_nmpc_hv0_jac_work(sa, sr, si, sw); break;
+        case FN_HV0JAC: ftc_nmpc_hv0_jac_work(sa, sr, si, sw); break;
+        case FN_LIN: ftc_nmpc_lin_work(sa, sr, si, sw); break;
+        default: ftc_nmpc_phixx_work(sa, sr, si, sw); break;
     }
 }
 
@@ -157,6 +166,18 @@ static void eval_hv0(ftc_nmpc* s, const double* x, const double* v, const double
         s->res[0] = jac;
         ftc_nmpc_hv0_jac(s->arg, s->res, s->iw, s->w, 0);
     }
+}
+
+static void eval_lin(ftc_nmpc* s, const double* x, const double* v, const double* p, double* fx, double* fu, double* lxx) {
+    const double* arg[3] = {x, v, p};
+    double* res[3] = {fx, fu, lxx};
+    ftc_nmpc_lin(arg, res, s->iw, s->w, 0);
+}
+
+static void eval_phixx(ftc_nmpc* s, const double* x, const double* p, double* phixx) {
+    const double* arg[2] = {x, p};
+    double* res[1] = {phixx};
+    ftc_nmpc_phixx(arg, res, s->iw, s->w, 0);
 }
 
 /* ------------------------------------------------------------------ small helpers */
@@ -253,13 +274,13 @@ static void complete_stage(const ftc_nmpc* s, double* v) {
     }
 }
 
-/* out = base + scale * delta, delta in the GMRES space; completes eliminated stages.
+/* out = base + scale * delta, delta in the GMRES space; completes eliminated stages. ``damp``: a
+ * solution update (kept off the bounds), not a difference probe.
  * Flattened: complete_stage inlined, its sqrt/div of successive stages overlap. */
-FTC_FLATTEN static void step_solution(const ftc_nmpc* s, const double* base, const double* delta, double scale, double* out) {
+FTC_FLATTEN static void step_solution(const ftc_nmpc* s, const double* base, const double* delta, double scale, int damp, double* out) {
     if (s->s.eliminate_dummy) {
         const double ubar = 0.5 * (s->s.thrust_max_n + s->s.thrust_min_n);
         const double half = 0.5 * (s->s.thrust_max_n - s->s.thrust_min_n);
-        const int damp = scale > 2.0 * s->s.fd_step; /* a solution update, not a difference probe */
         for (int i = 0; i < s->n; ++i) {
             const double* b = base + i * NV;
             double* o = out + i * NV;
@@ -362,12 +383,21 @@ typedef struct {
 
 static void apply_op(ftc_nmpc* s, const op_ctx* c, const double* v, double* out) {
     const int gdim = s->gdim;
-    const double h = s->s.fd_step;
-    step_solution(s, s->U, v, h, s->Ut);
+    /* the difference step along v is fd_step / ||v||: each probe moves U by fd_step, as
+     * Jacobian-free Newton-Krylov methods do. A fixed step moves it by fd_step ||v||: GMRES's first
+     * product, at the previous solution rate (||v|| ~ 500 in a noisy hover), then carries a
+     * truncation error, and preconditioned products (||v|| ~ 0.2) a rounding error, that the
+     * residual GMRES estimates does not show: with the Riccati preconditioner, 1e-3 true against
+     * 5e-6 estimated, and updates rejected in a noisy hover. */
+    const double nv = norm(v, gdim);
+    const double h = nv > 0.0 ? s->s.fd_step / nv : s->s.fd_step;
+    step_solution(s, s->U, v, h, 0, s->Ut);
     rollout(s, c->T, c->x0, c->P, s->Ut, c->rx, c->rl, s->Xr, s->Lr, s->Fut);
     gather(s, s->Fut, s->Fg);
     for (int i = 0; i < gdim; ++i) out[i] = (s->Fg[i] - s->Fu1g[i]) / h;
 }
+
+static void precondition(ftc_nmpc* s, double T, const double* in, double* out); /* the right preconditioner, below */
 
 /* Solve A x = b (b in s->b) from the initial guess in x; returns iterations, sets *rel_res. */
 /* atol: absolute residual that also ends the solve (in the units of b). */
@@ -375,7 +405,6 @@ static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double atol, double* r
     const int dim = s->gdim, kmax = s->s.gmres_max_iterations;
     double* V = s->V;
     double* H = s->Hm; /* (kmax+1) x kmax, column k at H + k*(kmax+1) */
-    const double* Minv = s->Minv;
     apply_op(s, c, x, s->r);
     for (int i = 0; i < dim; ++i) s->r[i] = s->b[i] - s->r[i];
     double bnorm = norm(s->b, dim);
@@ -389,7 +418,7 @@ static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double atol, double* r
     for (; k < kmax; ++k) {
         double* vk1 = V + (k + 1) * dim;
         double* hk = H + k * (kmax + 1);
-        for (int i = 0; i < dim; ++i) s->z[i] = Minv[i] * V[k * dim + i];
+        precondition(s, c->T, V + k * dim, s->z);
         apply_op(s, c, s->z, vk1);
         for (int j = 0; j <= k; ++j) { /* modified Gram-Schmidt */
             double hjk = dot(vk1, V + j * dim, dim);
@@ -432,7 +461,8 @@ static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double atol, double* r
     }
     memset(s->z, 0, sizeof(double) * (size_t)dim);
     for (int j = 0; j < k; ++j) add_scaled(s->z, s->y[j], V + j * dim, dim);
-    for (int i = 0; i < dim; ++i) x[i] += Minv[i] * s->z[i];
+    precondition(s, c->T, s->z, s->r);
+    for (int i = 0; i < dim; ++i) x[i] += s->r[i];
     return k;
 }
 
@@ -441,7 +471,7 @@ static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double atol, double* r
 /* Diagonal of dH_u/du that the stage alone determines: 2 r + the curvature r' R^2 / u'^3
  * of the eliminated dummy term. It grows without bound as a thrust nears a bound, and
  * it is there that GMRES needs the scaling. Identity for the 12-per-stage form. */
-static void update_preconditioner(ftc_nmpc* s) {
+static void update_diagonal(ftc_nmpc* s) {
     if (!s->s.eliminate_dummy) {
         for (int i = 0; i < s->gdim; ++i) s->Minv[i] = 1.0;
         return;
@@ -454,6 +484,175 @@ static void update_preconditioner(ftc_nmpc* s) {
             const double ud = s->U[i * NV + NU + j];
             s->Minv[i * NU + j] = 1.0 / (2.0 * r_thrust[j] + r_dummy[j] * half * half / (ud * ud * ud));
         }
+}
+
+/* The Riccati (Gauss-Newton) preconditioner. With (u', mu) eliminated, F_u of stage i is
+ * (1 / dt_i) dJ/du_i of the discretised cost J = sum_i dt_i L_i + phi, so the operator GMRES
+ * solves is A = diag(1 / dt) d2J/dU2. Its Gauss-Newton part, the curvature that reaches the
+ * inputs through the linearised dynamics x_{k+1} = A_k x_k + B_k u_k (A_k = I + dt_k f_x,
+ * B_k = dt_k f_u),
+ *
+ *   d2J/dU2 ~ blkdiag(dt_i R_i) + Gbar^T blkdiag(dt_k L_xx,k ..., phi_xx) Gbar,   Gbar = dX/dU,
+ *
+ * (R_i: the diagonal of the stage's own curvature, as the diagonal preconditioner) is the
+ * Hessian of a linear-quadratic problem whose Riccati recursion factorises it in O(N NX^3) and
+ * solves with it in O(N NX^2). What it leaves out (the costates times the dynamics' second
+ * derivatives) is small here: ~1e-5 of A in the closed loop of benchmarks/nmpc.py, where GMRES
+ * then converges in 1-2 iterations instead of 6-19 (the terminal and tracking weights put ~13
+ * eigenvalues of the diagonally scaled A at 1e3-2e4 and GMRES needs an iteration for each).
+ * A factorisation that fails (S not positive definite, a value not finite) leaves the diagonal. */
+#define IDX(r, c, rows) ((r) + (c) * (rows))
+
+/* S^-1 of a symmetric 4 x 4 S by Cholesky; 0 when S is not positive definite */
+static int spd_inverse4(const double* S, double* Si) {
+    double l[NU][NU] = {{0.0}};
+    for (int j = 0; j < NU; ++j) {
+        double d = S[IDX(j, j, NU)];
+        for (int k = 0; k < j; ++k) d -= l[j][k] * l[j][k];
+        if (!(d > 0.0)) return 0;
+        l[j][j] = sqrt(d);
+        for (int i = j + 1; i < NU; ++i) {
+            double v = S[IDX(i, j, NU)];
+            for (int k = 0; k < j; ++k) v -= l[i][k] * l[j][k];
+            l[i][j] = v / l[j][j];
+        }
+    }
+    for (int c = 0; c < NU; ++c) { /* column c of S^-1: L L^T x = e_c */
+        double y[NU], x[NU];
+        for (int i = 0; i < NU; ++i) {
+            double v = i == c ? 1.0 : 0.0;
+            for (int k = 0; k < i; ++k) v -= l[i][k] * y[k];
+            y[i] = v / l[i][i];
+        }
+        for (int i = NU - 1; i >= 0; --i) {
+            double v = y[i];
+            for (int k = i + 1; k < NU; ++k) v -= l[k][i] * x[k];
+            x[i] = v / l[i][i];
+        }
+        for (int i = 0; i < NU; ++i) Si[IDX(i, c, NU)] = x[i];
+    }
+    return 1;
+}
+
+/* Factorise about the trajectory x0, X (the states of U at horizon T, parameters P); needs Minv.
+ * A_k = I + dt f_x and B_k = dt f_u are kept as their structural nonzeros (dt f_x: FTC_FX_NNZ of
+ * NX^2, dt f_u: FTC_FU_NNZ of NX NU), and each product with them is the generated straight-line
+ * code of its pattern (ftc_nmpc_dims.h). */
+static void riccati_factor(ftc_nmpc* s, double T, const double* x0, const double* P, const double* X) {
+    const int n = s->n;
+    double Pm[NX * NX], W[NX * NX], fx[NX * NX], fu[NX * NU], PA[NX * NX], Pn[NX * NX], GT[NX * NU], S[NU * NU];
+    s->riccati_ready = 0;
+    eval_phixx(s, X + (n - 1) * NX, P + n * NP, Pm);
+    for (int k = n - 1; k >= 0; --k) {
+        const double dt = stage_s(s, T, k);
+        const double* xk = k == 0 ? x0 : X + (k - 1) * NX;
+        double* a = s->RA + (size_t)k * FTC_FX_NNZ;
+        double* b = s->RB + (size_t)k * FTC_FU_NNZ;
+        double* PB = s->RPB + (size_t)k * NX * NU;
+        double* Si = s->RSi + (size_t)k * NU * NU;
+        double* K = s->RK + (size_t)k * NU * NX;
+        eval_lin(s, xk, s->U + k * NV, P + k * NP, fx, fu, W);
+        FTC_FX_GATHER(a, fx, dt);
+        FTC_FU_GATHER(b, fu, dt);
+        memset(PB, 0, sizeof(double) * NX * NU);
+        FTC_FU_RIGHT(PB, b, Pm); /* P B */
+        memset(S, 0, sizeof S);
+        for (int j = 0; j < NU; ++j) { /* S = dt R + B^T P B */
+            S[IDX(j, j, NU)] = dt / s->Minv[k * NU + j];
+            FTC_FU_TMV(S + j * NU, b, PB + j * NX);
+        }
+        if (!spd_inverse4(S, Si)) return;
+        memcpy(GT, PB, sizeof GT); /* G^T = A^T P B = P B + (dt f_x)^T P B */
+        for (int j = 0; j < NU; ++j) FTC_FX_TMV(GT + j * NX, a, PB + j * NX);
+        for (int c = 0; c < NX; ++c) /* K = S^-1 G */
+            for (int i = 0; i < NU; ++i) {
+                double v = 0.0;
+                for (int j = 0; j < NU; ++j) v += Si[IDX(i, j, NU)] * GT[IDX(c, j, NX)];
+                K[IDX(i, c, NU)] = v;
+            }
+        if (k == 0) break; /* x_0 is measured: P_0 is not needed */
+        memcpy(PA, Pm, sizeof PA);
+        FTC_FX_RIGHT(PA, a, Pm); /* P A = P + P (dt f_x) */
+        memcpy(Pn, PA, sizeof Pn);
+        FTC_FX_LEFT_T(Pn, a, PA); /* A^T P A = P A + (dt f_x)^T P A */
+        for (int c = 0; c < NX; ++c) /* P_k = dt L_xx + A^T P A - G^T K, symmetrised */
+            for (int r = 0; r <= c; ++r) {
+                double v = 0.5 * (Pn[IDX(r, c, NX)] + Pn[IDX(c, r, NX)]) + 0.5 * dt * (W[IDX(r, c, NX)] + W[IDX(c, r, NX)]);
+                for (int j = 0; j < NU; ++j) v -= GT[IDX(r, j, NX)] * K[IDX(j, c, NU)];
+                Pm[IDX(r, c, NX)] = Pm[IDX(c, r, NX)] = v;
+            }
+    }
+    s->riccati_ready = all_finite(s->RK, n * NU * NX) && all_finite(s->RPB, n * NX * NU) && all_finite(s->RSi, n * NU * NU);
+}
+
+/* out = M in, the right preconditioner (GMRES space, n * NU): M = (d2J/dU2)_GN^-1 diag(dt) by the
+ * factorisation's backward and forward sweeps, or the diagonal Minv without one. */
+static void precondition(ftc_nmpc* s, double T, const double* in, double* out) {
+    const int n = s->n;
+    if (!s->riccati_ready) {
+        for (int i = 0; i < s->gdim; ++i) out[i] = s->Minv[i] * in[i];
+        return;
+    }
+    double p[NX] = {0.0}, q[NX], dx[NX] = {0.0}, dxn[NX];
+    for (int k = n - 1; k >= 0; --k) { /* feed-forward kf_k = S^-1 (dt w_k - B^T p), p_k = A^T (p + P B kf) */
+        const double dt = stage_s(s, T, k);
+        const double* a = s->RA + (size_t)k * FTC_FX_NNZ;
+        const double* b = s->RB + (size_t)k * FTC_FU_NNZ;
+        const double* PB = s->RPB + (size_t)k * NX * NU;
+        const double* Si = s->RSi + (size_t)k * NU * NU;
+        double e[NU];
+        for (int j = 0; j < NU; ++j) e[j] = dt * in[k * NU + j];
+        FTC_FU_TMV_SUB(e, b, p);
+        double* kf = out + k * NU; /* the feed-forward part; the feedback is added going forward */
+        for (int i = 0; i < NU; ++i) {
+            double v = 0.0;
+            for (int j = 0; j < NU; ++j) v += Si[IDX(i, j, NU)] * e[j];
+            kf[i] = v;
+        }
+        for (int r = 0; r < NX; ++r) {
+            double v = p[r];
+            for (int j = 0; j < NU; ++j) v += PB[IDX(r, j, NX)] * kf[j];
+            q[r] = v;
+        }
+        memcpy(p, q, sizeof p);
+        FTC_FX_TMV(p, a, q);
+    }
+    for (int k = 0; k < n; ++k) { /* du_k = kf_k - K_k dx_k, dx_{k+1} = A_k dx_k + B_k du_k */
+        const double* a = s->RA + (size_t)k * FTC_FX_NNZ;
+        const double* b = s->RB + (size_t)k * FTC_FU_NNZ;
+        const double* K = s->RK + (size_t)k * NU * NX;
+        double* du = out + k * NU;
+        for (int i = 0; i < NU; ++i) {
+            double v = du[i];
+            for (int c = 0; c < NX; ++c) v -= K[IDX(i, c, NU)] * dx[c];
+            du[i] = v;
+        }
+        if (k == n - 1) break;
+        memcpy(dxn, dx, sizeof dxn);
+        FTC_FX_MV(dxn, a, dx);
+        FTC_FU_MV(dxn, b, du);
+        memcpy(dx, dxn, sizeof dx);
+    }
+}
+
+/* A factorisation is kept while the continuation's GMRES converges in at most this many
+ * iterations with it, for at most RICCATI_MAX_AGE steps: it costs about a dozen rollouts, and one made a
+ * few tens of milliseconds earlier still preconditions nearly as well (2-3 iterations instead of
+ * 1-2); a fault's new m_hat or a horizon grown since make GMRES slower, and the next step refactors. */
+#define RICCATI_KEEP_ITERATIONS 5
+#define RICCATI_MAX_AGE 40
+
+/* The preconditioner of a continuation step's GMRES, about the trajectory x0, X of U (horizon T,
+ * parameters P): the diagonal, and the Riccati factorisation when it is on and the kept one has aged. */
+static void update_preconditioner(ftc_nmpc* s, double T, const double* x0, const double* P, const double* X) {
+    update_diagonal(s);
+    if (!s->RA) return;
+    if (s->riccati_ready && s->riccati_iterations <= RICCATI_KEEP_ITERATIONS && s->riccati_age < RICCATI_MAX_AGE) {
+        ++s->riccati_age;
+        return;
+    }
+    riccati_factor(s, T, x0, P, X);
+    s->riccati_age = 0;
 }
 
 /* The equalities C = 0 and dH/du' = -r' + 2 mu u' = 0 are solved by (u', mu) and by
@@ -506,19 +705,20 @@ static int continuation_step(ftc_nmpc* s, double tau, const double* xs, const do
     gather(s, s->Fu, s->Fg);
     for (int i = 0; i < s->gdim; ++i) s->b[i] = ((1.0 - h * zeta) * s->Fg[i] - s->Fu1g[i]) / h;
 
-    update_preconditioner(s);
+    update_preconditioner(s, Th, x1, s->Pb, s->Xr); /* about the rollout of Fu1, whose operator GMRES inverts */
     int it = gmres(s, &c, s->Udot, s->s.gmres_absolute_tolerance, rel_res);
+    s->riccati_iterations = it;
 
     if (s->s.multiple_shooting) {
         /* X, L at tau + h that keep their residuals decaying, with U + h Udot */
-        step_solution(s, s->U, s->Udot, h, s->Ut);
+        step_solution(s, s->U, s->Udot, h, 0, s->Ut);
         rollout(s, Th, x1, s->Pb, s->Ut, c.rx, c.rl, s->Xr, s->Lr, s->Fut);
         for (int i = 0; i < nxa; ++i) {
             s->X[i] += dt * (s->Xr[i] - s->X[i]) / h;
             s->L[i] += dt * (s->Lr[i] - s->L[i]) / h;
         }
     }
-    step_solution(s, s->U, s->Udot, dt, s->U);
+    step_solution(s, s->U, s->Udot, dt, 1, s->U);
     if (!s->s.eliminate_dummy) keep_dummy_branch(s);
     return it;
 }
@@ -593,13 +793,17 @@ static double horizon_newton(ftc_nmpc* s, double T, const double* x0, int iterat
             s->b[i] = -s->Fu1g[i];
             s->Udot[i] = 0.0;
         }
-        update_preconditioner(s);
+        /* Newton from a solution that was rejected or is new: the diagonal. Riccati-preconditioned
+         * Newton corrections lost a weak adjacent pair (tests/test_rotor_loss.py) that the
+         * diagonal's corrections fly; the next continuation step factorises afresh. */
+        update_diagonal(s);
+        s->riccati_ready = 0;
         /* b = -F here: stop at a tenth of the Newton tolerance, not at the dF/dt floor */
         *total_it += gmres(s, &c, s->Udot, 0.1 * tol, &rel);
         /* backtracking on ||F_u|| */
         double alpha = 1.0, fn_t = fn;
         for (int ls = 0; ls < 20; ++ls, alpha *= 0.5) {
-            step_solution(s, s->U, s->Udot, alpha, s->Ut);
+            step_solution(s, s->U, s->Udot, alpha, 1, s->Ut);
             rollout(s, T, x0, s->Pa, s->Ut, NULL, NULL, s->Xr, s->Lr, s->Fut);
             fn_t = norm(s->Fut, dim);
             if (isfinite(fn_t) && fn_t < (1.0 - 1e-4 * alpha) * fn) break;
@@ -681,6 +885,17 @@ ftc_nmpc* ftc_nmpc_create(const ftc_nmpc_settings* settings) {
     for (size_t k = 0; k < sizeof sbufs / sizeof sbufs[0]; ++k) *sbufs[k] = (double*)calloc(nxa, sizeof(double));
     double** pbufs[] = {&s->P0, &s->P1, &s->Pa, &s->Pb};
     for (size_t k = 0; k < sizeof pbufs / sizeof pbufs[0]; ++k) *pbufs[k] = (double*)calloc(npa, sizeof(double));
+    if (settings->preconditioner == 1 && settings->eliminate_dummy) {
+        s->RA = (double*)calloc((size_t)n * FTC_FX_NNZ, sizeof(double));
+        s->RB = (double*)calloc((size_t)n * FTC_FU_NNZ, sizeof(double));
+        s->RPB = (double*)calloc((size_t)n * NX * NU, sizeof(double));
+        s->RSi = (double*)calloc((size_t)n * NU * NU, sizeof(double));
+        s->RK = (double*)calloc((size_t)n * NU * NX, sizeof(double));
+        if (!(s->RA && s->RB && s->RPB && s->RSi && s->RK)) {
+            ftc_nmpc_destroy(s);
+            return NULL;
+        }
+    }
     s->V = (double*)calloc((size_t)(kmax + 1) * dim, sizeof(double));
     s->Hm = (double*)calloc((size_t)(kmax + 1) * (size_t)kmax, sizeof(double));
     s->cs = (double*)calloc((size_t)kmax + 1, sizeof(double));
@@ -713,7 +928,7 @@ void ftc_nmpc_destroy(ftc_nmpc* s) {
     if (!s) return;
     double* all[] = {s->U, s->Udot, s->Fu, s->Fu1, s->Fut, s->Ut, s->b, s->r, s->Fu1g, s->Fg, s->Minv, s->z, s->X, s->L, s->Fx, s->Fl,
                      s->Xr, s->Lr, s->P0, s->P1, s->Pa, s->Pb, s->V, s->Hm, s->cs, s->sn, s->g, s->y, s->w,
-                     s->Ub, s->Xb, s->Lb, s->Ug};
+                     s->Ub, s->Xb, s->Lb, s->Ug, s->RA, s->RB, s->RPB, s->RSi, s->RK};
     for (size_t k = 0; k < sizeof all / sizeof all[0]; ++k) free(all[k]);
     free(s->iw);
     free(s);
@@ -740,6 +955,7 @@ static int reinitialise(ftc_nmpc* s, double t0, const double* x0, const double* 
     s->t0 = t0;
     s->t_prev = t0;
     memcpy(s->x_prev, x0, sizeof(double) * NX);
+    s->riccati_iterations = 0; /* nothing of an earlier flight is kept (the Newton below leaves no factorisation) */
     fill_params(s->P0, params, n + 1);
     fill_params(s->P1, params, n + 1);
     fill_params(s->Pa, params, n + 1);

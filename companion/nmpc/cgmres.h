@@ -44,6 +44,7 @@ typedef struct {
     int corrector_iterations;     /* Newton-GMRES iterations of the corrector after a rejected update */
     double cycle_budget_s;        /* wall-clock time one reset/update may take (0: unbounded) */
     double hold_above_s;          /* mean update interval above which the first stage lasts it (0: never) */
+    int preconditioner;           /* of GMRES: 0 diagonal (the stage's own curvature), 1 Riccati (Gauss-Newton; eliminated dummies) */
 } ftc_nmpc_settings;
 
 /* Figures of the last update, mirrored in solver.py. */

@@ -64,6 +64,26 @@ TANH_FAST_PATH = (
 )
 
 
+def _pattern(name: str, nonzeros) -> str:
+    """C macros of a structural sparsity pattern of a matrix M (NX rows) whose nonzeros are in ``m[z]``,
+    unrolled into straight-line statements (no index arrays: each index a constant):
+    FTC_<name>_MV(y, m, x): y += M x; FTC_<name>_TMV(y, m, x): y += M^T x; FTC_<name>_TMV_SUB: y -= M^T x;
+    FTC_<name>_RIGHT(Y, m, X): Y += X M over NX x NX column-major X (Y's columns: M's);
+    FTC_<name>_LEFT_T(Y, m, X): Y += M^T X (X and Y NX x NX column-major)."""
+    def each(stmt):
+        return " ".join(stmt.format(z=z, r=int(r), c=int(c)) for z, (r, c) in enumerate(nonzeros))
+    nx = "FTC_NX"
+    return (
+        f"#define FTC_{name}_NNZ {len(nonzeros)}\n"
+        f"#define FTC_{name}_MV(y, m, x) do {{ {each('(y)[{r}] += (m)[{z}] * (x)[{c}];')} }} while (0)\n"
+        f"#define FTC_{name}_TMV(y, m, x) do {{ {each('(y)[{c}] += (m)[{z}] * (x)[{r}];')} }} while (0)\n"
+        f"#define FTC_{name}_TMV_SUB(y, m, x) do {{ {each('(y)[{c}] -= (m)[{z}] * (x)[{r}];')} }} while (0)\n"
+        f"#define FTC_{name}_RIGHT(Y, m, X) do {{ {each('for (int i_ = 0; i_ < ' + nx + '; ++i_) (Y)[i_ + {c} * ' + nx + '] += (X)[i_ + {r} * ' + nx + '] * (m)[{z}];')} }} while (0)\n"
+        f"#define FTC_{name}_LEFT_T(Y, m, X) do {{ {each('for (int i_ = 0; i_ < ' + nx + '; ++i_) (Y)[{c} + i_ * ' + nx + '] += (m)[{z}] * (X)[{r} + i_ * ' + nx + '];')} }} while (0)\n"
+        f"#define FTC_{name}_GATHER(m, M, scale) do {{ {each('(m)[{z}] = (scale) * (M)[{r} + {c} * ' + nx + '];')} }} while (0)\n"
+    )
+
+
 def solver_sources(problem: Problem, weights) -> dict[str, str]:
     """Sources of the library, name -> text. Only ``UNITY_NAME`` is compiled; it includes the rest."""
     files = generate_c(problem.generated(), MODEL_NAME)
@@ -76,6 +96,7 @@ def solver_sources(problem: Problem, weights) -> dict[str, str]:
         f"#define FTC_P_VEL {PARAMETER_LAYOUT['velocity_ref_mps'].start}\n"
         f"#define FTC_DUMMY_WEIGHTS {{{', '.join(repr(float(w)) for w in weights.dummy)}}}\n"
         f"#define FTC_THRUST_WEIGHTS {{{', '.join(repr(float(w)) for w in weights.thrust)}}}\n"
+        f"{_pattern('FX', problem.fx_nonzeros)}{_pattern('FU', problem.fu_nonzeros)}"
         f'#include "{MODEL_NAME}.h"\n#endif\n'
     )
     for name in _C_SOURCES:

@@ -88,6 +88,10 @@ class Problem:
         hv0: (x, v, p) -> H_v with lambda = phi_x(x): the zero-horizon optimality
             condition of the initial Newton solve (Ohtsuka 2004).
         hv0_jac: (x, v, p) -> d hv0 / dv (12 x 12, dense).
+        lin: (x, v, p) -> (f_x (state_size x state_size), f_u (state_size x 4), L_xx (state_size x
+            state_size)), dense, column-major: the stage's linearisation and its cost's curvature in x,
+            the pieces of the Gauss-Newton (Riccati) preconditioner of GMRES.
+        phixx: (x, p) -> phi_xx (state_size x state_size, dense), the terminal cost's curvature.
         stage_cost: (x, v, p) -> L of eq. (13).
         terminal_cost: (x, p) -> phi of eq. (12).
         constraint: (v) -> C (4), the dummy-input equalities.
@@ -99,15 +103,20 @@ class Problem:
     phix: ca.Function
     hv0: ca.Function
     hv0_jac: ca.Function
+    lin: ca.Function
+    phixx: ca.Function
     stage_cost: ca.Function
     terminal_cost: ca.Function
     constraint: ca.Function
     thrust_min_n: float
     thrust_max_n: float
+    #: the structural nonzeros (row, column) of lin's f_x and f_u: the Riccati preconditioner's loops
+    fx_nonzeros: tuple[tuple[int, int], ...] = ()
+    fu_nonzeros: tuple[tuple[int, int], ...] = ()
 
     def generated(self) -> list[ca.Function]:
         """The functions the C solver calls, in a fixed order."""
-        return [self.f, self.hxu, self.phix, self.hv0, self.hv0_jac]
+        return [self.f, self.hxu, self.phix, self.hv0, self.hv0_jac, self.lin, self.phixx]
 
 
 def _rate_penalty(omega, gamma, slope, limit):
@@ -185,12 +194,25 @@ def build_problem(vehicle: Vehicle, controller: ControllerSettings) -> Problem:
         hv0_jac=ca.Function(
             "ftc_nmpc_hv0_jac", [x, v, p], [ca.densify(ca.jacobian(h_v0, v))], ["x", "v", "p"], ["jac"], cse
         ),
+        lin=ca.Function(
+            "ftc_nmpc_lin", [x, v, p],
+            [ca.densify(ca.jacobian(xdot, x)), ca.densify(ca.jacobian(xdot, u)), ca.densify(ca.hessian(stage, x)[0])],
+            ["x", "v", "p"], ["fx", "fu", "lxx"], cse,
+        ),
+        phixx=ca.Function("ftc_nmpc_phixx", [x, p], [ca.densify(ca.hessian(phi, x)[0])], ["x", "p"], ["phixx"], cse),
         stage_cost=ca.Function("stage_cost", [x, v, p], [stage]),
         terminal_cost=ca.Function("terminal_cost", [x, p], [phi]),
         constraint=ca.Function("constraint", [v], [c]),
         thrust_min_n=vehicle.thrust_min_n,
         thrust_max_n=vehicle.thrust_max_n,
+        fx_nonzeros=_nonzeros(ca.jacobian(xdot, x)),
+        fu_nonzeros=_nonzeros(ca.jacobian(xdot, u)),
     )
+
+
+def _nonzeros(matrix: ca.SX) -> tuple[tuple[int, int], ...]:
+    rows, cols = matrix.sparsity().get_triplet()
+    return tuple(zip(rows, cols))
 
 
 def discretised_nlp(problem: Problem, x0, params, horizon_s: float, grid_points: int):

@@ -71,6 +71,7 @@ class _Settings(ctypes.Structure):
         ("corrector_iterations", ctypes.c_int),
         ("cycle_budget_s", ctypes.c_double),
         ("hold_above_s", ctypes.c_double),
+        ("preconditioner", ctypes.c_int),
     ]
 
 
@@ -99,6 +100,7 @@ def solver_settings(solver: SolverSettings, vehicle: Vehicle, sampling_period_s:
         corrector_iterations=solver.corrector_iterations,
         cycle_budget_s=solver.cycle_budget_fraction * sampling_period_s,
         hold_above_s=solver.hold_first_stage_above_periods * sampling_period_s,
+        preconditioner=1 if solver.preconditioner == "riccati" else 0,
     )
 
 
