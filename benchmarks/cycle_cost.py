@@ -444,7 +444,6 @@ def record_inputs(mode: Mode, cycles: int, path: Path) -> dict:
     import numpy as np
     from pymavlink.dialects.v20 import common as mavlink
 
-    from companion.ftc import FaultTolerantController
     from companion.gap_prediction import ImuHistory
     from firmware_bridge import contract, telemetry
     from sim.runner import run_scenario
@@ -452,7 +451,7 @@ def record_inputs(mode: Mode, cycles: int, path: Path) -> dict:
     sc = mode_scenario(mode)
     end_s = mode.window_start_s + (2 * cycles + 2) * sc.control_period_s
     sc = dataclasses.replace(sc, duration_s=end_s)
-    ctrl = FaultTolerantController.build("proposed", vehicle=sc.vehicle, progress=False)
+    ctrl = _controller(sc.vehicle)
     sender = mavlink.MAVLink(None, srcSystem=contract.AUTOPILOT_SYSTEM_ID, srcComponent=contract.AUTOPILOT_COMPONENT_ID)
     parser = mavlink.MAVLink(None)
     heartbeat = mavlink.MAVLink_heartbeat_message(
@@ -534,7 +533,6 @@ def replay_child(inputs: Path, mode_name: str, cycles: int, result: Path) -> Non
     import numpy as np
 
     from companion.equilibrium_lqr import EquilibriumLqr
-    from companion.ftc import FaultTolerantController
     from companion.gap_prediction import ImuHistory
     from companion.rotor_loss.tracker import TransitionTracker
     from firmware_bridge import telemetry
@@ -551,7 +549,7 @@ def replay_child(inputs: Path, mode_name: str, cycles: int, result: Path) -> Non
     frames, offsets = data["frames"].tobytes(), data["offsets"].tolist()
     recorded_u, start = data["commands_n"], int(data["window_start"])
     vehicle = sc.vehicle
-    ctrl = FaultTolerantController.build("proposed", vehicle=vehicle, progress=False)
+    ctrl = _controller(vehicle)
     ctrl.cycle_budget_s = 0.0  # the unbounded cycle (a budget on valgrind's clock would cut the NMPC short)
     # the markers, on the instances built once and on the classes whose instances come and go
     ctrl.diagnosis.update = functools.partial(marks.diagnosis, ctrl.diagnosis.update)
@@ -669,9 +667,26 @@ def replay_child(inputs: Path, mode_name: str, cycles: int, result: Path) -> Non
 
 
 # --------------------------------------------------------------------------- the runs (parent)
+#: the NMPC solver settings every process of this run flies (``--solver-config``; None: the packaged)
+SOLVER_CONFIG: Path | None = None
+
+
+def _solver_arguments() -> list[str]:
+    return ["--solver-config", str(SOLVER_CONFIG)] if SOLVER_CONFIG is not None else []
+
+
+def _controller(vehicle):
+    """The proposed controller for ``vehicle`` with this run's solver settings."""
+    from companion.config import load_solver
+    from companion.ftc import FaultTolerantController
+
+    solver = load_solver(SOLVER_CONFIG) if SOLVER_CONFIG is not None else None
+    return FaultTolerantController.build("proposed", vehicle=vehicle, solver=solver, progress=False)
+
+
 def _child_command(inputs: Path, mode: Mode, cycles: int, result: Path) -> list[str]:
     return [sys.executable, str(Path(__file__).resolve()), "--child", str(inputs), "--mode", mode.name,
-            "--cycles", str(cycles), "--result", str(result)]
+            "--cycles", str(cycles), "--result", str(result), *_solver_arguments()]
 
 
 def _environment() -> dict:
@@ -709,7 +724,7 @@ def run_recording(mode: Mode, cycles: int, work: Path) -> tuple[Path, dict]:
     a descent), so that they repeat its cycles exactly."""
     inputs, result, log = work / f"inputs.{mode.name}.npz", work / f"recorded.{mode.name}.json", work / f"valgrind.record.{mode.name}.log"
     cmd = ["valgrind", "--tool=none", f"--log-file={log}", sys.executable, str(Path(__file__).resolve()), "--record", str(inputs),
-           "--mode", mode.name, "--cycles", str(cycles), "--result", str(result)]
+           "--mode", mode.name, "--cycles", str(cycles), "--result", str(result), *_solver_arguments()]
     proc = subprocess.run(cmd, env=_environment(), capture_output=True, text=True, check=False)
     if proc.returncode != 0 or not result.exists():
         tail = (log.read_text()[-3000:] if log.exists() else "") + proc.stderr[-3000:]
@@ -775,11 +790,17 @@ def main(argv=None) -> int:
     parser.add_argument("--check", action="store_true", help="exit 1 when a mode's count exceeds the reference by more than 10 %%")
     parser.add_argument("--update-reference", action="store_true", help=f"rewrite {REFERENCE.relative_to(ROOT)} with this run's counts")
     parser.add_argument("--keep", type=Path, help="keep the callgrind outputs in this folder")
+    parser.add_argument("--solver-config", type=Path, help="NMPC solver YAML every run flies (default: the packaged; "
+                        "e.g. one with 'preconditioner: riccati'); not with --update-reference")
     parser.add_argument("--child", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--record", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--mode", help=argparse.SUPPRESS)
     parser.add_argument("--result", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    global SOLVER_CONFIG
+    SOLVER_CONFIG = args.solver_config.resolve() if args.solver_config is not None else None
+    if args.update_reference and SOLVER_CONFIG is not None:
+        parser.error("--update-reference measures the packaged solver settings (no --solver-config)")
     if args.child is not None:
         replay_child(args.child, args.mode, args.cycles, args.result)
         return 0
@@ -865,6 +886,7 @@ def report(rows: list[dict], cycles: int, reference: dict, verdict: dict, wall_s
         ratio = verdict[name]["ratio"]
         figures[f"{name}_ratio_to_reference"] = None if ratio is None else round(ratio, 4)
         figures[f"{name}_nmpc_accepted_fraction"] = round(r["flown"]["nmpc"], 3)
+    figures["solver_config"] = str(SOLVER_CONFIG.relative_to(ROOT) if SOLVER_CONFIG.is_relative_to(ROOT) else SOLVER_CONFIG) if SOLVER_CONFIG else "packaged"
     figures["reference_commit"] = reference.get("commit")
     figures["regressions_over_10_percent"] = [m for m, v in verdict.items() if v["exceeded"]]
     figures["wall_s"] = round(wall_s, 1)

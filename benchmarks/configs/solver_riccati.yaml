@@ -1,0 +1,38 @@
+# The packaged C/GMRES solver settings with the opt-in Riccati preconditioner (benchmarks/cycle_cost.py --solver-config). Source: the paper, Table III, unless noted.
+schema: nmpc_solver
+version: 1
+horizon_final_s: 0.167          # T_f
+horizon_growth_per_s: 2.0       # alpha_NMPC: T(t) = T_f (1 - exp(-alpha t))
+gmres_max_iterations: 20        # k_max
+grid_points: 50                 # N
+stabilization_per_s: 200.0      # zeta
+# Safeguards of this implementation (not in the paper):
+finite_difference_step: 1.0e-8  # h of forward-difference Jacobian-vector products
+steps_per_period: 1             # continuation steps per control period (1: as the reference solver; see nmpc docs)
+initial_newton_iterations: 50   # Newton on the initial horizon at reset (Ohtsuka 2004)
+initial_newton_tolerance: 1.0e-8
+shooting: multiple              # condensed multiple shooting ("single" also available)
+horizon_initial_s: 0.03         # T at reset; the paper's T(t) = T_f (1 - exp(-alpha t)) starts at 0,
+                                # where the solution moves on a T-scale of ~0.2 ms (see nmpc docs)
+gmres_tolerance: 1.0e-4         # relative GMRES residual that ends a solve before k_max (0: always k_max)
+gmres_absolute_tolerance: 1.0e-2  # ... or absolute, in units of dF/dt: the forward differences carry
+                                # ~1e-16 * 1e4 / h = 1e-4 per component (1.4e-3 over 4N = 200) of noise
+max_update_gap_s: 0.1           # a later update re-initialises the solver at the measured state
+reference_bandwidth_radps: 1.5  # position reference enters from the state at reset, critically damped
+parameter_time_constant_s: 0.0  # low-pass on m_hat and the equilibrium references (0: linear ramp only)
+preconditioner: riccati         # the opt-in Gauss-Newton preconditioner (see the packaged solver.yaml)
+dummy_inputs: eliminated        # (u', mu) solved per stage in closed form on the u' > 0 branch, GMRES
+                                # over u only ("continued": all 12 per stage in GMRES, as AutoGenU)
+residual_bound: 100.0           # an update whose ||F|| exceeds this (or is not finite) is rejected; measured
+                                # maxima of accepted updates: 21 (fig4), 36 (hover_healthy_noisy, all noise),
+                                # 33 (benchmarks/nmpc.py --offsets, 20 cm / 0.3 rad start)
+corrector_iterations: 10        # Newton-GMRES iterations from the previous solution replacing a rejected
+                                # update; if they miss the bound too, the solver is re-initialised at (t, x)
+cycle_budget_fraction: 0.6      # of sampling_period_s: the wall-clock time one update may take (0: unbounded). The solver
+                                # checks the clock before each continuation step and Newton iteration; when
+                                # the budget runs out the last accepted solution's plan is sent
+hold_first_stage_above_periods: 1.5  # when telemetry (and so the command) comes slower than every 1.5
+                                # periods (below 133 Hz at 5 ms), the first stage of the horizon lasts the
+                                # mean interval: the command is held that long (zero-order hold), and the
+                                # uniform T/N = 3.3 ms grid would plan a faster loop than the vehicle gets.
+                                # 0: always the uniform grid (the paper's)
