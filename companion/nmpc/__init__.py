@@ -49,6 +49,13 @@ Choices beyond the paper, each measured (``python benchmarks/nmpc.py --offsets``
   Newton-GMRES does not leave a saturated start, so neither it nor a homotopy through
   shorter horizons is used (see ``ftc_nmpc_reset``).
   T(t) = T0 + (T_f - T0)(1 - exp(-alpha (t - t0))).
+* Preconditioner: GMRES is right-preconditioned by the diagonal of each stage's own
+  curvature (default), or with ``preconditioner: riccati`` by the Gauss-Newton Hessian of the
+  discretised cost, factorised by a Riccati recursion over the stages (``cgmres.c``): 1-2
+  iterations instead of 5-19 at the same tolerance, about half the solve time at the defaults
+  (``benchmarks/nmpc_equal_work.py``), but its precise solves respond harder to unmodelled
+  dynamics (the README's 30 ms motor-lag row: 4.6 mm RMS in x instead of 3.5). Each
+  difference probe moves U by ``finite_difference_step`` whatever the direction's length.
 * Reference entry: the position reference starts at the measured position and velocity
   and follows the commanded one through a critically damped filter of
   ``reference_bandwidth_radps`` (1.5 rad/s), its future given per stage over the horizon.
