@@ -21,9 +21,9 @@ max_update_gap_s: 0.1           # a later update re-initialises the solver at th
 reference_bandwidth_radps: 1.5  # position reference enters from the state at reset, critically damped
 parameter_time_constant_s: 0.0  # low-pass on m_hat and the equilibrium references (0: linear ramp only)
 preconditioner: diagonal        # of GMRES: the stage's own curvature. "riccati": the Gauss-Newton Hessian by a
-                                # Riccati recursion, 1-5 GMRES iterations where the diagonal needs 5-17 (about 0.6-0.8x
-                                # the solve time), but its precise solves respond harder to what the model lacks: the
-                                # README's 30 ms motor-lag row flies 4.6 mm RMS in x instead of 3.5, with 8 rejected updates
+                                # Riccati recursion, 1-5 GMRES iterations where the diagonal needs 5-17 (about 0.5-0.8x
+                                # the solve time), but the fig4_lag30 flight (a 30 ms motor lag, in the model)
+                                # flies 4.6 mm RMS in x instead of 3.5, with 8 rejected updates; why is not known yet
 dummy_inputs: eliminated        # (u', mu) solved per stage in closed form on the u' > 0 branch, GMRES
                                 # over u only ("continued": all 12 per stage in GMRES, as AutoGenU)
 residual_bound: 100.0           # an update whose ||F|| exceeds this (or is not finite) is rejected; measured

@@ -53,8 +53,8 @@ Choices beyond the paper, each measured (``python benchmarks/nmpc.py --offsets``
   curvature (default), or with ``preconditioner: riccati`` by the Gauss-Newton Hessian of the
   discretised cost, factorised by a Riccati recursion over the stages (``cgmres.c``): 1-2
   iterations instead of 5-19 at the same tolerance, about half the solve time at the defaults
-  (``benchmarks/nmpc_equal_work.py``), but its precise solves respond harder to unmodelled
-  dynamics (the README's 30 ms motor-lag row: 4.6 mm RMS in x instead of 3.5). Each
+  (``benchmarks/nmpc_equal_work.py``), but off by default: the ``fig4_lag30`` scenario's
+  30 ms motor lag (17 states, the lag in the model) flies 4.6 mm RMS in x instead of 3.5 with it. Each
   difference probe moves U by ``finite_difference_step`` whatever the direction's length.
 * Reference entry: the position reference starts at the measured position and velocity
   and follows the commanded one through a critically damped filter of
