@@ -22,8 +22,10 @@ reference_bandwidth_radps: 1.5  # position reference enters from the state at re
 parameter_time_constant_s: 0.0  # low-pass on m_hat and the equilibrium references (0: linear ramp only)
 preconditioner: diagonal        # of GMRES: the stage's own curvature. "riccati": the Gauss-Newton Hessian by a
                                 # Riccati recursion, 1-5 GMRES iterations where the diagonal needs 5-17 (about 0.5-0.8x
-                                # the solve time), but the fig4_lag30 flight (a 30 ms motor lag, in the model)
-                                # flies 4.6 mm RMS in x instead of 3.5, with 8 rejected updates; why is not known yet
+                                # the solve time); off by default: in the fig4_lag30 flight (a 30 ms motor lag, in the
+                                # model) its updates at the second fault are rejected and re-initialised for 40 ms and
+                                # the flight is 4.6 mm RMS off in x instead of 3.5 (the diagonal does the same when that
+                                # flight is noise-free: the 17-state re-initialisation at a severe fault is the weak part)
 dummy_inputs: eliminated        # (u', mu) solved per stage in closed form on the u' > 0 branch, GMRES
                                 # over u only ("continued": all 12 per stage in GMRES, as AutoGenU)
 residual_bound: 100.0           # an update whose ||F|| exceeds this (or is not finite) is rejected; measured
