@@ -69,7 +69,8 @@ def _pattern(name: str, nonzeros) -> str:
     unrolled into straight-line statements (no index arrays: each index a constant):
     FTC_<name>_MV(y, m, x): y += M x; FTC_<name>_TMV(y, m, x): y += M^T x; FTC_<name>_TMV_SUB: y -= M^T x;
     FTC_<name>_RIGHT(Y, m, X): Y += X M over NX x NX column-major X (Y's columns: M's);
-    FTC_<name>_LEFT_T(Y, m, X): Y += M^T X (X and Y NX x NX column-major)."""
+    FTC_<name>_LEFT_T(Y, m, X): Y += M^T X (X and Y NX x NX column-major);
+    FTC_<name>_GATHER(m, M, scale): m = scale times M's nonzeros, from M dense column-major."""
     def each(stmt):
         return " ".join(stmt.format(z=z, r=int(r), c=int(c)) for z, (r, c) in enumerate(nonzeros))
     nx = "FTC_NX"
