@@ -667,20 +667,21 @@ def replay_child(inputs: Path, mode_name: str, cycles: int, result: Path) -> Non
 
 
 # --------------------------------------------------------------------------- the runs (parent)
-#: the NMPC solver settings every process of this run flies (``--solver-config``; None: the packaged)
-SOLVER_CONFIG: Path | None = None
+#: the GMRES preconditioner every process of this run flies (``--preconditioner``), the packaged
+#: solver settings otherwise
+PRECONDITIONER = "diagonal"
 
 
 def _solver_arguments() -> list[str]:
-    return ["--solver-config", str(SOLVER_CONFIG)] if SOLVER_CONFIG is not None else []
+    return ["--preconditioner", PRECONDITIONER]
 
 
 def _controller(vehicle):
-    """The proposed controller for ``vehicle`` with this run's solver settings."""
+    """The proposed controller for ``vehicle``: the packaged solver settings with this run's preconditioner."""
     from companion.config import load_solver
     from companion.ftc import FaultTolerantController
 
-    solver = load_solver(SOLVER_CONFIG) if SOLVER_CONFIG is not None else None
+    solver = dataclasses.replace(load_solver(), preconditioner=PRECONDITIONER)
     return FaultTolerantController.build("proposed", vehicle=vehicle, solver=solver, progress=False)
 
 
@@ -790,17 +791,18 @@ def main(argv=None) -> int:
     parser.add_argument("--check", action="store_true", help="exit 1 when a mode's count exceeds the reference by more than 10 %%")
     parser.add_argument("--update-reference", action="store_true", help=f"rewrite {REFERENCE.relative_to(ROOT)} with this run's counts")
     parser.add_argument("--keep", type=Path, help="keep the callgrind outputs in this folder")
-    parser.add_argument("--solver-config", type=Path, help="NMPC solver YAML every run flies (default: the packaged; "
-                        "e.g. one with 'preconditioner: riccati'); not with --update-reference")
+    parser.add_argument("--preconditioner", choices=("diagonal", "riccati"), default="diagonal",
+                        help="the NMPC's GMRES preconditioner every run flies (default: diagonal, the packaged); "
+                             "only the default with --update-reference")
     parser.add_argument("--child", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--record", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--mode", help=argparse.SUPPRESS)
     parser.add_argument("--result", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    global SOLVER_CONFIG
-    SOLVER_CONFIG = args.solver_config.resolve() if args.solver_config is not None else None
-    if args.update_reference and SOLVER_CONFIG is not None:
-        parser.error("--update-reference measures the packaged solver settings (no --solver-config)")
+    global PRECONDITIONER
+    PRECONDITIONER = args.preconditioner
+    if args.update_reference and PRECONDITIONER != "diagonal":
+        parser.error("--update-reference measures the packaged solver settings (--preconditioner diagonal)")
     if args.child is not None:
         replay_child(args.child, args.mode, args.cycles, args.result)
         return 0
@@ -886,7 +888,7 @@ def report(rows: list[dict], cycles: int, reference: dict, verdict: dict, wall_s
         ratio = verdict[name]["ratio"]
         figures[f"{name}_ratio_to_reference"] = None if ratio is None else round(ratio, 4)
         figures[f"{name}_nmpc_accepted_fraction"] = round(r["flown"]["nmpc"], 3)
-    figures["solver_config"] = str(SOLVER_CONFIG.relative_to(ROOT) if SOLVER_CONFIG.is_relative_to(ROOT) else SOLVER_CONFIG) if SOLVER_CONFIG else "packaged"
+    figures["preconditioner"] = PRECONDITIONER
     figures["reference_commit"] = reference.get("commit")
     figures["regressions_over_10_percent"] = [m for m, v in verdict.items() if v["exceeded"]]
     figures["wall_s"] = round(wall_s, 1)
