@@ -230,11 +230,16 @@ class Vehicle:
 
     def torque_map(self) -> tuple[tuple[float, ...], ...]:
         """The paper's T of eq. (3): rows roll, pitch, yaw torque (N m) per newton of rotor thrust."""
-        return (
-            tuple(r.position_m[1] for r in self.rotors),
-            tuple(-r.position_m[0] for r in self.rotors),
-            tuple(r.yaw_sign * self.torque_coefficient_m for r in self.rotors),
-        )
+        # computed once (the model evaluates it every control cycle); the instance is frozen, so the
+        # cache is written past __setattr__, as functools.cached_property does
+        cached = self.__dict__.get("_torque_map")
+        if cached is None:
+            cached = self.__dict__["_torque_map"] = (
+                tuple(r.position_m[1] for r in self.rotors),
+                tuple(-r.position_m[0] for r in self.rotors),
+                tuple(r.yaw_sign * self.torque_coefficient_m for r in self.rotors),
+            )
+        return cached
 
     def allocation_matrix(self) -> tuple[tuple[float, ...], ...]:
         """Rows (total thrust, roll, pitch, yaw torque) per rotor thrust: [1 ... 1; T]."""

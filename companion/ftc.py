@@ -52,7 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample, check_finite
+from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample, check_finite, finite_floats
 
 from . import model
 from .config import ControllerSettings, SolverSettings, Vehicle, load_controller, load_solver, load_vehicle
@@ -367,15 +367,15 @@ class FaultTolerantController:
         cycle_start = time.perf_counter()
         if self._target is None:
             raise RuntimeError("FaultTolerantController.update before engage()")
-        x = np.concatenate(
-            [
-                check_finite("position", position.position_m),
-                check_finite("velocity", position.velocity_mps),
-                check_finite("IMU body rate", imu.rate_radps),
-                check_finite("attitude quaternion", attitude.quaternion),
-            ]
+        # plain floats, then one array: four numpy checks and a concatenate cost more than the numbers
+        x = np.array(
+            finite_floats("position", position.position_m)
+            + finite_floats("velocity", position.velocity_mps)
+            + finite_floats("IMU body rate", imu.rate_radps)
+            + finite_floats("attitude quaternion", attitude.quaternion)
         )
-        x[model.QUATERNION] /= np.linalg.norm(x[model.QUATERNION])
+        q = x[model.QUATERNION]
+        q /= math.sqrt(q.dot(q))  # what np.linalg.norm computes for a vector, without its checks
         t = float(imu.time_s)
         tau = self.vehicle.motor_time_constant_s
         dt = t - self._t_prev if self._t_prev is not None and t > self._t_prev else 0.0

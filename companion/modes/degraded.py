@@ -84,8 +84,9 @@ class DegradedMode:
         if point is None:
             due = True
         else:
-            dm = float(np.max(np.abs(point[0] - params.effectiveness)))
-            dw = float(np.max(np.abs(point[1] - params.rate_ref_radps)))
+            # plain floats on 4 + 3 numbers: six numpy calls cost more than the comparison
+            dm = max(abs(a - b) for a, b in zip(point[0].tolist(), params.effectiveness))
+            dw = max(abs(a - b) for a, b in zip(point[1].tolist(), params.rate_ref_radps))
             due = (dm > 0.2 or dw > 0.5) and t_s - self._designed_at_s >= _LQR_FOLLOW_S
         if due:
             self.lqr.design(params.effectiveness, params.rate_ref_radps, params.thrust_ref_n, params.mass_kg)

@@ -75,6 +75,8 @@ class RotorLossManoeuvre:
         """Start the manoeuvre when m_hat reads one rotor lost (and it has a plan), from the measured
         state ``x`` about ``hold_position_m`` (inertial, m); the rotor (1..4), None: not started."""
         m = np.asarray(m_hat, dtype=float)
+        if min(m.tolist()) >= LOSS_START:  # every cycle without a lost rotor: no numpy on four numbers
+            return None
         low = np.flatnonzero(m < LOSS_START)
         if low.size != 1 or np.any(np.delete(m, low[0]) < LOSS_OTHERS) or int(low[0]) + 1 not in self.trackers:
             return None

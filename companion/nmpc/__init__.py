@@ -110,7 +110,7 @@ log = logging.getLogger(__name__)
 _RESTART_AFTER_UNSOLVED = 4  # consecutive updates without an accepted solution before a fresh start
 
 
-def _vec(name, value, size, nonneg=False):
+def _vec(name, value, size):
     # plain Python on 3-4 numbers: several times cheaper than numpy, and this runs every cycle
     try:
         vals = tuple(map(float, value))
@@ -118,10 +118,19 @@ def _vec(name, value, size, nonneg=False):
         raise ValueError(f"NmpcParameters.{name}: expected {size} numbers, got {value!r}") from None
     if len(vals) != size:
         raise ValueError(f"NmpcParameters.{name}: expected {size} numbers, got {len(vals)}")
-    for v in vals:
-        if not math.isfinite(v) or (nonneg and v < 0):
-            raise ValueError(f"NmpcParameters.{name}: must be finite{' and >= 0' if nonneg else ''}, got {list(vals)}")
     return vals
+
+
+#: NmpcParameters' vector fields: name, size, whether it must be >= 0
+_VECTORS = (
+    ("effectiveness", 4, True),
+    ("position_ref_m", 3, False),
+    ("velocity_ref_mps", 3, False),
+    ("rate_ref_radps", 3, False),
+    ("thrust_ref_n", 4, True),
+    ("force_ext_n", 3, False),
+    ("torque_ext_nm", 3, False),
+)
 
 
 @dataclass(frozen=True)
@@ -157,21 +166,20 @@ class NmpcParameters:
         # one is built every control cycle: the validated values are written to the instance
         # dict directly (what object.__setattr__ does for a frozen dataclass, ~2x faster here)
         d = self.__dict__
-        for name, size, nonneg in (
-            ("effectiveness", 4, True),
-            ("position_ref_m", 3, False),
-            ("velocity_ref_mps", 3, False),
-            ("rate_ref_radps", 3, False),
-            ("thrust_ref_n", 4, True),
-            ("force_ext_n", 3, False),
-            ("torque_ext_nm", 3, False),
-        ):
-            d[name] = _vec(name, d[name], size, nonneg)
+        for name, size, _ in _VECTORS:
+            d[name] = _vec(name, d[name], size)
         for name in ("tilt_ref", "rate_penalty_gain", "mass_kg"):
-            value = float(d[name])
-            if not math.isfinite(value) or value < 0:
-                raise ValueError(f"NmpcParameters.{name}: must be finite and >= 0, got {value}")
-            d[name] = value
+            d[name] = float(d[name])
+        # one check of every number; which field failed is looked up only then
+        values = [v for name, _, _ in _VECTORS for v in d[name]] + [d["tilt_ref"], d["rate_penalty_gain"], d["mass_kg"]]
+        if not all(map(math.isfinite, values)) or min(values[0:4]) < 0.0 or min(values[13:17]) < 0.0 or min(values[-3:]) < 0.0:
+            for name, _, nonneg in _VECTORS:
+                vals = d[name]
+                if not all(map(math.isfinite, vals)) or (nonneg and min(vals) < 0.0):
+                    raise ValueError(f"NmpcParameters.{name}: must be finite{' and >= 0' if nonneg else ''}, got {list(vals)}")
+            for name in ("tilt_ref", "rate_penalty_gain", "mass_kg"):
+                if not math.isfinite(d[name]) or d[name] < 0:
+                    raise ValueError(f"NmpcParameters.{name}: must be finite and >= 0, got {d[name]}")
         if not self.mass_kg > 0.0:
             raise ValueError(f"NmpcParameters.mass_kg: must be > 0, got {self.mass_kg}")
         if self.tilt_ref > 1.0:
