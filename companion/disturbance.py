@@ -58,7 +58,15 @@ rather than slowing: the fault is not observable apart from a disturbance until 
 settled, and the disturbance (wind) changes on a scale of seconds, so holding its last value for
 half a second loses little, while any learning rate during the transient absorbs a share of the
 fault. m_hat's noise (standard deviation 0.006-0.044 per direction in hover) stays well inside
-the step. m_hat follows a fault step through the diagnosis' 30 Hz and 10 Hz low-passes (time
+the step. What is held is what m_hat enters: the torque (every rotor's thrust makes it) and the
+force along the thrust axis (body z; the model's acceleration has m_hat only as the size of the
+thrust along it). The force across that axis, a wind's on a vehicle near level, keeps learning
+through a diagnosis transient: a wrong m_hat puts nothing there. Frozen too, it was a wind's gusts
+left unestimated for seconds: a rotor run near half the hover thrust (Fig. 4's class-b
+equilibrium after the second fault, rotor 4) reads m_hat noise that crosses the step every few
+tenths of a second, and held the force 85 % of the time (RotorPy, a 2.9 m/s wind: 0.4-0.5 N
+unestimated, 52 mm off; learning across the axis, 18 mm). The caller's hold and a saturated gyro
+still freeze everything. m_hat follows a fault step through the diagnosis' 30 Hz and 10 Hz low-passes (time
 constants 5 and 16 ms), so a Fig. 4 fault (a 0.4 or 0.5 drop) crosses the 0.1 step roughly 10 ms
 in, when an observer of 10 rad/s has taken up about (w t)^2 / 2 = 0.5 % of it.
 
@@ -80,6 +88,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from firmware_bridge.rotations import rotation_rows
 from firmware_bridge.samples import clip, float_list
 
 from . import model
@@ -112,7 +121,8 @@ class DisturbanceEstimate:
     Attributes:
         force_n: external force (3, N, inertial frame, z up).
         torque_nm: external torque (3, N m, body frame).
-        held: the estimate is frozen this cycle (a diagnosis transient, a manoeuvre, disabled).
+        held: the estimate is frozen this cycle (a manoeuvre, a saturated gyro, disabled), or, in a
+            diagnosis transient, its torque and its force along the thrust axis (across it, it learns on).
     """
 
     force_n: tuple[float, float, float]
@@ -154,7 +164,8 @@ class DisturbanceObserver:
         self.force_n = (0.0, 0.0, 0.0)
         self.torque_nm = (0.0, 0.0, 0.0)
         self._m_slow = None
-        self._hold_until_s = -math.inf
+        self._hold_until_s = -math.inf  # a full hold (the caller's, a saturated gyro) until then
+        self._transient_until_s = -math.inf  # a diagnosis transient until then: torque and thrust-axis force held
         self.held = True
         self.held_cycles = 0
 
@@ -200,14 +211,18 @@ class DisturbanceObserver:
         # a gyro at the end of its range reads the range, not the rate: the torque channel would learn the
         # difference as a torque (as the diagnosis would as a fault), so it is held like a transient
         saturated = max(map(abs, w + prev[1][6:9])) >= self._saturated_radps
-        if hold or saturated or max(abs(b - a) for a, b in zip(m_slow, m_hat)) > s.transient_effectiveness_step:
+        if hold or saturated:
             self._hold_until_s = t + s.hold_s
+        if max(abs(b - a) for a, b in zip(m_slow, m_hat)) > s.transient_effectiveness_step:
+            self._transient_until_s = t + s.hold_s
         if t < self._hold_until_s:
             self._v_hat, self._w_hat = v, w
             self.held = True
             self.held_cycles += 1
             return self.estimate
-        self.held = False
+        transient = t < self._transient_until_s
+        self.held = transient
+        self.held_cycles += transient
         # eq. (10) over the interval, from the state at its start, with m_hat * u (no disturbance)
         mass = prev[4]
         xdot = model.state_derivative(prev[1], thrust, m_hat, self.vehicle, mass).tolist()
@@ -215,12 +230,24 @@ class DisturbanceObserver:
         # put both poles of the sampled error at a: the continuous observer's double pole at -w, exactly
         k1f, k2f = _gains(s.force_bandwidth_radps, dt)
         limit, gain = self.force_limit_n(mass), mass * k2f
-        v_hat, force = [], []
-        for v_hat_i, acc_i, f_i, v_i in zip(self._v_hat, xdot[3:6], self.force_n, v):
-            v_pred = v_hat_i + dt * (acc_i + f_i / mass)
-            e_v = v_i - v_pred
-            v_hat.append(v_pred + k1f * e_v)
-            force.append(clip(f_i + gain * e_v, -limit, limit))
+        v_pred = [v_hat_i + dt * (acc_i + f_i / mass) for v_hat_i, acc_i, f_i in zip(self._v_hat, xdot[3:6], self.force_n)]
+        e_v = [v_i - p_i for v_i, p_i in zip(v, v_pred)]
+        if transient:
+            # m_hat enters the model's acceleration only as the size of the thrust, along the body z axis
+            # (at the interval's start, where the prediction was made): a diagnosis transient corrupts the
+            # innovation along that axis alone. Across it (the horizontal force of a wind on a vehicle near
+            # level) the estimate keeps learning; along it the observed velocity is re-synchronised
+            r = rotation_rows(prev[1][9:13])
+            b3 = (r[0][2], r[1][2], r[2][2])
+            along = sum(e * b for e, b in zip(e_v, b3))
+            across = [e - along * b for e, b in zip(e_v, b3)]
+            v_hat = [p_i + k1f * c + along * b for p_i, c, b in zip(v_pred, across, b3)]
+            force = [clip(f_i + gain * c, -limit, limit) for f_i, c in zip(self.force_n, across)]
+            # the torque is the rotors' own (every m_hat enters it): held, the observed rate re-synchronised
+            self._v_hat, self._w_hat, self.force_n = v_hat, w, tuple(force)
+            return self.estimate
+        v_hat = [p_i + k1f * e for p_i, e in zip(v_pred, e_v)]
+        force = [clip(f_i + gain * e, -limit, limit) for f_i, e in zip(self.force_n, e_v)]
         k1t, k2t = _gains(s.torque_bandwidth_radps, dt)
         w_hat, torque = [], []
         for w_hat_i, alpha_i, tq_i, j, lim, w_i in zip(self._w_hat, xdot[6:9], self.torque_nm, self._inertia, self._torque_limit, w):

@@ -100,11 +100,41 @@ def test_the_estimate_is_clamped_and_held_while_m_hat_moves():
         x[model.VELOCITY] = (0.5 * k * 0.005 * 100.0, 0.0, 0.0)
         est = obs.update(k * 0.005, x, u, m, VEHICLE.mass_kg)
     assert est.force_n[0] == pytest.approx(obs.force_limit_n(VEHICLE.mass_kg))
-    held_force = est.force_n
+    held_force, held_torque = est.force_n, est.torque_nm
     m_fault = np.array([0.6, 1.0, 1.0, 1.0])  # a step of m_hat: a transient, held for hold_s
     for k in range(400, 400 + int(SETTINGS.hold_s / 0.005) - 2):
         est = obs.update(k * 0.005, x, u, m_fault, VEHICLE.mass_kg)
-        assert est.held and est.force_n == held_force
+        # held: the torque and the force along the thrust (body z, level here); across it the force learns on
+        assert est.held and est.force_n[2] == held_force[2] and est.torque_nm == held_torque
+    assert est.force_n[0] < held_force[0]  # the velocity stopped growing: the pull is learnt down from the bound
+    for k in range(400, 400 + int(SETTINGS.hold_s / 0.005) - 2):  # the caller's hold freezes everything
+        est = obs.update(k * 0.005 + 10.0, x, u, m_fault, VEHICLE.mass_kg, hold=True)
+        assert est.held and est.force_n == obs.force_n
+
+
+def test_a_fault_transient_on_a_tilted_vehicle_is_not_learnt_as_a_force():
+    """m_hat lagging a fault of rotor 1 (1 -> 0.6) on a vehicle tilted 0.2 rad, its velocity the model's
+    own (no external force): the thrust deficit, along the tilted body z axis, has a horizontal share
+    that an observer learning the inertial horizontal force through the transient would take up; its
+    innovation is along the thrust axis alone, so nothing is learnt while the transient is held."""
+    obs = DisturbanceObserver(VEHICLE, SETTINGS)
+    x = model.hover_state((0.0, 0.0, 1.0))
+    x[model.QUATERNION] = (np.cos(0.1), np.sin(0.1), 0.0, 0.0)  # 0.2 rad about body x, held (no rates)
+    u, dt = np.full(4, VEHICLE.hover_thrust_n), 0.005
+    m_true, m_hat = np.array([0.6, 1.0, 1.0, 1.0]), np.ones(4)
+    held, largest = [], 0.0
+    for k in range(120):
+        m = m_true if k >= 20 else np.ones(4)  # the fault at 0.1 s; m_hat follows it through a 50 ms low-pass
+        if k >= 20:
+            m_hat = m_hat + (1.0 - np.exp(-dt / 0.05)) * (m_true - m_hat)
+        est = obs.update(k * dt, x, u, m_hat, VEHICLE.mass_kg)
+        held.append(est.held)
+        largest = max(largest, float(np.max(np.abs(est.force_n))))
+        x[model.VELOCITY] += dt * model.state_derivative(x, u, m, VEHICLE)[3:6]
+    assert not any(held[1:20]) and all(held[25:])
+    # N: what the samples before the transient is detected take up (about (w t)^2 / 2 of it, module
+    # docstring); the deficit is 0.4 x the hover thrust = 0.8 N, 0.16 N of it horizontal
+    assert largest < 0.01
 
 
 def _fly(scenario, enabled=True):
