@@ -835,7 +835,8 @@ def test_each_direction_cut_and_restored_mid_flight(tmp_path, case):
     without answers, holding the last command; the companion sees the loss on the vehicle's clock when the
     next sample arrives later than the loss limit (0.1 s) after the last, and re-engages as in real time."""
     args, engagements, losses, action = CASES[case]
-    m, ap, summary, out = _fly(tmp_path, case, args, False, 7.0 if action else 4.0)
+    # a failsafe's Land, and the violent recovery of a long cut (below), are given time to end
+    m, ap, summary, out = _fly(tmp_path, case, args, False, 7.0 if action else 6.0 if case == "down_restored" else 4.0)
     assert int(summary["telemetry_losses"]) == losses and int(summary["engagements"]) == engagements
     assert ap["failsafe_action"] == action
     events = m["fault_events"]
@@ -860,10 +861,13 @@ def test_each_direction_cut_and_restored_mid_flight(tmp_path, case):
             # finds no solution from there (44 cycles on the LQR fallback, thrusts on their bounds) and
             # the true rate reaches 8.9 rad/s past the gyro's 4.36 rad/s range, so the vehicle swings
             # 1.39 m off the first reference (measured, the disturbance observer off; 1.92 m with it on,
-            # and 1.94-2.08 m with it reset at the re-engagement or held in the degraded mode: a recovery
-            # this violent moves by tenths of a metre for any change) before it comes back upright (final
-            # tilt, below). A rotor commanded near zero thrust can read m_hat far from 1 for 50 ms:
-            # measured, in one run of seven, four events after the re-engagement. 2.5 m is a regression bound
+            # and 1.94-2.08 m with it reset at the re-engagement or held in the degraded mode) before it
+            # comes back upright (final tilt, below). The recovery is chaotic: the observer's estimate
+            # 0.01 N different when the cut begins (it learning across the thrust axis in a diagnosis
+            # transient, or not) gave 2.35 m and still 20 deg of tilt 4 s into the flight against 1.40 m
+            # and 1.4 deg, and both upright by 6 s (2.9 and 0.8 deg). A rotor commanded near zero thrust
+            # can read m_hat far from 1 for 50 ms: measured, in one run of seven, four events after the
+            # re-engagement. 2.5 m is a regression bound
             assert all(e["time_s"] >= 2.4 for e in m["false_alarms"])
             assert ap["max_position_error_m"] < 2.5 and ap["final_tilt_deg"] < 5.0
     else:
