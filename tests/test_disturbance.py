@@ -231,3 +231,20 @@ def test_no_false_fault_event_in_a_noisy_hover_in_wind():
     run, _ = _fly(_rotorpy_wind("rotorpy_hover_wind", 20.0, (3.0, 0.0, 0.0), 0.5))
     assert not run.diverged and run.fault_events == ()
     assert float(np.sqrt(np.mean(_error_m(run)[run.time_s >= 1.0] ** 2))) < 10 * MM
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mean_mps", [(2.0, 0.0, 0.0), (-1.5, 2.5, 0.0)], ids=["packaged", "other"])
+@pytest.mark.truth("independent_plant", "Fig. 4's faults in a gusty wind on RotorPy: < 3 cm after each fault")
+def test_fig4_in_a_gusty_wind_on_rotorpy_stays_within_3_cm_after_each_fault(mean_mps):
+    """rotorpy_fig4_wind (0.5 m/s gusts, noise, its seed) in its own 2 m/s wind and in a 2.9 m/s one from
+    another direction: the max |e| after each fault < 3 cm. Measured 9.5 / 9.0 mm and 9.7 / 17.5 mm.
+    After the second fault rotor 4 runs near half the hover thrust and its m_hat flickers across the
+    observer's transient step; an observer that froze its whole estimate then (rather than the torque
+    and the force along the thrust axis) left the other wind's gusts unestimated: 51.7 mm."""
+    run, _ = _fly(_rotorpy_wind("rotorpy_fig4_wind", 20.0, mean_mps, 0.5))
+    assert not run.diverged and run.time_s[-1] == pytest.approx(20.0, abs=0.01)
+    t, e = run.time_s, _error_m(run)
+    for start, end in ((3.0, 10.0), (10.0, 20.0)):
+        after = (t >= start) & (t < end)
+        assert float(e[after].max()) < 30 * MM, (start, float(e[after].max()))
