@@ -669,7 +669,7 @@ def replay_child(inputs: Path, mode_name: str, cycles: int, result: Path) -> Non
 # --------------------------------------------------------------------------- the runs (parent)
 #: the GMRES preconditioner every process of this run flies (``--preconditioner``), the packaged
 #: solver settings otherwise
-PRECONDITIONER = "diagonal"
+PRECONDITIONER = "riccati"
 
 
 def _solver_arguments() -> list[str]:
@@ -791,8 +791,8 @@ def main(argv=None) -> int:
     parser.add_argument("--check", action="store_true", help="exit 1 when a mode's count exceeds the reference by more than 10 %%")
     parser.add_argument("--update-reference", action="store_true", help=f"rewrite {REFERENCE.relative_to(ROOT)} with this run's counts")
     parser.add_argument("--keep", type=Path, help="keep the callgrind outputs in this folder")
-    parser.add_argument("--preconditioner", choices=("diagonal", "riccati"), default="diagonal",
-                        help="the NMPC's GMRES preconditioner every run flies (default: diagonal, the packaged); "
+    parser.add_argument("--preconditioner", choices=("diagonal", "riccati"), default="riccati",
+                        help="the NMPC's GMRES preconditioner every run flies (default: riccati, the packaged); "
                              "only the default with --update-reference")
     parser.add_argument("--child", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--record", type=Path, help=argparse.SUPPRESS)
@@ -801,8 +801,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     global PRECONDITIONER
     PRECONDITIONER = args.preconditioner
-    if args.update_reference and PRECONDITIONER != "diagonal":
-        parser.error("--update-reference measures the packaged solver settings (--preconditioner diagonal)")
+    if args.update_reference and PRECONDITIONER != "riccati":
+        parser.error("--update-reference measures the packaged solver settings (--preconditioner riccati)")
     if args.child is not None:
         replay_child(args.child, args.mode, args.cycles, args.result)
         return 0

@@ -19,9 +19,9 @@ every update timed with its Python wrapper, medians over all rounds):
   the cost of one iteration;
 - equal work, Riccati: the same with the current default preconditioner (an iteration costs a
   rollout and a preconditioner solve, and 20 of them solve far more precisely than the baseline's);
-- defaults: the packaged solver settings (GMRES stops at its tolerance; the diagonal preconditioner);
-- defaults, Riccati: the same with the current solver's opt-in Riccati preconditioner, which needs
-  1-2 iterations where the diagonal needs 5-19.
+- defaults: the packaged solver settings (GMRES stops at its tolerance; the Riccati preconditioner,
+  1-2 iterations where the diagonal needs 5-19; the Newton correction of a drifted update);
+- defaults, diagonal: the same with the diagonal preconditioner.
 
 Targets: equal work <= 0.75 x the baseline's time, defaults <= 0.8 x. The largest thrust
 difference between the two flights of each setting is reported (the solutions agree to the
@@ -54,7 +54,7 @@ from sim.plant import Fault
 #: the solver before its speed-ups: the baseline every run is compared with
 BASELINE_COMMIT = "e34209e5192bd5ab28f760b05e357658fd5b2ee7"
 BASELINE_FUNCTIONS = 5  # the problem functions it called: f, hxu, phix, hv0, hv0_jac
-TARGETS = {"equal_work_diagonal": 0.75, "equal_work_riccati": 0.75, "defaults": 0.8, "defaults_riccati": 0.8}
+TARGETS = {"equal_work_diagonal": 0.75, "equal_work_riccati": 0.75, "defaults": 0.8, "defaults_diagonal": 0.8}
 FLIGHT_S = 3.0
 
 
@@ -124,7 +124,7 @@ def main() -> int:
         equal = dataclasses.replace(defaults, gmres_tolerance=0.0, gmres_absolute_tolerance=0.0)
         settings = {"equal_work_diagonal": dataclasses.replace(equal, preconditioner="diagonal"),
                     "equal_work_riccati": dataclasses.replace(equal, preconditioner="riccati"), "defaults": defaults,
-                    "defaults_riccati": dataclasses.replace(defaults, preconditioner="riccati")}
+                    "defaults_diagonal": dataclasses.replace(defaults, preconditioner="diagonal")}
         results = {label: flights(builds, solver, args.rounds) for label, solver in settings.items()}
 
     figures: dict = {"baseline_commit": BASELINE_COMMIT, "rounds": args.rounds, "cpu": cpu,

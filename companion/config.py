@@ -390,6 +390,8 @@ class SolverSettings:
     cycle_budget_fraction: float = 0.6  # of the sampling period: the wall-clock time one update may take (0: unbounded)
     hold_first_stage_above_periods: float = 1.5  # a mean update interval above this many periods is the first stage (0: never)
     preconditioner: str = "diagonal"  # of GMRES: "diagonal" (the stage's own curvature) or "riccati" (Gauss-Newton, eliminated dummies)
+    correction_residual: float = 0.0  # a continuation update with ||F|| above this gets correction_iterations Newton iterations (0: never)
+    correction_iterations: int = 3
 
     def _check(self, err):
         _positive(err, "horizon_final_s", self.horizon_final_s)
@@ -415,6 +417,10 @@ class SolverSettings:
         _positive(err, "residual_bound", self.residual_bound)
         if self.corrector_iterations < 0:
             raise err("corrector_iterations", f"must be >= 0, got {self.corrector_iterations}")
+        if not 0.0 <= self.correction_residual < self.residual_bound:
+            raise err("correction_residual", f"must be in [0, residual_bound) (0: never), got {self.correction_residual}")
+        if self.correction_iterations < 1:
+            raise err("correction_iterations", f"must be >= 1, got {self.correction_iterations}")
         if self.hold_first_stage_above_periods != 0.0 and not self.hold_first_stage_above_periods >= 1.0:
             raise err("hold_first_stage_above_periods", f"must be 0 (never) or >= 1, got {self.hold_first_stage_above_periods}")
         if not 0.0 <= self.cycle_budget_fraction <= 1.0:

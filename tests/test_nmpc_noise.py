@@ -69,7 +69,8 @@ def _saturated_solution(nmpc, vehicle):
 def test_an_update_far_from_the_solution_is_rejected_and_replaced(
     nmpc_build, vehicle, controller_config, solver_config, corrector_iterations, expected
 ):
-    solver = dataclasses.replace(solver_config, corrector_iterations=corrector_iterations)
+    # the correction off: it would bring this update back before the bound rejects it (next test)
+    solver = dataclasses.replace(solver_config, corrector_iterations=corrector_iterations, correction_residual=0.0)
     nmpc = NmpcController(nmpc_build, vehicle, controller_config, solver)
     params = NmpcParameters.hover(vehicle, controller_config)
     x = model.hover_state()
@@ -87,5 +88,31 @@ def test_an_update_far_from_the_solution_is_rejected_and_replaced(
         assert info.horizon_s == pytest.approx(solver.horizon_initial_s)
     else:
         assert info.horizon_s > horizon_before
+    nmpc.update(0.02, x, params)
+    assert nmpc.last.recovery == "" and nmpc.last.residual < 1e-3
+
+
+def test_a_drifted_update_is_newton_corrected_from_its_own_result_before_the_bound_rejects_it(
+    nmpc_build, vehicle, controller_config, solver_config
+):
+    """The solution thrown onto u_min (as above): the continuation step from it ends with ||F|| above
+    correction_residual, and correction_iterations Newton iterations from that result bring it within
+    the bound, so it is accepted as "corrected" (not rejected: the horizon keeps growing), and the
+    next update continues from it."""
+    assert 0.0 < solver_config.correction_residual < solver_config.residual_bound
+    nmpc = NmpcController(nmpc_build, vehicle, controller_config, solver_config)
+    params = NmpcParameters.hover(vehicle, controller_config)
+    x = model.hover_state()
+    nmpc.reset(0.0, x, params)
+    for t in (0.005, 0.01):
+        nmpc.update(t, x, params)
+    horizon_before = nmpc.last.horizon_s
+    nmpc._c.set_solution(*_saturated_solution(nmpc, vehicle))
+    u = nmpc.update(0.015, x, params)
+    info = nmpc.last
+    assert info.recovery == "corrected" and not info.unsolved and info.status == "ok"
+    assert info.residual < solver_config.correction_residual and info.horizon_s > horizon_before
+    assert nmpc.correction_count == 1 and nmpc.recovery_count == 0
+    np.testing.assert_allclose(u, vehicle.hover_thrust_n, atol=1e-2)
     nmpc.update(0.02, x, params)
     assert nmpc.last.recovery == "" and nmpc.last.residual < 1e-3

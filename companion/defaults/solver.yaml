@@ -20,12 +20,9 @@ gmres_absolute_tolerance: 1.0e-2  # ... or absolute, in units of dF/dt: the forw
 max_update_gap_s: 0.1           # a later update re-initialises the solver at the measured state
 reference_bandwidth_radps: 1.5  # position reference enters from the state at reset, critically damped
 parameter_time_constant_s: 0.0  # low-pass on m_hat and the equilibrium references (0: linear ramp only)
-preconditioner: diagonal        # of GMRES: the stage's own curvature. "riccati": the Gauss-Newton Hessian by a
-                                # Riccati recursion, 1-5 GMRES iterations where the diagonal needs 5-17 (about 0.5-0.8x
-                                # the solve time); off by default: in the fig4_lag30 flight (a 30 ms motor lag, in the
-                                # model) its updates at the second fault are rejected and re-initialised for 40 ms and
-                                # the flight is 4.6 mm RMS off in x instead of 3.5 (the diagonal does the same when that
-                                # flight is noise-free: the 17-state re-initialisation at a severe fault is the weak part)
+preconditioner: riccati         # of GMRES: the Gauss-Newton Hessian by a Riccati recursion over the stages, 1-5
+                                # iterations where "diagonal" (each stage's own curvature) needs 5-17: about half
+                                # the solve time (benchmarks/nmpc_equal_work.py)
 dummy_inputs: eliminated        # (u', mu) solved per stage in closed form on the u' > 0 branch, GMRES
                                 # over u only ("continued": all 12 per stage in GMRES, as AutoGenU)
 residual_bound: 100.0           # an update whose ||F|| exceeds this (or is not finite) is rejected; measured
@@ -33,6 +30,11 @@ residual_bound: 100.0           # an update whose ||F|| exceeds this (or is not 
                                 # 33 (benchmarks/nmpc.py --offsets, 20 cm / 0.3 rad start)
 corrector_iterations: 10        # Newton-GMRES iterations from the previous solution replacing a rejected
                                 # update; if they miss the bound too, the solver is re-initialised at (t, x)
+correction_residual: 25.0       # an update whose ||F|| exceeds this gets Newton-GMRES iterations from its own
+correction_iterations: 3        # result before the bound would reject it: at a severe fault's onset the
+                                # continuation drifts (fig4_lag30's second fault: ||F|| up to 50, then 8 rejections
+                                # and re-initialisations at a short horizon; corrected, none). 25: above fig4's
+                                # accepted maximum (17), rarely reached in the noisy hover
 cycle_budget_fraction: 0.6      # of sampling_period_s: the wall-clock time one update may take (0: unbounded). The solver
                                 # checks the clock before each continuation step and Newton iteration; when
                                 # the budget runs out the last accepted solution's plan is sent

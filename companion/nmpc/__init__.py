@@ -49,13 +49,13 @@ Choices beyond the paper, each measured (``python benchmarks/nmpc.py --offsets``
   Newton-GMRES does not leave a saturated start, so neither it nor a homotopy through
   shorter horizons is used (see ``ftc_nmpc_reset``).
   T(t) = T0 + (T_f - T0)(1 - exp(-alpha (t - t0))).
-* Preconditioner: GMRES is right-preconditioned by the diagonal of each stage's own
-  curvature (default), or with ``preconditioner: riccati`` by the Gauss-Newton Hessian of the
-  discretised cost, factorised by a Riccati recursion over the stages (``cgmres.c``): 1-2
-  iterations instead of 5-19 at the same tolerance, about half the solve time at the defaults
-  (``benchmarks/nmpc_equal_work.py``), but off by default: the ``fig4_lag30`` scenario's
-  30 ms motor lag (17 states, the lag in the model) flies 4.6 mm RMS in x instead of 3.5 with it. Each
-  difference probe moves U by ``finite_difference_step`` whatever the direction's length.
+* Preconditioner: GMRES is right-preconditioned by the Gauss-Newton Hessian of the discretised
+  cost, factorised by a Riccati recursion over the stages (``preconditioner: riccati``, the
+  default; ``cgmres.c``): 1-2 iterations where the diagonal of each stage's own curvature
+  (``preconditioner: diagonal``) needs 5-19 at the same tolerance, about half the solve time
+  (``benchmarks/nmpc_equal_work.py``). Newton solves (reset, corrector, correction) use the
+  diagonal. Each difference probe moves U by ``finite_difference_step`` whatever the direction's
+  length.
 * Reference entry: the position reference starts at the measured position and velocity
   and follows the commanded one through a critically damped filter of
   ``reference_bandwidth_radps`` (1.5 rad/s), its future given per stage over the horizon.
@@ -64,7 +64,11 @@ Choices beyond the paper, each measured (``python benchmarks/nmpc.py --offsets``
 Safeguard: an update whose result is not finite or whose ||F|| at (t, x) exceeds
 ``residual_bound`` (100; accepted updates measured up to 36) is discarded in C; Newton-GMRES
 (``corrector_iterations``) from the previous solution replaces it, and if that misses the
-bound too the solver is re-initialised at (t, x). ``last.recovery`` says which.
+bound too the solver is re-initialised at (t, x). ``last.recovery`` says which. Before that, an
+update whose ||F|| exceeds ``correction_residual`` (25) gets ``correction_iterations`` (3)
+Newton-GMRES iterations from its own result: the continuation drifts from the solution when the
+parameters move faster than one linearised step follows (a severe fault's onset), and is
+brought back while it is still close (``last.recovery`` "corrected").
 
 Bounded cycle: one reset or update takes at most ``cycle_budget_fraction`` of the sampling
 period (0.6) of wall-clock time, checked in C before every continuation step and Newton
@@ -238,7 +242,8 @@ class UpdateInfo(NamedTuple):
     steps: int
     status: str
     unsolved: bool  # True: no solution accepted; the last accepted plan (else the thrust reference) was sent
-    recovery: str = ""  # "corrector" / "re-initialised": the continuation result was rejected (safeguard)
+    recovery: str = ""  # "corrector" / "re-initialised": the continuation result was rejected (safeguard);
+    # "corrected": accepted after Newton iterations from it (correction_residual)
     budget_spent: bool = False  # the cycle budget ended the solver's work early
 
 
@@ -279,6 +284,7 @@ class NmpcController:
         self.unsolved_count = 0  # updates that sent the plan instead of a solution
         self.budget_count = 0  # updates the cycle budget cut short
         self.recovery_count = 0  # updates whose continuation result was replaced (corrector, re-initialisation)
+        self.correction_count = 0  # updates whose continuation result was Newton-corrected (correction_residual)
         self._recovering = False
         self.last: UpdateInfo | None = None
 
@@ -385,6 +391,8 @@ class NmpcController:
             if self._unsolved_run:
                 log.warning("NMPC at t=%.4f s: solution accepted again after %d cycles on the plan", t, self._unsolved_run)
                 self._unsolved_run = 0
+            elif recovery == "corrected":  # accepted, its own result Newton-corrected: not a rejection
+                self.correction_count += 1
             elif recovery:
                 self.recovery_count += 1
                 if not self._recovering:  # once per run of recovered updates: nothing that logs every cycle
@@ -393,7 +401,7 @@ class NmpcController:
                         t, self.solver.residual_bound,
                         "Newton corrector used" if recovery == "corrector" else "solver re-initialised at the measured state",
                     )
-            self._recovering = bool(recovery)
+            self._recovering = recovery in ("corrector", "re-initialised")
         budget_spent = bool(v[10]) if finite_state else False
         self.budget_count += budget_spent
         self.last = UpdateInfo(

@@ -1114,8 +1114,28 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
     info[FTC_INFO_STEPS] = done;
     if (solution_finite(s)) {
         report(s, t, x, u_out, info);
+        if (s->s.correction_residual > 0.0 && info[FTC_INFO_RESIDUAL] > s->s.correction_residual && isfinite(info[FTC_INFO_RESIDUAL])
+            && !out_of_time(s, &s->newton_s)) {
+            /* The continuation drifts from the solution when the parameters move faster than one
+             * linearised step follows: at a severe fault's onset m_hat and the thrust reference change
+             * by 10-30 % per update and ||F|| grows by ~1.6x per update until the bound rejects it. A few
+             * Newton iterations from the continuation's own result, where it is still close, bring it
+             * back before that. Measured at the second fault of fig4_lag30 with the Riccati
+             * preconditioner: ||F|| up to 50, then rejected and re-initialised at a short horizon 8
+             * times (4.6 mm RMS in x); corrected above 25, never rejected (3.5 mm). */
+            int it = 0;
+            fill_params(s->Pa, s->P1, n + 1);
+            horizon_newton(s, horizon(s, t), x, s->s.correction_iterations, s->s.newton_tolerance, &it);
+            if (solution_finite(s)) {
+                report(s, t, x, u_out, info);
+                info[FTC_INFO_GMRES_ITERATIONS] = total + it;
+                info[FTC_INFO_GMRES_RESIDUAL] = rel;
+                info[FTC_INFO_STEPS] = done;
+                info[FTC_INFO_RECOVERY] = FTC_RECOVERY_CORRECTED;
+            }
+        }
         info[FTC_INFO_BUDGET_SPENT] = s->budget_spent;
-        if (all_finite(info, FTC_INFO_SIZE) && info[FTC_INFO_RESIDUAL] <= s->s.residual_bound) return accept(s, t);
+        if (solution_finite(s) && all_finite(info, FTC_INFO_SIZE) && info[FTC_INFO_RESIDUAL] <= s->s.residual_bound) return accept(s, t);
     }
     int rc = recover(s, t, x, params, u_out, info);
     info[FTC_INFO_BUDGET_SPENT] = s->budget_spent;

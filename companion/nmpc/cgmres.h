@@ -45,6 +45,8 @@ typedef struct {
     double cycle_budget_s;        /* wall-clock time one reset/update may take (0: unbounded) */
     double hold_above_s;          /* mean update interval above which the first stage lasts it (0: never) */
     int preconditioner;           /* of GMRES: 0 diagonal (the stage's own curvature), 1 Riccati (Gauss-Newton; eliminated dummies) */
+    double correction_residual;   /* a continuation update whose ||F|| exceeds this gets Newton iterations from its own result (0: never) */
+    int correction_iterations;    /* how many */
 } ftc_nmpc_settings;
 
 /* Figures of the last update, mirrored in solver.py. */
@@ -78,6 +80,7 @@ enum {
 #define FTC_RECOVERY_NONE 0      /* the continuation update was accepted */
 #define FTC_RECOVERY_CORRECTOR 1 /* rejected; Newton-GMRES from the previous solution at (t, x) */
 #define FTC_RECOVERY_RESET 2     /* rejected, corrector failed too; re-initialised at (t, x), T restarts */
+#define FTC_RECOVERY_CORRECTED 3 /* accepted after the Newton correction of its own result (correction_residual) */
 
 typedef struct ftc_nmpc ftc_nmpc;
 

@@ -33,7 +33,7 @@ INFO_FIELDS = (
     "budget_spent",
 )
 #: FTC_INFO_RECOVERY codes (cgmres.h FTC_RECOVERY_*): what replaced a rejected continuation update
-RECOVERY_TEXT = {0: "", 1: "corrector", 2: "re-initialised"}
+RECOVERY_TEXT = {0: "", 1: "corrector", 2: "re-initialised", 3: "corrected"}
 STATUS_TEXT = {
     0: "ok",
     -1: "solution not finite",
@@ -72,6 +72,8 @@ class _Settings(ctypes.Structure):
         ("cycle_budget_s", ctypes.c_double),
         ("hold_above_s", ctypes.c_double),
         ("preconditioner", ctypes.c_int),
+        ("correction_residual", ctypes.c_double),
+        ("correction_iterations", ctypes.c_int),
     ]
 
 
@@ -101,6 +103,8 @@ def solver_settings(solver: SolverSettings, vehicle: Vehicle, sampling_period_s:
         cycle_budget_s=solver.cycle_budget_fraction * sampling_period_s,
         hold_above_s=solver.hold_first_stage_above_periods * sampling_period_s,
         preconditioner=1 if solver.preconditioner == "riccati" else 0,
+        correction_residual=solver.correction_residual,
+        correction_iterations=solver.correction_iterations,
     )
 
 
