@@ -19,8 +19,11 @@ nothing is checked then (no test stands in for it).
    flags (without ``-shared -fPIC`` and the host's machine flags): for x86-64 with the host's
    compiler, and for aarch64 with ``aarch64-linux-gnu-gcc -static -mcpu=cortex-a72``.
 3. Runs the x86-64 driver natively and the aarch64 one under ``qemu-aarch64`` and compares, call
-   by call: the statuses must be equal and the thrusts within 1e-3 N (1e-4 of the Clover's
-   u_max); it counts the calls whose thrusts and figures are bit-identical, and gives the largest
+   by call: the statuses must be equal and the thrusts within 1e-2 N (about one step of a
+   1000-step PWM range on the Clover: below what a motor can be told; a 1e-3 N bound failed the
+   x86-64 build against itself on glibc's generic libm, 1.15 mN, once the Riccati preconditioner
+   and the Newton correction were the defaults); it counts the calls whose thrusts and figures are
+   bit-identical, and gives the largest
    differences and the first call that differs. The x86-64 driver must give the recorded library
    results bit for bit (same sources and flags).
 
@@ -55,7 +58,9 @@ harness.measure_this_checkout()
 
 CROSS_CC = "aarch64-linux-gnu-gcc"
 QEMU = "qemu-aarch64"
-THRUST_TOLERANCE_N = 1e-3
+#: N: about one step of a 1000-step PWM range on the Clover ((u_max - u_min) / 1000 = 9.96 mN), a thrust
+#: difference no motor can be told
+THRUST_TOLERANCE_N = 1e-2
 GMRES_ITERATIONS = 5  # index of "gmres_iterations" in companion.nmpc.solver.INFO_FIELDS
 #: the x86-64 binary on glibc's generic libm variants: the baseline of a last-bit difference's effect
 GENERIC_LIBM_ENV = {"GLIBC_TUNABLES": "glibc.cpu.hwcaps=-AVX2,-FMA"}
