@@ -344,8 +344,8 @@ def test_fig4_on_rotorpy_holds_position_within_a_centimetre_after_each_fault():
     """Truth: the independent plant, RotorPy's rigid-body dynamics and rotor model, not the controller's model.
 
     The paper's Fig. 4 (rotor 1 at 60 % from 3 s, rotor 3 at 10 % from 10 s): the max position error
-    after each fault under 1 cm, as the paper reports. Measured 0.30 mm and 1.98 mm, as on the paper
-    backend (0.30 / 1.98 mm, tests/test_acceptance.py); 24 s against 2 s there.
+    after each fault under 1 cm, as the paper reports. Measured 0.29 mm and 1.89 mm, as on the paper
+    backend (0.29 / 1.88 mm, tests/test_acceptance.py); 24 s against 2 s there.
     """
     _, run, _ = fly_scenario("fig4")
     m = run_metrics(run)
@@ -364,7 +364,7 @@ def test_a_lost_rotor_1_on_rotorpy_is_flown_to_the_bar():
 
     rotor_loss_1 (noisy hover, rotor 1 lost at 1 s, 2000 deg/s Clover), the bars of tests/test_rotor_loss.py:
     no divergence, max error after the fault <= 0.3 m, every body rate under half the gyro range, on the
-    least circle of the relaxed hover. Measured 0.218 m, RMS 2.79 cm over the last 2 s, 14.2 rad/s, spin
+    least circle of the relaxed hover. Measured 0.221 m, RMS 2.76 cm over the last 2 s, 14.2 rad/s, spin
     +6.88 rad/s, as on the paper backend; 10 s against 1 s there.
     """
     scenario, run, controller = fly_scenario("rotor_loss_1")
