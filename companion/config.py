@@ -384,6 +384,7 @@ class SolverSettings:
     max_update_gap_s: float = 0.1  # an update later than this after the previous one re-initialises
     reference_bandwidth_radps: float = 0.0  # position reference filter from the state at reset (0: off)
     parameter_time_constant_s: float = 0.0  # low-pass on m_hat and equilibrium references (0: off)
+    parameter_motor_lag_fraction: float = 0.0  # ... and at least this fraction of the model's motor time constant
     dummy_inputs: str = "continued"  # "continued": (u, u', mu) all in GMRES; "eliminated": (u', mu) closed form
     residual_bound: float = 100.0  # an update with ||F|| above this (or not finite) is rejected
     corrector_iterations: int = 10  # Newton-GMRES iterations that replace a rejected update (0: re-initialise)
@@ -392,6 +393,11 @@ class SolverSettings:
     preconditioner: str = "diagonal"  # of GMRES: "diagonal" (the stage's own curvature) or "riccati" (Gauss-Newton, eliminated dummies)
     correction_residual: float = 0.0  # a continuation update with ||F|| above this gets correction_iterations Newton iterations (0: never)
     correction_iterations: int = 3
+
+    def parameter_time_constant_for(self, motor_time_constant_s: float) -> float:
+        """The low-pass time constant (s) of m_hat and the equilibrium references for a model whose
+        motors lag by ``motor_time_constant_s``."""
+        return max(self.parameter_time_constant_s, self.parameter_motor_lag_fraction * motor_time_constant_s)
 
     def _check(self, err):
         _positive(err, "horizon_final_s", self.horizon_final_s)
@@ -402,7 +408,7 @@ class SolverSettings:
         if not 0.0 <= self.gmres_tolerance < 1.0:
             raise err("gmres_tolerance", f"must be in [0, 1), got {self.gmres_tolerance}")
         _positive(err, "max_update_gap_s", self.max_update_gap_s)
-        for key in ("reference_bandwidth_radps", "parameter_time_constant_s"):
+        for key in ("reference_bandwidth_radps", "parameter_time_constant_s", "parameter_motor_lag_fraction"):
             if getattr(self, key) < 0:
                 raise err(key, f"must be >= 0, got {getattr(self, key)}")
         _positive(err, "horizon_growth_per_s", self.horizon_growth_per_s)

@@ -19,7 +19,13 @@ gmres_absolute_tolerance: 1.0e-2  # ... or absolute, in units of dF/dt: the forw
                                 # ~1e-16 * 1e4 / h = 1e-4 per component (1.4e-3 over 4N = 200) of noise
 max_update_gap_s: 0.1           # a later update re-initialises the solver at the measured state
 reference_bandwidth_radps: 1.5  # position reference enters from the state at reset, critically damped
-parameter_time_constant_s: 0.0  # low-pass on m_hat and the equilibrium references (0: linear ramp only)
+parameter_time_constant_s: 0.0  # low-pass on m_hat and the equilibrium references (0: linear ramp only) ...
+parameter_motor_lag_fraction: 0.33  # ... and at least this fraction of the model's motor time constant. With the lag in
+                                # the model (17 states) a severe fault's step of m_hat and of the thrust reference
+                                # outruns the continuation: fig4_lag30's second fault over 12 flights (seeds 1-8 and
+                                # 1-4, noise, the paper backend) left 8 of them 38-48 mm off with 7-10 unsolved
+                                # updates each; filtered at 10 ms, none unsolved, 25-28 mm (0.005 s: 1 of 12 off,
+                                # 0.02 s: all 30-32 mm). Without a lag in the model the linear ramp flies the steps
 preconditioner: riccati         # of GMRES: the Gauss-Newton Hessian by a Riccati recursion over the stages, 1-5
                                 # iterations where "diagonal" (each stage's own curvature) needs 5-17: about half
                                 # the solve time (benchmarks/nmpc_equal_work.py)

@@ -271,7 +271,7 @@ class NmpcController:
             self._c.shape_function,
             self._n,
             solver.reference_bandwidth_radps,
-            solver.parameter_time_constant_s,
+            solver.parameter_time_constant_for(vehicle.motor_time_constant_s),
             rows=self._c.params_buffer,
         )
         self._t0 = 0.0

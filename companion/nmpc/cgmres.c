@@ -1122,7 +1122,8 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
              * Newton iterations from the continuation's own result, where it is still close, bring it
              * back before that. Measured at the second fault of fig4_lag30 with the Riccati
              * preconditioner: ||F|| up to 50, then rejected and re-initialised at a short horizon 8
-             * times (4.6 mm RMS in x); corrected above 25, never rejected (3.5 mm). */
+             * times (4.6 mm RMS in x); corrected above 25, never rejected (3.5 mm; both without the
+             * parameters' low-pass, solver.yaml parameter_motor_lag_fraction). */
             int it = 0;
             fill_params(s->Pa, s->P1, n + 1);
             horizon_newton(s, horizon(s, t), x, s->s.correction_iterations, s->s.newton_tolerance, &it);

@@ -12,8 +12,9 @@ solution. Both are avoided by shaping what the solver sees:
   command held) is given to the solver per stage, so position and velocity references
   agree with each other along the horizon.
 * m_hat, omega_de, u_de, tilt_de, gamma, mass, disturbance: a first-order low-pass of time constant ``tau``
-  (``parameter_time_constant_s``; default 0, since the solver's own linear ramp of the
-  parameters over one update period flies the Fig. 4 fault steps).
+  (``SolverSettings.parameter_time_constant_for``: 0 for a model without a motor lag, since the
+  solver's own linear ramp of the parameters over one update period flies the Fig. 4 fault steps;
+  a third of the motor time constant with one, whose 17-state continuation does not follow them).
 
 Both filters are integrated exactly for inputs held over an update period. The arithmetic
 is ``ftc_nmpc_shape`` in ``cgmres.c`` (about 50x cheaper than the same numpy code on
