@@ -65,7 +65,7 @@ through a diagnosis transient: a wrong m_hat puts nothing there. Frozen too, it 
 left unestimated for seconds: a rotor run near half the hover thrust (Fig. 4's class-b
 equilibrium after the second fault, rotor 4) reads m_hat noise that crosses the step every few
 tenths of a second, and held the force 85 % of the time (RotorPy, a 2.9 m/s wind: 0.4-0.5 N
-unestimated, 52 mm off; learning across the axis, 17 mm). The caller's hold and a saturated gyro
+unestimated, 52 mm off; learning across the axis, 17-20 mm). The caller's hold and a saturated gyro
 still freeze everything. m_hat follows a fault step through the diagnosis' 30 Hz and 10 Hz low-passes (time
 constants 5 and 16 ms), so a Fig. 4 fault (a 0.4 or 0.5 drop) crosses the 0.1 step roughly 10 ms
 in, when an observer of 10 rad/s has taken up about (w t)^2 / 2 = 0.5 % of it.

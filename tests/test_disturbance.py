@@ -238,7 +238,7 @@ def test_no_false_fault_event_in_a_noisy_hover_in_wind():
 @pytest.mark.truth("independent_plant", "Fig. 4's faults in a gusty wind on RotorPy: < 3 cm after each fault")
 def test_fig4_in_a_gusty_wind_on_rotorpy_stays_within_3_cm_after_each_fault(mean_mps):
     """rotorpy_fig4_wind (0.5 m/s gusts, noise, its seed) in its own 2 m/s wind and in a 2.9 m/s one from
-    another direction: the max |e| after each fault < 3 cm. Measured 9.5 / 9.4 mm and 9.7 / 16.6 mm.
+    another direction: the max |e| after each fault < 3 cm. Measured 9.7 / 21.3 mm and 9.9 / 19.8 mm.
     After the second fault rotor 4 runs near half the hover thrust and its m_hat flickers across the
     observer's transient step; an observer that froze its whole estimate then (rather than the torque
     and the force along the thrust axis) left the other wind's gusts unestimated: 51.7 mm."""
