@@ -8,8 +8,12 @@ import numpy as np
 import pytest
 
 from companion import model
+from companion.config import load_solver
+from companion.ftc import FaultTolerantController
 from companion.nmpc import NmpcController, NmpcParameters
 from sim.plant import Plant
+from sim.runner import run_scenario
+from sim.scenario import load_scenario
 
 # ADIS16448 class gyro (sim.sensors defaults): 0.000339 rad/s/sqrt(Hz) sampled at 200 Hz
 GYRO_SIGMA_RADPS = 0.000339198 * np.sqrt(200.0)
@@ -116,3 +120,23 @@ def test_a_drifted_update_is_newton_corrected_from_its_own_result_before_the_bou
     np.testing.assert_allclose(u, vehicle.hover_thrust_n, atol=1e-2)
     nmpc.update(0.02, x, params)
     assert nmpc.last.recovery == "" and nmpc.last.residual < 1e-3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fraction, solved", [(None, True), (0.0, False)], ids=["packaged", "unfiltered"])
+@pytest.mark.truth("regression", "a severe fault's onset solved with a 30 ms motor lag in the model")
+def test_with_a_motor_lag_the_second_faults_onset_is_solved_with_the_parameters_low_passed(fraction, solved):
+    """fig4_lag30 at seed 1 (noise; rotor 3 -> 10 % at 10 s, the lag in the model): with m_hat and the
+    references low-passed at a third of the motor time constant no update goes unsolved and the vehicle
+    stays within 3 cm after the fault (measured 26.9 mm); unfiltered, the continuation does not follow
+    the step (measured 10 unsolved updates, 46.2 mm)."""
+    scenario = dataclasses.replace(load_scenario("fig4_lag30"), seed=1)
+    solver = load_solver() if fraction is None else dataclasses.replace(load_solver(), parameter_motor_lag_fraction=fraction)
+    assert solver.parameter_time_constant_for(scenario.vehicle.motor_time_constant_s) == pytest.approx(
+        0.0099 if fraction is None else 0.0)
+    controller = FaultTolerantController.build("proposed", vehicle=scenario.vehicle, solver=solver, progress=False)
+    run = run_scenario(scenario, controller)
+    after = run.time_s >= 10.0
+    error = float(np.linalg.norm(run.state[after, 0:3] - run.target_position_m, axis=1).max())
+    assert not run.diverged
+    assert (controller.nmpc.unsolved_count == 0 and error < 0.03) == solved, (controller.nmpc.unsolved_count, error)
