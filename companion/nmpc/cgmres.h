@@ -94,7 +94,9 @@ void ftc_nmpc_destroy(ftc_nmpc* s);
 int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* params, double* u_out, double* info);
 
 /* One control update at (t, x) with new parameters; the parameters are ramped linearly
- * from the previous update's over the continuation steps, so dp/dt enters dF/dt.
+ * from the previous update's over the continuation steps, so dp/dt enters dF/dt. A result
+ * whose ||F|| exceeds correction_residual first gets correction_iterations Newton-GMRES
+ * iterations from itself (FTC_RECOVERY_CORRECTED when it is then accepted).
  * Safeguard: if the continuation result is not finite or its ||F|| at (t, x) exceeds
  * residual_bound, it is discarded; a Newton-GMRES corrector from the previous solution
  * runs at (t, x), and if that also fails the bound the solver is re-initialised there
