@@ -69,13 +69,9 @@ def _saturated_solution(nmpc, vehicle):
     return u, x, lmd
 
 
-@pytest.mark.parametrize("corrector_iterations, expected", [(10, "corrector"), (0, "re-initialised")])
-def test_an_update_far_from_the_solution_is_rejected_and_replaced(
-    nmpc_build, vehicle, controller_config, solver_config, corrector_iterations, expected
-):
-    # the correction off: it would bring this update back before the bound rejects it (next test)
-    solver = dataclasses.replace(solver_config, corrector_iterations=corrector_iterations, correction_residual=0.0)
-    nmpc = NmpcController(nmpc_build, vehicle, controller_config, solver)
+def _update_from_a_saturated_solution(nmpc, vehicle, controller_config):
+    """A hover solved for 10 ms, its solution then thrown onto u_min, and the update at 15 ms from there:
+    the update's thrusts, the horizon before it, the hover state and the parameters."""
     params = NmpcParameters.hover(vehicle, controller_config)
     x = model.hover_state()
     nmpc.reset(0.0, x, params)
@@ -83,7 +79,17 @@ def test_an_update_far_from_the_solution_is_rejected_and_replaced(
         nmpc.update(t, x, params)
     horizon_before = nmpc.last.horizon_s
     nmpc._c.set_solution(*_saturated_solution(nmpc, vehicle))
-    u = nmpc.update(0.015, x, params)
+    return nmpc.update(0.015, x, params), horizon_before, x, params
+
+
+@pytest.mark.parametrize("corrector_iterations, expected", [(10, "corrector"), (0, "re-initialised")])
+def test_an_update_far_from_the_solution_is_rejected_and_replaced(
+    nmpc_build, vehicle, controller_config, solver_config, corrector_iterations, expected
+):
+    # the correction off: it would bring this update back before the bound rejects it (next test)
+    solver = dataclasses.replace(solver_config, corrector_iterations=corrector_iterations, correction_residual=0.0)
+    nmpc = NmpcController(nmpc_build, vehicle, controller_config, solver)
+    u, horizon_before, x, params = _update_from_a_saturated_solution(nmpc, vehicle, controller_config)
     info = nmpc.last
     assert info.recovery == expected and not info.unsolved and info.status == "ok"
     assert info.residual < 1e-4  # the corrector / reset converges at the hover state
@@ -105,14 +111,7 @@ def test_a_drifted_update_is_newton_corrected_from_its_own_result_before_the_bou
     next update continues from it."""
     assert 0.0 < solver_config.correction_residual < solver_config.residual_bound
     nmpc = NmpcController(nmpc_build, vehicle, controller_config, solver_config)
-    params = NmpcParameters.hover(vehicle, controller_config)
-    x = model.hover_state()
-    nmpc.reset(0.0, x, params)
-    for t in (0.005, 0.01):
-        nmpc.update(t, x, params)
-    horizon_before = nmpc.last.horizon_s
-    nmpc._c.set_solution(*_saturated_solution(nmpc, vehicle))
-    u = nmpc.update(0.015, x, params)
+    u, horizon_before, x, params = _update_from_a_saturated_solution(nmpc, vehicle, controller_config)
     info = nmpc.last
     assert info.recovery == "corrected" and not info.unsolved and info.status == "ok"
     assert info.residual < solver_config.correction_residual and info.horizon_s > horizon_before

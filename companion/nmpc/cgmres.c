@@ -1022,6 +1022,18 @@ int ftc_nmpc_newton(ftc_nmpc* s, double t, const double* x, int iterations, doub
  * -zeta F; far from the solution manifold (e.g. after a poor start) it can throw the
  * solution away in one period. Newton-GMRES from the previous solution at (t, x) then
  * converges on F itself; only if that fails too is the solver re-initialised at (t, x). */
+/* Newton-GMRES on the whole horizon at (t, x) from the current solution, with this update's
+ * parameters, and its figures into info; the GMRES iterations it took, or -1 if its solution is
+ * not finite (info then untouched). */
+static int newton_at(ftc_nmpc* s, double t, const double* x, int iterations, double* u_out, double* info) {
+    int it = 0;
+    fill_params(s->Pa, s->P1, s->n + 1);
+    horizon_newton(s, horizon(s, t), x, iterations, s->s.newton_tolerance, &it);
+    if (!solution_finite(s)) return -1;
+    report(s, t, x, u_out, info);
+    return it;
+}
+
 static int recover(ftc_nmpc* s, double t, const double* x, const double* params, double* u_out, double* info) {
     const int n = s->n;
     const double gmres_it = info[FTC_INFO_GMRES_ITERATIONS], steps = info[FTC_INFO_STEPS];
@@ -1030,11 +1042,8 @@ static int recover(ftc_nmpc* s, double t, const double* x, const double* params,
     memcpy(s->L, s->Lb, sizeof(double) * (size_t)n * NX);
     memset(s->Udot, 0, sizeof(double) * (size_t)s->dim);
     if (s->s.corrector_iterations > 0 && solution_finite(s)) {
-        int it = 0;
-        fill_params(s->Pa, s->P1, n + 1);
-        horizon_newton(s, horizon(s, t), x, s->s.corrector_iterations, s->s.newton_tolerance, &it);
-        if (solution_finite(s)) {
-            report(s, t, x, u_out, info);
+        const int it = newton_at(s, t, x, s->s.corrector_iterations, u_out, info);
+        if (it >= 0) {
             info[FTC_INFO_GMRES_ITERATIONS] = gmres_it + it;
             info[FTC_INFO_STEPS] = steps;
             info[FTC_INFO_RECOVERY] = FTC_RECOVERY_CORRECTOR;
@@ -1124,11 +1133,8 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
              * preconditioner: ||F|| up to 50, then rejected and re-initialised at a short horizon 8
              * times (4.6 mm RMS in x); corrected above 25, never rejected (3.5 mm; both without the
              * parameters' low-pass, solver.yaml parameter_motor_lag_fraction). */
-            int it = 0;
-            fill_params(s->Pa, s->P1, n + 1);
-            horizon_newton(s, horizon(s, t), x, s->s.correction_iterations, s->s.newton_tolerance, &it);
-            if (solution_finite(s)) {
-                report(s, t, x, u_out, info);
+            const int it = newton_at(s, t, x, s->s.correction_iterations, u_out, info);
+            if (it >= 0) {
                 info[FTC_INFO_GMRES_ITERATIONS] = total + it;
                 info[FTC_INFO_GMRES_RESIDUAL] = rel;
                 info[FTC_INFO_STEPS] = done;
