@@ -750,9 +750,10 @@ class MockAutopilot:
             self.core.state_changed = False
             self.link.send(self.core.heartbeat())
 
-    def _send_telemetry(self, names=TELEMETRY_MESSAGES):
-        """Sample and send ``names`` now; returns the time (us) of the HIGHRES_IMU sent, or None."""
-        msgs = self.core.telemetry(names)
+    def _send_telemetry(self, names=TELEMETRY_MESSAGES, msgs=None):
+        """Sample and send ``names`` now (or send ``msgs``, sampled before); returns the time (us) of the
+        HIGHRES_IMU sent, or None."""
+        msgs = self.core.telemetry(names) if msgs is None else msgs
         for name in TELEMETRY_MESSAGES:
             if name in msgs:
                 self.link.send(msgs[name])
@@ -812,14 +813,16 @@ class MockAutopilot:
         end_us = round(core.scenario.duration_s * 1e6)
         waiting_since = time.monotonic()
         # until the companion's first command: re-send the first sample (it may not be listening yet); it is
-        # taken off the schedule, so that once answered it is not sent again (a repeat is refused, unanswered)
+        # taken off the schedule, so that once answered it is not sent again (a repeat is refused, unanswered).
+        # Sampled once: however long the companion takes to start, the sensors' seeded noise draws the same
         first_us = core.schedule.next_us()
         first = core.schedule.pop_due(first_us) if first_us == core.now_us else TELEMETRY_MESSAGES
+        first_msgs = core.telemetry(first)
         while not self._stop and core.last_command is None:
             if time.monotonic() - waiting_since > self.settings.wait_for_companion_s:
                 log.error("no SET_ACTUATOR_CONTROL_TARGET within %.1f s: giving up", self.settings.wait_for_companion_s)
                 return
-            usec = self._send_telemetry(first)
+            usec = self._send_telemetry(first, first_msgs)
             self._wait_for_answer(usec, 0.2)
         if first is not TELEMETRY_MESSAGES and "HIGHRES_IMU" in first:
             self._cycles += 1  # the first sample, answered: a cycle like the others

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.app import AppSettings, CompanionApp
@@ -34,7 +35,7 @@ from firmware_bridge.link import MavlinkLink, free_udp_port
 from firmware_bridge.logs import read_tlog
 from firmware_bridge.motors import ThrustModel, actuator_message, decode_actuator_message
 from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample
-from sim.autopilot import AutopilotCore, AutopilotSettings, FailsafeSettings, geometric_thrusts
+from sim.autopilot import AutopilotCore, AutopilotSettings, FailsafeSettings, MockAutopilot, geometric_thrusts
 from sim.scenario import load_scenario
 
 HERE = Path(__file__).resolve().parent
@@ -286,6 +287,26 @@ def test_end_to_end_lockstep_flight_between_separate_processes(tmp_path):
                          capture_output=True, text=True, timeout=60, check=True).stdout
     assert "MAV_TYPE_ONBOARD_CONTROLLER" in out or "type : 18" in out
     assert "MAV_TYPE_QUADROTOR" in out or "type : 2," in out
+
+
+def test_a_companion_slow_to_start_sees_the_same_first_sample_however_long_it_takes(tmp_path):
+    """Until the first command the lockstep autopilot repeats its first sample: one sample, sampled once,
+    so that the sensors' seeded noise, and the flight after it, do not depend on the companion's start-up."""
+    port = free_udp_port()
+    settings = AutopilotSettings(url=f"udpout:127.0.0.1:{port}", wait_for_companion_s=1.0)
+    autopilot = MockAutopilot(load_scenario(write_scenario(tmp_path, noise=True)), settings)
+    listener = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=contract.COMPANION_SYSTEM_ID)
+    runner = threading.Thread(target=autopilot.run)  # gives up after 1 s unanswered
+    runner.start()
+    samples = []
+    while runner.is_alive():
+        msg = listener.recv_match(type="HIGHRES_IMU", blocking=True, timeout=0.3)
+        if msg is not None:
+            samples.append(msg.to_dict())
+    runner.join()
+    listener.close()
+    assert len(samples) >= 4  # re-sent every 0.2 s over the second
+    assert all(s == samples[0] for s in samples), samples
 
 
 MAVSDK_CLIENT = """

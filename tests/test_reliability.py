@@ -790,20 +790,20 @@ def test_the_land_failsafe_descends_and_disarms_and_the_link_faults_are_seeded(t
 
 
 # ----------------------------------------------------------------------------- link loss in SITL
-def _hover_scenario(folder, duration_s=4.0, faults="[{time_s: 1.0, rotor: 1, effectiveness: 0.6}]"):
+def _hover_scenario(folder, duration_s=4.0, faults="[{time_s: 1.0, rotor: 1, effectiveness: 0.6}]", noisy=True):
     path = folder / "loss.yaml"
     path.write_text(
         "schema: scenario\nversion: 1\nname: loss\n"
         f"duration_s: {duration_s}\nseed: 2\nvehicle_overrides: {{motor_time_constant_s: 0.0}}\n"
-        f"initial: {{position_m: [0.0, 0.0, 1.0]}}\nsensors: {{enabled: true}}\nfaults: {faults}\n"
+        f"initial: {{position_m: [0.0, 0.0, 1.0]}}\nsensors: {{enabled: {str(noisy).lower()}}}\nfaults: {faults}\n"
     )
     return path
 
 
-def _fly(tmp_path, name, autopilot_args, realtime=False, duration_s=4.0, faults=None):
+def _fly(tmp_path, name, autopilot_args, realtime=False, duration_s=4.0, faults=None, noisy=True):
     folder = tmp_path / name
     folder.mkdir()
-    scenario = _hover_scenario(folder, duration_s, *(() if faults is None else (faults,)))
+    scenario = _hover_scenario(folder, duration_s, *(() if faults is None else (faults,)), noisy=noisy)
     m = fly_sitl(str(scenario), folder / "out", echo=lambda *_: None, timeout_s=90.0,
                  autopilot_args=autopilot_args, realtime=realtime)
     return m, m["sitl"]["autopilot"], _summary(folder / "out"), folder / "out"
@@ -812,6 +812,13 @@ def _fly(tmp_path, name, autopilot_args, realtime=False, duration_s=4.0, faults=
 CASES = {
     # name: (autopilot options, engagements, telemetry losses, failsafe action)
     "down_short": (["--cut", "2.0", "0.04", "down"], 1, 0, None),
+    # the restored cuts fly noise-free sensors: over the cut the autopilot holds the last command it
+    # received, and with noisy sensors the commands carry a cycle-to-cycle torque of their own (rotor
+    # 1's thrust 2.9-4.3 N over consecutive cycles) that, held for 0.3-0.4 s, can roll the vehicle at
+    # up to 37 rad/s^2, past the gyro's range. The flight then depends on the noise draw, not on the
+    # companion: measured over sensor seeds, the 0.3 s command cut diverged in 5 of 14 flights (the
+    # others 0.38-1.22 m off), the 0.4 s telemetry cut in 4 of 8 (the others 0.80-2.26 m off). Without
+    # the noise the held command is the equilibrium's and what is tested is the companion's part
     "down_restored": (["--cut", "2.0", "0.4", "down"], 2, 1, None),
     "up_restored": (["--cut", "2.0", "0.3", "up"], 1, 0, None),
     # a 3 s cut outlasts the companion's patience with a silent autopilot (its heartbeat timeout, wall
@@ -835,41 +842,22 @@ def test_each_direction_cut_and_restored_mid_flight(tmp_path, case):
     without answers, holding the last command; the companion sees the loss on the vehicle's clock when the
     next sample arrives later than the loss limit (0.1 s) after the last, and re-engages as in real time."""
     args, engagements, losses, action = CASES[case]
-    # a failsafe's Land, and the violent recovery of a long cut (below), are given time to end
-    m, ap, summary, out = _fly(tmp_path, case, args, False, 7.0 if action else 6.0 if case == "down_restored" else 4.0)
+    # a failsafe's Land is given time to end
+    m, ap, summary, out = _fly(tmp_path, case, args, False, 7.0 if action else 4.0, noisy=not case.endswith("_restored"))
     assert int(summary["telemetry_losses"]) == losses and int(summary["engagements"]) == engagements
     assert ap["failsafe_action"] == action
     events = m["fault_events"]
     assert events[0]["rotor"] == 1 and 1.0 < events[0]["time_s"] < 1.2  # the fault at 1 s, found
     assert all(e["time_s"] >= 2.0 for e in events[1:])  # nothing else before the cut
     if action is None:
-        assert not m["diverged"]
+        assert not m["diverged"] and m["false_alarms"] == []
         # re-engaged (after a telemetry loss) with the diagnosis kept, or flown on: m_hat is the truth again
         np.testing.assert_allclose(_final_effectiveness_hat(out), TRUE_EFFECTIVENESS, atol=0.05)
-        if case == "up_restored":
-            # commands lost on the way up are invisible to the companion: over the cut the diagnosis
-            # sees rotors that do not do what it commands (they hold the last command), and says so;
-            # it recovers once commands arrive again (above). A regression bound: 0.51 m measured (the
-            # held command flies the faulty vehicle 0.3 s open loop), no derivation behind it
-            assert ap["max_position_error_m"] < 0.6
-        elif case == "down_short":
-            assert m["false_alarms"] == [] and ap["max_position_error_m"] < 0.02
-        else:
-            # a lost telemetry stream is no fault: nothing over the cut; the autopilot held the last
-            # command meanwhile (measured: 0.15 m off, 1.4 m/s and 4.8 rad/s when the cut ends) and the
-            # companion re-engages with a fresh reference where it is. That recovery is hard: the NMPC
-            # finds no solution from there (44 cycles on the LQR fallback, thrusts on their bounds) and
-            # the true rate reaches 8.9 rad/s past the gyro's 4.36 rad/s range, so the vehicle swings
-            # 1.39 m off the first reference (measured, the disturbance observer off; 1.92 m with it on,
-            # and 1.94-2.08 m with it reset at the re-engagement or held in the degraded mode) before it
-            # comes back upright (final tilt, below). The recovery is chaotic: the observer's estimate
-            # 0.01 N different when the cut begins (it learning across the thrust axis in a diagnosis
-            # transient, or not) gave 2.35 m and still 20 deg of tilt 4 s into the flight against 1.40 m
-            # and 1.4 deg, and both upright by 6 s (2.9 and 0.8 deg). A rotor commanded near zero thrust
-            # can read m_hat far from 1 for 50 ms: measured, in one run of seven, four events after the
-            # re-engagement. 2.5 m is a regression bound
-            assert all(e["time_s"] >= 2.4 for e in m["false_alarms"])
-            assert ap["max_position_error_m"] < 2.5 and ap["final_tilt_deg"] < 5.0
+        # a lost telemetry stream is no fault, and commands lost on the way up are invisible to the
+        # companion; the autopilot held the last command meanwhile (the equilibrium's, see CASES) and
+        # the companion re-engaged with a fresh reference where the vehicle was, or flew on (measured:
+        # 0.3, 4.2 and 1.2 mm for the restored command, short and restored telemetry cuts)
+        assert ap["max_position_error_m"] < 0.02
     else:
         # PX4's part: after COM_OF_LOSS_T the autopilot's Land takes over, the companion has stopped;
         # the mock's Land assumes healthy rotors, as PX4's does: with rotor 1 at 0.6 it does not hold
