@@ -8,7 +8,9 @@ same motion twice over, so such a sample contradicts the others:
   ``rollspeed..yawspeed`` (both body FRD, here the paper's body frame), the attitude's rate carried to the IMU's
   time with the attitude stream's own angular acceleration (the difference of its rates over at least
   ``derivative_baseline_s``), and only from an attitude sample within ``witness_window_s`` of the IMU's (the same instant's, at
-  50 Hz attitude and 100 Hz IMU every other IMU sample has one); between witnesses, the gyro against its own
+  50 Hz attitude and 100 Hz IMU every other IMU sample has one), a contradiction beyond ``gyro_threshold_radps`` +
+  ``gyro_step_radps2`` x the carry (the rotors' angular acceleration, which the carried mean does not follow:
+  a loop chattering at its telemetry's Nyquist rate moves the rate 0.3 rad/s in 2 ms); between witnesses, the gyro against its own
   last accepted sample: a step beyond ``gyro_threshold_radps`` + ``gyro_step_radps2`` x their time apart;
 - the attitude stream against itself: its rates against its quaternion's derivative (the body rate that turns
   the quaternion of ``derivative_baseline_s`` earlier into this one, against the mean of its rates between);
@@ -80,6 +82,7 @@ class ConsistencySettings:
     # witness contradicted genuine samples 13-27 times a flight. Under a period (5 ms at 200 Hz): with the
     # attitude sample of the same instant lost, the one before it is no witness (5 ms of a rotor fault's
     # transient with lost commands moved the rate by 0.15-0.22 rad/s); same-instant samples jittered +-1 ms are
+    # within it
     witness_window_s: float = 0.0025
     # between witnesses, each gyro sample against the last accepted one: a step beyond gyro_threshold_radps
     # + this x the time between them (rad/s^2) is a contradiction of the stream with itself. 200 rad/s^2 is
@@ -252,10 +255,13 @@ class ConsistencyChecker:
         if witness is not None and not self.checks["attitude"].active:
             w0, w1, w2 = witness
             r = max(abs(g0 - w0), abs(g1 - w1), abs(g2 - w2))
+            # the carried witness follows the attitude stream's mean angular acceleration, not the rotors'
+            # instant one: between the two instants the rate may also move by what the rotors give
+            threshold = s.gyro_threshold_radps + s.gyro_step_radps2 * abs(time_s - self._attitudes[-1][0])
             self.last_residuals["gyro"] = r
-            if self.checks["gyro"].note(r, s.gyro_threshold_radps, time_s):
+            if self.checks["gyro"].note(r, threshold, time_s):
                 self._refuse(self.checks["gyro"], "HIGHRES_IMU", "gyro contradicts ATTITUDE_QUATERNION's rates",
-                             r, s.gyro_threshold_radps, "rad/s", time_s, refuse=s.refuse_gyro)
+                             r, threshold, "rad/s", time_s, refuse=s.refuse_gyro)
         elif self._last_gyro is not None and 0.0 < time_s - self._last_gyro[0] <= s.max_carry_s:
             last_s, (l0, l1, l2) = self._last_gyro
             r = max(abs(g0 - l0), abs(g1 - l1), abs(g2 - l2))

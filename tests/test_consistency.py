@@ -97,6 +97,32 @@ def test_a_gyro_offset_shorter_than_the_persistence_window_is_accepted_and_a_lon
     assert len(checker.pop_reports()) == 1 and checker.pop_reports() == []
 
 
+
+def test_the_witness_allows_what_the_rotors_give_between_its_instant_and_the_gyros():
+    """A rate oscillating at 80 Hz (a loop chattering at its 160 Hz telemetry's Nyquist rate, 150 rad/s^2 at
+    most) moves 0.3 rad/s in the 2 ms between a 50 Hz attitude sample and the gyro's: no contradiction. The
+    same offset forged at the attitude's own instant is one."""
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+
+    def rate(t):
+        return np.array([0.3 * np.sin(2 * np.pi * 80.0 * t + 1.0), 0.0, 0.0])
+
+    def refusals(carry_s, offset_radps):
+        checker, refused = ConsistencyChecker(ConsistencySettings(refuse_gyro=True)), 0
+        for k in range(50):
+            t = 0.02 * (k + 1)
+            checker.check(AttitudeSample(t, q, rate(t)))
+            try:
+                checker.check(ImuSample(t + carry_s, np.array([0.0, 0.0, G]), rate(t + carry_s) + [offset_radps, 0.0, 0.0]))
+            except Exception as exc:  # noqa: BLE001 - the refusal under test
+                assert exc.kind == "inconsistent"
+                refused += 1
+        return refused
+
+    assert max(abs(rate(0.02 * (k + 1) + 0.002)[0] - rate(0.02 * (k + 1))[0]) for k in range(50)) > 0.25
+    assert refusals(0.002, 0.0) == 0
+    assert refusals(0.0, 0.3) > 40
+
 def test_the_quaternion_derivative_is_the_body_rate():
     w = np.array([0.3, -0.2, 1.0])
     dt = 0.04
