@@ -812,19 +812,20 @@ class MockAutopilot:
         imu_period_s = 1.0 / core.schedule.rate_hz("HIGHRES_IMU")
         end_us = round(core.scenario.duration_s * 1e6)
         waiting_since = time.monotonic()
-        # until the companion's first command: re-send the first sample (it may not be listening yet); it is
-        # taken off the schedule, so that once answered it is not sent again (a repeat is refused, unanswered).
-        # Sampled once: however long the companion takes to start, the sensors' seeded noise draws the same
-        first_us = core.schedule.next_us()
-        first = core.schedule.pop_due(first_us) if first_us == core.now_us else TELEMETRY_MESSAGES
-        first_msgs = core.telemetry(first)
+        # until the companion's first command: re-send the first sample (it may not be listening yet). What of
+        # it was due is taken off the schedule, so that once answered it is not sent again (a repeat is
+        # refused, unanswered). It holds all three streams, those due later too (a jittered schedule may start
+        # one after the others): the companion answers a complete sample only. Sampled once: however long the
+        # companion takes to start, the sensors' seeded noise draws the same
+        due = core.schedule.pop_due(core.now_us) if core.schedule.next_us() == core.now_us else ()
+        first_msgs = core.telemetry(TELEMETRY_MESSAGES)
         while not self._stop and core.last_command is None:
             if time.monotonic() - waiting_since > self.settings.wait_for_companion_s:
                 log.error("no SET_ACTUATOR_CONTROL_TARGET within %.1f s: giving up", self.settings.wait_for_companion_s)
                 return
-            usec = self._send_telemetry(first, first_msgs)
+            usec = self._send_telemetry(msgs=first_msgs)
             self._wait_for_answer(usec, 0.2)
-        if first is not TELEMETRY_MESSAGES and "HIGHRES_IMU" in first:
+        if "HIGHRES_IMU" in due:
             self._cycles += 1  # the first sample, answered: a cycle like the others
         lost = False
         paced_from = (time.monotonic(), core.now_us)

@@ -289,24 +289,30 @@ def test_end_to_end_lockstep_flight_between_separate_processes(tmp_path):
     assert "MAV_TYPE_QUADROTOR" in out or "type : 2," in out
 
 
-def test_a_companion_slow_to_start_sees_the_same_first_sample_however_long_it_takes(tmp_path):
+def test_a_companion_slow_to_start_sees_the_same_complete_first_sample_however_long_it_takes(tmp_path):
     """Until the first command the lockstep autopilot repeats its first sample: one sample, sampled once,
-    so that the sensors' seeded noise, and the flight after it, do not depend on the companion's start-up."""
+    so that the sensors' seeded noise, and the flight after it, do not depend on the companion's start-up;
+    and all three streams of it, also when a jittered schedule starts one of them later (at this seed the
+    attitude is not due at 0 s: without it the companion never answered; at others the IMU is not)."""
     port = free_udp_port()
+    path = write_scenario(tmp_path, noise=True)
+    path.write_text(path.read_text().replace("seed: 11", "seed: 2")
+                    + "telemetry: {imu_rate_hz: 160, attitude_rate_hz: 50, position_rate_hz: 50, jitter_s: 0.001}\n")
     settings = AutopilotSettings(url=f"udpout:127.0.0.1:{port}", wait_for_companion_s=1.0)
-    autopilot = MockAutopilot(load_scenario(write_scenario(tmp_path, noise=True)), settings)
+    autopilot = MockAutopilot(load_scenario(path), settings)
     listener = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=contract.COMPANION_SYSTEM_ID)
     runner = threading.Thread(target=autopilot.run)  # gives up after 1 s unanswered
     runner.start()
-    samples = []
+    samples = {name: [] for name in contract.TELEMETRY_MESSAGES}
     while runner.is_alive():
-        msg = listener.recv_match(type="HIGHRES_IMU", blocking=True, timeout=0.3)
+        msg = listener.recv_match(type=list(samples), blocking=True, timeout=0.3)
         if msg is not None:
-            samples.append(msg.to_dict())
+            samples[msg.get_type()].append(msg.to_dict())
     runner.join()
     listener.close()
-    assert len(samples) >= 4  # re-sent every 0.2 s over the second
-    assert all(s == samples[0] for s in samples), samples
+    for name, repeats in samples.items():
+        assert len(repeats) >= 4, name  # re-sent every 0.2 s over the second
+        assert all(s == repeats[0] for s in repeats), name
 
 
 MAVSDK_CLIENT = """
