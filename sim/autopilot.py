@@ -817,7 +817,7 @@ class MockAutopilot:
         # refused, unanswered). It holds all three streams, those due later too (a jittered schedule may start
         # one after the others): the companion answers a complete sample only. Sampled once: however long the
         # companion takes to start, the sensors' seeded noise draws the same
-        due = core.schedule.pop_due(core.now_us) if core.schedule.next_us() == core.now_us else ()
+        due = core.schedule.pop_due(core.now_us)
         first_msgs = core.telemetry(TELEMETRY_MESSAGES)
         while not self._stop and core.last_command is None:
             if time.monotonic() - waiting_since > self.settings.wait_for_companion_s:
