@@ -49,9 +49,11 @@ So the faults are fitted to the thrust deficit r = (m_hat - 1) u (N, u the filte
 the yaw direction a free nuisance, the generalized likelihood-ratio test's fit when the yaw noise is
 unbounded: r = sum_i -delta_i u_i e_i + beta v, v = A^-1 e_yaw (A the rows of the least squares; v
 the thrusts a yaw torque alone moves, where the yaw noise of f_hat goes; in m_hat it is v / u). The
-rotors are taken greedily among those departed past ``fault_threshold``: the one whose depth
-delta_i, fitted with those already taken, is largest beyond the threshold on its own side, until
-none is. A single fault of depth d gives delta = d exactly and takes no other rotor (by itself, with
+rotors are taken greedily among those departed below 1 - ``fault_threshold``: the one whose loss
+delta_i, fitted with those already taken, is largest beyond the threshold, until none is. Losses only:
+no fault makes a rotor give more than its healthy thrust, and a rotor read above it is a torque the
+model lacks (on RotorPy's air, spinning after Fig. 4's second fault, rotor 4 read 1.11-1.27 and was
+reported as a fault; a wrong inertia reads so too), flown through m_hat but not reported. A single fault of depth d gives delta = d exactly and takes no other rotor (by itself, with
 the nuisance free, its partners would read d / 3); a pair's depths are fitted together once one of
 them is taken. The one case this costs: an equal loss d on a diagonal pair lies partly along the yaw
 direction, and its first rotor is fitted alone as 2 d / 3, so a pair loss below 0.15 is not
@@ -81,10 +83,14 @@ over mass, is observable from the specific force; splitting it into mass and thr
 constant would need rotational excitation with a known inertia. It is attributed to the
 mass: the estimate ``mass_kg`` replaces the vehicle's mass in the specific-force row of
 the least squares (exact for a payload; for a thrust-constant error exact in translation,
-with the torque model off by the same ratio). It adapts only while all four m_hat agree
-within ``collective_spread`` (a common mode, measured by their median; a rotor fault is
-not one), quickly for
-``calibration_s`` after engagement, slowly afterwards, within ``mass_range``. A
+with the torque model off by the same ratio). It adapts only while the m_hat of the rotors no
+fault is reported on (all four, or the three beside a reported or lost one) agree within
+``collective_spread`` (a common mode, measured by their median; a rotor fault is not one), quickly
+for ``calibration_s`` after engagement and after each fault event, slowly afterwards, within
+``mass_range``. A reported rotor's m_hat is relative to this scale, and the air's share of the
+thrust moves with the operating point a fault sets: on RotorPy's air in a 2 m/s wind, Fig. 4's
+first fault left the three healthy rotors reading 0.87-0.91 a second later, and with the scale
+frozen while a fault was present they raised three false alarms. A
 common-mode departure raises no fault event. What cannot be told apart, by physics: an
 equal loss on all four rotors is the same as added mass, and is absorbed as mass.
 """
@@ -224,7 +230,7 @@ class FaultDiagnosis:
         self._since = [None] * 4  # time each rotor started departing from 1
         self._reported = [False] * 4
         self._back_since = [None] * 4  # time a reported rotor came back within tolerance
-        self._engaged_at = None  # time of the first sample after reset: calibration window
+        self._calibrating_from = None  # the first sample after reset, or the last fault event: the calibration window
         self.events: list[FaultEvent] = []
         self.mass_kg = self.vehicle.mass_kg
         self.sample_interval_s = math.nan  # the last interval learnt from, s
@@ -280,7 +286,7 @@ class FaultDiagnosis:
         t = float(imu.time_s)
         if self._prev is None:
             self._prev = (t, rate)
-            self._engaged_at = t
+            self._calibrating_from = t
             return self.effectiveness
         t_prev, rate_prev = self._prev
         dt = t - t_prev
@@ -337,23 +343,28 @@ class FaultDiagnosis:
         if lost is not None:
             m_hat[lost] = 0.0
         self._m.value = m_hat
-        common_mode = max(m_hat) - min(m_hat) <= self.settings.collective_spread
-        if common_mode:
-            self._calibrate(t, dt, m_hat)
+        spread = self.settings.collective_spread
+        common_mode = max(m_hat) - min(m_hat) <= spread
+        # the collective scale is the common mode of the rotors no fault is reported on: a reported rotor's
+        # m_hat is relative to it, and the air's share of the thrust moves with the operating point a fault sets
+        healthy = [m for i, m in enumerate(m_hat) if not self._reported[i] and i != lost]
+        if len(healthy) >= 3 and max(healthy) - min(healthy) <= spread:
+            self._calibrate(t, dt, healthy)
         self._detect(t, m_hat, u_filtered, common_mode)
         return np.array(m_hat)
 
     def _calibrate(self, t, dt, m_hat):
-        """Move the mass estimate so that the common mode of m_hat returns to 1.
+        """Move the mass estimate so that the common mode of ``m_hat`` (those of three or four rotors)
+        returns to 1.
 
         The common mode is the median: at the onset of a single rotor's fault, before the
         spread exceeds the gate, it stays 1 and the fault does not leak into the mass."""
         s = self.settings
-        lo_mid, hi_mid = sorted(m_hat)[1:3]  # the median of four; np.median imports numpy.ma on first use (13 ms)
-        mean = 0.5 * (lo_mid + hi_mid)
+        ordered = sorted(m_hat)  # np.median imports numpy.ma on first use (13 ms)
+        mean = 0.5 * (ordered[1] + ordered[2]) if len(ordered) == 4 else ordered[1]
         if not mean > 0.0:
             return
-        tau = s.calibration_time_constant_s if t - self._engaged_at < s.calibration_s else s.tracking_time_constant_s
+        tau = s.calibration_time_constant_s if t - self._calibrating_from < s.calibration_s else s.tracking_time_constant_s
         # a first-order step in log space: mass -> mass / mean, m_hat -> m_hat / mean
         k = 1.0 - math.exp(-dt / tau)
         lo, hi = s.mass_range
@@ -372,7 +383,9 @@ class FaultDiagnosis:
         the departed rotors with the yaw direction a free nuisance (see the module docstring)."""
         threshold = self.settings.fault_threshold
         departure = [m - 1.0 for m in np.asarray(m_hat, dtype=float).tolist()]
-        candidates = [i for i in range(4) if abs(departure[i]) > threshold]
+        # losses only: no fault makes a rotor give more than its healthy thrust; a rotor read above it (a
+        # torque the model lacks: rotor drag and flapping in a spin, a wrong inertia) is flown, not reported
+        candidates = [i for i in range(4) if departure[i] < -threshold]
         depth = np.zeros(4)
         if not candidates:
             return depth
@@ -383,7 +396,7 @@ class FaultDiagnosis:
             for j in candidates:
                 rotors = faulty + [j]
                 fit = self.fault_depths(rotors, departure, u)
-                if fit[-1] * math.copysign(1.0, -departure[j]) > threshold and (best is None or abs(fit[-1]) > abs(best[1][-1])):
+                if fit[-1] > threshold and (best is None or fit[-1] > best[1][-1]):
                     best = (j, fit)
             if best is None:
                 break
@@ -429,4 +442,5 @@ class FaultDiagnosis:
                 self._since[i] = t
             if not self._reported[i] and t - self._since[i] >= s.fault_confirm_s:
                 self._reported[i] = True
+                self._calibrating_from = t  # a new operating point: the collective converges afresh
                 self.events.append(FaultEvent(t, i + 1, float(m_hat[i])))

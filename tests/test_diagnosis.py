@@ -337,8 +337,27 @@ def test_a_departure_along_the_yaw_direction_alone_is_no_rotor_fault():
         ((0.5, 0.5, 1.0, 1.0), (2.0, 2.0, 2.0, 2.0), (0.5, 0.5, 0.0, 0.0)),  # a diagonal pair, fitted together
         ((0.86, 0.86, 1.0, 1.0), (2.0, 2.0, 2.0, 2.0), (0.0, 0.0, 0.0, 0.0)),  # ... but its first rotor alone reads 2d/3
         ((1.15, 1.15, 0.88, 0.88), (2.0, 2.0, 2.0, 2.0), (0.0, 0.0, 0.0, 0.0)),  # the yaw direction alone
+        ((1.0, 1.0, 1.0, 1.25), (2.0, 2.0, 2.0, 2.0), (0.0, 0.0, 0.0, 0.0)),  # above healthy: no fault gives it
     ],
 )
 def test_isolation_fits_the_departed_rotors_faults_beside_the_yaw_direction(m_hat, thrust_n, depth):
     diag = FaultDiagnosis(VEHICLE, SETTINGS)
     np.testing.assert_allclose(diag.isolated_fault(np.array(m_hat), np.array(thrust_n)), depth, atol=1e-12)
+
+
+def test_the_collective_scale_follows_the_healthy_rotors_beside_a_reported_fault():
+    """Rotor 1 at 0.6 is reported; then the thrust per command of every rotor falls by 15 % over 1 s (the
+    air's share of the thrust at a new operating point). Hovering, torque-balanced samples: the three
+    healthy rotors agree, so the scale follows them and none is reported; rotor 1 reads 0.6 of them."""
+    diag = FaultDiagnosis(VEHICLE, SETTINGS)
+    f0 = VEHICLE.hover_thrust_n
+    for k in range(401):
+        t = 0.005 * k
+        scale = 1.0 - 0.15 * min(max(t - 0.6, 0.0), 1.0)
+        command = np.array([f0 / 0.6 if t > 0.2 else f0, f0, f0, f0])  # thrust f0 from each rotor, then x scale
+        imu = ImuSample(t, np.array([0.0, 0.0, 4.0 * scale * f0 / VEHICLE.mass_kg]), np.zeros(3))
+        m_hat = diag.update(imu, command)
+    assert [e.rotor for e in diag.events] == [1]
+    assert m_hat[0] / m_hat[1] == pytest.approx(0.6, abs=1e-3) and m_hat[1] == pytest.approx(m_hat[3], abs=1e-9)
+    # 0.4 s after the ramp, inside the calibration window the fault reopened (time constant 0.5 s): 0.967
+    assert m_hat[1] == pytest.approx(1.0, abs=0.05) and diag.mass_scale == pytest.approx(m_hat[1] / 0.85, rel=1e-3)  # thrust per command over mass
