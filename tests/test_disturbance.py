@@ -18,6 +18,7 @@ from companion import model
 from companion.config import Aerodynamics, ConfigError, load_controller, load_vehicle, override_vehicle
 from companion.disturbance import DisturbanceObserver, disturbed_reference, settling_time_s
 from companion.ftc import FaultTolerantController
+from sim.metrics import run_metrics
 from sim.runner import run_scenario
 from sim.scenario import load_scenario
 from sim.wind import WindSettings
@@ -238,12 +239,16 @@ def test_no_false_fault_event_in_a_noisy_hover_in_wind():
 @pytest.mark.truth("independent_plant", "Fig. 4's faults in a gusty wind on RotorPy: < 3 cm after each fault")
 def test_fig4_in_a_gusty_wind_on_rotorpy_stays_within_3_cm_after_each_fault(mean_mps):
     """rotorpy_fig4_wind (0.5 m/s gusts, noise, its seed) in its own 2 m/s wind and in a 2.9 m/s one from
-    another direction: the max |e| after each fault < 3 cm. Measured 9.7 / 21.3 mm and 9.9 / 19.8 mm.
+    another direction: the max |e| after each fault < 3 cm. Measured 9.5 / 20.6 mm and 10.7 / 20.1 mm.
     After the second fault rotor 4 runs near half the hover thrust and its m_hat flickers across the
     observer's transient step; an observer that froze its whole estimate then (rather than the torque
-    and the force along the thrust axis) left the other wind's gusts unestimated: 51.7 mm."""
+    and the force along the thrust axis) left the other wind's gusts unestimated: 51.7 mm. No false
+    fault event in either wind: a diagnosis whose collective scale froze while a fault was present
+    raised three on the healthy rotors of the packaged wind (reading 0.87-0.91 after the first fault),
+    and one that reported rotors read above 1 a fourth (rotor 4 at 1.13 in the second fault's spin)."""
     run, _ = _fly(_rotorpy_wind("rotorpy_fig4_wind", 20.0, mean_mps, 0.5))
     assert not run.diverged and run.time_s[-1] == pytest.approx(20.0, abs=0.01)
+    assert run_metrics(run)["false_alarms"] == []
     t, e = run.time_s, _error_m(run)
     for start, end in ((3.0, 10.0), (10.0, 20.0)):
         after = (t >= start) & (t < end)
