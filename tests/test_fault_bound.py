@@ -1,9 +1,9 @@
 """benchmarks/fault_bound.py: the optimal-control bound on Fig. 4's second fault is one."""
 
+import fault_bound
 import numpy as np
 import pytest
 
-import fault_bound
 from companion import model
 from sim.scenario import load_scenario
 
