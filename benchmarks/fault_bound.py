@@ -1,6 +1,6 @@
 """How close the controller comes, after Fig. 4's second fault, to the least excursion any controller could fly.
 
-    python benchmarks/fault_bound.py [--window 1.0] [--lag 0.03]
+    python benchmarks/fault_bound.py [--window 1.0] [--lag 0.03] [--delays 0,0.005,0.01,0.02]
 
 The bound: an optimal-control problem on the fault-aware model (``companion.model``, the motor lag
 ``--lag`` s as the actuated state's first-order thrust response), solved by IPOPT in casadi. From the
@@ -14,8 +14,8 @@ the global one, and the peak is taken at the samples: a bound measured, not prov
 of a rotor has its own, :mod:`rotor_loss_bound`.
 
 The baseline, measured in the same run: the proposed controller flying the same scenario in process
-on the paper backend (``fig4``, noise-free, with the lag in plant and controller), its max |e| over the same window
-after the second fault, as the acceptance figures measure it. The ratio is the controller's excursion
+on the paper backend (``fig4``, noise-free, with the lag in plant and controller), its max |e| over the
+same window after the second fault, as the acceptance figures measure it. The ratio is the controller's excursion
 over the bound. The last line is one JSON object of the figures.
 
 Measured (30 ms lag, 1 s window): 2.60 mm at the fault's onset, 5.85 / 11.3 / 30.8 mm with the commands
