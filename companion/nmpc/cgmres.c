@@ -1017,11 +1017,6 @@ int ftc_nmpc_newton(ftc_nmpc* s, double t, const double* x, int iterations, doub
     return solution_finite(s) ? FTC_OK : FTC_NONFINITE;
 }
 
-/* The safeguard of ftc_nmpc_update: the continuation result (not finite, or ||F|| above
- * residual_bound) is discarded. A continuation step is one linearised step of dF/dt =
- * -zeta F; far from the solution manifold (e.g. after a poor start) it can throw the
- * solution away in one period. Newton-GMRES from the previous solution at (t, x) then
- * converges on F itself; only if that fails too is the solver re-initialised at (t, x). */
 /* Newton-GMRES on the whole horizon at (t, x) from the current solution, with this update's
  * parameters, and its figures into info; the GMRES iterations it took, or -1 if its solution is
  * not finite (info then untouched). */
@@ -1034,6 +1029,11 @@ static int newton_at(ftc_nmpc* s, double t, const double* x, int iterations, dou
     return it;
 }
 
+/* The safeguard of ftc_nmpc_update: the continuation result (not finite, or ||F|| above
+ * residual_bound) is discarded. A continuation step is one linearised step of dF/dt =
+ * -zeta F; far from the solution manifold (e.g. after a poor start) it can throw the
+ * solution away in one period. Newton-GMRES from the previous solution at (t, x) then
+ * converges on F itself; only if that fails too is the solver re-initialised at (t, x). */
 static int recover(ftc_nmpc* s, double t, const double* x, const double* params, double* u_out, double* info) {
     const int n = s->n;
     const double gmres_it = info[FTC_INFO_GMRES_ITERATIONS], steps = info[FTC_INFO_STEPS];
