@@ -393,6 +393,12 @@ class SolverSettings:
     preconditioner: str = "diagonal"  # of GMRES: "diagonal" (the stage's own curvature) or "riccati" (Gauss-Newton, eliminated dummies)
     correction_residual: float = 0.0  # a continuation update with ||F|| above this gets correction_iterations Newton iterations (0: never)
     correction_iterations: int = 3
+    horizon_regrowth_per_s: float = 0.0  # alpha after a re-initialisation in flight (0: horizon_growth_per_s)
+
+    @property
+    def regrowth_per_s(self) -> float:
+        """The horizon's growth rate (1/s) after a re-initialisation in flight."""
+        return self.horizon_regrowth_per_s or self.horizon_growth_per_s
 
     def parameter_time_constant_for(self, motor_time_constant_s: float) -> float:
         """The low-pass time constant (s) of m_hat and the equilibrium references for a model whose
@@ -412,6 +418,8 @@ class SolverSettings:
             if getattr(self, key) < 0:
                 raise err(key, f"must be >= 0, got {getattr(self, key)}")
         _positive(err, "horizon_growth_per_s", self.horizon_growth_per_s)
+        if self.horizon_regrowth_per_s < 0:
+            raise err("horizon_regrowth_per_s", f"must be >= 0 (0: horizon_growth_per_s), got {self.horizon_regrowth_per_s}")
         _positive(err, "stabilization_per_s", self.stabilization_per_s)
         _positive(err, "finite_difference_step", self.finite_difference_step)
         _positive(err, "initial_newton_tolerance", self.initial_newton_tolerance)

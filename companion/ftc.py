@@ -188,7 +188,7 @@ class FaultTolerantController:
         # spinning vehicle read up to 1.3 while the fault is diagnosed; a link that loses the commands, 12)
         self._grid_top = GRID_SLACK * float(table.axis[-1]) if table is not None else math.inf
         self._in_grid = True  # the last query's m_hat near the table's grid
-        self._needs_reset = True
+        self._needs_reset, self._reset_resumes = True, False  # reset at the next update; resumed: in flight, not an engagement
         self._command = np.full(4, self.vehicle.hover_thrust_n)
         self._command_before = self._command.copy()  # the command before it, N: acting until the last one arrived
         self._rotor_thrust = self._command.copy()  # the lag model's thrusts, N
@@ -286,7 +286,7 @@ class FaultTolerantController:
         the diagnosis (``keep_diagnosis``: not the diagnosis: m_hat, mass and fault events stay,
         as after a telemetry loss, when the rotors are what they were)."""
         self._target = (tuple(check_finite("engage position", position_m)), tuple(check_finite("engage velocity", velocity_mps)))
-        self._needs_reset = True
+        self._needs_reset, self._reset_resumes = True, False
         if not keep_diagnosis:
             self.diagnosis.reset()
             self.disturbance.reset()
@@ -411,7 +411,7 @@ class FaultTolerantController:
             budget = self._budget_s * max(1.0, dt / self.settings.sampling_period_s)
             self.nmpc.set_cycle_budget(max(budget - (start - cycle_start), 1e-4))
         if self._needs_reset:
-            u = self.nmpc.reset(t, x, params, reference_trajectory=trajectory)
+            u = self.nmpc.reset(t, x, params, reference_trajectory=trajectory, resumed=self._reset_resumes)
             self._needs_reset = False
         else:
             u = self.nmpc.update(t, x, params, reference_trajectory=trajectory)
@@ -453,7 +453,7 @@ class FaultTolerantController:
         if self.manoeuvre is not None:
             if self.rotor_loss.continues(t, m_hat):
                 return True
-            self._needs_reset = True  # the NMPC restarts from the measured state
+            self._needs_reset = self._reset_resumes = True  # the NMPC restarts from the measured state, in flight
             return False
         if self.descent is not None or self.motors_cut_s is not None:
             return False
@@ -471,7 +471,7 @@ class FaultTolerantController:
         if step.ended:
             self.degraded_mode.use_hover()
             self._target = (tuple(float(v) for v in x[model.POSITION]), (0.0, 0.0, 0.0))
-            self._needs_reset = True  # the NMPC restarts from the measured state, without the trajectory
+            self._needs_reset = self._reset_resumes = True  # the NMPC restarts from the measured state, without the trajectory
             return params.replace(position_ref_m=self._target[0], velocity_ref_mps=self._target[1]), None
         self.degraded_mode.follow_descent(self.descent.acceleration_mps2)
         return step.params, step.trajectory

@@ -286,14 +286,14 @@ def test_shipped_table_interpolates_close_to_the_solver_between_nodes(shipped_ta
 def test_fig4_lag30_row():
     m = fly_in_process("fig4_lag30")
     assert not m["diverged"] and m["false_alarms"] == []
-    # the parameters' 10 ms low-pass (a third of the lag) costs this seed ~15 % (3.53 / 1.50 / 0.56 mm and
-    # 22.7 mm without it); over seeds 1-8 it is what keeps the second fault's onset solved (solver.yaml)
-    for axis, value in zip("xyz", (3.82, 1.74, 0.68)):
+    # the second fault's update is re-initialised, and the horizon grows back at horizon_regrowth_per_s
+    # (at the paper's alpha: 3.82 / 1.74 / 0.68 mm and 25.5 mm)
+    for axis, value in zip("xyz", (2.03, 1.64, 0.62)):
         assert m["rmse_m"][axis] == pytest.approx(value * MM, rel=0.15), (axis, m["rmse_m"])
     first, second = m["faults"]
     assert first["max_position_error_m"] == pytest.approx(1.34 * MM, rel=0.2)
-    assert second["max_position_error_m"] == pytest.approx(25.5 * MM, rel=0.2)
-    assert second["steady_yaw_rate_radps"] == pytest.approx(-3.523, abs=0.01)
+    assert second["max_position_error_m"] == pytest.approx(16.0 * MM, rel=0.2)
+    assert second["steady_yaw_rate_radps"] == pytest.approx(-3.525, abs=0.01)
 
 
 @pytest.mark.slow

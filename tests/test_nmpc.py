@@ -293,6 +293,32 @@ def test_time_going_backwards_and_long_gaps_are_handled(nmpc, vehicle, controlle
     assert np.all(np.isfinite(u))
 
 
+def _expected_horizon(solver, elapsed_s, growth_per_s):
+    return solver.horizon_initial_s + (solver.horizon_final_s - solver.horizon_initial_s) * (1 - math.exp(-growth_per_s * elapsed_s))
+
+
+def test_the_horizon_grows_back_faster_after_a_restart_in_flight_than_after_an_engagement(nmpc, vehicle, controller_config):
+    """An engagement grows the horizon at the paper's alpha (Table III); a restart in flight (a resumed
+    reset, a long gap) at horizon_regrowth_per_s, in the C solver and in the Python reference rows alike."""
+    solver = nmpc.solver
+    assert solver.regrowth_per_s > 2 * solver.horizon_growth_per_s
+    params = NmpcParameters.hover(vehicle, controller_config)
+    x = model.hover_state()
+    cases = [("engagement", lambda t: nmpc.reset(t, x, params), solver.horizon_growth_per_s),
+             ("resumed reset", lambda t: nmpc.reset(t, x, params, resumed=True), solver.regrowth_per_s),
+             ("long gap", lambda t: nmpc.update(t, x, params), solver.regrowth_per_s)]
+    nmpc.reset(0.0, x, params)
+    for t0, (what, restart, growth) in zip((1.0, 2.0, 3.0), cases):
+        restart(t0)
+        assert nmpc.last.horizon_s == pytest.approx(solver.horizon_initial_s), what
+        for k in range(1, 41):  # 0.2 s of updates
+            nmpc.update(t0 + 0.005 * k, x, params)
+        expected = _expected_horizon(solver, 0.2, growth)
+        assert nmpc.last.horizon_s == pytest.approx(expected, rel=1e-9), what
+        assert nmpc.horizon_s(t0 + 0.2) == pytest.approx(expected, rel=1e-9), what
+    assert _expected_horizon(solver, 0.3, solver.regrowth_per_s) > 0.95 * solver.horizon_final_s
+
+
 def test_a_spent_cycle_budget_sends_the_plan_and_keeps_the_work(vehicle, controller_config):
     """A budget of a tenth of what a re-initialisation needs here: the updates stop early,
     the command is the last accepted solution's plan, and the partial work carries over from

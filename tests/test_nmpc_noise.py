@@ -122,20 +122,22 @@ def test_a_drifted_update_is_newton_corrected_from_its_own_result_before_the_bou
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("fraction, solved", [(None, True), (0.0, False)], ids=["packaged", "unfiltered"])
-@pytest.mark.truth("regression", "a severe fault's onset solved with a 30 ms motor lag in the model")
-def test_with_a_motor_lag_the_second_faults_onset_is_solved_with_the_parameters_low_passed(fraction, solved):
-    """fig4_lag30 at seed 1 (noise; rotor 3 -> 10 % at 10 s, the lag in the model): with m_hat and the
-    references low-passed at a third of the motor time constant no update goes unsolved and the vehicle
-    stays within 3 cm after the fault (measured 26.9 mm); unfiltered, the continuation does not follow
-    the step (measured 10 unsolved updates, 46.2 mm)."""
+@pytest.mark.parametrize("change, within", [({}, True), ({"parameter_motor_lag_fraction": 0.0}, True),
+                                            ({"horizon_regrowth_per_s": 2.0}, False)],
+                         ids=["packaged", "unfiltered", "regrowth at alpha"])
+@pytest.mark.truth("regression", "a severe fault's onset flown with a 30 ms motor lag in the model")
+def test_with_a_motor_lag_the_second_faults_onset_is_flown_on_a_horizon_that_grows_back_quickly(change, within):
+    """fig4_lag30 at seed 1 (noise; rotor 3 -> 10 % at 10 s, the lag in the model). The continuation does
+    not follow the fault's onset: the update is rejected and the solver re-initialised on the short
+    initial horizon. Grown back at horizon_regrowth_per_s, no update goes unsolved and the vehicle stays
+    within 22 mm after the fault, with m_hat and the references low-passed or not (measured 18.7 and
+    16.5 mm); grown back at the paper's alpha of 2 /s, the short horizon lasts through the transient
+    (measured 26.9 mm)."""
     scenario = dataclasses.replace(load_scenario("fig4_lag30"), seed=1)
-    solver = load_solver() if fraction is None else dataclasses.replace(load_solver(), parameter_motor_lag_fraction=fraction)
-    assert solver.parameter_time_constant_for(scenario.vehicle.motor_time_constant_s) == pytest.approx(
-        0.0099 if fraction is None else 0.0)
+    solver = dataclasses.replace(load_solver(), **change)
     controller = FaultTolerantController.build("proposed", vehicle=scenario.vehicle, solver=solver, progress=False)
     run = run_scenario(scenario, controller)
     after = run.time_s >= 10.0
     error = float(np.linalg.norm(run.state[after, 0:3] - run.target_position_m, axis=1).max())
-    assert not run.diverged
-    assert (controller.nmpc.unsolved_count == 0 and error < 0.03) == solved, (controller.nmpc.unsolved_count, error)
+    assert not run.diverged and controller.nmpc.recovery_count > 0
+    assert (controller.nmpc.unsolved_count == 0 and error < 0.022) == within, (controller.nmpc.unsolved_count, error)

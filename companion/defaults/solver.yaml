@@ -14,6 +14,11 @@ initial_newton_tolerance: 1.0e-8
 shooting: multiple              # condensed multiple shooting ("single" also available)
 horizon_initial_s: 0.03         # T at reset; the paper's T(t) = T_f (1 - exp(-alpha t)) starts at 0,
                                 # where the solution moves on a T-scale of ~0.2 ms (see nmpc docs)
+horizon_regrowth_per_s: 10.0    # alpha after a restart in flight (a rejected update re-initialised, a gap, the end
+                                # of a manoeuvre or a descent): back within 5 % of T_f in 0.3 s, not 1.5 s. At
+                                # alpha the short horizon lasted through a severe fault's transient: fig4_lag30's
+                                # second fault, re-initialised at its onset, seeds 1-4: 25.4-27.7 mm at 2 /s,
+                                # 15.4-18.7 mm at 10 /s; on RotorPy (benchmarks/independent_plant.py) 22.1 -> 12.3 mm
 gmres_tolerance: 1.0e-4         # relative GMRES residual that ends a solve before k_max (0: always k_max)
 gmres_absolute_tolerance: 1.0e-2  # ... or absolute, in units of dF/dt: the forward differences carry
                                 # ~1e-16 * 1e4 / h = 1e-4 per component (1.4e-3 over 4N = 200) of noise
@@ -22,10 +27,11 @@ reference_bandwidth_radps: 1.5  # position reference enters from the state at re
 parameter_time_constant_s: 0.0  # low-pass on m_hat and the equilibrium references (0: linear ramp only) ...
 parameter_motor_lag_fraction: 0.33  # ... and at least this fraction of the model's motor time constant. With the lag in
                                 # the model (17 states) a severe fault's step of m_hat and of the thrust reference
-                                # outruns the continuation: fig4_lag30's second fault over 12 flights (seeds 1-8 and
-                                # 1-4, noise, the paper backend) left 8 of them 38-48 mm off with 7-10 unsolved
-                                # updates each; filtered at 10 ms, none unsolved, 25-28 mm (0.005 s: 1 of 12 off,
-                                # 0.02 s: all 30-32 mm). Without a lag in the model the linear ramp flies the steps
+                                # outruns the continuation; at the paper's alpha the re-initialised horizon stayed
+                                # short, and fig4_lag30's second fault over 12 flights left 8 of them 38-48 mm off
+                                # with 7-10 unsolved updates each unfiltered, none filtered at 10 ms. With the
+                                # regrowth above neither has unsolved updates (seeds 1-4: 15.4-18.7 mm filtered,
+                                # 16.1-18.5 mm unfiltered); the filter is kept as the more cautious
 preconditioner: riccati         # of GMRES: the Gauss-Newton Hessian by a Riccati recursion over the stages, 1-5
                                 # iterations where "diagonal" (each stage's own curvature) needs 5-17: about half
                                 # the solve time (benchmarks/nmpc_equal_work.py)

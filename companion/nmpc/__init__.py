@@ -275,6 +275,7 @@ class NmpcController:
             rows=self._c.params_buffer,
         )
         self._t0 = 0.0
+        self._growth_per_s = solver.horizon_growth_per_s  # of the horizon since _t0 (1/s)
         self._lo, self._hi = vehicle.thrust_min_n, vehicle.thrust_max_n
         self._params: NmpcParameters | None = None
         self._traj: np.ndarray | None = None
@@ -319,7 +320,7 @@ class NmpcController:
     def _horizon(self, t: float) -> float:
         s = self.solver
         el = max(0.0, t - self._t0)
-        return s.horizon_initial_s + (s.horizon_final_s - s.horizon_initial_s) * (1.0 - math.exp(-s.horizon_growth_per_s * el))
+        return s.horizon_initial_s + (s.horizon_final_s - s.horizon_initial_s) * (1.0 - math.exp(-self._growth_per_s * el))
 
     def _check(self, params, trajectory):
         if not isinstance(params, NmpcParameters):
@@ -373,7 +374,7 @@ class NmpcController:
         v = self._c.info.tolist()
         recovery = RECOVERY_TEXT.get(int(v[9]), "") if finite_state else ""
         if recovery == "re-initialised":  # the C side restarted the horizon at (t, x)
-            self._t0 = float(t)
+            self._t0, self._growth_per_s = float(t), self.solver.regrowth_per_s
         status = STATUS_TEXT.get(rc, f"status {rc}") if finite_state else "state not finite"
         u = self._c.thrust_n
         unsolved = rc not in (0, -4) or not finite_state or not all(map(math.isfinite, u.tolist()))
@@ -410,11 +411,14 @@ class NmpcController:
         return u.copy()
 
     # ------------------------------------------------------------------ API
-    def reset(self, t0: float, x0, params: NmpcParameters | None = None, reference_trajectory=None) -> np.ndarray:
+    def reset(self, t0: float, x0, params: NmpcParameters | None = None, reference_trajectory=None,
+              resumed: bool = False) -> np.ndarray:
         """Initialise at time ``t0`` (s) and the measured state ``x0`` (:attr:`state_size`).
 
         The horizon starts at T(t0) = ``solver.horizon_initial_s`` (0 by default) and grows
-        as T(t) = T0 + (T_f - T0)(1 - exp(-alpha (t - t0))). If T0 > 0 the initial solution
+        as T(t) = T0 + (T_f - T0)(1 - exp(-alpha (t - t0))), alpha = ``solver.horizon_growth_per_s``
+        at an engagement, ``solver.horizon_regrowth_per_s`` if ``resumed`` (a restart in flight: the
+        vehicle is not at rest, and the short horizon must not last). If T0 > 0 the initial solution
         is Newton-GMRES on the whole initial horizon from the thrust reference; if T0 = 0 it
         solves the zero-horizon optimality condition by Newton's method (Ohtsuka 2004).
         Returns the first thrusts (N).
@@ -426,8 +430,9 @@ class NmpcController:
         if not finite:
             raise ValueError(f"reset: initial state must be finite with a non-zero quaternion, got {x0}")
         self._params, self._traj, self._t0 = params, traj, float(t0)
+        self._growth_per_s = self.solver.regrowth_per_s if resumed else self.solver.horizon_growth_per_s
         rows = self._shaper.reset(t0, self._x[0:3], self._x[3:6], params.vector, self._horizon(t0))
-        rc = self._c.reset(float(t0), self._x, self._rows(rows, traj))
+        rc = self._c.reset(float(t0), self._x, self._rows(rows, traj), resumed)
         return self._finish(t0, rc, True)
 
     def update(self, t: float, x, params: NmpcParameters | None = None, reference_trajectory=None) -> np.ndarray:
@@ -451,13 +456,13 @@ class NmpcController:
             return self._finish(t, -1, False)
         if self._needs_reset:
             self._needs_reset = False
-            self._t0 = float(t)
+            self._t0, self._growth_per_s = float(t), self.solver.regrowth_per_s
             rows = self._shaper.reset(t, self._x[0:3], self._x[3:6], params.vector, self._horizon(t))
-            return self._finish(t, self._c.reset(float(t), self._x, self._rows(rows, self._traj)), True)
+            return self._finish(t, self._c.reset(float(t), self._x, self._rows(rows, self._traj), True), True)
         rows = self._shaper.advance(t, params.vector, self._horizon(t))
         rc = self._c.update(float(t), self._x, self._rows(rows, self._traj))
         if rc == -4:  # long gap: the C side re-initialised at (t, x); restart the horizon too
-            self._t0 = float(t)
+            self._t0, self._growth_per_s = float(t), self.solver.regrowth_per_s
         return self._finish(t, rc, finite)
 
     def converge(self, t: float, x, iterations: int = 20, tolerance: float = 1e-8) -> UpdateInfo:

@@ -42,6 +42,7 @@ struct ftc_nmpc {
     int dim;        /* n * NV, size of U */
     int gdim;       /* size of the GMRES unknown: n * NU when (u', mu) are eliminated, else dim */
     double t0;      /* time of the reset: horizon origin */
+    double growth_per_s; /* the horizon's growth rate since t0 (alpha, or the regrowth after a re-initialisation in flight) */
     double t_prev;  /* time of the previous update */
     double x_prev[NX];
     int initialised;
@@ -234,7 +235,7 @@ static int all_finite(const double* a, int n) {
 static double horizon(const ftc_nmpc* s, double t) {
     double el = t - s->t0;
     if (el < 0.0) el = 0.0;
-    return s->s.horizon_initial_s + (s->s.horizon_final_s - s->s.horizon_initial_s) * (1.0 - exp(-s->s.horizon_growth_per_s * el));
+    return s->s.horizon_initial_s + (s->s.horizon_final_s - s->s.horizon_initial_s) * (1.0 - exp(-s->growth_per_s * el));
 }
 
 static void fill_params(double* dst, const double* src, int rows) {
@@ -873,6 +874,7 @@ ftc_nmpc* ftc_nmpc_create(const ftc_nmpc_settings* settings) {
     ftc_nmpc* s = (ftc_nmpc*)calloc(1, sizeof(ftc_nmpc));
     if (!s) return NULL;
     s->s = *settings;
+    s->growth_per_s = settings->horizon_growth_per_s;
     const int n = settings->grid_points, kmax = settings->gmres_max_iterations;
     s->n = n;
     s->dim = n * NV;
@@ -949,10 +951,12 @@ static int out_of_budget(double* info) {
     return FTC_BUDGET;
 }
 
-static int reinitialise(ftc_nmpc* s, double t0, const double* x0, const double* params, double* u_out, double* info) {
+static int reinitialise(ftc_nmpc* s, double t0, const double* x0, const double* params, double growth_per_s, double* u_out,
+                        double* info) {
     const int n = s->n;
     memset(info, 0, sizeof(double) * FTC_INFO_SIZE);
     s->t0 = t0;
+    s->growth_per_s = growth_per_s;
     s->t_prev = t0;
     memcpy(s->x_prev, x0, sizeof(double) * NX);
     s->riccati_iterations = 0; /* nothing of an earlier flight is kept (the Newton below leaves no factorisation) */
@@ -996,12 +1000,12 @@ static int reinitialise(ftc_nmpc* s, double t0, const double* x0, const double* 
     return s->budget_spent ? out_of_budget(info) : FTC_DIVERGED;
 }
 
-int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* params, double* u_out, double* info) {
+int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* params, int resumed, double* u_out, double* info) {
     start_clock(s);
     s->interval_s = 0.0; /* a new start: the interval is measured again (flights stay reproducible) */
     s->hold_s = 0.0;
     s->have_plan = 0;
-    return reinitialise(s, t0, x0, params, u_out, info);
+    return reinitialise(s, t0, x0, params, resumed ? s->s.horizon_regrowth_per_s : s->s.horizon_growth_per_s, u_out, info);
 }
 
 int ftc_nmpc_newton(ftc_nmpc* s, double t, const double* x, int iterations, double tolerance, double* info) {
@@ -1058,7 +1062,7 @@ static int recover(ftc_nmpc* s, double t, const double* x, const double* params,
         info[FTC_INFO_RECOVERY] = FTC_RECOVERY_CORRECTOR;
         return out_of_budget(info);
     }
-    int rc = reinitialise(s, t, x, params, u_out, info);
+    int rc = reinitialise(s, t, x, params, s->s.horizon_regrowth_per_s, u_out, info);
     info[FTC_INFO_GMRES_ITERATIONS] += gmres_it;
     info[FTC_INFO_STEPS] = steps;
     info[FTC_INFO_RECOVERY] = FTC_RECOVERY_RESET;
@@ -1073,7 +1077,7 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
     if (elapsed < 0.0) return FTC_BAD_TIME;
     start_clock(s);
     if (elapsed > s->s.max_gap_s) {
-        int rc = reinitialise(s, t, x, params, u_out, info);
+        int rc = reinitialise(s, t, x, params, s->s.horizon_regrowth_per_s, u_out, info);
         return rc == FTC_OK ? FTC_GAP : rc;
     }
     fill_params(s->P1, params, n + 1);

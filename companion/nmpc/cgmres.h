@@ -47,6 +47,7 @@ typedef struct {
     int preconditioner;           /* of GMRES: 0 diagonal (the stage's own curvature), 1 Riccati (Gauss-Newton; eliminated dummies) */
     double correction_residual;   /* a continuation update whose ||F|| exceeds this gets Newton iterations from its own result (0: never) */
     int correction_iterations;    /* how many */
+    double horizon_regrowth_per_s; /* alpha after a re-initialisation in flight (a rejected update, a gap, a resumed reset) */
 } ftc_nmpc_settings;
 
 /* Figures of the last update, mirrored in solver.py. */
@@ -90,8 +91,10 @@ void ftc_nmpc_destroy(ftc_nmpc* s);
 
 /* Initial solution at (t0, x0): when T(t0) > 0, Newton-GMRES on the whole horizon from the
  * thrust reference; when T(t0) = 0, Newton on the zero-horizon condition (Ohtsuka). u_out
- * gets the first thrusts. FTC_DIVERGED if the result is finite but ||F|| > residual_bound. */
-int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* params, double* u_out, double* info);
+ * gets the first thrusts. FTC_DIVERGED if the result is finite but ||F|| > residual_bound.
+ * The horizon then grows at horizon_growth_per_s (an engagement), or at horizon_regrowth_per_s
+ * if ``resumed`` (a restart in flight). */
+int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* params, int resumed, double* u_out, double* info);
 
 /* One control update at (t, x) with new parameters; the parameters are ramped linearly
  * from the previous update's over the continuation steps, so dp/dt enters dF/dt. A result

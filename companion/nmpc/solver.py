@@ -74,6 +74,7 @@ class _Settings(ctypes.Structure):
         ("preconditioner", ctypes.c_int),
         ("correction_residual", ctypes.c_double),
         ("correction_iterations", ctypes.c_int),
+        ("horizon_regrowth_per_s", ctypes.c_double),
     ]
 
 
@@ -105,6 +106,7 @@ def solver_settings(solver: SolverSettings, vehicle: Vehicle, sampling_period_s:
         preconditioner=1 if solver.preconditioner == "riccati" else 0,
         correction_residual=solver.correction_residual,
         correction_iterations=solver.correction_iterations,
+        horizon_regrowth_per_s=solver.regrowth_per_s,
     )
 
 
@@ -116,7 +118,7 @@ _SIGNATURES = {
     "ftc_nmpc_sizes": (_I, [_P, _P, _P]),
     "ftc_nmpc_create": (_P, [ctypes.POINTER(_Settings)]),
     "ftc_nmpc_destroy": (None, [_P]),
-    "ftc_nmpc_reset": (_I, [_P, _D, _P, _P, _P, _P]),
+    "ftc_nmpc_reset": (_I, [_P, _D, _P, _P, _I, _P, _P]),
     "ftc_nmpc_update": (_I, [_P, _D, _P, _P, _P, _P]),
     "ftc_nmpc_newton": (_I, [_P, _D, _P, _I, _D, _P]),
     "ftc_nmpc_plan": (_I, [_P, _D, _P]),
@@ -179,14 +181,16 @@ class CgmresSolver:
             self._handle = None
 
     # -- per-cycle calls: arguments are copied into preallocated buffers ----------
-    def reset(self, t0: float, x0: np.ndarray, params: np.ndarray) -> int:
-        """Initial solution at (t0, x0); params (N+1, PARAMETER_SIZE). Returns the C status."""
+    def reset(self, t0: float, x0: np.ndarray, params: np.ndarray, resumed: bool = False) -> int:
+        """Initial solution at (t0, x0); params (N+1, PARAMETER_SIZE). The horizon then grows at
+        ``horizon_regrowth_per_s`` if ``resumed`` (a restart in flight), else at ``horizon_growth_per_s``.
+        Returns the C status."""
         if x0 is not self._x:
             self._x[:] = x0
         if params is not self._params:
             self._params[:] = params
         p = self._ptr
-        return self._lib.ftc_nmpc_reset(self._handle, t0, p["_x"], p["_params"], p["_u"], p["_info"])
+        return self._lib.ftc_nmpc_reset(self._handle, t0, p["_x"], p["_params"], int(resumed), p["_u"], p["_info"])
 
     def update(self, t: float, x: np.ndarray, params: np.ndarray) -> int:
         """One control update at (t, x); params (N+1, PARAMETER_SIZE) or (PARAMETER_SIZE,) for all rows.
