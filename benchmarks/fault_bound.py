@@ -20,8 +20,10 @@ over the bound. The last line is one JSON object of the figures.
 
 Measured (30 ms lag, 1 s window): 2.60 mm at the fault's onset, 5.85 / 11.3 / 30.8 mm with the commands
 held 5 / 10 / 20 ms (one 200 Hz sample is the least a sampled controller needs to see the fault),
-181 mm held 50 ms; the controller 25.7 mm, what a reaction of about 17 ms allows. So Fig. 4's < 2 cm
-after the second fault is not forbidden by the lag: it needs the commands to answer within about 15 ms.
+181 mm held 50 ms; the controller 16.8 mm, what a reaction of about 13 ms allows (25.7 mm, about
+17 ms, while its horizon grew back at the paper's alpha after the fault's re-initialisation). So Fig. 4's
+< 2 cm after the second fault is not forbidden by the lag: it needs the commands to answer within about
+15 ms.
 """
 
 from __future__ import annotations
