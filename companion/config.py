@@ -326,7 +326,7 @@ class DisturbanceSettings:
     """
 
     enabled: bool = True
-    force_bandwidth_radps: float = 10.0  # w of the force channel (velocity, inertial)
+    force_bandwidth_radps: float = 20.0  # w of the force channel (velocity, inertial)
     torque_bandwidth_radps: float = 5.0  # w of the torque channel (body rate)
     # clamps, per axis: a force up to this fraction of the weight (mass x g), a torque up to this
     # fraction of what the rotors can produce about that axis (|T row| x (u_max - u_min))

@@ -23,13 +23,17 @@ state measured at the start of each interval with the thrust believed to have ac
 (the command, or the motor-lag model's mean) times the diagnosed effectiveness m_hat: what is
 estimated is what lies beyond the fault-aware model, not the fault. For a constant disturbance
 the error obeys e'' + 2 w e' + w^2 e = 0 (both poles at -w): the estimate of a step d is
-d (1 - (1 + w t) e^(-w t)), 95 % after 4.74 / w (0.47 s at the default force bandwidth of
-10 rad/s, 0.95 s at the torque's 5 rad/s). White velocity noise of standard deviation sigma per
+d (1 - (1 + w t) e^(-w t)), 95 % after 4.74 / w (0.24 s at the default force bandwidth of
+20 rad/s, 0.95 s at the torque's 5 rad/s). White velocity noise of standard deviation sigma per
 sample (interval dt) passes to F_hat / mass with the variance sigma^2 dt w^3 / 4: 0.01 m/s every
-5 ms gives 11 mm/s^2 (rms) at 10 rad/s. The force bandwidth is set by the wind's transient: a
-vehicle that starts in a 2 m/s wind (RotorPy, aerodynamics on, 0.7 N) is back within 1 cm RMS
-over 1-3 s at 8-12 rad/s and not at 5 (12.5 mm), the NMPC's own position loop (about 9 N/m of
-stiffness with the Table II weights) being the slower part.
+5 ms gives 32 mm/s^2 (rms) at 20 rad/s. The force bandwidth is set by the wind: by its transient
+(a vehicle that starts in a 2 m/s wind, RotorPy, aerodynamics on, 0.7 N, is back within 1 cm RMS
+over 1-3 s at 8-12 rad/s and not at 5: 12.5 mm) and by its gusts (0.5 m/s, 2 s correlation: a
+force that moves by 0.7 N in a second, against which the error grows with the estimate's lag, the
+NMPC's own position loop having about 9 N/m of stiffness with the Table II weights). In a second
+wind (-1.5, 2.5, 0) m/s, seeds 8 and 9, the RMS over 1-3 s was 13.2 / 13.6 mm at 10 rad/s and
+9.0 / 9.6 mm at 20; the noisy Fig. 4 on the paper backend changes the command's cycle-to-cycle
+spread by 6 % (0.88 -> 0.93 N).
 
 What it can see. The diagnosis (eq. 6) fits m_hat and the mass so that the rotor thrusts explain
 the body-z specific force and the angular acceleration: a steady torque or a vertical force is

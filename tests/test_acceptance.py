@@ -301,12 +301,13 @@ def test_fig4_lag30_row():
 def test_fig4_imu160_row_in_process():
     m = fly_in_process("fig4_imu160")
     assert not m["diverged"] and m["false_alarms"] == []
-    for axis, value in zip("xyz", (0.93, 0.85, 0.51)):
+    # the disturbance observer's force channel at 20 rad/s; at 10: 0.93 / 0.85 / 0.51 mm, 1.37 / 2.71 mm
+    for axis, value in zip("xyz", (0.97, 0.91, 0.52)):
         assert m["rmse_m"][axis] == pytest.approx(value * MM, rel=0.1), (axis, m["rmse_m"])
     first, second = m["faults"]
-    assert first["max_position_error_m"] == pytest.approx(1.37 * MM, rel=0.15)
-    assert second["max_position_error_m"] == pytest.approx(2.71 * MM, rel=0.15)
-    assert second["steady_yaw_rate_radps"] == pytest.approx(-3.528, abs=0.01)
+    assert first["max_position_error_m"] == pytest.approx(1.60 * MM, rel=0.15)
+    assert second["max_position_error_m"] == pytest.approx(3.18 * MM, rel=0.15)
+    assert second["steady_yaw_rate_radps"] == pytest.approx(-3.530, abs=0.01)
     assert first["diagnosis_delay_s"] == pytest.approx(0.038, abs=0.01)
     assert second["diagnosis_delay_s"] == pytest.approx(0.15, abs=0.06)  # 0.94 s before the thrust weight
 

@@ -38,7 +38,7 @@ def test_settling_time_is_the_double_pole_s_step_response():
 def test_config_errors_name_the_key(tmp_path):
     from companion.config import default_path
 
-    text = default_path("controller").read_text().replace("force_bandwidth_radps: 10.0", "force_bandwidth_radps: -1.0")
+    text = default_path("controller").read_text().replace("force_bandwidth_radps: 20.0", "force_bandwidth_radps: -1.0")
     path = tmp_path / "controller.yaml"
     path.write_text(text)
     with pytest.raises(ConfigError, match=r"disturbance\.force_bandwidth_radps"):
@@ -134,8 +134,9 @@ def test_a_fault_transient_on_a_tilted_vehicle_is_not_learnt_as_a_force():
         x[model.VELOCITY] += dt * model.state_derivative(x, u, m, VEHICLE)[3:6]
     assert not any(held[1:20]) and all(held[25:])
     # N: what the samples before the transient is detected take up (about (w t)^2 / 2 of it, module
-    # docstring); the deficit is 0.4 x the hover thrust = 0.8 N, 0.16 N of it horizontal
-    assert largest < 0.01
+    # docstring; measured 0.014 N at 20 rad/s, 0.0038 N at 10); the deficit is 0.4 x the hover thrust
+    # = 0.8 N, 0.16 N of it horizontal, and an observer never held takes up 0.18 N
+    assert largest < 0.025
 
 
 def _fly(scenario, enabled=True):

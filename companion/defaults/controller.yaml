@@ -23,7 +23,7 @@ diagnosis:                             # Sec. III-B; values chosen here, not in 
                                        # as (u / (fraction x hover))^2: the ratio f_hat / u amplifies noise by 1 / u
 disturbance:                           # the disturbance observer (companion/disturbance.py); values chosen here, not in the paper
   enabled: true                        # offset-free control in wind and unmodelled drag (set false for the paper's bare NMPC)
-  force_bandwidth_radps: 10.0          # both poles of the velocity observer: a constant force is 95 % estimated after 4.74 / 10 = 0.47 s
+  force_bandwidth_radps: 20.0          # both poles of the velocity observer: a constant force is 95 % estimated after 4.74 / 20 = 0.24 s
   torque_bandwidth_radps: 5.0          # both poles of the body-rate observer
   force_limit_weight_fraction: 0.3     # |F_ext| per axis at most 0.3 x the weight
   torque_limit_authority_fraction: 0.1 # |tau_ext| per axis at most 0.1 x the rotors' torque range about that axis
