@@ -72,7 +72,7 @@ tenths of a second, and held the force 85 % of the time (RotorPy, a 2.9 m/s wind
 unestimated, 52 mm off; learning across the axis, 17-20 mm). The caller's hold and a saturated gyro
 still freeze everything. m_hat follows a fault step through the diagnosis' 30 Hz and 10 Hz low-passes (time
 constants 5 and 16 ms), so a Fig. 4 fault (a 0.4 or 0.5 drop) crosses the 0.1 step roughly 10 ms
-in, when an observer of 10 rad/s has taken up about (w t)^2 / 2 = 0.5 % of it.
+in, when an observer of 20 rad/s has taken up about (w t)^2 / 2 = 2 % of it.
 
 What it cannot learn from. A sample whose interval the loop does not vouch for: after a gap or a
 predicted span, or closing an interval over which a command arrived late (the thrust that acted was
