@@ -48,7 +48,10 @@ Choices beyond the paper, each measured (``python benchmarks/nmpc.py --offsets``
   rate of 5 mrad/s (one gyro-noise sample; |u - u_ref| ~ 2e3 N per rad/s), and
   Newton-GMRES does not leave a saturated start, so neither it nor a homotopy through
   shorter horizons is used (see ``ftc_nmpc_reset``).
-  T(t) = T0 + (T_f - T0)(1 - exp(-alpha (t - t0))).
+  T(t) = T0 + (T_f - T0)(1 - exp(-alpha (t - t0))), alpha = ``horizon_growth_per_s`` (Table III)
+  at an engagement and ``horizon_regrowth_per_s`` after a restart in flight (a rejected update
+  re-initialised, a gap, the end of a manoeuvre or a descent): a severe fault's onset must not be
+  flown on the short horizon for the second or so alpha takes.
 * Preconditioner: GMRES is right-preconditioned by the Gauss-Newton Hessian of the discretised
   cost, factorised by a Riccati recursion over the stages (``preconditioner: riccati``, the
   default; ``cgmres.c``): 1-2 iterations where the diagonal of each stage's own curvature
