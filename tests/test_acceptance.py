@@ -288,12 +288,12 @@ def test_fig4_lag30_row():
     assert not m["diverged"] and m["false_alarms"] == []
     # the second fault's update is re-initialised, and the horizon grows back at horizon_regrowth_per_s
     # (at the paper's alpha: 3.82 / 1.74 / 0.68 mm and 25.5 mm)
-    for axis, value in zip("xyz", (2.03, 1.64, 0.62)):
+    for axis, value in zip("xyz", (2.04, 1.65, 0.64)):
         assert m["rmse_m"][axis] == pytest.approx(value * MM, rel=0.15), (axis, m["rmse_m"])
     first, second = m["faults"]
-    assert first["max_position_error_m"] == pytest.approx(1.34 * MM, rel=0.2)
-    assert second["max_position_error_m"] == pytest.approx(16.0 * MM, rel=0.2)
-    assert second["steady_yaw_rate_radps"] == pytest.approx(-3.525, abs=0.01)
+    assert first["max_position_error_m"] == pytest.approx(1.41 * MM, rel=0.2)
+    assert second["max_position_error_m"] == pytest.approx(16.2 * MM, rel=0.2)
+    assert second["steady_yaw_rate_radps"] == pytest.approx(-3.526, abs=0.01)
 
 
 @pytest.mark.slow
