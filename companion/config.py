@@ -394,6 +394,7 @@ class SolverSettings:
     correction_residual: float = 0.0  # a continuation update with ||F|| above this gets correction_iterations Newton iterations (0: never)
     correction_iterations: int = 3
     horizon_regrowth_per_s: float = 0.0  # alpha after a re-initialisation in flight (0: horizon_growth_per_s)
+    horizon_restart_factor: float = 1.0  # a restart in flight unsolved on horizon_initial_s tries this x it (1: not)
 
     @property
     def regrowth_per_s(self) -> float:
@@ -418,6 +419,9 @@ class SolverSettings:
             if getattr(self, key) < 0:
                 raise err(key, f"must be >= 0, got {getattr(self, key)}")
         _positive(err, "horizon_growth_per_s", self.horizon_growth_per_s)
+        if not (1.0 <= self.horizon_restart_factor and self.horizon_restart_factor * self.horizon_initial_s < self.horizon_final_s):
+            raise err("horizon_restart_factor", f"must be >= 1 (1: no second try) with factor x horizon_initial_s < horizon_final_s, "
+                      f"got {self.horizon_restart_factor}")
         if self.horizon_regrowth_per_s < 0:
             raise err("horizon_regrowth_per_s", f"must be >= 0 (0: horizon_growth_per_s), got {self.horizon_regrowth_per_s}")
         _positive(err, "stabilization_per_s", self.stabilization_per_s)

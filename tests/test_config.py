@@ -135,6 +135,11 @@ def test_controller_and_solver_validation(tmp_path):
     data["cycle_budget_fraction"] = 1.2
     with pytest.raises(ConfigError, match=re.escape("sol.yaml: key 'cycle_budget_fraction': must be in [0, 1]")):
         load_solver(write(tmp_path, data, "sol.yaml"))
+    data["cycle_budget_fraction"] = 0.6
+    for factor in (0.5, 6.0):  # below 1, and a second horizon of 0.18 s past T_f = 0.167 s
+        data["horizon_restart_factor"] = factor
+        with pytest.raises(ConfigError, match=re.escape("sol.yaml: key 'horizon_restart_factor': must be >= 1")):
+            load_solver(write(tmp_path, data, "sol.yaml"))
 
 
 def test_another_vehicle_from_user_yaml_changes_the_hash(tmp_path):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from companion import model
-from companion.config import load_solver
+from companion.config import load_controller, load_solver
 from companion.ftc import FaultTolerantController
 from companion.nmpc import NmpcController, NmpcParameters
 from sim.plant import Plant
@@ -141,3 +141,30 @@ def test_with_a_motor_lag_the_second_faults_onset_is_flown_on_a_horizon_that_gro
     error = float(np.linalg.norm(run.state[after, 0:3] - run.target_position_m, axis=1).max())
     assert not run.diverged and controller.nmpc.recovery_count > 0
     assert (controller.nmpc.unsolved_count == 0 and error < 0.022) == within, (controller.nmpc.unsolved_count, error)
+
+
+@pytest.mark.slow
+@pytest.mark.truth("regression", "a restart in flight at body rates the initial horizon cannot solve")
+def test_a_restart_in_flight_that_the_initial_horizon_cannot_solve_begins_on_a_longer_one():
+    """With a 30 ms motor lag in the model, Newton on the 0.03 s initial horizon from the thrust reference
+    converges for body rates up to about 0.5 rad/s and ends above the residual bound at 0.7-1.5 rad/s
+    (measured ||F|| 1.4e3-8.8e3; a second fault's onset reaches 0.7, and its 10 updates on the plan put
+    a RotorPy flight 42 mm off). A restart in flight then begins once more on three times that horizon,
+    which converges there; an engagement keeps the initial horizon. The reference rows (Python) follow
+    the horizon the C solver began on."""
+    vehicle = load_scenario("fig4_lag30").vehicle
+    controller = load_controller()
+    nmpc = NmpcController.build(vehicle, controller)
+    params = NmpcParameters.hover(vehicle, controller)
+    initial = nmpc.solver.horizon_initial_s
+    for rate in (0.7, 1.0, 1.5):
+        x = np.concatenate([model.hover_state((0.0, 0.0, 1.0)), np.full(4, vehicle.hover_thrust_n)])
+        x[model.RATE] = (-rate, rate, -0.2)
+        nmpc.reset(0.0, x, params)
+        assert nmpc.last.unsolved and nmpc.last.horizon_s == pytest.approx(initial), rate
+        nmpc.reset(0.0, x, params, resumed=True)
+        assert not nmpc.last.unsolved and nmpc.last.residual < 1e-6, (rate, nmpc.last)
+        assert nmpc.last.horizon_s == pytest.approx(3 * initial), rate
+        assert nmpc.horizon_s(0.0) == pytest.approx(3 * initial), rate
+        nmpc.update(0.005, x, params)
+        assert nmpc.horizon_s(0.005) == pytest.approx(nmpc.last.horizon_s, rel=1e-12), (rate, nmpc.last)

@@ -19,6 +19,12 @@ horizon_regrowth_per_s: 10.0    # alpha after a restart in flight (a rejected up
                                 # alpha the short horizon lasted through a severe fault's transient: fig4_lag30's
                                 # second fault, re-initialised at its onset, seeds 1-4: 25.4-27.7 mm at 2 /s,
                                 # 15.4-18.7 mm at 10 /s; on RotorPy (benchmarks/independent_plant.py) 22.1 -> 12.3 mm
+horizon_restart_factor: 3.0     # a restart in flight whose Newton ends above residual_bound on horizon_initial_s is
+                                # tried once more on 3 x it (1: not): at a severe fault's onset the body rates make the
+                                # optimum on 0.03 s bang-bang (30 ms lag in the model: Newton converges up to about
+                                # 0.5 rad/s on 0.03 s, 1.5 rad/s on 0.09 s). Measured on RotorPy, a second wind, seed 8
+                                # (observer at 15 rad/s): 10 updates on the plan and 41.8 mm after Fig. 4's second
+                                # fault, then none and 8.0 mm
 gmres_tolerance: 1.0e-4         # relative GMRES residual that ends a solve before k_max (0: always k_max)
 gmres_absolute_tolerance: 1.0e-2  # ... or absolute, in units of dF/dt: the forward differences carry
                                 # ~1e-16 * 1e4 / h = 1e-4 per component (1.4e-3 over 4N = 200) of noise

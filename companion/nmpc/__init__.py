@@ -51,7 +51,9 @@ Choices beyond the paper, each measured (``python benchmarks/nmpc.py --offsets``
   T(t) = T0 + (T_f - T0)(1 - exp(-alpha (t - t0))), alpha = ``horizon_growth_per_s`` (Table III)
   at an engagement and ``horizon_regrowth_per_s`` after a restart in flight (a rejected update
   re-initialised, a gap, the end of a manoeuvre or a descent): a severe fault's onset must not be
-  flown on the short horizon for the second or so alpha takes.
+  flown on the short horizon for the second or so alpha takes. A restart in flight whose Newton ends
+  above ``residual_bound`` on T0 begins once more on ``horizon_restart_factor`` x T0: the body rates
+  of such an onset make the optimum on 0.03 s bang-bang.
 * Preconditioner: GMRES is right-preconditioned by the Gauss-Newton Hessian of the discretised
   cost, factorised by a Riccati recursion over the stages (``preconditioner: riccati``, the
   default; ``cgmres.c``): 1-2 iterations where the diagonal of each stage's own curvature
@@ -102,7 +104,7 @@ from companion.config import ControllerSettings, SolverSettings, Vehicle, load_c
 
 from .codegen import Build, BuildError, CompilerNotFoundError, build_solver_library
 from .reference import ReferenceShaper
-from .solver import RECOVERY_TEXT, STATUS_TEXT, CgmresSolver, solver_settings
+from .solver import INFO_FIELDS, RECOVERY_TEXT, STATUS_TEXT, CgmresSolver, solver_settings
 
 __all__ = [
     "NmpcController",
@@ -114,6 +116,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+_HORIZON = INFO_FIELDS.index("horizon_s")  # the update's horizon T(t) in the C solver's figures
 _RESTART_AFTER_UNSOLVED = 4  # consecutive updates without an accepted solution before a fresh start
 
 
@@ -277,8 +280,8 @@ class NmpcController:
             solver.parameter_time_constant_for(vehicle.motor_time_constant_s),
             rows=self._c.params_buffer,
         )
-        self._t0 = 0.0
-        self._growth_per_s = solver.horizon_growth_per_s  # of the horizon since _t0 (1/s)
+        # the horizon's origin: T(_t0) = _start_s, growing at _growth_per_s (1/s), as the C solver's
+        self._t0, self._start_s, self._growth_per_s = 0.0, solver.horizon_initial_s, solver.horizon_growth_per_s
         self._lo, self._hi = vehicle.thrust_min_n, vehicle.thrust_max_n
         self._params: NmpcParameters | None = None
         self._traj: np.ndarray | None = None
@@ -323,7 +326,14 @@ class NmpcController:
     def _horizon(self, t: float) -> float:
         s = self.solver
         el = max(0.0, t - self._t0)
-        return s.horizon_initial_s + (s.horizon_final_s - s.horizon_initial_s) * (1.0 - math.exp(-self._growth_per_s * el))
+        return self._start_s + (s.horizon_final_s - self._start_s) * (1.0 - math.exp(-self._growth_per_s * el))
+
+    def _restarted(self, t, resumed: bool, start_s: float | None = None) -> None:
+        """The horizon's new origin at ``t``: an engagement (``resumed`` False) or a restart in flight, at
+        ``start_s`` (what the C solver reports; default the initial horizon)."""
+        self._t0 = float(t)
+        self._start_s = self.solver.horizon_initial_s if start_s is None else float(start_s)
+        self._growth_per_s = self.solver.regrowth_per_s if resumed else self.solver.horizon_growth_per_s
 
     def _check(self, params, trajectory):
         if not isinstance(params, NmpcParameters):
@@ -376,8 +386,8 @@ class NmpcController:
     def _finish(self, t, rc, finite_state) -> np.ndarray:
         v = self._c.info.tolist()
         recovery = RECOVERY_TEXT.get(int(v[9]), "") if finite_state else ""
-        if recovery == "re-initialised":  # the C side restarted the horizon at (t, x)
-            self._t0, self._growth_per_s = float(t), self.solver.regrowth_per_s
+        if recovery == "re-initialised" or rc == -4:  # the C side restarted the horizon at (t, x) (-4: a long gap)
+            self._restarted(t, True, v[_HORIZON])
         status = STATUS_TEXT.get(rc, f"status {rc}") if finite_state else "state not finite"
         u = self._c.thrust_n
         unsolved = rc not in (0, -4) or not finite_state or not all(map(math.isfinite, u.tolist()))
@@ -432,10 +442,14 @@ class NmpcController:
         finite = self._state(x0)
         if not finite:
             raise ValueError(f"reset: initial state must be finite with a non-zero quaternion, got {x0}")
-        self._params, self._traj, self._t0 = params, traj, float(t0)
-        self._growth_per_s = self.solver.regrowth_per_s if resumed else self.solver.horizon_growth_per_s
-        rows = self._shaper.reset(t0, self._x[0:3], self._x[3:6], params.vector, self._horizon(t0))
-        rc = self._c.reset(float(t0), self._x, self._rows(rows, traj), resumed)
+        self._params, self._traj = params, traj
+        return self._reset(t0, resumed)
+
+    def _reset(self, t0, resumed: bool) -> np.ndarray:
+        self._restarted(t0, resumed)
+        rows = self._shaper.reset(t0, self._x[0:3], self._x[3:6], self._params.vector, self._horizon(t0))
+        rc = self._c.reset(float(t0), self._x, self._rows(rows, self._traj), resumed)
+        self._start_s = float(self._c.info[_HORIZON])  # a restart in flight may have begun on a longer horizon
         return self._finish(t0, rc, True)
 
     def update(self, t: float, x, params: NmpcParameters | None = None, reference_trajectory=None) -> np.ndarray:
@@ -459,13 +473,9 @@ class NmpcController:
             return self._finish(t, -1, False)
         if self._needs_reset:
             self._needs_reset = False
-            self._t0, self._growth_per_s = float(t), self.solver.regrowth_per_s
-            rows = self._shaper.reset(t, self._x[0:3], self._x[3:6], params.vector, self._horizon(t))
-            return self._finish(t, self._c.reset(float(t), self._x, self._rows(rows, self._traj), True), True)
+            return self._reset(t, True)
         rows = self._shaper.advance(t, params.vector, self._horizon(t))
         rc = self._c.update(float(t), self._x, self._rows(rows, self._traj))
-        if rc == -4:  # long gap: the C side re-initialised at (t, x); restart the horizon too
-            self._t0, self._growth_per_s = float(t), self.solver.regrowth_per_s
         return self._finish(t, rc, finite)
 
     def converge(self, t: float, x, iterations: int = 20, tolerance: float = 1e-8) -> UpdateInfo:

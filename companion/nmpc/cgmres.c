@@ -43,6 +43,7 @@ struct ftc_nmpc {
     int gdim;       /* size of the GMRES unknown: n * NU when (u', mu) are eliminated, else dim */
     double t0;      /* time of the reset: horizon origin */
     double growth_per_s; /* the horizon's growth rate since t0 (alpha, or the regrowth after a re-initialisation in flight) */
+    double T_start;      /* the horizon at t0 */
     double t_prev;  /* time of the previous update */
     double x_prev[NX];
     int initialised;
@@ -235,7 +236,7 @@ static int all_finite(const double* a, int n) {
 static double horizon(const ftc_nmpc* s, double t) {
     double el = t - s->t0;
     if (el < 0.0) el = 0.0;
-    return s->s.horizon_initial_s + (s->s.horizon_final_s - s->s.horizon_initial_s) * (1.0 - exp(-s->growth_per_s * el));
+    return s->T_start + (s->s.horizon_final_s - s->T_start) * (1.0 - exp(-s->growth_per_s * el));
 }
 
 static void fill_params(double* dst, const double* src, int rows) {
@@ -875,6 +876,7 @@ ftc_nmpc* ftc_nmpc_create(const ftc_nmpc_settings* settings) {
     if (!s) return NULL;
     s->s = *settings;
     s->growth_per_s = settings->horizon_growth_per_s;
+    s->T_start = settings->horizon_initial_s;
     const int n = settings->grid_points, kmax = settings->gmres_max_iterations;
     s->n = n;
     s->dim = n * NV;
@@ -951,12 +953,13 @@ static int out_of_budget(double* info) {
     return FTC_BUDGET;
 }
 
-static int reinitialise(ftc_nmpc* s, double t0, const double* x0, const double* params, double growth_per_s, double* u_out,
-                        double* info) {
+static int reinitialise(ftc_nmpc* s, double t0, const double* x0, const double* params, double growth_per_s, double T_start,
+                        double* u_out, double* info) {
     const int n = s->n;
     memset(info, 0, sizeof(double) * FTC_INFO_SIZE);
     s->t0 = t0;
     s->growth_per_s = growth_per_s;
+    s->T_start = T_start;
     s->t_prev = t0;
     memcpy(s->x_prev, x0, sizeof(double) * NX);
     s->riccati_iterations = 0; /* nothing of an earlier flight is kept (the Newton below leaves no factorisation) */
@@ -1000,12 +1003,26 @@ static int reinitialise(ftc_nmpc* s, double t0, const double* x0, const double* 
     return s->budget_spent ? out_of_budget(info) : FTC_DIVERGED;
 }
 
+/* A re-initialisation in flight: on the initial horizon T0, and if Newton ends above the bound there,
+ * once more on horizon_restart_factor x T0. The body rates of a severe fault's onset make the optimum on
+ * so short a horizon bang-bang: with a 30 ms motor lag in the model, Newton from the thrust reference
+ * converges on 0.03 s up to about 0.5 rad/s and on 0.09 s up to 1.5 rad/s. */
+static int restart(ftc_nmpc* s, double t0, const double* x0, const double* params, double* u_out, double* info) {
+    int rc = reinitialise(s, t0, x0, params, s->s.horizon_regrowth_per_s, s->s.horizon_initial_s, u_out, info);
+    const double longer = s->s.horizon_restart_factor * s->s.horizon_initial_s;
+    if (rc == FTC_DIVERGED && longer > s->s.horizon_initial_s && longer < s->s.horizon_final_s && !s->budget_spent
+        && !out_of_time(s, &s->newton_s))
+        rc = reinitialise(s, t0, x0, params, s->s.horizon_regrowth_per_s, longer, u_out, info);
+    return rc;
+}
+
 int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* params, int resumed, double* u_out, double* info) {
     start_clock(s);
     s->interval_s = 0.0; /* a new start: the interval is measured again (flights stay reproducible) */
     s->hold_s = 0.0;
     s->have_plan = 0;
-    return reinitialise(s, t0, x0, params, resumed ? s->s.horizon_regrowth_per_s : s->s.horizon_growth_per_s, u_out, info);
+    if (!resumed) return reinitialise(s, t0, x0, params, s->s.horizon_growth_per_s, s->s.horizon_initial_s, u_out, info);
+    return restart(s, t0, x0, params, u_out, info);
 }
 
 int ftc_nmpc_newton(ftc_nmpc* s, double t, const double* x, int iterations, double tolerance, double* info) {
@@ -1062,7 +1079,7 @@ static int recover(ftc_nmpc* s, double t, const double* x, const double* params,
         info[FTC_INFO_RECOVERY] = FTC_RECOVERY_CORRECTOR;
         return out_of_budget(info);
     }
-    int rc = reinitialise(s, t, x, params, s->s.horizon_regrowth_per_s, u_out, info);
+    int rc = restart(s, t, x, params, u_out, info);
     info[FTC_INFO_GMRES_ITERATIONS] += gmres_it;
     info[FTC_INFO_STEPS] = steps;
     info[FTC_INFO_RECOVERY] = FTC_RECOVERY_RESET;
@@ -1077,7 +1094,7 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
     if (elapsed < 0.0) return FTC_BAD_TIME;
     start_clock(s);
     if (elapsed > s->s.max_gap_s) {
-        int rc = reinitialise(s, t, x, params, s->s.horizon_regrowth_per_s, u_out, info);
+        int rc = restart(s, t, x, params, u_out, info);
         return rc == FTC_OK ? FTC_GAP : rc;
     }
     fill_params(s->P1, params, n + 1);

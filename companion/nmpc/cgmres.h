@@ -48,6 +48,7 @@ typedef struct {
     double correction_residual;   /* a continuation update whose ||F|| exceeds this gets Newton iterations from its own result (0: never) */
     int correction_iterations;    /* how many */
     double horizon_regrowth_per_s; /* alpha after a re-initialisation in flight (a rejected update, a gap, a resumed reset) */
+    double horizon_restart_factor; /* a re-initialisation in flight that ends above residual_bound on T0 is tried once more on this x T0 (<= 1: not) */
 } ftc_nmpc_settings;
 
 /* Figures of the last update, mirrored in solver.py. */
@@ -93,7 +94,7 @@ void ftc_nmpc_destroy(ftc_nmpc* s);
  * thrust reference; when T(t0) = 0, Newton on the zero-horizon condition (Ohtsuka). u_out
  * gets the first thrusts. FTC_DIVERGED if the result is finite but ||F|| > residual_bound.
  * The horizon then grows at horizon_growth_per_s (an engagement), or at horizon_regrowth_per_s
- * if ``resumed`` (a restart in flight). */
+ * if ``resumed`` (a restart in flight, which begins on horizon_restart_factor x T0 if T0 fails). */
 int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* params, int resumed, double* u_out, double* info);
 
 /* One control update at (t, x) with new parameters; the parameters are ramped linearly

@@ -75,6 +75,7 @@ class _Settings(ctypes.Structure):
         ("correction_residual", ctypes.c_double),
         ("correction_iterations", ctypes.c_int),
         ("horizon_regrowth_per_s", ctypes.c_double),
+        ("horizon_restart_factor", ctypes.c_double),
     ]
 
 
@@ -107,6 +108,7 @@ def solver_settings(solver: SolverSettings, vehicle: Vehicle, sampling_period_s:
         correction_residual=solver.correction_residual,
         correction_iterations=solver.correction_iterations,
         horizon_regrowth_per_s=solver.regrowth_per_s,
+        horizon_restart_factor=solver.horizon_restart_factor,
     )
 
 
