@@ -125,8 +125,8 @@ def test_fig4_with_a_30ms_lag_known_to_the_controller_is_flown():
     assert not m["diverged"]
     first, second = m["faults"]
     assert first["max_position_error_m"] < 0.01
-    assert second["max_position_error_m"] < 0.05  # measured 22 mm: above the paper's 1 cm
-    assert max(m["rmse_m"].values()) < 6e-3, m["rmse_m"]  # measured 3.5 / 1.5 / 0.6 mm
+    assert second["max_position_error_m"] < 0.05  # measured 16 mm: above the paper's 1 cm
+    assert max(m["rmse_m"].values()) < 6e-3, m["rmse_m"]  # measured 2.0 / 1.7 / 0.6 mm
     assert math.isclose(second["steady_yaw_rate_radps"], -3.53, rel_tol=0.05)  # Table IV's -3.53
     assert m["false_alarms"] == []
 
@@ -149,10 +149,10 @@ def test_fig4_with_a_50ms_lag_is_flown_through_the_degraded_mode():
     """The second fault's transient defeats the NMPC for a few dozen cycles; the LQR holds the vehicle meanwhile."""
     m, controller = _fly_mismatched("fig4_lag50")
     assert not m["diverged"]
-    assert 0 < controller.degraded_cycles < 200 and not controller.degraded  # measured 22, and handed back
+    assert 0 < controller.degraded_cycles < 200 and not controller.degraded  # measured 10, and handed back
     first, second = m["faults"]
-    assert first["max_position_error_m"] < 0.005  # measured 1.4 mm
-    assert second["max_position_error_m"] < 0.15  # measured 96 mm
+    assert first["max_position_error_m"] < 0.005  # measured 2.1 mm
+    assert second["max_position_error_m"] < 0.15  # measured 53 mm (96 mm while the horizon grew back at the paper's alpha)
     assert math.isclose(second["steady_yaw_rate_radps"], -3.53, rel_tol=0.05)  # Table IV's -3.53
 
 
