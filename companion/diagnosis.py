@@ -53,8 +53,9 @@ rotors are taken greedily among those departed below 1 - ``fault_threshold``: th
 delta_i, fitted with those already taken, is largest beyond the threshold, until none is. Losses only:
 no fault makes a rotor give more than its healthy thrust, and a rotor read above it is a torque the
 model lacks (on RotorPy's air, spinning after Fig. 4's second fault, rotor 4 read 1.11-1.27 and was
-reported as a fault; a wrong inertia reads so too), flown through m_hat but not reported. A single fault of depth d gives delta = d exactly and takes no other rotor (by itself, with
-the nuisance free, its partners would read d / 3); a pair's depths are fitted together once one of
+reported as a fault; a wrong inertia reads so too), flown through m_hat but not reported. A single
+fault of depth d gives delta = d exactly and takes no other rotor (by itself, with the nuisance free,
+its partners would read d / 3); a pair's depths are fitted together once one of
 them is taken. The one case this costs: an equal loss d on a diagonal pair lies partly along the yaw
 direction, and its first rotor is fitted alone as 2 d / 3, so a pair loss below 0.15 is not
 reported (the controller, flying m_hat, still flies it). Replayed on that flight's records, no
