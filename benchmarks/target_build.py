@@ -22,10 +22,19 @@ nothing is checked then (no test stands in for it).
    by call: the statuses must be equal and the thrusts within 1e-2 N (about one step of a
    1000-step PWM range on the Clover: below what a motor can be told; a 1e-3 N bound failed the
    x86-64 build against itself on glibc's generic libm, 1.15 mN, once the Riccati preconditioner
-   and the Newton correction were the defaults); it counts the calls whose thrusts and figures are
-   bit-identical, and gives the largest
+   and the Newton correction were the defaults), or, at a call where the x86-64 build itself moves
+   further when its input moves by one unit in the last place, within that (below); it counts the
+   calls whose thrusts and figures are bit-identical, and gives the largest
    differences and the first call that differs. The x86-64 driver must give the recorded library
    results bit for bit (same sources and flags).
+4. The x86-64 build's own sensitivity, per call: the same driver on the same calls with every
+   nonzero component of each call's state moved by one unit in the last place (relative 2^-52,
+   a random sign per component, :data:`PERTURBED_RUNS` seeded runs); the largest thrust change
+   over the runs is what a last-bit difference can do at that call. Most calls move by far less
+   than the bound; at the first fault's onset, where the update has not converged (||F|| near 1
+   where it is 1e-3 in the hover), one call's thrust moves by up to 0.11 N: there no build of
+   any libm could be held to 1e-2 N, and the aarch64 build is held to what the x86-64 build does
+   to itself.
 
 Why not bit for bit: ``-std=c99`` keeps floating-point contraction off (no fused multiply-add,
 which the Cortex-A72 has), so both targets round the same arithmetic the same way, but the
@@ -62,6 +71,8 @@ QEMU = "qemu-aarch64"
 #: difference no motor can be told
 THRUST_TOLERANCE_N = 1e-2
 GMRES_ITERATIONS = 5  # index of "gmres_iterations" in companion.nmpc.solver.INFO_FIELDS
+#: seeded runs of the x86-64 driver on states moved by one unit in the last place (its own sensitivity)
+PERTURBED_RUNS = 8
 #: the x86-64 binary on glibc's generic libm variants: the baseline of a last-bit difference's effect
 GENERIC_LIBM_ENV = {"GLIBC_TUNABLES": "glibc.cpu.hwcaps=-AVX2,-FMA"}
 FAULT_TIME_S = 3.0  # fig4's first fault
@@ -122,6 +133,22 @@ def write_calls(path: Path, settings, calls) -> None:
     for name, t, x, p, *_ in calls:
         lines.append(" ".join([name, _hex(t), *(_hex(v) for v in x), *(_hex(v) for v in p.ravel())]))
     path.write_text("\n".join(lines) + "\n")
+
+
+def write_perturbed_calls(path: Path, settings, calls, seed: int) -> None:
+    """The calls of ``write_calls`` with every state component moved by one unit in the last place
+    (x (1 +- 2^-52), the sign drawn per component from ``seed``; a zero stays zero)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    moved = [(name, t, x + x * rng.choice([-1.0, 1.0], size=x.shape) * 2.0**-52, p, *rest) for name, t, x, p, *rest in calls]
+    write_calls(path, settings, moved)
+
+
+def sensitivity(reference, runs) -> list[float]:
+    """Per call, the largest thrust difference (N) of any of ``runs`` from ``reference`` (driver results)."""
+    return [max((abs(x - y) for run in runs for x, y in zip(run[i][1][:4], reference[i][1][:4])), default=0.0)
+            for i in range(len(reference))]
 
 
 def driver_source(settings) -> str:
@@ -254,6 +281,11 @@ def main(argv=None) -> int:
         x86 = run_driver([str(work / "driver-x86_64")], calls_path)
         x86_run_s = time.perf_counter() - t0
         generic = run_driver([str(work / "driver-x86_64")], calls_path, GENERIC_LIBM_ENV)
+        perturbed = []
+        for seed in range(PERTURBED_RUNS):
+            path = work / f"calls.moved{seed}.txt"
+            write_perturbed_calls(path, settings, calls, seed)
+            perturbed.append(run_driver([str(work / "driver-x86_64")], path))
         t0 = time.perf_counter()
         arm = run_driver([QEMU, str(work / "driver-aarch64")], calls_path)
         arm_run_s = time.perf_counter() - t0
@@ -262,9 +294,13 @@ def main(argv=None) -> int:
     arm_vs_x86 = compare(x86, arm)
     x86_vs_library = compare(library, x86)
     baseline = compare(x86, generic)
-    ok = (not arm_vs_x86["length_mismatch"] and arm_vs_x86["status_mismatches"] == 0
-          and arm_vs_x86["thrust_max_abs_difference_n"] <= THRUST_TOLERANCE_N and arm_vs_x86["calls"] == len(calls)
-          and x86_vs_library["bit_identical_calls"] == len(calls))
+    sens = sensitivity(x86, perturbed)
+    arm_diff = [max(abs(x - y) for x, y in zip(va[:4], vb[:4])) for (_, va), (_, vb) in zip(x86, arm)]
+    over_bound = [i for i, d in enumerate(arm_diff) if d > THRUST_TOLERANCE_N]
+    unexplained = [i for i in over_bound if arm_diff[i] > sens[i]]
+    sensitive = sum(s > THRUST_TOLERANCE_N for s in sens)
+    ok = (not arm_vs_x86["length_mismatch"] and arm_vs_x86["status_mismatches"] == 0 and not unexplained
+          and arm_vs_x86["calls"] == len(calls) and x86_vs_library["bit_identical_calls"] == len(calls))
     statuses = {}
     for rc, _ in x86:
         statuses[rc] = statuses.get(rc, 0) + 1
@@ -280,14 +316,18 @@ def main(argv=None) -> int:
                               f"{arm_vs_x86['residual_max_relative_difference']:.3g} (relative), GMRES iterations differ in "
                               f"{arm_vs_x86['gmres_iteration_mismatches']} calls"),
         ("  first differing call", str(arm_vs_x86["first_differing_call"])),
+        ("  over the bound", f"{len(over_bound)} calls {over_bound[:10]}, {len(unexplained)} of them beyond the x86-64 "
+                             f"build's own sensitivity there"),
+        ("x86-64, state moved 1 ulp", f"{PERTURBED_RUNS} runs: thrusts move by up to {max(sens):.3g} N (call "
+                                      f"{sens.index(max(sens))}); {sensitive} calls move beyond {THRUST_TOLERANCE_N:g} N"),
         ("baseline: x86-64, generic libm", f"{baseline['status_mismatches']} status mismatches, {baseline['bit_identical_calls']}/"
                                            f"{baseline['calls']} calls bit-identical (first differing: {baseline['first_differing_call']}), "
                                            f"thrusts within {baseline['thrust_max_abs_difference_n']:.3g} N, ||F|| within "
                                            f"{baseline['residual_max_relative_difference']:.3g}, GMRES iterations differ in "
                                            f"{baseline['gmres_iteration_mismatches']} calls"),
         ("x86-64 driver vs the library", f"{x86_vs_library['bit_identical_calls']}/{x86_vs_library['calls']} calls bit-identical"),
-        ("verdict", f"PASS: the aarch64 build gives the x86-64 build's results (statuses equal, thrusts within {THRUST_TOLERANCE_N:g} N)"
-                    if ok else "FAIL"),
+        ("verdict", f"PASS: the aarch64 build gives the x86-64 build's results (statuses equal, thrusts within {THRUST_TOLERANCE_N:g} N "
+                    "or within the x86-64 build's own 1-ulp sensitivity)" if ok else "FAIL"),
     ]
     harness.print_rows(rows)
     print(json.dumps({
@@ -303,6 +343,13 @@ def main(argv=None) -> int:
         "aarch64_gmres_iteration_mismatches": arm_vs_x86["gmres_iteration_mismatches"],
         "aarch64_first_differing_call": arm_vs_x86["first_differing_call"],
         "thrust_tolerance_n": THRUST_TOLERANCE_N,
+        "aarch64_calls_over_tolerance": len(over_bound),
+        "aarch64_calls_beyond_x86_sensitivity": len(unexplained),
+        "x86_one_ulp_runs": PERTURBED_RUNS,
+        "x86_one_ulp_thrust_max_change_n": max(sens),
+        "x86_one_ulp_calls_over_tolerance": sensitive,
+        "aarch64_to_x86_sensitivity_ratio_at_worst_call": (arm_diff[max(range(len(arm_diff)), key=arm_diff.__getitem__)]
+                                                          / max(sens[max(range(len(arm_diff)), key=arm_diff.__getitem__)], 1e-300)),
         "baseline_generic_libm_bit_identical_calls": baseline["bit_identical_calls"],
         "baseline_generic_libm_thrust_max_abs_difference_n": baseline["thrust_max_abs_difference_n"],
         "baseline_generic_libm_status_mismatches": baseline["status_mismatches"],
