@@ -337,6 +337,9 @@ class DisturbanceSettings:
     transient_effectiveness_step: float = 0.1
     transient_time_constant_s: float = 0.2
     hold_s: float = 0.5
+    # the diagnosis fits the rotors to the torque beyond this estimate, and the estimate is learnt with
+    # the rotors no fault is reported on at full effectiveness: a steady torque is a disturbance, not a fault
+    separate_torque_from_faults: bool = True
 
     def _check(self, err):
         for key in ("force_bandwidth_radps", "torque_bandwidth_radps", "force_limit_weight_fraction",

@@ -63,6 +63,14 @@ rotor was taken; the largest single-rotor depth held 50 ms beside a departure on
 0.018. Only a rotor so taken departs. The controller still flies m_hat itself (eq. 6): isolation
 only decides what is reported.
 
+A torque the model lacks (a centre of mass off the rotors' centre, rotor drag, wind) is not the
+rotors': the caller passes the disturbance observer's estimate of it, and the rotors are fitted to the
+rows without it (see :mod:`companion.disturbance`, which learns it with the rotors no fault is
+reported on at full effectiveness, :attr:`FaultDiagnosis.fault_effectiveness`). No fault is
+confirmed in a quiet time: after engagement, while that estimate, starting from zero, takes up what
+was there before (:meth:`FaultDiagnosis.reset`), and while the planned manoeuvre after a rotor loss
+is flown (:meth:`FaultDiagnosis.quiet_until`).
+
 A lost rotor (the controller flies its loss, :meth:`FaultDiagnosis.declare_lost`) stays lost until
 :meth:`FaultDiagnosis.reset` (a new engagement): its m_hat is 0 and the other three are fitted to the
 specific-force, roll and pitch rows alone, and the yaw row's remainder is reported as a yaw torque
@@ -144,28 +152,32 @@ class ThrustEstimator:
             others = [k for k in range(4) if k != lost]
             self._without[lost] = (np.linalg.inv(rows[:3, others]), rows[3, others], others)
 
-    def estimate(self, specific_force_z_mps2: float, rate_radps, angular_acceleration_radps2, mass_kg=None) -> np.ndarray:
+    def estimate(self, specific_force_z_mps2: float, rate_radps, angular_acceleration_radps2, mass_kg=None,
+                 external_torque_nm=(0.0, 0.0, 0.0)) -> np.ndarray:
         """Effective thrusts f_hat (4, N) given body-z specific force (m/s^2), body rates (rad/s)
-        and their derivative (rad/s^2), for the vehicle mass ``mass_kg`` (default the vehicle's)."""
-        return self._pinv @ self._rhs(specific_force_z_mps2, rate_radps, angular_acceleration_radps2, mass_kg)
+        and their derivative (rad/s^2), for the vehicle mass ``mass_kg`` (default the vehicle's), with
+        ``external_torque_nm`` (3, N m, body frame) the part of the torque the rotors did not make."""
+        return self._pinv @ self._rhs(specific_force_z_mps2, rate_radps, angular_acceleration_radps2, mass_kg, external_torque_nm)
 
-    def _rhs(self, specific_force_z_mps2, rate_radps, angular_acceleration_radps2, mass_kg) -> np.ndarray:
-        """The thrust (N) and the torques (N m) the rotors must have produced: (mass a_z, J omega_dot + D omega + omega x J omega)."""
+    def _rhs(self, specific_force_z_mps2, rate_radps, angular_acceleration_radps2, mass_kg, external_torque_nm) -> np.ndarray:
+        """The thrust (N) and the torques (N m) the rotors must have produced:
+        (mass a_z, J omega_dot + D omega + omega x J omega - tau_ext)."""
         w1, w2, w3 = (float(v) for v in rate_radps)
         a1, a2, a3 = (float(v) for v in angular_acceleration_radps2)
+        e1, e2, e3 = (float(v) for v in external_torque_nm)
         (jx, jy, jz), (d1, d2, d3) = self.vehicle.inertia_diag, self.vehicle.drag_diag
         # J omega_dot + D omega + omega x J omega, J diagonal (scalar arithmetic: np.cross costs ~10 us)
         mass = self.vehicle.mass_kg if mass_kg is None else mass_kg
         b = np.array([
             specific_force_z_mps2 * mass,
-            jx * a1 + d1 * w1 + (jz - jy) * w2 * w3,
-            jy * a2 + d2 * w2 + (jx - jz) * w3 * w1,
-            jz * a3 + d3 * w3 + (jy - jx) * w1 * w2,
+            jx * a1 + d1 * w1 + (jz - jy) * w2 * w3 - e1,
+            jy * a2 + d2 * w2 + (jx - jz) * w3 * w1 - e2,
+            jz * a3 + d3 * w3 + (jy - jx) * w1 * w2 - e3,
         ])
         return b
 
     def estimate_without(self, lost: int, specific_force_z_mps2: float, rate_radps, angular_acceleration_radps2,
-                         mass_kg=None) -> tuple[np.ndarray, float]:
+                         mass_kg=None, external_torque_nm=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, float]:
         """Effective thrusts f_hat (4, N) with rotor ``lost`` (index 0..3) producing none, and the yaw
         torque (N m, body z) that the other three do not explain.
 
@@ -173,7 +185,7 @@ class ThrustEstimator:
         corners of the frame: a square system), so the yaw row, the one that amplifies the gyro's
         noise tenfold and that any unmodelled yaw torque (rotor drag on a spinning vehicle) corrupts,
         does not bias them: its remainder is returned instead."""
-        b = self._rhs(specific_force_z_mps2, rate_radps, angular_acceleration_radps2, mass_kg)
+        b = self._rhs(specific_force_z_mps2, rate_radps, angular_acceleration_radps2, mass_kg, external_torque_nm)
         solve, yaw_row, others = self._without[lost]
         f = np.zeros(4)
         f[others] = solve @ b[:3]
@@ -221,8 +233,12 @@ class FaultDiagnosis:
         self._yaw = [float(x) for x in self._estimator.yaw_direction]
         self.reset()
 
-    def reset(self) -> None:
-        """Forget history: m_hat = 1 (healthy) until evidence arrives."""
+    def reset(self, quiet_s: float = 0.0) -> None:
+        """Forget history: m_hat = 1 (healthy) until evidence arrives. ``quiet_s``: no fault is confirmed
+        until this long (s) after the first sample (:meth:`quiet_until`): the time a disturbance estimate
+        that starts from zero needs to take up a torque that was there before (a centre of mass off the
+        rotors' centre reads, until then, as two rotors weaker and two stronger)."""
+        self._quiet_after_first_s = float(quiet_s)
         self._prev = None  # (time, rate) of the previous IMU sample
         self._thrust = _LowPass(self.settings.filter_cutoff_hz)
         self._command = _LowPass(self.settings.filter_cutoff_hz)
@@ -242,6 +258,7 @@ class FaultDiagnosis:
         self._skip_marked = False
         self.lost: int | None = None  # the rotor (index 0..3) declared lost: no thrust until reset
         self.unexplained_yaw_torque_nm = 0.0  # with a rotor lost: the yaw torque (N m, body z) the other three do not explain
+        self._quiet_until_s = -math.inf  # no other rotor's fault is confirmed before then (:meth:`quiet_until`)
 
     def declare_lost(self, rotor: int) -> None:
         """Rotor ``rotor`` (1..4) is lost (the controller flies its loss): from the next sample on its m_hat
@@ -251,6 +268,16 @@ class FaultDiagnosis:
         if not self._reported[self.lost]:  # declared before its own event was confirmed: the declaration reports it
             self._reported[self.lost] = True
             self.events.append(FaultEvent(self._prev[0] if self._prev is not None else math.nan, rotor, 0.0))
+
+    def quiet_until(self, time_s: float) -> None:
+        """Confirm no fault of a rotor other than the lost one before ``time_s`` (s): the planned manoeuvre
+        after a rotor loss is flown. It turns the vehicle at up to 16 rad/s and swings the rotors between
+        their limits, where the rotors' drag and the lag model's error read as effectiveness: on RotorPy's
+        air, healthy rotors read 0.58-0.66 for 50-90 ms half a second in (rotors 3 and 4 after rotor 1's
+        loss), and whether they were reported hung on the isolation's fit, which, beside a lost rotor
+        commanded at u_min, divides by that small thrust. m_hat still follows, and the manoeuvre's own
+        rule ends it when another rotor stays low (:mod:`companion.modes.manoeuvre`)."""
+        self._quiet_until_s = max(self._quiet_until_s, float(time_s))
 
     def mark_gap(self) -> None:
         """The next sample follows a gap the caller knows of (the samples since the last measured one
@@ -269,25 +296,35 @@ class FaultDiagnosis:
         return np.array(self._m.value)
 
     @property
+    def fault_effectiveness(self) -> list[float]:
+        """The effectiveness (4) that faults explain: m_hat for a rotor a fault is reported on or the lost
+        one, 1 for the others. What the rest of m_hat departs by is a torque the model lacks, for the
+        disturbance observer to learn (see :mod:`companion.disturbance`)."""
+        return [m if self._reported[i] or i == self.lost else 1.0 for i, m in enumerate(self._m.value)]
+
+    @property
     def mass_scale(self) -> float:
         """Estimated mass over the vehicle's: the collective scale (1 = as configured)."""
         return self.mass_kg / self.vehicle.mass_kg
 
-    def update(self, imu: ImuSample, expected_thrust_n) -> np.ndarray:
+    def update(self, imu: ImuSample, expected_thrust_n, external_torque_nm=(0.0, 0.0, 0.0)) -> np.ndarray:
         """Process one IMU sample; ``expected_thrust_n`` (4, N) is the thrust healthy rotors would
         have produced over the interval that ended at this sample (the previous command, or the
-        lag model's mean over the interval). Returns m_hat (4). Non-finite input raises
-        MeasurementError and leaves the state untouched.
+        lag model's mean over the interval); ``external_torque_nm`` (3, N m, body frame) the torque
+        estimated beyond the rotors' (:mod:`companion.disturbance`), left out of what they are fitted
+        to. Returns m_hat (4). Non-finite input raises MeasurementError and leaves the state untouched.
         """
         # plain floats: the arithmetic is on 3- and 4-vectors, where numpy's per-call overhead costs far more
         # than the products (the same operations, element by element; the least squares stays numpy's)
         force = finite_floats("IMU specific force", imu.specific_force_mps2)
         rate = finite_floats("IMU body rate", imu.rate_radps)
         command = finite_floats("expected rotor thrust", expected_thrust_n)
+        external = finite_floats("external torque", external_torque_nm)
         t = float(imu.time_s)
         if self._prev is None:
             self._prev = (t, rate)
             self._calibrating_from = t
+            self._quiet_until_s = max(self._quiet_until_s, t + self._quiet_after_first_s)
             return self.effectiveness
         t_prev, rate_prev = self._prev
         dt = t - t_prev
@@ -318,10 +355,10 @@ class FaultDiagnosis:
         acceleration = [(a - b) / dt for a, b in zip(rate, rate_prev)]
         lost = self.lost
         if lost is None:
-            f_hat = self._estimator.estimate(force[2], mid_rate, acceleration, self.mass_kg)
+            f_hat = self._estimator.estimate(force[2], mid_rate, acceleration, self.mass_kg, external)
         else:
             f_hat, self.unexplained_yaw_torque_nm = self._estimator.estimate_without(
-                lost, force[2], mid_rate, acceleration, self.mass_kg)
+                lost, force[2], mid_rate, acceleration, self.mass_kg, external)
         # f_hat is linear in the measurements, so filtering it is the LPF of Fig. 2
         f_filtered = self._thrust.update(f_hat.tolist(), dt)
         u_filtered = self._command.update(command, dt)
@@ -425,6 +462,9 @@ class FaultDiagnosis:
         for i in range(4):
             if i == self.lost:
                 continue  # declared lost, announced once: nothing it reads now is news
+            if t < self._quiet_until_s:
+                self._since[i] = None
+                continue
             # departed, and explained as this rotor's fault; a rotor commanded below the informative
             # thrust is no evidence either way (its m_hat is the thrust noise over a small u: measured
             # 0.80-1.12 on a lost rotor's diagonal partner held at u_min, 8 alarms in one relaxed hover)

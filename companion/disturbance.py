@@ -35,15 +35,33 @@ wind (-1.5, 2.5, 0) m/s, seeds 8 and 9, the RMS over 1-3 s was 13.2 / 13.6 mm at
 9.0 / 9.6 mm at 20; the noisy Fig. 4 on the paper backend changes the command's cycle-to-cycle
 spread by 6 % (0.88 -> 0.93 N).
 
-What it can see. The diagnosis (eq. 6) fits m_hat and the mass so that the rotor thrusts explain
-the body-z specific force and the angular acceleration: a steady torque or a vertical force is
-absorbed there (as a change of effectiveness or of mass) and, fed m_hat * u, this observer reads
-only what the diagnosis does not (while it is held at a gap, a saturated gyro, the clip of its
-ratio). The horizontal force, which the diagnosis never looks at (it reads only the body-z
-specific force), is this observer's own: it is the wind's offset. A horizontal force on a tilted
-vehicle has a component along body z, which the accelerometer reads: the diagnosis books it as
-thrust and F_z gets the opposite share, so the model's sum is the true force though neither part
-alone is (measured: 0.8 N along x, 0.1 rad of tilt, F_z = 0.08 N).
+What it can see, and what the faults keep (``separate_torque_from_faults``, on by default). The
+diagnosis (eq. 6) has four rows (the body-z specific force and the three torques) for the four rotor
+thrusts, so any torque the model lacks can be read as a change of effectiveness: the four directions
+of the rotors span the rows. What tells a torque from a fault is time and structure: a fault is a
+step of one rotor's effectiveness, a torque from a centre of mass off the rotors' centre, a wind or
+rotor drag builds up or stays. So this observer predicts with the effectiveness the faults explain
+(:attr:`companion.diagnosis.FaultDiagnosis.fault_effectiveness`: m_hat for a reported or lost rotor,
+1 for the others), and the diagnosis fits the rotors to the torque beyond this estimate: the part of a
+healthy rotor's departure that persists is learnt here, at the torque channel's bandwidth, and m_hat
+returns to 1, while a fault's step is m_hat's first (the torque is held while the diagnosis is
+transient, below) and, once reported, its own. Measured on the paper backend with the centre of mass
+1 cm ahead (0.080 N m of pitch): the torque to 1 %, m_hat within 0.01 of 1 and no fault reported;
+fitted into m_hat instead, the front rotors read 0.89, the rear 1.14, and rotors 1 and 3 were
+reported. On RotorPy's air, spinning after Fig. 4's second fault, the healthy rotors read 0.98 and
+1.04 instead of 0.905 and 1.235 (rotor 2 had been reported at 19.5 s). At engagement the estimate
+starts from zero, so the diagnosis confirms no fault for the torque channel's settling time (0.95 s
+at 5 rad/s): what is there from the start is a disturbance, and a fault is a change. What cannot be
+told apart: a healthy rotor that slowly loses effectiveness (a degrading motor) is taken up as a
+torque and flown so, not reported; and along a reported rotor's own direction the torque is not
+observable beside its m_hat, which keeps it. The vertical force stays the diagnosis': its common mode
+is the mass (:mod:`companion.diagnosis`), and this observer reads only what that does not take (while
+it is held at a gap, a saturated gyro, the clip of its ratio). The horizontal force, which the
+diagnosis never looks at (it reads only the body-z specific force), is this observer's own: it is the
+wind's offset. A horizontal force on a tilted vehicle has a component along body z, which the
+accelerometer reads: the diagnosis books it as thrust and F_z gets the opposite share, so the model's
+sum is the true force though neither part alone is (measured: 0.8 N along x, 0.1 rad of tilt, F_z =
+0.08 N).
 
 Clamps (physically plausible bounds, per axis): |F_ext| at most ``force_limit_weight_fraction``
 x the weight, |tau_ext| at most ``torque_limit_authority_fraction`` x the torque range the rotors
@@ -187,21 +205,26 @@ class DisturbanceObserver:
             return DisturbanceEstimate.zero()
         return DisturbanceEstimate(self.force_n, self.torque_nm, self.held)
 
-    def update(self, time_s: float, x, thrust_n, effectiveness, mass_kg: float, hold: bool = False) -> DisturbanceEstimate:
+    def update(self, time_s: float, x, thrust_n, effectiveness, mass_kg: float, hold: bool = False,
+               model_effectiveness=None) -> DisturbanceEstimate:
         """One cycle at ``time_s`` (s) with the measured state ``x`` (13: inertial position m, velocity
         m/s, body rate rad/s, quaternion). ``thrust_n`` (4, N) is the thrust believed to have acted over
         the interval that ends now (before effectiveness), ``effectiveness`` the diagnosed m_hat (4),
         ``mass_kg`` the diagnosed mass. ``hold``: the caller's reason to freeze the estimate (a rotor-loss
-        manoeuvre, a descent). Returns the estimate (zero when disabled)."""
+        manoeuvre, a descent). ``model_effectiveness`` (4; default ``effectiveness``): the effectiveness
+        the prediction uses, :attr:`companion.diagnosis.FaultDiagnosis.fault_effectiveness` when the
+        torque is told from the faults (``separate_torque_from_faults``); the transient is judged on
+        ``effectiveness``. Returns the estimate (zero when disabled)."""
         s = self.settings
         t = float(time_s)
         x = float_list(x)[: model.STATE_SIZE]
         m_hat = float_list(effectiveness)
+        m_model = m_hat if model_effectiveness is None else float_list(model_effectiveness)
         thrust = float_list(thrust_n)
         if not s.enabled:
             self._prev = None
             return DisturbanceEstimate.zero()
-        prev, self._prev = self._prev, (t, x, thrust, m_hat, float(mass_kg))
+        prev, self._prev = self._prev, (t, x, thrust, m_model, float(mass_kg))
         v, w = x[3:6], x[6:9]
         if prev is None or not 0.0 < t - prev[0] <= GAP_S:
             self._v_hat, self._w_hat = v, w
@@ -229,7 +252,7 @@ class DisturbanceObserver:
         self.held_cycles += transient
         # eq. (10) over the interval, from the state at its start, with m_hat * u (no disturbance)
         mass = prev[4]
-        xdot = model.state_derivative(prev[1], thrust, m_hat, self.vehicle, mass).tolist()
+        xdot = model.state_derivative(prev[1], thrust, m_model, self.vehicle, mass).tolist()
         # predict, then correct with the innovation; gains k1 = 1 - a^2, k2 = (1 - a)^2 / dt (a = e^(-w dt))
         # put both poles of the sampled error at a: the continuous observer's double pole at -w, exactly
         k1f, k2f = _gains(s.force_bandwidth_radps, dt)

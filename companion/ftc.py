@@ -69,7 +69,7 @@ from .controller import (
     SolverHealth,
 )
 from .diagnosis import FaultDiagnosis
-from .disturbance import DisturbanceEstimate, DisturbanceObserver, disturbed_reference
+from .disturbance import DisturbanceEstimate, DisturbanceObserver, disturbed_reference, settling_time_s
 from .equilibrium import Reference, ReferenceTable, load_table
 from .modes.degraded import DegradedMode
 from .modes.descent import Descent, EmergencyDescent
@@ -288,7 +288,9 @@ class FaultTolerantController:
         self._target = (tuple(check_finite("engage position", position_m)), tuple(check_finite("engage velocity", velocity_mps)))
         self._needs_reset, self._reset_resumes = True, False
         if not keep_diagnosis:
-            self.diagnosis.reset()
+            d = self.disturbance.settings
+            # a torque there before engagement is the observer's to take up, not a fault to report
+            self.diagnosis.reset(settling_time_s(d.torque_bandwidth_radps) if d.enabled and d.separate_torque_from_faults else 0.0)
             self.disturbance.reset()
         else:
             self.disturbance.restart()
@@ -381,11 +383,13 @@ class FaultTolerantController:
         dt = t - self._t_prev if self._t_prev is not None and t > self._t_prev else 0.0
         expected, thrust_now = model.mean_delayed_thrust(self._rotor_thrust, self._command_before, self._command, dt,
                                                          self.command_delay_s, tau)
-        m_hat = self.diagnosis.update(imu, expected)
+        separate = self.disturbance.settings.separate_torque_from_faults
+        m_hat = self.diagnosis.update(imu, expected, self._disturbance.torque_nm if separate else (0.0, 0.0, 0.0))
         # the external force and torque beyond the fault-aware model, held while a fault's diagnosis
         # is transient and while the manoeuvre of a lost rotor, a descent or the cut motors are flown
         hold = self.manoeuvre is not None or self.descent is not None or self.motors_cut_s is not None
-        self._disturbance = self.disturbance.update(t, x, expected, m_hat, self.diagnosis.mass_kg, hold)
+        self._disturbance = self.disturbance.update(t, x, expected, m_hat, self.diagnosis.mass_kg, hold,
+                                                    self.diagnosis.fault_effectiveness if separate else None)
         if tau > 0.0:
             self._rotor_thrust = thrust_now
             x = np.concatenate([x, self._rotor_thrust])
@@ -461,6 +465,8 @@ class FaultTolerantController:
         if rotor is None:
             return False
         self.diagnosis.declare_lost(rotor)
+        tracker = self.rotor_loss.flown
+        self.diagnosis.quiet_until(t + tracker.transition.duration_s - tracker.plan_time_s(t))
         self.degraded_mode.active = False  # the NMPC is idle while the manoeuvre is flown
         return True
 

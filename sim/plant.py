@@ -42,7 +42,8 @@ from firmware_bridge.rotations import rotation_matrix, rotation_rows
 
 from .wind import WindProcess
 
-__all__ = ["Fault", "Plant", "PlantBackend", "effectiveness_at", "frame_drag_acceleration", "limited_thrust", "touch_down"]
+__all__ = ["Fault", "Plant", "PlantBackend", "effectiveness_at", "frame_drag_acceleration", "limited_thrust", "offset_thrust_torque",
+           "touch_down"]
 
 _CHUNK = 5  # RK4 steps per compiled call (one 5 ms control period at 1 kHz)
 
@@ -173,10 +174,12 @@ class Plant:
             contact :attr:`touchdown` records the impact and the vehicle stays where it hit.
         wind: the air's velocity over time, None for still air; felt through the vehicle's frame
             drag only (module docstring), held over each sub-step of 1 / ``rate_hz``.
+        centre_of_mass_offset_m: the centre of mass from the rotors' centre (3, m, body frame): the
+            rotors' thrust F e_z has the moment (-r) x F e_z about it (:func:`offset_thrust_torque`).
     """
 
     def __init__(self, vehicle: Vehicle, rate_hz: float = 1000.0, motor_time_constant_s: float = 0.0, faults=(),
-                 ground_z_m: float | None = None, wind: WindProcess | None = None):
+                 ground_z_m: float | None = None, wind: WindProcess | None = None, centre_of_mass_offset_m=(0.0, 0.0, 0.0)):
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         if motor_time_constant_s < 0:
@@ -190,6 +193,8 @@ class Plant:
         drag = vehicle.aerodynamics.parasitic_drag_ns2pm2 if vehicle.aerodynamics is not None else (0.0, 0.0, 0.0)
         # c (3, N s^2/m^2, body axes) of the wind's frame drag; None: the wind has nothing to act through
         self.frame_drag_ns2pm2 = np.array(drag) if wind is not None and any(drag) else None
+        offset = np.array(centre_of_mass_offset_m, dtype=float)
+        self.centre_of_mass_offset_m = offset if np.any(offset) else None
         self._steppers = {}  # n sub-steps -> compiled n chained RK4 steps, built on first step
         self.reset(0.0, model.hover_state())
 
@@ -244,7 +249,10 @@ class Plant:
     def angular_acceleration_radps2(self) -> np.ndarray:
         """Body angular acceleration at the current state under the last acting thrust, rad/s^2."""
         m = effectiveness_at(self.faults, self._t - 1e-9)
-        return model.angular_acceleration(self._x[model.RATE], self._last_thrust, m, self.vehicle)
+        if self.centre_of_mass_offset_m is None:
+            return model.angular_acceleration(self._x[model.RATE], self._last_thrust, m, self.vehicle)
+        torque = np.array(offset_thrust_torque(self._last_thrust, m, self.centre_of_mass_offset_m))
+        return model.state_derivative(self._x, self._last_thrust, m, self.vehicle, None, None, torque)[model.RATE]
 
     # ------------------------------------------------------------------ integration
     def step(self, thrust_cmd_n, duration_s: float) -> np.ndarray:
@@ -261,12 +269,14 @@ class Plant:
         dt = duration_s / n
         t_end = self._t + duration_s
         fault_inside = any(self._t + 1e-12 < f.time_s < t_end - 1e-12 for f in self.faults)
-        if self.frame_drag_ns2pm2 is not None:
+        if self.frame_drag_ns2pm2 is not None or self.centre_of_mass_offset_m is not None:
+            drag = self.frame_drag_ns2pm2 if self.frame_drag_ns2pm2 is not None else np.zeros(3)
+            offset = self.centre_of_mass_offset_m if self.centre_of_mass_offset_m is not None else np.zeros(3)
             for _ in range(n):
                 self._thrust = model.lagged_thrust(self._thrust, cmd, dt, self.motor_time_constant_s) if self.motor_time_constant_s > 0 else cmd
                 m = effectiveness_at(self.faults, self._t)
                 self._wind_now = self._wind_at(self._t)
-                (self._x,) = _compiled_wind_stepper(self.vehicle)(self._x, self._thrust, m, dt, self._wind_now, self.frame_drag_ns2pm2)
+                (self._x,) = _compiled_wind_stepper(self.vehicle)(self._x, self._thrust, m, dt, self._wind_now, drag, offset)
                 self._x[model.QUATERNION] /= np.linalg.norm(self._x[model.QUATERNION])
                 self._t += dt
             self._t = t_end
@@ -333,18 +343,28 @@ def frame_drag_acceleration(x, wind_mps, drag_ns2pm2, mass_kg):
     return [sum(r[i][j] * force[j] for j in range(3)) / mass_kg for i in range(3)]
 
 
+def offset_thrust_torque(thrust_n, effectiveness, offset_m):
+    """The moment (3, N m, body frame) of the rotors' thrust F e_z (F = sum m_i u_i) about a centre of mass
+    at ``offset_m`` (body frame) from the rotors' centre: (-r) x F e_z = F (-r_y, r_x, 0)."""
+    force = sum(thrust_n[i] * effectiveness[i] for i in range(4))
+    return [-offset_m[1] * force, offset_m[0] * force, 0.0 * force]
+
+
 @functools.lru_cache(maxsize=16)
 def _compiled_wind_stepper(vehicle: Vehicle):
-    """One RK4 step of the shared model plus the wind's frame drag (inputs x, u, m, dt, wind (3), c (3)), compiled to C."""
+    """One RK4 step of the shared model plus the wind's frame drag and the thrust's moment about an offset
+    centre of mass (inputs x, u, m, dt, wind (3), c (3), offset (3)), compiled to C."""
     x = ca.SX.sym("x", model.STATE_SIZE)
     u = ca.SX.sym("u", model.INPUT_SIZE)
     m = ca.SX.sym("m", model.INPUT_SIZE)
     dt = ca.SX.sym("dt")
     w = ca.SX.sym("w", 3)
     c = ca.SX.sym("c", 3)
+    r = ca.SX.sym("r", 3)
+    torque = ca.vertcat(*offset_thrust_torque(u, m, r))
 
     def derivative(s):
-        d = model.state_derivative(s, u, m, vehicle)
+        d = model.state_derivative(s, u, m, vehicle, None, None, torque)
         drag = frame_drag_acceleration(s, w, c, vehicle.mass_kg)
         return ca.vertcat(d[0:3], d[3] + drag[0], d[4] + drag[1], d[5] + drag[2], d[6:])
 
@@ -352,5 +372,5 @@ def _compiled_wind_stepper(vehicle: Vehicle):
     k2 = derivative(x + 0.5 * dt * k1)
     k3 = derivative(x + 0.5 * dt * k2)
     k4 = derivative(x + dt * k3)
-    fn = ca.Function("plant_wind_rk4", [x, u, m, dt, w, c], [x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)])
-    return load_compiled([fn], "plant", "plant_wind_rk4")[fn.name()]
+    fn = ca.Function("plant_air_rk4", [x, u, m, dt, w, c, r], [x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)])
+    return load_compiled([fn], "plant", "plant_air_rk4")[fn.name()]

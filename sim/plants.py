@@ -53,10 +53,11 @@ def make_plant(scenario: Scenario) -> PlantBackend:
             log.warning("%s: the wind has no effect on the rotorpy backend without aerodynamics (plant.aerodynamics: off)",
                         scenario.name)
         return RotorpyPlant(vehicle, settings.rate_hz, vehicle.motor_time_constant_s, scenario.faults, scenario.ground_z_m,
-                            aerodynamics=aerodynamics, wind=wind)
+                            aerodynamics=aerodynamics, wind=wind, centre_of_mass_offset_m=settings.centre_of_mass_offset_m)
     if settings.backend != "paper":
         raise ValueError(f"plant.backend must be one of {', '.join(PLANT_BACKENDS)}, got {settings.backend!r}")
-    plant = Plant(vehicle, settings.rate_hz, vehicle.motor_time_constant_s, scenario.faults, scenario.ground_z_m, wind=wind)
+    plant = Plant(vehicle, settings.rate_hz, vehicle.motor_time_constant_s, scenario.faults, scenario.ground_z_m, wind=wind,
+                  centre_of_mass_offset_m=settings.centre_of_mass_offset_m)
     if wind is not None and plant.frame_drag_ns2pm2 is None:
         log.warning("%s: the wind has no effect on the paper backend: the vehicle has no aerodynamics.parasitic_drag_ns2pm2",
                     scenario.name)

@@ -156,17 +156,20 @@ def _multirotor_class():
 @functools.lru_cache(maxsize=1)
 def _with_rotational_drag(multirotor):
     class DampedMultirotor(multirotor):
-        """RotorPy's Multirotor with the paper's rotational drag -D omega (N m, body frame) and the vehicle's gravity."""
+        """RotorPy's Multirotor with the paper's rotational drag -D omega (N m, body frame), the vehicle's gravity
+        and a centre of mass ``centre_of_mass_offset_m`` (body frame, m) from the rotors' centre, about which the
+        rotors' force F has the moment (-r) x F."""
 
-        def __init__(self, quad_params, rotational_drag_nms, gravity_mps2, **kwargs):
+        def __init__(self, quad_params, rotational_drag_nms, gravity_mps2, centre_of_mass_offset_m=(0.0, 0.0, 0.0), **kwargs):
             super().__init__(quad_params, **kwargs)
             self.rotational_drag_nms = np.asarray(rotational_drag_nms, dtype=float)
             self.g = float(gravity_mps2)
             self.weight = np.array([0.0, 0.0, -self.mass * self.g])
+            self.lever_m = -np.asarray(centre_of_mass_offset_m, dtype=float)
 
         def compute_body_wrench(self, body_rates, rotor_speeds, body_airspeed_vector):
             force, moment = super().compute_body_wrench(body_rates, rotor_speeds, body_airspeed_vector)
-            return force, moment - self.rotational_drag_nms * body_rates
+            return force, moment - self.rotational_drag_nms * body_rates + np.cross(self.lever_m, force)
 
     return DampedMultirotor
 
@@ -177,11 +180,12 @@ class RotorpyPlant:
     Args as :class:`sim.plant.Plant` (``rate_hz``: sub-steps per second, each one RotorPy ``step``;
     ``motor_time_constant_s``: RotorPy's rotor-speed lag; ``faults``; ``ground_z_m``; ``wind``, felt
     only with aerodynamics), plus ``aerodynamics``: RotorPy's aerodynamic terms, None for none (the
-    paper's physics).
+    paper's physics), and ``centre_of_mass_offset_m`` as :class:`sim.plant.Plant`'s.
     """
 
     def __init__(self, vehicle: Vehicle, rate_hz: float = 1000.0, motor_time_constant_s: float = 0.0, faults=(),
-                 ground_z_m: float | None = None, aerodynamics: Aerodynamics | None = None, wind: WindProcess | None = None):
+                 ground_z_m: float | None = None, aerodynamics: Aerodynamics | None = None, wind: WindProcess | None = None,
+                 centre_of_mass_offset_m=(0.0, 0.0, 0.0)):
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         if motor_time_constant_s < 0:
@@ -195,7 +199,7 @@ class RotorpyPlant:
         self.wind = wind
         self.params = rotorpy_params(vehicle, aerodynamics, self.motor_time_constant_s)
         self.multirotor = _multirotor_class()(
-            self.params, vehicle.drag_diag, vehicle.gravity_mps2,
+            self.params, vehicle.drag_diag, vehicle.gravity_mps2, centre_of_mass_offset_m,
             control_abstraction="cmd_motor_speeds", aero=aerodynamics is not None, enable_ground=False,
         )
         self._k_eta = self.params["k_eta"]

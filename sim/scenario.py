@@ -9,6 +9,7 @@ path or the name of a packaged one (``fig4``).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -89,6 +90,10 @@ class PlantSettings:
     ``rotorpy`` extra), an independent implementation of the same physics.
     ``aerodynamics`` (``rotorpy`` only): RotorPy's drag, inflow, lift and flapping terms
     (:class:`PlantAerodynamics`: ``vehicle`` or overrides; None: ``off``, the default, the paper's physics).
+    ``centre_of_mass_offset_m`` (body frame, m; both backends): where the centre of mass sits from the
+    centre of the rotors, where the controller's model has it (a payload or battery off-centre). The
+    rotors' force F then has the moment (-r) x F about it: a steady torque in hover, (-r_y, r_x, 0) x
+    the thrust, which no rotor fault makes. The inertia stays the vehicle's.
     """
 
     rate_hz: float = 1000.0
@@ -96,10 +101,13 @@ class PlantSettings:
     vehicle_overrides: dict = field(default_factory=dict)
     backend: str = "paper"
     aerodynamics: PlantAerodynamics | None = None
+    centre_of_mass_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def _check(self, err):
         if self.rate_hz < 200.0:
             raise err("rate_hz", f"must be >= 200 Hz (the control rate), got {self.rate_hz}")
+        if not all(math.isfinite(v) and abs(v) <= 0.1 for v in self.centre_of_mass_offset_m):
+            raise err("centre_of_mass_offset_m", f"must be finite (m, body frame), each within 0.1 m, got {list(self.centre_of_mass_offset_m)}")
         if self.motor_time_constant_s is not None and self.motor_time_constant_s < 0:
             raise err("motor_time_constant_s", f"must be >= 0, got {self.motor_time_constant_s}")
         if self.backend not in PLANT_BACKENDS:

@@ -50,6 +50,57 @@ def test_without_a_lost_rotor_the_other_three_are_exact_and_an_extra_yaw_torque_
             assert np.abs(est.estimate(fz, w, wdot) - m * u).max() > 5.0 * abs(extra_nm)
 
 
+def test_an_external_torque_given_is_left_out_of_the_rotors_fit_with_four_rotors_and_with_three():
+    """Analytic: the rows J omega_dot + D omega + omega x J omega carry an external torque tau beside the
+    rotors'; told tau, both fits return the rotors' thrusts exactly, not told, they read it as thrust."""
+    rng = np.random.default_rng(5)
+    est = ThrustEstimator(VEHICLE)
+    for lost in (None, 0, 1, 2, 3):
+        for _ in range(10):
+            w, u, m = rng.normal(0, 3, 3), rng.uniform(0.141, 10.1, 4), np.ones(4)
+            if lost is not None:
+                m[lost] = 0.0
+            tau = rng.normal(0, 0.03, 3)
+            fz = model.specific_force_body(u, m, VEHICLE)[2]
+            wdot = model.angular_acceleration(w, u, m, VEHICLE) + tau / np.array(VEHICLE.inertia_diag)
+            if lost is None:
+                np.testing.assert_allclose(est.estimate(fz, w, wdot, None, tau), m * u, rtol=0, atol=1e-9)
+                assert np.abs(est.estimate(fz, w, wdot) - m * u).max() > 1.0 * np.abs(tau).max()
+            else:
+                f, unexplained = est.estimate_without(lost, fz, w, wdot, None, tau)
+                np.testing.assert_allclose(f, m * u, rtol=0, atol=1e-9)
+                assert unexplained == pytest.approx(0.0, abs=1e-9)
+
+
+def test_the_effectiveness_faults_explain_is_m_hat_only_for_a_reported_or_lost_rotor():
+    command = np.full(4, VEHICLE.hover_thrust_n)
+    diag, history = _open_loop((Fault(0.2, 2, 0.45),), command, 0.6)
+    assert [e.rotor for e in diag.events] == [2]
+    m_hat = history[-1][1]
+    assert diag.fault_effectiveness == [1.0, pytest.approx(m_hat[1]), 1.0, 1.0]
+    diag.declare_lost(4)
+    assert diag.fault_effectiveness == [1.0, pytest.approx(m_hat[1]), 1.0, 0.0]
+    diag.reset()
+    assert diag.fault_effectiveness == [1.0] * 4
+
+
+@pytest.mark.parametrize("quiet_s", [0.0, 0.4])
+def test_no_fault_is_confirmed_in_the_quiet_time_after_the_first_sample_and_it_is_after(quiet_s):
+    """_open_loop's rotor-2 fault at 0.2 s, the diagnosis reset with ``quiet_s``: confirmed after the
+    confirmation time, or, inside the quiet time, once it ends."""
+    wide = dataclasses.replace(VEHICLE, gyro_limit_radps=100.0)
+    plant = Plant(wide, faults=(Fault(0.2, 2, 0.45),))
+    plant.reset(0.0, model.hover_state((0, 0, 1)))
+    diag, command = FaultDiagnosis(wide, SETTINGS), np.full(4, VEHICLE.hover_thrust_n)
+    diag.reset(quiet_s)
+    for k in range(int(round(0.7 / 0.005)) + 1):
+        diag.update(ImuSample(k * 0.005, plant.specific_force_mps2, plant.state[model.RATE]), command)
+        plant.step(command, 0.005)
+    assert [e.rotor for e in diag.events] == [2]
+    first = max(0.2 + SETTINGS.fault_confirm_s, quiet_s + SETTINGS.fault_confirm_s)
+    assert first <= diag.events[0].time_s <= first + 0.05
+
+
 def _spinning_without_rotor_1(declared: bool, extra_nm=-0.03, seconds: float = 0.5):
     """The diagnosis fed a vehicle with rotor 1 lost and ``extra_nm`` of yaw torque its model lacks (N m,
     or a function of time s -> N m; rotor drag of a spinning vehicle, say), the rates integrated from

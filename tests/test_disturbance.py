@@ -139,10 +139,11 @@ def test_a_fault_transient_on_a_tilted_vehicle_is_not_learnt_as_a_force():
     assert largest < 0.025
 
 
-def _fly(scenario, enabled=True):
+def _fly(scenario, enabled=True, separate=True):
     """``scenario`` flown by the proposed controller; the run and the estimate (t, F (3), tau (3)) per cycle."""
     settings = load_controller()
-    settings = dataclasses.replace(settings, disturbance=dataclasses.replace(settings.disturbance, enabled=enabled))
+    settings = dataclasses.replace(settings, disturbance=dataclasses.replace(
+        settings.disturbance, enabled=enabled, separate_torque_from_faults=separate))
     controller = FaultTolerantController.build("proposed", vehicle=scenario.vehicle, controller=settings, progress=False)
     log = []
     update = controller.update
@@ -159,6 +160,29 @@ def _fly(scenario, enabled=True):
 
 def _error_m(run):
     return np.linalg.norm(run.state[:, model.POSITION] - run.target_position_m, axis=1)
+
+
+@pytest.mark.truth("analytic", "the thrust's moment about a centre of mass off the rotors' centre, m g (-r_y, r_x, 0)")
+def test_a_centre_of_mass_off_the_rotors_centre_is_estimated_as_a_torque_and_not_reported_as_a_fault():
+    """The centre of mass 1 cm ahead of the rotors' centre (a battery pushed forward): in hover the thrust
+    pitches the nose down with m g r_x = 0.080 N m, and the front rotors must each give 0.4 N more than the
+    rear ones. Told from the faults, the torque is estimated to 1 % from 2 s on, m_hat stays within 0.01
+    of 1 and no fault is reported; not told, the diagnosis reads the front rotors at 0.89 and the rear at
+    1.14 and reports rotors 1 and 3 (the two front ones) as faulty."""
+    base = load_scenario("fig4")
+    r = (0.01, 0.0, 0.0)
+    scenario = dataclasses.replace(base, duration_s=4.0, faults=(), plant=dataclasses.replace(base.plant, centre_of_mass_offset_m=r))
+    torque = (0.0, r[0] * VEHICLE.mass_kg * VEHICLE.gravity_mps2, 0.0)
+    run, log = _fly(scenario)
+    late = run.time_s >= 2.0
+    assert not run.diverged and run.fault_events == ()
+    assert np.abs(run.effectiveness_hat[late] - 1.0).max() < 0.01
+    np.testing.assert_allclose(log[log[:, 0] >= 2.0, 4:7].mean(axis=0), torque, atol=0.01 * torque[1])
+    assert _error_m(run)[late].max() < 1.0 * MM
+    run, log = _fly(scenario, separate=False)
+    assert sorted(e.rotor for e in run.fault_events) == [1, 3]
+    assert np.abs(run.effectiveness_hat[late] - 1.0).max() > 0.1
+    assert np.abs(log[:, 4:7]).max() < 0.1 * torque[1]  # the diagnosis took it all: nothing is left to the observer
 
 
 @pytest.mark.truth("analytic", "a wind's frame drag of closed form c |w| w on the paper backend, the vehicle at rest")

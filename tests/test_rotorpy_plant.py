@@ -142,6 +142,8 @@ def test_a_missing_rotorpy_says_how_to_install_it(monkeypatch):
          r"key 'plant.aerodynamics.parasitic_drag_ns2pm2\[1\]'"),
         ({"backend": "rotorpy", "aerodynamics": {"rotor_speed_max_radps": 0.0}}, "key 'plant.aerodynamics.rotor_speed_max_radps'"),
         ({"backend": "rotorpy", "aerodynamics": {"drag": 0.1}}, "key 'plant.aerodynamics.drag': unknown key"),
+        ({"centre_of_mass_offset_m": [0.01, 0.0]}, "key 'plant.centre_of_mass_offset_m': must have 3 elements"),
+        ({"centre_of_mass_offset_m": [0.5, 0.0, 0.0]}, "key 'plant.centre_of_mass_offset_m': .* each within 0.1 m"),
     ],
 )
 def test_scenario_plant_settings_are_validated_naming_the_key(tmp_path, plant, error):
@@ -197,6 +199,22 @@ def test_hover_at_mg_over_4_stays_put():
     np.testing.assert_allclose(states[:, model.RATE], 0.0, atol=1e-12)
     np.testing.assert_allclose(plant.specific_force_mps2, [0.0, 0.0, VEHICLE.gravity_mps2], atol=1e-12)
     np.testing.assert_allclose(plant.thrust_n, HOVER_N, rtol=1e-12)
+
+
+def test_a_centre_of_mass_off_the_rotors_centre_pitches_both_backends_by_its_thrust_moment():
+    """Analytic: at hover thrust, a centre of mass r = (1, 0.5, 0) cm (body frame) from the rotors' centre
+    feels the moment (-r) x (m g e_z) = m g (-r_y, r_x, 0); both backends integrate the same."""
+    r = (0.01, 0.005, 0.0)
+    paper, rotorpy, p, rp = both(np.full(4, HOVER_N), 0.1, centre_of_mass_offset_m=r)
+    mg = VEHICLE.mass_kg * VEHICLE.gravity_mps2
+    expected = np.array([-r[1] * mg, r[0] * mg, 0.0]) / np.array(VEHICLE.inertia_diag)
+    # at the start (the moment at rest; the rates built since add drag and gyroscopic terms)
+    for plant_class in (Plant, RotorpyPlant):
+        plant = plant_class(VEHICLE, centre_of_mass_offset_m=r)
+        plant.reset(0.0, model.hover_state((0.0, 0.0, 1.0)))
+        np.testing.assert_allclose(plant.angular_acceleration_radps2, expected, rtol=1e-12, atol=1e-12)
+    assert rotorpy[-1, 7] > 0.1 and paper[-1, 6] < -0.01  # nose down (about +y), right side down (about -x)
+    np.testing.assert_allclose(rotorpy, paper, rtol=0, atol=SAME)
 
 
 @pytest.mark.parametrize("rotor", [1, 2, 3, 4])

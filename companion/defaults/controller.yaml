@@ -30,3 +30,5 @@ disturbance:                           # the disturbance observer (companion/dis
   transient_effectiveness_step: 0.1    # a diagnosis transient: any m_hat this far from its 0.2 s low-pass ...
   transient_time_constant_s: 0.2
   hold_s: 0.5                          # ... holds the estimate until this long after it
+  separate_torque_from_faults: true    # the diagnosis fits the rotors to the torque beyond this estimate, which learns with the rotors
+                                       # no fault is reported on at full effectiveness: a steady torque is a disturbance, not a fault
