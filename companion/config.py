@@ -333,7 +333,7 @@ class DisturbanceSettings:
     force_limit_weight_fraction: float = 0.3
     torque_limit_authority_fraction: float = 0.1
     # the diagnosis is transient (so the estimate is held) while any m_hat is this far from its
-    # low-pass of time constant transient_time_constant_s, and for hold_s after
+    # low-pass of time constant transient_time_constant_s, in thrust (times u over the hover thrust), and for hold_s after
     transient_effectiveness_step: float = 0.1
     transient_time_constant_s: float = 0.2
     hold_s: float = 0.5

@@ -74,7 +74,11 @@ and the NMPC would compensate it twice once m_hat has caught up. So the estimate
 (frozen, and the observed velocity and rate re-synchronised to the measurement so nothing is
 integrated meanwhile) while the diagnosis is transient: any m_hat farther than
 ``transient_effectiveness_step`` (0.1, the diagnosis' fault threshold) from its own low-pass of
-``transient_time_constant_s`` (0.2 s), and for ``hold_s`` (0.5 s) after the last such cycle; and
+``transient_time_constant_s`` (0.2 s), in thrust: |m_hat - m_slow| u above the step times the hover
+thrust (the model's error is (m_hat - m) u, and a rotor run near u_min reads m_hat noise that grows
+as 1 / u: judged on m_hat alone, rotor 4 near half the hover thrust after Fig. 4's second fault held
+the torque most of the time on RotorPy in a 2.9 m/s wind, and read 1.22 instead of 1.04), and for
+``hold_s`` (0.5 s) after the last such cycle; and
 while the caller says so (a rotor-loss manoeuvre, an emergency descent, motors cut). Freezing
 rather than slowing: the fault is not observable apart from a disturbance until m_hat has
 settled, and the disturbance (wind) changes on a scale of seconds, so holding its last value for
@@ -169,6 +173,7 @@ class DisturbanceObserver:
         self.settings = settings
         self._inertia = tuple(float(j) for j in vehicle.inertia_diag)
         self._saturated_radps = GYRO_SATURATED_FRACTION * vehicle.gyro_limit_radps
+        self._hover_n = vehicle.hover_thrust_n
         span = vehicle.thrust_max_n - vehicle.thrust_min_n
         self.torque_limit_nm = np.array(
             [settings.torque_limit_authority_fraction * span * sum(abs(c) for c in row) for row in vehicle.torque_map()]
@@ -240,7 +245,9 @@ class DisturbanceObserver:
         saturated = max(map(abs, w + prev[1][6:9])) >= self._saturated_radps
         if hold or saturated:
             self._hold_until_s = t + s.hold_s
-        if max(abs(b - a) for a, b in zip(m_slow, m_hat)) > s.transient_effectiveness_step:
+        # judged in thrust (the model's error is (m_hat - m) u): a rotor run near u_min reads m_hat noise that
+        # grows as 1 / u, which would hold the estimate for nothing its small thrust does
+        if max(abs(b - a) * u for a, b, u in zip(m_slow, m_hat, thrust)) > s.transient_effectiveness_step * self._hover_n:
             self._transient_until_s = t + s.hold_s
         if t < self._hold_until_s:
             self._v_hat, self._w_hat = v, w

@@ -340,8 +340,11 @@ def test_fig4_noisy_with_a_mismatched_plant(tmp_path, tag, overrides, false_alar
     if yaw_rate_radps is not None:
         assert second["steady_yaw_rate_radps"] == pytest.approx(yaw_rate_radps, abs=0.01)
         assert second["equilibrium_yaw_rate_radps"] == pytest.approx(equilibrium_radps, abs=0.002)
-    else:  # a torque-row error is not a common mode: m_hat_4 off by about 0.2 after the second fault
-        assert second["diagnosis_steady_error"][3] == pytest.approx(0.20, abs=0.05)
+    else:  # a yaw-torque error is not a fault: the disturbance observer takes it up. The healthy rotors 2 and 4 are
+        # read to 0.005 (measured 0.0008 / -0.0015; fitted into m_hat instead, rotor 4's read 0.20 high after the
+        # second fault); the faulted 1 and 3 keep what lies along their own directions (-0.041 / +0.021)
+        error = np.abs(second["diagnosis_steady_error"])
+        assert error[[1, 3]].max() < 0.005 and error[[0, 2]].max() < 0.05
 
 
 @pytest.mark.slow

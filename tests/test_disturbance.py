@@ -113,6 +113,21 @@ def test_the_estimate_is_clamped_and_held_while_m_hat_moves():
         assert est.held and est.force_n == obs.force_n
 
 
+@pytest.mark.parametrize(("thrust_fraction", "held"), [(1.0, True), (0.2, False)])
+def test_a_step_of_m_hat_is_a_transient_by_the_thrust_it_moves(thrust_fraction, held):
+    """A 0.3 step of one rotor's m_hat holds the estimate on a rotor at hover thrust (0.3 of the hover
+    thrust moved), not on one at 0.2 of it (0.06: the ratio noise of a rotor near u_min is that large)."""
+    obs = DisturbanceObserver(VEHICLE, SETTINGS)
+    x = model.hover_state()
+    u = np.full(4, VEHICLE.hover_thrust_n)
+    u[1] *= thrust_fraction
+    for k in range(100):
+        est = obs.update(k * 0.005, x, u, np.ones(4), VEHICLE.mass_kg)
+    assert not est.held
+    est = obs.update(100 * 0.005, x, u, [1.0, 0.7, 1.0, 1.0], VEHICLE.mass_kg)
+    assert est.held == held
+
+
 def test_a_fault_transient_on_a_tilted_vehicle_is_not_learnt_as_a_force():
     """m_hat lagging a fault of rotor 1 (1 -> 0.6) on a vehicle tilted 0.2 rad, its velocity the model's
     own (no external force): the thrust deficit, along the tilted body z axis, has a horizontal share

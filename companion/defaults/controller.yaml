@@ -27,7 +27,7 @@ disturbance:                           # the disturbance observer (companion/dis
   torque_bandwidth_radps: 5.0          # both poles of the body-rate observer
   force_limit_weight_fraction: 0.3     # |F_ext| per axis at most 0.3 x the weight
   torque_limit_authority_fraction: 0.1 # |tau_ext| per axis at most 0.1 x the rotors' torque range about that axis
-  transient_effectiveness_step: 0.1    # a diagnosis transient: any m_hat this far from its 0.2 s low-pass ...
+  transient_effectiveness_step: 0.1    # a diagnosis transient: any m_hat this far from its 0.2 s low-pass (times u / hover thrust) ...
   transient_time_constant_s: 0.2
   hold_s: 0.5                          # ... holds the estimate until this long after it
   separate_torque_from_faults: true    # the diagnosis fits the rotors to the torque beyond this estimate, which learns with the rotors
