@@ -302,9 +302,11 @@ def _gains(bandwidth_radps: float, dt_s: float) -> tuple[float, float]:
     return 1.0 - a * a, (1.0 - a) ** 2 / dt_s
 
 
-def disturbed_reference(thrust_ref_n, tilt_ref: float, rate_ref_radps, force_n, mass_kg: float, gravity_mps2: float):
+def disturbed_reference(thrust_ref_n, tilt_ref: float, rate_ref_radps, force_n, mass_kg: float, gravity_mps2: float,
+                        torque_nm=(0.0, 0.0, 0.0), effectiveness=(1.0, 1.0, 1.0, 1.0), torque_map=None):
     """The equilibrium's thrust (4, N) and tilt ((q1^2 + q2^2)) references under the external force
-    ``force_n`` (3, N, inertial z up). Returns ``(thrust_ref_n, tilt_ref)``.
+    ``force_n`` (3, N, inertial z up) and torque ``torque_nm`` (3, N m, body frame). Returns
+    ``(thrust_ref_n, tilt_ref)``.
 
     The table's equilibrium (eq. 8) balances the weight m g alone. The rotors must instead balance
     m g e3 - F_ext. Always: the vertical part, every thrust scaled by (m g - F_z) / (m g). For a still
@@ -313,6 +315,14 @@ def disturbed_reference(thrust_ref_n, tilt_ref: float, rate_ref_radps, force_n, 
     (1 - cos tilt) / 2 with cos tilt = (m g - F_z) / |m g e3 - F_ext| (its direction is the
     position loop's, which the NMPC closes). A spinning equilibrium (classes b-d) would need a
     tilt that turns with the yaw: left to the NMPC's model, which has F_ext.
+
+    The torque, for a still hover and given ``torque_map`` (the rotors' torque rows, 3 x 4, N m per N:
+    the vehicle's :meth:`~companion.config.Vehicle.torque_map`): the commands change by the du that
+    makes T diag(m_hat) du = -tau_ext with the total thrust unchanged (``effectiveness`` = m_hat), so
+    the reference the NMPC tracks is balanced as its model is. A spinning equilibrium keeps the
+    table's thrusts: its yaw balance is its spin, which such a du would move (tried about roll and
+    pitch alone: with the centre of mass 1 cm off, Fig. 4's second fault drifted 4.4 m instead of
+    0.25 m in 10 s on the paper backend).
     """
     f = [float(c) for c in force_n]
     weight = mass_kg * gravity_mps2
@@ -324,4 +334,9 @@ def disturbed_reference(thrust_ref_n, tilt_ref: float, rate_ref_radps, force_n, 
         tilt = min(max(tilt_ref + 0.5 * (1.0 - lift / total), 0.0), 1.0)
     else:
         scale, tilt = lift / weight, tilt_ref
-    return tuple(float(u) * scale for u in thrust_ref_n), tilt
+    thrust = [float(u) * scale for u in thrust_ref_n]
+    if still and torque_map is not None and any(torque_nm):
+        a = np.vstack([np.ones(4), np.asarray(torque_map, dtype=float)]) * np.asarray(effectiveness, dtype=float)
+        du = np.linalg.lstsq(a, np.concatenate([[0.0], -np.asarray(torque_nm, dtype=float)]), rcond=None)[0]
+        thrust = [u + float(d) for u, d in zip(thrust, du)]
+    return tuple(thrust), tilt

@@ -67,6 +67,21 @@ def test_a_horizontal_force_tilts_a_still_hover_and_a_vertical_one_scales_its_th
     assert spin == pytest.approx(thrust) and tilt == 0.01
 
 
+def test_a_torque_rebalances_a_still_hovers_thrust_reference_and_leaves_a_spinning_ones():
+    """Analytic: for a still hover the commands change by du with T diag(m_hat) du = -tau and sum(m_hat du) = 0;
+    a spinning equilibrium keeps the table's thrusts."""
+    thrust, m = (2.6, 2.0, 2.0, 2.0), np.array([0.6, 1.0, 1.0, 1.0])
+    tau = np.array([0.01, -0.02, 0.003])
+    t_map = np.array(VEHICLE.torque_map())
+    g, mass = VEHICLE.gravity_mps2, VEHICLE.mass_kg
+    still, tilt = disturbed_reference(thrust, 0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), mass, g, tau, m, t_map)
+    du = np.array(still) - np.array(thrust)
+    np.testing.assert_allclose(t_map @ (m * du), -tau, atol=1e-12)
+    assert (m * du).sum() == pytest.approx(0.0, abs=1e-12) and tilt == 0.0
+    spin, _ = disturbed_reference(thrust, 0.01, (0.0, 0.0, 3.5), (0.0, 0.0, 0.0), mass, g, tau, m, t_map)
+    assert spin == thrust
+
+
 @pytest.mark.truth("analytic", "the observer's double pole at -w: a step estimated to 95 % after 4.74 / w")
 def test_the_observer_converges_to_a_constant_force_and_torque_within_its_settling_time():
     """The model integrated with a known force (N, inertial) and torque (N m, body), the observer fed
