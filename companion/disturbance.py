@@ -121,7 +121,7 @@ from . import model
 from .config import DisturbanceSettings, Vehicle
 from .diagnosis import GYRO_SATURATED_FRACTION
 
-__all__ = ["GAP_S", "DisturbanceEstimate", "DisturbanceObserver", "disturbed_reference", "settling_time_s"]
+__all__ = ["GAP_S", "DisturbanceEstimate", "DisturbanceObserver", "disturbed_reference", "settling_time_s", "thrust_per_torque"]
 
 #: a sample more than this long (s) after the previous one follows a gap: nothing is learnt across it
 GAP_S = 0.1
@@ -303,7 +303,7 @@ def _gains(bandwidth_radps: float, dt_s: float) -> tuple[float, float]:
 
 
 def disturbed_reference(thrust_ref_n, tilt_ref: float, rate_ref_radps, force_n, mass_kg: float, gravity_mps2: float,
-                        torque_nm=(0.0, 0.0, 0.0), effectiveness=(1.0, 1.0, 1.0, 1.0), torque_map=None):
+                        torque_nm=(0.0, 0.0, 0.0), effectiveness=(1.0, 1.0, 1.0, 1.0), thrust_per_torque=None):
     """The equilibrium's thrust (4, N) and tilt ((q1^2 + q2^2)) references under the external force
     ``force_n`` (3, N, inertial z up) and torque ``torque_nm`` (3, N m, body frame). Returns
     ``(thrust_ref_n, tilt_ref)``.
@@ -316,10 +316,11 @@ def disturbed_reference(thrust_ref_n, tilt_ref: float, rate_ref_radps, force_n, 
     position loop's, which the NMPC closes). A spinning equilibrium (classes b-d) would need a
     tilt that turns with the yaw: left to the NMPC's model, which has F_ext.
 
-    The torque, for a still hover and given ``torque_map`` (the rotors' torque rows, 3 x 4, N m per N:
-    the vehicle's :meth:`~companion.config.Vehicle.torque_map`): the commands change by the du that
-    makes T diag(m_hat) du = -tau_ext with the total thrust unchanged (``effectiveness`` = m_hat), so
-    the reference the NMPC tracks is balanced as its model is. A spinning equilibrium keeps the
+    The torque, for a still hover and given ``thrust_per_torque`` (4 x 3, N per N m: the last three
+    columns of the inverse of [1 1 1 1; T], T the vehicle's :meth:`~companion.config.Vehicle.torque_map`,
+    :func:`thrust_per_torque`): the commands change by the du that makes T diag(m_hat) du = -tau_ext
+    with the total thrust unchanged (``effectiveness`` = m_hat; no rotor below 0.05), so the reference
+    the NMPC tracks is balanced as its model is. A spinning equilibrium keeps the
     table's thrusts: its yaw balance is its spin, which such a du would move (tried about roll and
     pitch alone: with the centre of mass 1 cm off, Fig. 4's second fault drifted 4.4 m instead of
     0.25 m in 10 s on the paper backend).
@@ -335,8 +336,15 @@ def disturbed_reference(thrust_ref_n, tilt_ref: float, rate_ref_radps, force_n, 
     else:
         scale, tilt = lift / weight, tilt_ref
     thrust = [float(u) * scale for u in thrust_ref_n]
-    if still and torque_map is not None and any(torque_nm):
-        a = np.vstack([np.ones(4), np.asarray(torque_map, dtype=float)]) * np.asarray(effectiveness, dtype=float)
-        du = np.linalg.lstsq(a, np.concatenate([[0.0], -np.asarray(torque_nm, dtype=float)]), rcond=None)[0]
-        thrust = [u + float(d) for u, d in zip(thrust, du)]
+    m_hat = [float(m) for m in effectiveness]
+    if still and thrust_per_torque is not None and any(torque_nm) and min(m_hat) > 0.05:
+        tau = [float(c) for c in torque_nm]
+        thrust = [u - sum(c * t for c, t in zip(row, tau)) / m for u, row, m in zip(thrust, thrust_per_torque, m_hat)]
     return tuple(thrust), tilt
+
+
+def thrust_per_torque(vehicle: Vehicle) -> list[list[float]]:
+    """The effective rotor thrusts (4 x 3, N per N m) that make a unit torque about each body axis with no
+    total thrust: the last three columns of the inverse of [1 1 1 1; T] (T the rotors' torque rows)."""
+    rows = np.vstack([np.ones(4), np.array(vehicle.torque_map())])
+    return np.linalg.inv(rows)[:, 1:].tolist()

@@ -69,7 +69,7 @@ from .controller import (
     SolverHealth,
 )
 from .diagnosis import FaultDiagnosis
-from .disturbance import DisturbanceEstimate, DisturbanceObserver, disturbed_reference, settling_time_s
+from .disturbance import DisturbanceEstimate, DisturbanceObserver, disturbed_reference, settling_time_s, thrust_per_torque
 from .equilibrium import Reference, ReferenceTable, load_table
 from .modes.degraded import DegradedMode
 from .modes.descent import Descent, EmergencyDescent
@@ -112,7 +112,7 @@ def rate_penalty_gain(settings: ControllerSettings, variant: str = "proposed") -
 
 def equilibrium_parameters(
     m_hat, reference: Reference, position_ref_m, velocity_ref_mps, gain: float, mass_kg: float,
-    disturbance: DisturbanceEstimate | None = None, gravity_mps2: float = 9.81, torque_map=None,
+    disturbance: DisturbanceEstimate | None = None, gravity_mps2: float = 9.81, thrust_per_torque=None,
 ) -> NmpcParameters:
     """The proposed controller's NMPC parameters (Fig. 2): m_hat in the model, the equilibrium's references.
 
@@ -126,14 +126,14 @@ def equilibrium_parameters(
             same effective thrusts hold both.
         disturbance: the observer's external force (N, inertial) and torque (N m, body), None: none.
             It enters the NMPC's model, and the thrust and tilt references are corrected for the
-            force and, given the rotors' ``torque_map`` (3 x 4), the torque
+            force and, given the rotors' ``thrust_per_torque`` (4 x 3), the torque
             (:func:`companion.disturbance.disturbed_reference`, with ``gravity_mps2``).
     """
     thrust, tilt = reference.thrust_n, reference.tilt
     force, torque = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
     if disturbance is not None:
         force, torque = disturbance.force_n, disturbance.torque_nm
-        thrust, tilt = disturbed_reference(thrust, tilt, reference.rate_radps, force, mass_kg, gravity_mps2, torque, m_hat, torque_map)
+        thrust, tilt = disturbed_reference(thrust, tilt, reference.rate_radps, force, mass_kg, gravity_mps2, torque, m_hat, thrust_per_torque)
     return NmpcParameters(
         effectiveness=tuple(float(v) for v in m_hat),
         position_ref_m=position_ref_m,
@@ -199,7 +199,7 @@ class FaultTolerantController:
         #: until then (0: at once, as in lockstep and in-process flights, whose clocks wait for it)
         self.command_delay_s = 0.0
         self._disturbance = DisturbanceEstimate.zero()  # the observer's last estimate
-        self._torque_map = np.array(self.vehicle.torque_map())  # the rotors' torque rows (3 x 4, N m per N): the torque reference
+        self._thrust_per_torque = thrust_per_torque(self.vehicle)  # 4 x 3, N per N m: the torque's reference correction
         self.last: CycleRecord | None = None
         self.recording = False  # keep every CycleRecord (for save_records)
         self.records: list[CycleRecord] = []
@@ -519,14 +519,15 @@ class FaultTolerantController:
             m = tuple(float(v) for v in m_hat)
             h = self._hover
             thrust, tilt = disturbed_reference(h.thrust_ref_n, h.tilt_ref, h.rate_ref_radps, d.force_n, mass, self.vehicle.gravity_mps2,
-                                               d.torque_nm, m, self._torque_map)
+                                               d.torque_nm, m, self._thrust_per_torque)
             return h.replace(effectiveness=m, position_ref_m=position, velocity_ref_mps=velocity, mass_kg=mass, thrust_ref_n=thrust,
                              tilt_ref=tilt, force_ext_n=d.force_n, torque_ext_nm=d.torque_nm), "-"
         query = m_hat / self.diagnosis.mass_scale
         ref = self._ref = self.table.query(query)
         top = self._grid_top
         self._in_grid = 0.0 <= query[0] <= top and 0.0 <= query[1] <= top and 0.0 <= query[2] <= top and 0.0 <= query[3] <= top
-        return (equilibrium_parameters(m_hat, ref, position, velocity, self._gain, mass, d, self.vehicle.gravity_mps2, self._torque_map),
+        return (equilibrium_parameters(m_hat, ref, position, velocity, self._gain, mass, d, self.vehicle.gravity_mps2,
+                                      self._thrust_per_torque),
                 ref.class_letter)
 
     def status(self) -> dict:

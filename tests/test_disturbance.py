@@ -16,7 +16,7 @@ import pytest
 
 from companion import model
 from companion.config import Aerodynamics, ConfigError, load_controller, load_vehicle, override_vehicle
-from companion.disturbance import DisturbanceObserver, disturbed_reference, settling_time_s
+from companion.disturbance import DisturbanceObserver, disturbed_reference, settling_time_s, thrust_per_torque
 from companion.ftc import FaultTolerantController
 from sim.metrics import run_metrics
 from sim.runner import run_scenario
@@ -72,13 +72,13 @@ def test_a_torque_rebalances_a_still_hovers_thrust_reference_and_leaves_a_spinni
     a spinning equilibrium keeps the table's thrusts."""
     thrust, m = (2.6, 2.0, 2.0, 2.0), np.array([0.6, 1.0, 1.0, 1.0])
     tau = np.array([0.01, -0.02, 0.003])
-    t_map = np.array(VEHICLE.torque_map())
+    t_map, per_torque = np.array(VEHICLE.torque_map()), thrust_per_torque(VEHICLE)
     g, mass = VEHICLE.gravity_mps2, VEHICLE.mass_kg
-    still, tilt = disturbed_reference(thrust, 0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), mass, g, tau, m, t_map)
+    still, tilt = disturbed_reference(thrust, 0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), mass, g, tau, m, per_torque)
     du = np.array(still) - np.array(thrust)
     np.testing.assert_allclose(t_map @ (m * du), -tau, atol=1e-12)
     assert (m * du).sum() == pytest.approx(0.0, abs=1e-12) and tilt == 0.0
-    spin, _ = disturbed_reference(thrust, 0.01, (0.0, 0.0, 3.5), (0.0, 0.0, 0.0), mass, g, tau, m, t_map)
+    spin, _ = disturbed_reference(thrust, 0.01, (0.0, 0.0, 3.5), (0.0, 0.0, 0.0), mass, g, tau, m, per_torque)
     assert spin == thrust
 
 
