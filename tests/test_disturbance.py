@@ -281,6 +281,28 @@ def test_a_steady_wind_on_rotorpy_leaves_under_a_centimetre_and_the_observer_off
 
 
 @pytest.mark.slow
+@pytest.mark.truth("independent_plant", "RotorPy with aerodynamics, the centre of mass 1 cm ahead: a torque, not a fault")
+def test_on_rotorpy_a_centre_of_mass_off_the_rotors_centre_is_a_torque_not_a_fault():
+    """rotorpy_fig4 (aerodynamics, noise, the lag told) without faults, 5 s, the centre of mass 1 cm ahead of
+    the rotors' centre: told from the faults, no fault event, m_hat within 0.02 of 1 on average and the
+    pitch torque within 5 % of m g r_x from 2 s on (measured 0.0777 of 0.0801 N m: RotorPy's air carries
+    part of the thrust); not told, rotors 1 and 3 (the front ones) are reported, read at 0.88."""
+    base = load_scenario("rotorpy_fig4")
+    lag = {"motor_time_constant_s": base.plant_vehicle.motor_time_constant_s}
+    r = (0.01, 0.0, 0.0)
+    scenario = dataclasses.replace(base, duration_s=5.0, faults=(), vehicle=override_vehicle(base.vehicle, lag, "test"),
+                                   plant=dataclasses.replace(base.plant, centre_of_mass_offset_m=r))
+    pitch = r[0] * VEHICLE.mass_kg * VEHICLE.gravity_mps2
+    run, log = _fly(scenario)
+    late = run.time_s >= 2.0
+    assert not run.diverged and run.fault_events == ()
+    assert np.abs(run.effectiveness_hat[late].mean(axis=0) - 1.0).max() < 0.02
+    assert log[log[:, 0] >= 2.0, 5].mean() == pytest.approx(pitch, rel=0.05)
+    run, _ = _fly(scenario, separate=False)
+    assert sorted(e.rotor for e in run.fault_events) == [1, 3]
+
+
+@pytest.mark.slow
 @pytest.mark.truth("independent_plant", "no false fault event in a 20 s noisy hover in wind on RotorPy")
 def test_no_false_fault_event_in_a_noisy_hover_in_wind():
     """rotorpy_hover_wind (3 m/s, 0.5 m/s gusts, noise) for 20 s: no fault event, the offset held."""
