@@ -276,7 +276,7 @@ class Plant:
                 self._thrust = model.lagged_thrust(self._thrust, cmd, dt, self.motor_time_constant_s) if self.motor_time_constant_s > 0 else cmd
                 m = effectiveness_at(self.faults, self._t)
                 self._wind_now = self._wind_at(self._t)
-                (self._x,) = _compiled_wind_stepper(self.vehicle)(self._x, self._thrust, m, dt, self._wind_now, drag, offset)
+                (self._x,) = _compiled_air_stepper(self.vehicle)(self._x, self._thrust, m, dt, self._wind_now, drag, offset)
                 self._x[model.QUATERNION] /= np.linalg.norm(self._x[model.QUATERNION])
                 self._t += dt
             self._t = t_end
@@ -347,11 +347,11 @@ def offset_thrust_torque(thrust_n, effectiveness, offset_m):
     """The moment (3, N m, body frame) of the rotors' thrust F e_z (F = sum m_i u_i) about a centre of mass
     at ``offset_m`` (body frame) from the rotors' centre: (-r) x F e_z = F (-r_y, r_x, 0)."""
     force = sum(thrust_n[i] * effectiveness[i] for i in range(4))
-    return [-offset_m[1] * force, offset_m[0] * force, 0.0 * force]
+    return [-offset_m[1] * force, offset_m[0] * force, 0.0 * force]  # 0 of force's type (a casadi expression too)
 
 
 @functools.lru_cache(maxsize=16)
-def _compiled_wind_stepper(vehicle: Vehicle):
+def _compiled_air_stepper(vehicle: Vehicle):
     """One RK4 step of the shared model plus the wind's frame drag and the thrust's moment about an offset
     centre of mass (inputs x, u, m, dt, wind (3), c (3), offset (3)), compiled to C."""
     x = ca.SX.sym("x", model.STATE_SIZE)
