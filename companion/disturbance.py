@@ -336,10 +336,11 @@ def disturbed_reference(thrust_ref_n, tilt_ref: float, rate_ref_radps, force_n, 
     else:
         scale, tilt = lift / weight, tilt_ref
     thrust = [float(u) * scale for u in thrust_ref_n]
-    m_hat = [float(m) for m in effectiveness]
-    if still and thrust_per_torque is not None and any(torque_nm) and min(m_hat) > 0.05:
-        tau = [float(c) for c in torque_nm]
-        thrust = [u - sum(c * t for c, t in zip(row, tau)) / m for u, row, m in zip(thrust, thrust_per_torque, m_hat)]
+    if still and thrust_per_torque is not None:
+        t1, t2, t3 = torque_nm
+        m_hat = float_list(effectiveness)
+        if (t1 or t2 or t3) and min(m_hat) > 0.05:
+            thrust = [u - (a * t1 + b * t2 + c * t3) / m for u, (a, b, c), m in zip(thrust, thrust_per_torque, m_hat)]
     return tuple(thrust), tilt
 
 
