@@ -55,7 +55,7 @@ import numpy as np
 from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample, check_finite, finite_floats
 
 from . import model
-from .config import ControllerSettings, SolverSettings, Vehicle, load_controller, load_solver, load_vehicle
+from .config import ControllerSettings, DisturbanceSettings, SolverSettings, Vehicle, load_controller, load_solver, load_vehicle
 from .controller import (
     CycleInputs,
     CycleReport,
@@ -108,6 +108,28 @@ def rate_penalty_gain(settings: ControllerSettings, variant: str = "proposed") -
     """gamma of eq. (11) for ``variant``: the configured gain, 0 when disabled or for ``no-des-no-penalty``."""
     penalty = settings.rate_penalty
     return penalty.gain if penalty.enabled and variant != "no-des-no-penalty" else 0.0
+
+
+def diagnose(diagnosis: FaultDiagnosis, observer: DisturbanceObserver, imu: ImuSample, x, thrust_n, previous: DisturbanceEstimate,
+             hold: bool = False) -> tuple[np.ndarray, DisturbanceEstimate]:
+    """One IMU sample through the diagnosis (eq. 6) and the disturbance observer, wired as the controller
+    flies them: with ``separate_torque_from_faults`` the rotors are fitted without the ``previous``
+    estimate's torque and the observer predicts with the effectiveness the faults explain
+    (:mod:`companion.disturbance`). ``x``: the measured state (13; inertial position m, velocity m/s,
+    body rate rad/s, quaternion); ``thrust_n`` (4, N): the thrust believed to have acted over the sample's
+    interval; ``hold``: freeze the estimate. Returns (m_hat, the estimate)."""
+    separate = observer.settings.separate_torque_from_faults
+    m_hat = diagnosis.update(imu, thrust_n, previous.torque_nm if separate else (0.0, 0.0, 0.0))
+    estimate = observer.update(float(imu.time_s), x, thrust_n, m_hat, diagnosis.mass_kg, hold,
+                               diagnosis.fault_effectiveness if separate else None)
+    return m_hat, estimate
+
+
+def diagnosis_quiet_s(settings: DisturbanceSettings) -> float:
+    """How long (s) after engagement the diagnosis confirms no fault: the torque channel's settling time
+    when the torque is told from the faults (a torque there before engagement is the observer's to take
+    up, not a fault to report), else 0."""
+    return settling_time_s(settings.torque_bandwidth_radps) if settings.enabled and settings.separate_torque_from_faults else 0.0
 
 
 def equilibrium_parameters(
@@ -290,9 +312,7 @@ class FaultTolerantController:
         self._target = (tuple(check_finite("engage position", position_m)), tuple(check_finite("engage velocity", velocity_mps)))
         self._needs_reset, self._reset_resumes = True, False
         if not keep_diagnosis:
-            d = self.disturbance.settings
-            # a torque there before engagement is the observer's to take up, not a fault to report
-            self.diagnosis.reset(settling_time_s(d.torque_bandwidth_radps) if d.enabled and d.separate_torque_from_faults else 0.0)
+            self.diagnosis.reset(diagnosis_quiet_s(self.disturbance.settings))
             self.disturbance.reset()
         else:
             self.disturbance.restart()
@@ -385,13 +405,10 @@ class FaultTolerantController:
         dt = t - self._t_prev if self._t_prev is not None and t > self._t_prev else 0.0
         expected, thrust_now = model.mean_delayed_thrust(self._rotor_thrust, self._command_before, self._command, dt,
                                                          self.command_delay_s, tau)
-        separate = self.disturbance.settings.separate_torque_from_faults
-        m_hat = self.diagnosis.update(imu, expected, self._disturbance.torque_nm if separate else (0.0, 0.0, 0.0))
         # the external force and torque beyond the fault-aware model, held while a fault's diagnosis
         # is transient and while the manoeuvre of a lost rotor, a descent or the cut motors are flown
         hold = self.manoeuvre is not None or self.descent is not None or self.motors_cut_s is not None
-        self._disturbance = self.disturbance.update(t, x, expected, m_hat, self.diagnosis.mass_kg, hold,
-                                                    self.diagnosis.fault_effectiveness if separate else None)
+        m_hat, self._disturbance = diagnose(self.diagnosis, self.disturbance, imu, x, expected, self._disturbance, hold)
         if tau > 0.0:
             self._rotor_thrust = thrust_now
             x = np.concatenate([x, self._rotor_thrust])

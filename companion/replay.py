@@ -7,7 +7,9 @@ The log (.tlog of the companion or autopilot, or a PX4 .ulg) is read by
 For each IMU sample, as fast as it can:
 
 * the diagnosis estimates m_hat from the IMU and the motor command *recorded in the log*
-  (what the rotors were actually told), converted to thrust by the vehicle's thrust model;
+  (what the rotors were actually told), converted to thrust by the vehicle's thrust model, beside
+  the disturbance observer, as the controller flies them (:func:`companion.ftc.diagnose`: a torque
+  the model lacks is the observer's, not a rotor's);
 * the equilibrium table gives the class and references for m_hat;
 * with ``--nmpc`` the compiled NMPC computes the command it would have sent.
 
@@ -38,8 +40,9 @@ from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample
 
 from .config import ControllerSettings, Vehicle, load_controller
 from .diagnosis import FaultDiagnosis
+from .disturbance import DisturbanceEstimate, DisturbanceObserver, thrust_per_torque
 from .equilibrium import load_table
-from .ftc import equilibrium_parameters, rate_penalty_gain
+from .ftc import diagnose, diagnosis_quiet_s, equilibrium_parameters, rate_penalty_gain
 from .identify import AIRBORNE_THRUST_FRACTION, LIFTOFF_HEIGHT_M, AirborneDetector, ModelFit, model_fit
 from .nmpc import NmpcController
 
@@ -79,6 +82,9 @@ def replay(log_path, vehicle: Vehicle, controller: ControllerSettings | None = N
     controller = controller or load_controller()
     thrust_model = ThrustModel(vehicle.thrust_max_n, 0.0 if log.motors_linear_in_thrust else vehicle.thrust_model_factor)
     diagnosis = FaultDiagnosis(vehicle, controller.diagnosis)
+    observer = DisturbanceObserver(vehicle, controller.disturbance)  # as flown: the diagnosis needs its torque
+    estimate = DisturbanceEstimate.zero()
+    per_torque = thrust_per_torque(vehicle)
     table = load_table(vehicle)
     gain = rate_penalty_gain(controller)
     nmpc = None
@@ -101,17 +107,22 @@ def replay(log_path, vehicle: Vehicle, controller: ControllerSettings | None = N
             thrust = thrust_model.thrust_n(motor.command)
             airborne = detector.update(thrust, position.position_m[2], log.landed_at(sample.time_s))
             if airborne and not was_flying:
-                diagnosis.reset()
+                diagnosis.reset(diagnosis_quiet_s(controller.disturbance))
+                observer.reset()
+                estimate = DisturbanceEstimate.zero()
             was_flying = airborne
-            m_hat = diagnosis.update(sample, thrust) if airborne else np.ones(4)
+            x = np.concatenate([position.position_m, position.velocity_mps, sample.rate_radps, attitude.quaternion])
+            m_hat = np.ones(4)
+            if airborne:
+                m_hat, estimate = diagnose(diagnosis, observer, sample, x, thrust, estimate)
             ref = table.query(m_hat / diagnosis.mass_scale)
             u_nmpc = np.full(4, np.nan)
             if nmpc is not None and airborne:
-                x = np.concatenate([position.position_m, position.velocity_mps, sample.rate_radps, attitude.quaternion])
                 if nmpc.state_size > x.size:  # a lagging vehicle: the logged command stands for the rotor thrust
                     x = np.concatenate([x, thrust])
                 params = equilibrium_parameters(
-                    m_hat, ref, tuple(position.position_m), (0.0, 0.0, 0.0), gain, diagnosis.mass_kg
+                    m_hat, ref, tuple(position.position_m), (0.0, 0.0, 0.0), gain, diagnosis.mass_kg, estimate,
+                    vehicle.gravity_mps2, per_torque,
                 )
                 if not engaged:
                     u_nmpc = nmpc.reset(sample.time_s, x, params)
