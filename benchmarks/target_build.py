@@ -299,6 +299,7 @@ def main(argv=None) -> int:
     over_bound = [i for i, d in enumerate(arm_diff) if d > THRUST_TOLERANCE_N]
     unexplained = [i for i in over_bound if arm_diff[i] > sens[i]]
     sensitive = sum(s > THRUST_TOLERANCE_N for s in sens)
+    worst = max(range(len(arm_diff)), key=arm_diff.__getitem__)  # the call where aarch64 differs most
     ok = (not arm_vs_x86["length_mismatch"] and arm_vs_x86["status_mismatches"] == 0 and not unexplained
           and arm_vs_x86["calls"] == len(calls) and x86_vs_library["bit_identical_calls"] == len(calls))
     statuses = {}
@@ -348,8 +349,7 @@ def main(argv=None) -> int:
         "x86_one_ulp_runs": PERTURBED_RUNS,
         "x86_one_ulp_thrust_max_change_n": max(sens),
         "x86_one_ulp_calls_over_tolerance": sensitive,
-        "aarch64_to_x86_sensitivity_ratio_at_worst_call": (arm_diff[max(range(len(arm_diff)), key=arm_diff.__getitem__)]
-                                                          / max(sens[max(range(len(arm_diff)), key=arm_diff.__getitem__)], 1e-300)),
+        "aarch64_to_x86_sensitivity_ratio_at_worst_call": arm_diff[worst] / max(sens[worst], 1e-300),
         "baseline_generic_libm_bit_identical_calls": baseline["bit_identical_calls"],
         "baseline_generic_libm_thrust_max_abs_difference_n": baseline["thrust_max_abs_difference_n"],
         "baseline_generic_libm_status_mismatches": baseline["status_mismatches"],

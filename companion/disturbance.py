@@ -185,7 +185,7 @@ class DisturbanceObserver:
         """Forget everything: zero estimate, no previous sample."""
         # the state is plain floats: the arithmetic is on 3- and 4-vectors, where numpy's per-call overhead
         # costs far more than the products (the same operations, element by element)
-        self._prev = None  # (t, x13, thrust, effectiveness, mass) of the previous sample
+        self._prev = None  # (t, x13, mass) of the previous sample
         self._v_hat = (0.0, 0.0, 0.0)
         self._w_hat = (0.0, 0.0, 0.0)
         self.force_n = (0.0, 0.0, 0.0)
@@ -229,7 +229,7 @@ class DisturbanceObserver:
         if not s.enabled:
             self._prev = None
             return DisturbanceEstimate.zero()
-        prev, self._prev = self._prev, (t, x, thrust, m_model, float(mass_kg))
+        prev, self._prev = self._prev, (t, x, float(mass_kg))
         v, w = x[3:6], x[6:9]
         if prev is None or not 0.0 < t - prev[0] <= GAP_S:
             self._v_hat, self._w_hat = v, w
@@ -258,7 +258,7 @@ class DisturbanceObserver:
         self.held = transient
         self.held_cycles += transient
         # eq. (10) over the interval, from the state at its start, with m_hat * u (no disturbance)
-        mass = prev[4]
+        mass = prev[2]
         xdot = model.state_derivative(prev[1], thrust, m_model, self.vehicle, mass).tolist()
         # predict, then correct with the innovation; gains k1 = 1 - a^2, k2 = (1 - a)^2 / dt (a = e^(-w dt))
         # put both poles of the sampled error at a: the continuous observer's double pole at -w, exactly

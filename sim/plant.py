@@ -195,6 +195,9 @@ class Plant:
         self.frame_drag_ns2pm2 = np.array(drag) if wind is not None and any(drag) else None
         offset = np.array(centre_of_mass_offset_m, dtype=float)
         self.centre_of_mass_offset_m = offset if np.any(offset) else None
+        # the air stepper's drag and offset, when either acts (None: the plain model's steppers)
+        self._air = (None if self.frame_drag_ns2pm2 is None and self.centre_of_mass_offset_m is None
+                     else (np.zeros(3) if self.frame_drag_ns2pm2 is None else self.frame_drag_ns2pm2, offset))
         self._steppers = {}  # n sub-steps -> compiled n chained RK4 steps, built on first step
         self.reset(0.0, model.hover_state())
 
@@ -269,9 +272,8 @@ class Plant:
         dt = duration_s / n
         t_end = self._t + duration_s
         fault_inside = any(self._t + 1e-12 < f.time_s < t_end - 1e-12 for f in self.faults)
-        if self.frame_drag_ns2pm2 is not None or self.centre_of_mass_offset_m is not None:
-            drag = self.frame_drag_ns2pm2 if self.frame_drag_ns2pm2 is not None else np.zeros(3)
-            offset = self.centre_of_mass_offset_m if self.centre_of_mass_offset_m is not None else np.zeros(3)
+        if self._air is not None:
+            drag, offset = self._air
             for _ in range(n):
                 self._thrust = model.lagged_thrust(self._thrust, cmd, dt, self.motor_time_constant_s) if self.motor_time_constant_s > 0 else cmd
                 m = effectiveness_at(self.faults, self._t)

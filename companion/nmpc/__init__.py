@@ -104,7 +104,7 @@ from companion.config import ControllerSettings, SolverSettings, Vehicle, load_c
 
 from .codegen import Build, BuildError, CompilerNotFoundError, build_solver_library
 from .reference import ReferenceShaper
-from .solver import INFO_FIELDS, RECOVERY_TEXT, STATUS_TEXT, CgmresSolver, solver_settings
+from .solver import INFO_FIELDS, RECOVERY_TEXT, STATUS_GAP, STATUS_TEXT, CgmresSolver, solver_settings
 
 __all__ = [
     "NmpcController",
@@ -386,11 +386,11 @@ class NmpcController:
     def _finish(self, t, rc, finite_state) -> np.ndarray:
         v = self._c.info.tolist()
         recovery = RECOVERY_TEXT.get(int(v[9]), "") if finite_state else ""
-        if recovery == "re-initialised" or rc == -4:  # the C side restarted the horizon at (t, x) (-4: a long gap)
+        if recovery == "re-initialised" or rc == STATUS_GAP:  # the C side restarted the horizon at (t, x)
             self._restarted(t, True, v[_HORIZON])
         status = STATUS_TEXT.get(rc, f"status {rc}") if finite_state else "state not finite"
         u = self._c.thrust_n
-        unsolved = rc not in (0, -4) or not finite_state or not all(map(math.isfinite, u.tolist()))
+        unsolved = rc not in (0, STATUS_GAP) or not finite_state or not all(map(math.isfinite, u.tolist()))
         if unsolved:
             u = self._c.plan_n if self._c.plan(float(t)) >= 0 else np.clip(np.asarray(self._params.thrust_ref_n), self._lo, self._hi)
             self.unsolved_count += 1

@@ -16,7 +16,7 @@ from companion.config import SolverSettings, Vehicle
 
 from .problem import PARAMETER_SIZE, STAGE_SIZE
 
-__all__ = ["INFO_FIELDS", "RECOVERY_TEXT", "STATUS_TEXT", "CgmresSolver", "solver_settings"]
+__all__ = ["INFO_FIELDS", "RECOVERY_TEXT", "STATUS_GAP", "STATUS_TEXT", "CgmresSolver", "solver_settings"]
 
 #: names of the figures the C solver reports after every update (cgmres.h FTC_INFO_*)
 INFO_FIELDS = (
@@ -34,6 +34,8 @@ INFO_FIELDS = (
 )
 #: FTC_INFO_RECOVERY codes (cgmres.h FTC_RECOVERY_*): what replaced a rejected continuation update
 RECOVERY_TEXT = {0: "", 1: "corrector", 2: "re-initialised", 3: "corrected"}
+#: the status of an update after a long gap (cgmres.h FTC_GAP): re-initialised at (t, x), a solution
+STATUS_GAP = -4
 STATUS_TEXT = {
     0: "ok",
     -1: "solution not finite",
