@@ -528,7 +528,8 @@ def test_forged_frames_from_the_autopilots_own_address_during_a_rotor_fault_are_
     component id and a valid CRC, one frame the moment the engaged companion has answered a sample. The mock flies the
     literal contract (the first command after each sample is its answer), so an answer to a forged sample would fly.
 
-    Every frame reaches the decoders and the validator and is refused, counted as its kind; none is answered; the
+    Every frame reaches the decoders and the validator and is refused, counted as its kind (or, the rare one that
+    arrives after the next genuine sample, as time_backwards); none is answered; the
     flight is the quiet one, to the bit (lockstep is declared: no wall-clock budget). The negative control flies the
     same attack with the companion's checks off (a sitecustomize on its path): the vehicle is moved."""
     scenario = hostile.contract_rates_scenario(tmp_path)
@@ -537,13 +538,18 @@ def test_forged_frames_from_the_autopilots_own_address_during_a_rotor_fault_are_
     sent, base, got = plan.sent_by_kind(), _rejected_by_kind(tmp_path / "quiet"), _rejected_by_kind(tmp_path / "attacked")
     refused = {k: got[k] - base[k] for k in telemetry.REJECTION_KINDS}
     skipped = int(_companion_summary(tmp_path / "attacked")["imu_skipped"]) - int(_companion_summary(tmp_path / "quiet")["imu_skipped"])
-    late = forger.late  # forged frames that reached the companion after the next genuine sample: their kind may differ
+    late = forger.late  # forged frames the sniffer saw reach the companion after the next genuine sample
     assert min(sent.values()) >= 10 and forger.attacked_periods >= 300 and late <= 0.01 * sum(sent.values()), (sent, forger.attacked_periods, late)
     # the quiet flight's wrong_source count is its datagrams before the pin, how many varies: checked on its own
     assert sent["wrong_source"] <= got["wrong_source"] <= sent["wrong_source"] + forger.genuine_before_pin, (got, sent)
-    for kind in telemetry.REJECTION_KINDS:
-        if kind != "wrong_source":
-            assert abs(refused[kind] - sent[kind]) <= late, (kind, refused, sent, late)
+    # A frame that reaches the queue after the next genuine sample (which the sniffer cannot always see: two cores
+    # deliver the loopback) carries a stamp behind that sample: it is refused, as time_backwards. So every other kind
+    # may only lose frames to time_backwards, each is refused exactly once, and few are moved.
+    counted = [k for k in telemetry.REJECTION_KINDS if k != "wrong_source"]
+    assert sum(refused[k] for k in counted) == sum(sent[k] for k in counted), (refused, sent)
+    moved = sum(sent[k] - refused[k] for k in counted if k != "time_backwards")
+    assert all(refused[k] <= sent[k] for k in counted if k != "time_backwards"), (refused, sent)
+    assert moved == refused["time_backwards"] - sent["time_backwards"] <= 0.01 * sum(sent.values()), (refused, sent, late)
     assert skipped == 0 and forger.answers_to_forged == 0 and forger.stray == 0  # no forged sample timed, queued or answered
     for m in (quiet, attacked):
         assert not m["diverged"]
