@@ -106,13 +106,17 @@ equal loss on all four rotors is the same as added mass, and is absorbed as mass
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import math
 from dataclasses import dataclass
+from importlib import resources
 
 import numpy as np
 
-from firmware_bridge.samples import ImuSample, clip, finite_floats
+from firmware_bridge.samples import ImuSample, finite_floats
 
+from .build import build_library
 from .config import DiagnosisSettings, Vehicle
 
 __all__ = ["FaultEvent", "ThrustEstimator", "FaultDiagnosis", "GAP_INTERVALS", "GYRO_SATURATED_FRACTION", "REARM_S"]
@@ -140,41 +144,33 @@ class FaultEvent:
 
 
 class ThrustEstimator:
-    """Least-squares effective thrust (N) of each rotor from specific force and angular acceleration."""
+    """Least-squares effective thrust (N) of each rotor from specific force and angular acceleration (eq. 6),
+    compiled (``diagnosis.c``; :class:`FaultDiagnosis` runs the same code on every sample)."""
 
     def __init__(self, vehicle: Vehicle):
         self.vehicle = vehicle
         rows = np.vstack([np.ones(4), np.array(vehicle.torque_map())])
         self._pinv = np.linalg.pinv(rows)
-        # per lost rotor: the inverse of the other three's specific-force, roll and pitch rows, their yaw row
-        self._without = {}
+        #: the compiled code's settings (:data:`CFG_LAYOUT`) of the least squares: the pseudoinverse (the
+        #: system is square and invertible for a quad-X), per lost rotor the inverse of the other three's
+        #: specific-force, roll and pitch rows, their yaw row and their indices, and J and D
+        self.settings_array = np.zeros(CFG_SIZE)
+        self.settings_array[CFG_LAYOUT["pseudoinverse"]] = self._pinv.ravel()
         for lost in range(4):
             others = [k for k in range(4) if k != lost]
-            self._without[lost] = (np.linalg.inv(rows[:3, others]), rows[3, others], others)
+            start = CFG_LAYOUT["without"].start + lost * WITHOUT_SIZE
+            self.settings_array[start:start + WITHOUT_SIZE] = [*np.linalg.inv(rows[:3, others]).ravel(), *rows[3, others], *others]
+        self.settings_array[CFG_LAYOUT["inertia_kgm2"]] = vehicle.inertia_diag
+        self.settings_array[CFG_LAYOUT["drag"]] = vehicle.drag_diag
+        self._thrusts = _load_library().ftc_diagnosis_thrusts
+        self._in, self._f = np.zeros(12), np.zeros(4)
 
     def estimate(self, specific_force_z_mps2: float, rate_radps, angular_acceleration_radps2, mass_kg=None,
                  external_torque_nm=(0.0, 0.0, 0.0)) -> np.ndarray:
         """Effective thrusts f_hat (4, N) given body-z specific force (m/s^2), body rates (rad/s)
         and their derivative (rad/s^2), for the vehicle mass ``mass_kg`` (default the vehicle's), with
         ``external_torque_nm`` (3, N m, body frame) the part of the torque the rotors did not make."""
-        return self._pinv @ self._rhs(specific_force_z_mps2, rate_radps, angular_acceleration_radps2, mass_kg, external_torque_nm)
-
-    def _rhs(self, specific_force_z_mps2, rate_radps, angular_acceleration_radps2, mass_kg, external_torque_nm) -> np.ndarray:
-        """The thrust (N) and the torques (N m) the rotors must have produced:
-        (mass a_z, J omega_dot + D omega + omega x J omega - tau_ext)."""
-        w1, w2, w3 = (float(v) for v in rate_radps)
-        a1, a2, a3 = (float(v) for v in angular_acceleration_radps2)
-        e1, e2, e3 = (float(v) for v in external_torque_nm)
-        (jx, jy, jz), (d1, d2, d3) = self.vehicle.inertia_diag, self.vehicle.drag_diag
-        # J omega_dot + D omega + omega x J omega, J diagonal (scalar arithmetic: np.cross costs ~10 us)
-        mass = self.vehicle.mass_kg if mass_kg is None else mass_kg
-        b = np.array([
-            specific_force_z_mps2 * mass,
-            jx * a1 + d1 * w1 + (jz - jy) * w2 * w3 - e1,
-            jy * a2 + d2 * w2 + (jx - jz) * w3 * w1 - e2,
-            jz * a3 + d3 * w3 + (jy - jx) * w1 * w2 - e3,
-        ])
-        return b
+        return self._solve(-1, specific_force_z_mps2, rate_radps, angular_acceleration_radps2, mass_kg, external_torque_nm)[0]
 
     def estimate_without(self, lost: int, specific_force_z_mps2: float, rate_radps, angular_acceleration_radps2,
                          mass_kg=None, external_torque_nm=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, float]:
@@ -185,11 +181,13 @@ class ThrustEstimator:
         corners of the frame: a square system), so the yaw row, the one that amplifies the gyro's
         noise tenfold and that any unmodelled yaw torque (rotor drag on a spinning vehicle) corrupts,
         does not bias them: its remainder is returned instead."""
-        b = self._rhs(specific_force_z_mps2, rate_radps, angular_acceleration_radps2, mass_kg, external_torque_nm)
-        solve, yaw_row, others = self._without[lost]
-        f = np.zeros(4)
-        f[others] = solve @ b[:3]
-        return f, float(b[3] - yaw_row @ f[others])
+        return self._solve(lost, specific_force_z_mps2, rate_radps, angular_acceleration_radps2, mass_kg, external_torque_nm)
+
+    def _solve(self, lost, fz, rate, acceleration, mass_kg, external) -> tuple[np.ndarray, float]:
+        mass = self.vehicle.mass_kg if mass_kg is None else mass_kg
+        self._in[:] = [fz, mass, *rate, *acceleration, *external, lost]
+        yaw = self._thrusts(self.settings_array.ctypes.data, self._in.ctypes.data, self._f.ctypes.data)
+        return self._f.copy(), yaw
 
     @property
     def yaw_direction(self) -> np.ndarray:
@@ -198,25 +196,63 @@ class ThrustEstimator:
         return v / np.linalg.norm(v)
 
 
-class _LowPass:
-    """First-order low-pass with cutoff fc (Hz), exact discretisation for a variable step, on a list of floats
-    (the arithmetic of numpy's, element by element, without its per-call overhead on four numbers)."""
+def _layout(*fields: tuple[str, int]) -> tuple[dict[str, slice], int]:
+    layout, start = {}, 0
+    for name, width in fields:
+        layout[name] = slice(start, start + width)
+        start += width
+    return layout, start
 
-    def __init__(self, cutoff_hz: float):
-        self.tau_s = 1.0 / (2.0 * math.pi * cutoff_hz)
-        self.value: list[float] | None = None
 
-    def update(self, x: list[float], dt_s: float, weight: list[float] | None = None) -> list[float]:
-        """Step towards ``x`` over ``dt_s``; ``weight`` (per element, 0..1) scales the rate."""
-        if self.value is None:
-            self.value = list(x)
-        elif weight is None:
-            gain = 1.0 - math.exp(-dt_s / self.tau_s)
-            self.value = [v + gain * (a - v) for v, a in zip(self.value, x)]
-        else:
-            tau = self.tau_s
-            self.value = [v + (1.0 - math.exp(-dt_s * w / tau)) * (a - v) for v, a, w in zip(self.value, x, weight)]
-        return self.value
+#: one lost rotor's block of the settings: the 3 x 3 inverse (row-major), the yaw row (3), the others' indices (3)
+WITHOUT_SIZE = 15
+#: The compiled step's three double arrays (``diagnosis.c`` reads them by the offsets of ``diag_layout.h``).
+#: Settings: the pseudoinverse (4 x 4, row-major), the four lost-rotor blocks, the inertia and drag diagonals,
+#: the low-passes' time constants (s) and the informative thrust (N).
+CFG_LAYOUT, CFG_SIZE = _layout(
+    ("pseudoinverse", 16), ("without", 4 * WITHOUT_SIZE), ("inertia_kgm2", 3), ("drag", 3),
+    ("filter_time_constant_s", 1), ("effectiveness_time_constant_s", 1), ("informative_thrust_n", 1),
+)
+#: State: the filtered thrust estimate and command (N, each with a flag: started), m_hat, the unexplained yaw torque (N m).
+ST_LAYOUT, ST_SIZE = _layout(
+    ("thrust_n", 4), ("has_thrust", 1), ("command_n", 4), ("has_command", 1), ("effectiveness", 4),
+    ("unexplained_yaw_torque_nm", 1),
+)
+#: Input: the interval (s), the body-z specific force (m/s^2), the rate now and before (rad/s), the thrust
+#: believed commanded (N), the external torque (N m), the mass (kg) and the lost rotor (index, -1: none).
+IN_LAYOUT, IN_SIZE = _layout(
+    ("dt_s", 1), ("specific_force_z_mps2", 1), ("rate_radps", 3), ("previous_rate_radps", 3), ("command_n", 4),
+    ("external_torque_nm", 3), ("mass_kg", 1), ("lost", 1),
+)
+
+
+def _layout_header() -> str:
+    lines = ["/* generated by companion.diagnosis: layouts shared with Python */", "#pragma once",
+             f"#define DIAG_WITHOUT_SIZE {WITHOUT_SIZE}"]
+    for prefix, layout, size in (("DIAG_CFG", CFG_LAYOUT, CFG_SIZE), ("DIAG_ST", ST_LAYOUT, ST_SIZE), ("DIAG_IN", IN_LAYOUT, IN_SIZE)):
+        lines += [f"#define {prefix}_{name.upper()} {sl.start}" for name, sl in layout.items()]
+        lines.append(f"#define {prefix}_SIZE {size}")
+    return "\n".join(lines) + "\n"
+
+
+@functools.lru_cache(maxsize=1)
+def _load_library() -> ctypes.CDLL:
+    """The compiled least squares and per-sample step (built into ``cache_dir('diagnosis')``, or loaded from it)."""
+    sources = {"diagnosis.c": (resources.files(__package__) / "diagnosis.c").read_text(), "diag_layout.h": _layout_header()}
+    lib = ctypes.CDLL(str(build_library("ftc_diagnosis", sources, kind="diagnosis").library))
+    lib.ftc_diagnosis_step.restype = None
+    lib.ftc_diagnosis_step.argtypes = [ctypes.c_void_p] * 3
+    lib.ftc_diagnosis_thrusts.restype = ctypes.c_double
+    lib.ftc_diagnosis_thrusts.argtypes = [ctypes.c_void_p] * 3
+    return lib
+
+
+def _time_constant_s(cutoff_hz: float) -> float:
+    return 1.0 / (2.0 * math.pi * cutoff_hz)
+
+
+_M, _U, _F = ST_LAYOUT["effectiveness"], ST_LAYOUT["command_n"], ST_LAYOUT["thrust_n"]
+_YAW = ST_LAYOUT["unexplained_yaw_torque_nm"].start
 
 
 class FaultDiagnosis:
@@ -225,12 +261,19 @@ class FaultDiagnosis:
     def __init__(self, vehicle: Vehicle, settings: DiagnosisSettings):
         self.vehicle = vehicle
         self.settings = settings
-        self._estimator = ThrustEstimator(vehicle)
+        estimator = ThrustEstimator(vehicle)
         self._informative_n = settings.informative_thrust_fraction * vehicle.hover_thrust_n
         self._saturated_radps = GYRO_SATURATED_FRACTION * vehicle.gyro_limit_radps
         # the thrusts a yaw torque alone moves (the yaw column of the least squares' inverse): the
         # isolation's nuisance (see the module docstring)
-        self._yaw = [float(x) for x in self._estimator.yaw_direction]
+        self._yaw = [float(x) for x in estimator.yaw_direction]
+        self._step = _load_library().ftc_diagnosis_step
+        self._cfg = estimator.settings_array.copy()
+        self._cfg[CFG_LAYOUT["filter_time_constant_s"]] = _time_constant_s(settings.filter_cutoff_hz)
+        self._cfg[CFG_LAYOUT["effectiveness_time_constant_s"]] = _time_constant_s(settings.effectiveness_cutoff_hz)
+        self._cfg[CFG_LAYOUT["informative_thrust_n"]] = self._informative_n
+        self._st, self._in = np.zeros(ST_SIZE), np.zeros(IN_SIZE)
+        self._pointers = (self._cfg.ctypes.data, self._st.ctypes.data, self._in.ctypes.data)
         self.reset()
 
     def reset(self, quiet_s: float = 0.0) -> None:
@@ -240,10 +283,8 @@ class FaultDiagnosis:
         rotors' centre reads, until then, as two rotors weaker and two stronger)."""
         self._quiet_after_first_s = float(quiet_s)
         self._prev = None  # (time, rate) of the previous IMU sample
-        self._thrust = _LowPass(self.settings.filter_cutoff_hz)
-        self._command = _LowPass(self.settings.filter_cutoff_hz)
-        self._m = _LowPass(self.settings.effectiveness_cutoff_hz)
-        self._m.value = [1.0] * 4
+        self._st[:] = 0.0  # the low-passes of the thrust estimate and the command start at their first sample
+        self._st[_M] = 1.0
         self._since = [None] * 4  # time each rotor started departing from 1
         self._reported = [False] * 4
         self._back_since = [None] * 4  # time a reported rotor came back within tolerance
@@ -264,7 +305,7 @@ class FaultDiagnosis:
         """Rotor ``rotor`` (1..4) is lost (the controller flies its loss): from the next sample on its m_hat
         is 0 and the other three are fitted without it, until :meth:`reset` (see the module docstring)."""
         self.lost = rotor - 1
-        self._m.value[self.lost] = 0.0
+        self._st[_M.start + self.lost] = 0.0
         if not self._reported[self.lost]:  # declared before its own event was confirmed: the declaration reports it
             self._reported[self.lost] = True
             self.events.append(FaultEvent(self._prev[0] if self._prev is not None else math.nan, rotor, 0.0))
@@ -293,14 +334,14 @@ class FaultDiagnosis:
     @property
     def effectiveness(self) -> np.ndarray:
         """Current filtered m_hat (4)."""
-        return np.array(self._m.value)
+        return self._st[_M].copy()
 
     @property
     def fault_effectiveness(self) -> list[float]:
         """The effectiveness (4) that faults explain: m_hat for a rotor a fault is reported on or the lost
         one, 1 for the others. What the rest of m_hat departs by is a torque the model lacks, for the
         disturbance observer to learn (see :mod:`companion.disturbance`)."""
-        return [m if self._reported[i] or i == self.lost else 1.0 for i, m in enumerate(self._m.value)]
+        return [m if self._reported[i] or i == self.lost else 1.0 for i, m in enumerate(self._st[_M].tolist())]
 
     @property
     def mass_scale(self) -> float:
@@ -350,37 +391,22 @@ class FaultDiagnosis:
             self.saturated += 1
             self._since = [None] * 4
             return self.effectiveness
-        # the difference quotient is the interval mean: evaluate rate terms at the midpoint
-        mid_rate = [0.5 * (a + b) for a, b in zip(rate, rate_prev)]
-        acceleration = [(a - b) / dt for a, b in zip(rate, rate_prev)]
+        # eq. (6) over the interval (the rate terms at its midpoint), the LPF of Fig. 2 on f_hat and on the
+        # command (f_hat is linear in the measurements, so filtering it filters them), and m_hat's low-pass of
+        # their ratio (diagnosis.c). The ratio's step is bounded symmetrically about m_hat (by a full loss or
+        # recovery, 1): a rotor run near u_min divides the thrust-estimate noise by a small u, and the outliers
+        # must not steer m_hat, but clipping them one-sidedly (at 0) biased a lost rotor's m_hat upwards
+        # (measured 0 .. 0.48 on a rotor held at u_min = 0.14 N), moving the equilibrium references it selects.
+        # The ratio's noise grows as 1 / u: a rotor run below the informative thrust learns slower, as
+        # (u / informative)^2 (a least-squares weight), so that a rotor held at u_min keeps its m_hat instead of
+        # reading noise (measured on a lost rotor's diagonal partner at u_min: 0.54 .. 1.52)
         lost = self.lost
-        if lost is None:
-            f_hat = self._estimator.estimate(force[2], mid_rate, acceleration, self.mass_kg, external)
-        else:
-            f_hat, self.unexplained_yaw_torque_nm = self._estimator.estimate_without(
-                lost, force[2], mid_rate, acceleration, self.mass_kg, external)
-        # f_hat is linear in the measurements, so filtering it is the LPF of Fig. 2
-        f_filtered = self._thrust.update(f_hat.tolist(), dt)
-        u_filtered = self._command.update(command, dt)
-        # the ratio's step is bounded symmetrically about m_hat (by a full loss or recovery, 1): a rotor
-        # run near u_min divides the thrust-estimate noise by a small u, and the outliers must not steer
-        # m_hat, but clipping them one-sidedly (at 0) biased a lost rotor's m_hat upwards (measured 0 ..
-        # 0.48 on a rotor held at u_min = 0.14 N), moving the equilibrium references it selects
-        # (np.maximum, np.clip, np.minimum as numpy compares: the bound where the value equals it)
-        ratio = [f / (u if u >= 1e-6 else 1e-6) for f, u in zip(f_filtered, u_filtered)]
-        ratio = [clip(r, m - 1.0, m + 1.0) for r, m in zip(ratio, self._m.value)]
-        # the ratio's noise grows as 1 / u: a rotor run below the informative thrust learns slower, as
-        # (u / informative)^2 (a least-squares weight), so that a rotor held at u_min keeps its m_hat
-        # instead of reading noise (measured on a lost rotor's diagonal partner at u_min: 0.54 .. 1.52)
-        weight = []
-        for u in u_filtered:
-            q = u / self._informative_n
-            q *= q
-            weight.append(1.0 if 1.0 <= q else q)
-        m_hat = [m if m >= 0.0 else 0.0 for m in self._m.update(ratio, dt, weight)]
+        self._in[:] = [dt, force[2], *rate, *rate_prev, *command, *external, self.mass_kg, -1.0 if lost is None else lost]
+        self._step(*self._pointers)
+        state = self._st.tolist()
+        u_filtered, m_hat = state[_U], state[_M]
         if lost is not None:
-            m_hat[lost] = 0.0
-        self._m.value = m_hat
+            self.unexplained_yaw_torque_nm = state[_YAW]
         spread = self.settings.collective_spread
         common_mode = max(m_hat) - min(m_hat) <= spread
         # the collective scale is the common mode of the rotors no fault is reported on: a reported rotor's
@@ -412,8 +438,8 @@ class FaultDiagnosis:
         self.mass_kg = new_mass
         # f_hat scales with the mass row only in its common part; dividing m_hat by the same
         # factor keeps the filtered ratio consistent with the new mass from the next sample on
-        self._m.value = [m / scale for m in self._m.value]
-        self._thrust.value = [f / scale for f in self._thrust.value]
+        self._st[_M] /= scale
+        self._st[_F] /= scale
 
     def isolated_fault(self, m_hat, thrust_n) -> np.ndarray:
         """Each rotor's fault depth (4; 1 - m, a loss positive; 0 for a rotor no fault explains): the
