@@ -162,8 +162,8 @@ class RelaxedHoverFamily:
             self._filtered += alpha * (speed - self._filtered)
         self._t = t_s
         s, n = self._speeds, len(self._speeds)
-        k = int(np.clip(np.searchsorted(s, self._filtered), 1, n - 1))
-        f = float(np.clip((self._filtered - s[k - 1]) / (s[k] - s[k - 1]), 0.0, 1.0))
+        k = min(max(int(np.searchsorted(s, self._filtered)), 1), n - 1)  # np.clip's values, without its call on scalars
+        f = min(max(float((self._filtered - s[k - 1]) / (s[k] - s[k - 1])), 0.0), 1.0)
         slow, fast = self.members[n - k], self.members[n - 1 - k]  # speeds s[k - 1] and s[k]
         x = (1 - f) * slow.state + f * fast.state
         x[model.QUATERNION] /= np.linalg.norm(x[model.QUATERNION])

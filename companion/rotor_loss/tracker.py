@@ -15,9 +15,10 @@ import casadi as ca
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from firmware_bridge.rotations import euler_from_quaternion, quaternion_multiply, rotate, rotation_matrix
+from firmware_bridge.rotations import quaternion_multiply, rotate, rotation_matrix
 
 from .. import model
+from ..compiled import load_compiled
 from ..config import Vehicle
 from .plan import Transition, state_size, step
 from .relaxed_hover import RelaxedHover, RelaxedHoverFamily, free_rotor_lqr, relaxed_hovers, spin_rate_radps
@@ -29,6 +30,13 @@ ERROR_SIZE = 12  # position, velocity (plan body frame), attitude, body rate
 
 def _quaternion_about_z(angle_rad: float) -> np.ndarray:
     return np.array([math.cos(angle_rad / 2), 0.0, 0.0, math.sin(angle_rad / 2)])
+
+
+def _yaw_rad(q) -> float:
+    """The yaw (rad) of the quaternion ``q`` (w, x, y, z), as :func:`firmware_bridge.rotations.euler_from_quaternion`
+    gives it (math on the four numbers: numpy's calls on scalars cost ~10 us a cycle here)."""
+    w, x, y, z = q.tolist()
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
 def _turned(x: np.ndarray, angle_rad: float) -> np.ndarray:
@@ -43,7 +51,7 @@ def _turned(x: np.ndarray, angle_rad: float) -> np.ndarray:
 
 
 def _error_functions(vehicle: Vehicle, m):
-    """casadi: (x, x_ref) -> error (12, or 16 with the rotor thrusts of a motor lag), and
+    """Compiled: (x, x_ref) -> [error] (12, or 16 with the rotor thrusts of a motor lag); casadi:
     (x_ref, u_ref, x_ref_next, dt) -> (A, B) of the error's one-step dynamics about the reference."""
     nx = state_size(vehicle)
     ne = ERROR_SIZE + nx - model.STATE_SIZE
@@ -90,8 +98,9 @@ def _error_functions(vehicle: Vehicle, m):
     nxt = error(step(compose(xr, d), ur + du, m, dt, vehicle), xn)
     jac = ca.Function("transition_jacobians", [xr, ur, xn, dt, d, du], [ca.jacobian(nxt, d), ca.jacobian(nxt, du)])
     zero_d, zero_u = np.zeros(ne), np.zeros(4)
-    err = ca.Function("transition_error", [x, xr], [error(x, xr)])
-    return err, lambda *a: tuple(np.asarray(v) for v in jac(*a, zero_d, zero_u))
+    # compiled (casadi's own call costs ~40 us, a third of the manoeuvre's cycle)
+    err = load_compiled([ca.Function("transition_error", [x, xr], [error(x, xr)])], "rotor_loss", f"ftc_transition_error_{nx}")
+    return err["transition_error"], lambda *a: tuple(np.asarray(v) for v in jac(*a, zero_d, zero_u))
 
 
 #: the Bryson scale of the body z rate in the held relaxed hover's LQR (rad/s): free, like its yaw
@@ -174,7 +183,7 @@ class TransitionTracker:
         tr = self.transition
         last = min(2 * tr.hold_intervals + 2, len(tr.states) - 1)
         k = int(np.argmin(np.linalg.norm(tr.states[: last + 1, model.RATE] - x[model.RATE], axis=1)))
-        yaw = euler_from_quaternion(x[model.QUATERNION])[2] - euler_from_quaternion(tr.states[k, model.QUATERNION])[2]
+        yaw = _yaw_rad(x[model.QUATERNION]) - _yaw_rad(tr.states[k, model.QUATERNION])
         self._start = (float(t_s), k * tr.dt_s, float(yaw), np.asarray(hold_position_m, dtype=float))
         self.final.reset()
         return k * tr.dt_s
@@ -199,8 +208,7 @@ class TransitionTracker:
         k = int(tau / tr.dt_s)
         if x is not None and tau > tr.duration_s:
             final, u, gain = self.final.at(t_s, spin_rate_radps(x))
-            measured_yaw = euler_from_quaternion(x[model.QUATERNION])[2]
-            x_ref = _turned(final.copy(), measured_yaw - yaw - euler_from_quaternion(final[model.QUATERNION])[2])
+            x_ref = _turned(final.copy(), _yaw_rad(x[model.QUATERNION]) - yaw - _yaw_rad(final[model.QUATERNION]))
         else:
             x_ref = self._continued(tau)
             u = tr.thrust_n[min(max(k, 0), len(tr.thrust_n) - 1)]
@@ -216,6 +224,6 @@ class TransitionTracker:
             raise RuntimeError("TransitionTracker.command before start()")
         x = np.asarray(x, dtype=float)
         x_ref, u_ref, gain = self.reference(t_s, x)
-        e = np.asarray(self._error(x, x_ref)).ravel()
+        (e,) = self._error(x, x_ref)
         u = u_ref - gain @ e
         return np.clip(u, self.vehicle.thrust_min_n, self.vehicle.thrust_max_n)
