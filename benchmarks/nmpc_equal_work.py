@@ -67,9 +67,21 @@ def baseline_sources(vehicle, controller) -> dict[str, str]:
         files[name] = _git_show(f"{BASELINE_COMMIT}:companion/nmpc/{name}")
     dims = files["ftc_nmpc_dims.h"].splitlines(keepends=True)
     files["ftc_nmpc_dims.h"] = "".join(line for line in dims if not line.startswith(("#define FTC_FX_", "#define FTC_FU_")))
-    unity = files[codegen.UNITY_NAME]
-    files[codegen.UNITY_NAME] = unity.replace(codegen.TANH_FAST_PATH, "").replace("#undef tanh\n", "")
+    unity = files[codegen.UNITY_NAME].replace(codegen.TANH_FAST_PATH, "").replace("#undef tanh\n", "")
+    files[codegen.UNITY_NAME] = unity.replace('#include "cgmres.c"\n', BASELINE_RESET_SHIM)
     return files
+
+
+#: The baseline's reset has no ``resumed`` argument (its horizon always grew back at alpha): today's wrapper
+#: calls it through this shim, which the benchmark's flights (engagements only, ``resumed`` 0) leave exact.
+BASELINE_RESET_SHIM = """#define ftc_nmpc_reset ftc_nmpc_reset_baseline
+#include "cgmres.c"
+#undef ftc_nmpc_reset
+int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* params, int resumed, double* u_out, double* info) {
+    (void)resumed;
+    return ftc_nmpc_reset_baseline(s, t0, x0, params, u_out, info);
+}
+"""
 
 
 def _git_show(spec: str) -> str:
