@@ -341,8 +341,7 @@ class FaultDiagnosis:
         estimated beyond the rotors' (:mod:`companion.disturbance`), left out of what they are fitted
         to. Returns m_hat (4). Non-finite input raises MeasurementError and leaves the state untouched.
         """
-        # plain floats: the arithmetic is on 3- and 4-vectors, where numpy's per-call overhead costs far more
-        # than the products (the same operations, element by element; the least squares stays numpy's)
+        # plain floats on the way in: numpy's per-call overhead on 3- and 4-vectors costs more than the products
         force = finite_floats("IMU specific force", imu.specific_force_mps2)
         rate = finite_floats("IMU body rate", imu.rate_radps)
         command = finite_floats("expected rotor thrust", expected_thrust_n)

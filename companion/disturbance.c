@@ -25,9 +25,7 @@ static void take(double* dst, const double* src, int n) {
     for (int i = 0; i < n; ++i) dst[i] = src[i];
 }
 
-/* Returns 1 when the estimate was updated or held this cycle with a previous sample, 0 when the sample
- * restarted the observed states (no previous sample, or a gap). */
-int ftc_observer_update(const double* cfg, double* st, const double* in) {
+void ftc_observer_update(const double* cfg, double* st, const double* in) {
     const double t = in[OBS_IN_TIME_S];
     const double* x = in + OBS_IN_STATE;
     const double* m_hat = in + OBS_IN_EFFECTIVENESS;
@@ -48,7 +46,7 @@ int ftc_observer_update(const double* cfg, double* st, const double* in) {
         take(st + OBS_ST_W_HAT, w, 3);
         take(st + OBS_ST_M_SLOW, m_hat, 4);
         st[OBS_ST_HELD] = 1.0;
-        return 0;
+        return;
     }
     /* a diagnosis transient: m_hat away from its own low-pass, judged in thrust */
     double* m_slow = st + OBS_ST_M_SLOW;
@@ -71,7 +69,7 @@ int ftc_observer_update(const double* cfg, double* st, const double* in) {
         take(st + OBS_ST_W_HAT, w, 3);
         st[OBS_ST_HELD] = 1.0;
         st[OBS_ST_HELD_CYCLES] += 1.0;
-        return 1;
+        return;
     }
     const int transient = t < st[OBS_ST_TRANSIENT_UNTIL_S];
     st[OBS_ST_HELD] = transient;
@@ -111,7 +109,7 @@ int ftc_observer_update(const double* cfg, double* st, const double* in) {
             force[i] = clip(force[i] + gain * across, -limit, limit);
         }
         take(w_hat, w, 3);
-        return 1;
+        return;
     }
     for (int i = 0; i < 3; ++i) {
         v_hat[i] = v_pred[i] + k1f * e_v[i];
@@ -126,5 +124,4 @@ int ftc_observer_update(const double* cfg, double* st, const double* in) {
         w_hat[i] = w_pred + k1t * e_w;
         torque[i] = clip(torque[i] + j * k2t * e_w, -lim, lim);
     }
-    return 1;
 }

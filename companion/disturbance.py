@@ -203,10 +203,11 @@ def _acceleration_function(vehicle: Vehicle) -> ca.Function:
 def _load_kernel(vehicle: Vehicle):
     """The compiled update for ``vehicle``'s model (built into ``cache_dir('disturbance')``, or loaded from it)."""
     sources = generate_c([_acceleration_function(vehicle)], "ftc_obs_model")
-    sources.update({"disturbance.c": (resources.files(__package__) / "disturbance.c").read_text(), "obs_layout.h": layout_header(__name__, _BLOCKS)})
+    sources["disturbance.c"] = (resources.files(__package__) / "disturbance.c").read_text()
+    sources["obs_layout.h"] = layout_header(__name__, _BLOCKS)
     build = build_library("ftc_observer", sources, kind="disturbance", casadi_version=ca.__version__)
     update = ctypes.CDLL(str(build.library)).ftc_observer_update
-    update.restype = ctypes.c_int
+    update.restype = None
     update.argtypes = [ctypes.c_void_p] * 3
     return update
 

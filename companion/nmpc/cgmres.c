@@ -22,7 +22,6 @@
 #define _POSIX_C_SOURCE 199309L /* clock_gettime under -std=c99 */
 #endif
 #include <math.h>
-#include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
@@ -228,18 +227,10 @@ static void add_scaled(double* restrict y, double a, const double* restrict x, i
 
 static double norm(const double* a, int n) { return sqrt(dot(a, a, n)); }
 
-/* Every value finite: an exponent not all ones. Tested on the bits and OR-ed over the array, which
- * vectorises (an early exit per value does not): the check of the whole solution after each update
- * cost 27k instructions a cycle. */
 static int all_finite(const double* a, int n) {
-    const uint64_t exponent = 0x7ff0000000000000u;
-    uint64_t bad = 0;
-    for (int i = 0; i < n; ++i) {
-        uint64_t bits;
-        memcpy(&bits, a + i, sizeof bits);
-        bad |= (bits & exponent) == exponent;
-    }
-    return !bad;
+    for (int i = 0; i < n; ++i)
+        if (!isfinite(a[i])) return 0;
+    return 1;
 }
 
 static double horizon(const ftc_nmpc* s, double t) {
