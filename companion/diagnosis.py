@@ -430,15 +430,19 @@ class FaultDiagnosis:
         """Each rotor's fault depth (4; 1 - m, a loss positive; 0 for a rotor no fault explains): the
         thrust deficit (m_hat - 1) ``thrust_n`` (N, the thrust believed commanded) fitted by faults of
         the departed rotors with the yaw direction a free nuisance (see the module docstring)."""
+        return np.array(self._isolated_fault(np.asarray(m_hat, dtype=float).tolist(), np.asarray(thrust_n, dtype=float).tolist()))
+
+    def _isolated_fault(self, m_hat: list[float], thrust_n: list[float]) -> list[float]:
+        """:meth:`isolated_fault` on plain floats (it runs every cycle a rotor is departed)."""
         threshold = self.settings.fault_threshold
-        departure = [m - 1.0 for m in np.asarray(m_hat, dtype=float).tolist()]
+        departure = [m - 1.0 for m in m_hat]
         # losses only: no fault makes a rotor give more than its healthy thrust; a rotor read above it (a
         # torque the model lacks: rotor drag and flapping in a spin, a wrong inertia) is flown, not reported
         candidates = [i for i in range(4) if departure[i] < -threshold]
-        depth = np.zeros(4)
+        depth = [0.0] * 4
         if not candidates:
             return depth
-        u = [max(x, 1e-6) for x in np.asarray(thrust_n, dtype=float).tolist()]
+        u = [max(x, 1e-6) for x in thrust_n]
         faulty: list[int] = []
         while candidates:
             best = None
@@ -451,8 +455,9 @@ class FaultDiagnosis:
                 break
             faulty.append(best[0])
             candidates.remove(best[0])
-            depth[:] = 0.0
-            depth[faulty] = best[1]
+            depth = [0.0] * 4
+            for i, d in zip(faulty, best[1]):
+                depth[i] = d
         return depth
 
     def fault_depths(self, rotors, departure, u) -> list[float]:
@@ -469,7 +474,7 @@ class FaultDiagnosis:
     def _detect(self, t, m_hat, thrust_n, common_mode):
         s = self.settings
         # a common mode raises no event: no isolation to compute on the loop's hot path then
-        depth = (0.0,) * 4 if common_mode else self.isolated_fault(m_hat, thrust_n).tolist()
+        depth = (0.0,) * 4 if common_mode else self._isolated_fault(m_hat, thrust_n)
         for i in range(4):
             if i == self.lost:
                 continue  # declared lost, announced once: nothing it reads now is news
