@@ -150,7 +150,7 @@ class ThrustEstimator:
 
     def __init__(self, vehicle: Vehicle):
         self.vehicle = vehicle
-        rows = np.vstack([np.ones(4), np.array(vehicle.torque_map())])
+        rows = np.array(vehicle.allocation_matrix())
         self._pinv = np.linalg.pinv(rows)
         #: the compiled code's settings (:data:`CFG_LAYOUT`) of the least squares: the pseudoinverse (the
         #: system is square and invertible for a quad-X), per lost rotor the inverse of the other three's

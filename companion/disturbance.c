@@ -14,7 +14,10 @@ static double clip(double x, double lo, double hi) {
     return x < hi ? x : hi;
 }
 
-/* k1 = 1 - a^2, k2 = (1 - a)^2 / dt, a = e^(-w dt): both poles of the sampled error at a */
+/* Gains k1 (dimensionless) and k2 (1/s) for the interval dt: with the prediction v- = v_hat + dt (a + d_hat)
+ * and the innovation e = v - v-, v_hat = v- + k1 e and d_hat += k2 e, the sampled error's characteristic
+ * polynomial is z^2 - (2 - k1 - k2 dt) z + (1 - k1), which (z - a)^2, a = e^(-w dt), fixes as
+ * k1 = 1 - a^2, k2 dt = (1 - a)^2. */
 static void gains(double bandwidth, double dt, double* k1, double* k2) {
     double a = exp(-bandwidth * dt);
     *k1 = 1.0 - a * a;

@@ -15,7 +15,7 @@ Observer. Two second-order Luenberger observers, one per channel, on the model i
     tau_hat' = J w_T^2 (omega - omega_hat)
 
 discretised per sample interval with the gains that put the sampled error's poles at e^(-w dt)
-(:func:`_gains`; 2 w dt and w^2 dt, the first-order gains, would move them to -8 and -13 rad/s
+(``gains`` in ``disturbance.c``; 2 w dt and w^2 dt, the first-order gains, would move them to -8 and -13 rad/s
 at w = 10 rad/s and dt = 5 ms)
 with a, alpha the translational and angular accelerations of eq. (10)
 (:func:`companion.model.state_derivative`, the same expression as the NMPC's), evaluated at the
@@ -305,15 +305,6 @@ _FORCE, _TORQUE = ST_LAYOUT["force_n"], ST_LAYOUT["torque_nm"]
 _HELD, _HELD_CYCLES = ST_LAYOUT["held"].start, ST_LAYOUT["held_cycles"].start
 
 
-def _gains(bandwidth_radps: float, dt_s: float) -> tuple[float, float]:
-    """Observer gains (k1, dimensionless; k2, 1/s) for the interval ``dt_s``: with the prediction
-    v- = v_hat + dt (a + d_hat) and the innovation e = v - v-, v_hat = v- + k1 e and d_hat += k2 e,
-    the sampled error's characteristic polynomial is z^2 - (2 - k1 - k2 dt) z + (1 - k1), which
-    (z - a)^2, a = e^(-w dt), fixes as k1 = 1 - a^2, k2 dt = (1 - a)^2."""
-    a = math.exp(-bandwidth_radps * dt_s)
-    return 1.0 - a * a, (1.0 - a) ** 2 / dt_s
-
-
 def disturbed_reference(thrust_ref_n, tilt_ref: float, rate_ref_radps, force_n, mass_kg: float, gravity_mps2: float,
                         torque_nm=(0.0, 0.0, 0.0), effectiveness=(1.0, 1.0, 1.0, 1.0), thrust_per_torque=None):
     """The equilibrium's thrust (4, N) and tilt ((q1^2 + q2^2)) references under the external force
@@ -359,5 +350,4 @@ def disturbed_reference(thrust_ref_n, tilt_ref: float, rate_ref_radps, force_n, 
 def thrust_per_torque(vehicle: Vehicle) -> list[list[float]]:
     """The effective rotor thrusts (4 x 3, N per N m) that make a unit torque about each body axis with no
     total thrust: the last three columns of the inverse of [1 1 1 1; T] (T the rotors' torque rows)."""
-    rows = np.vstack([np.ones(4), np.array(vehicle.torque_map())])
-    return np.linalg.inv(rows)[:, 1:].tolist()
+    return np.linalg.inv(np.array(vehicle.allocation_matrix()))[:, 1:].tolist()
