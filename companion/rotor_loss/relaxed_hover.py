@@ -102,7 +102,8 @@ def _members_key(vehicle: Vehicle, rotor: int, final_state, final_thrust_n) -> s
 def relaxed_hovers(vehicle: Vehicle, rotor: int, final_state, final_thrust_n) -> list[tuple[float, np.ndarray, np.ndarray]]:
     """(yaw drag d_3 N m s, state, thrust (4, N)) of the relaxed hovers of ``rotor`` lost for the yaw drags
     of :data:`YAW_DRAG_FACTORS`, each continued from the last, the first from the plan's end
-    (``final_state``, ``final_thrust_n``). Cached (IPOPT, about 0.1 s each)."""
+    (``final_state``, ``final_thrust_n``), as far as the continuation stays on that branch (each slower
+    than the last). Cached (IPOPT, about 0.1 s each)."""
     path = cache_dir("rotor_loss") / f"relaxed-{_members_key(vehicle, rotor, final_state, final_thrust_n)[:20]}.npz"
     if path.exists():
         with np.load(path, allow_pickle=False) as data:
@@ -113,7 +114,17 @@ def relaxed_hovers(vehicle: Vehicle, rotor: int, final_state, final_thrust_n) ->
     out, x, u = [], np.asarray(final_state, dtype=float), np.asarray(final_thrust_n, dtype=float)
     for factor in YAW_DRAG_FACTORS:
         v = _with_yaw_drag(vehicle, factor * vehicle.drag_diag[2])
-        x, u = _solve(v, m, rotor, partner, x, u)
+        try:
+            x_next, u_next = _solve(v, m, rotor, partner, x, u)
+        except RuntimeError:  # IPOPT found no relaxed hover this slow: the family ends at the last one
+            if not out:
+                raise
+            break
+        # more drag, slower spin: a faster one is another branch of solutions (on a vehicle with 1.45 times
+        # the Clover's d_3, at 2.3 times that the continuation jumped from 3.0 to 11.6 rad/s), not this one's
+        if out and abs(spin_rate_radps(x_next)) >= abs(spin_rate_radps(x)):
+            break
+        x, u = x_next, u_next
         out.append((v.drag_diag[2], x, u))
     tmp = path.with_name(path.name + f".{os.getpid()}.tmp.npz")
     np.savez(tmp, yaw_drag_nms=np.array([d for d, _, _ in out]), states=np.array([x for _, x, _ in out]),
