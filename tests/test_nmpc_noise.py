@@ -155,6 +155,7 @@ def test_a_restart_in_flight_that_the_initial_horizon_cannot_solve_begins_on_a_l
     vehicle = load_scenario("fig4_lag30").vehicle
     controller = load_controller()
     nmpc = NmpcController.build(vehicle, controller)
+    nmpc.set_cycle_budget(0.0)  # the horizon's logic, not the machine's speed: a loaded machine cut the solve
     params = NmpcParameters.hover(vehicle, controller)
     initial = nmpc.solver.horizon_initial_s
     for rate in (0.7, 1.0, 1.5):
