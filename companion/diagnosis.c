@@ -88,14 +88,10 @@ void ftc_diagnosis_step(const double* cfg, double* st, const double* in) {
     const double tau = cfg[DIAG_CFG_EFFECTIVENESS_TIME_CONSTANT_S];
     for (int i = 0; i < 4; ++i) {
         /* the ratio's step bounded symmetrically about m_hat; its low-pass weighted by (u / u_inf)^2 */
-        const double raw = fl[i] / (ul[i] >= 1e-6 ? ul[i] : 1e-6);
-        const double ratio = clip(raw, m[i] - 1.0, m[i] + 1.0);
+        const double ratio = clip(fl[i] / (ul[i] >= 1e-6 ? ul[i] : 1e-6), m[i] - 1.0, m[i] + 1.0);
         double q = ul[i] / cfg[DIAG_CFG_INFORMATIVE_THRUST_N];
         q *= q;
         const double weight = 1.0 <= q ? 1.0 : q;
-        /* a lost reading counts only where the ratio is informative (the rotor commanded enough) */
-        double* lost_readings = st + DIAG_ST_LOST_READINGS;
-        lost_readings[i] = (weight >= 1.0 && raw < cfg[DIAG_CFG_LOST_EFFECTIVENESS]) ? lost_readings[i] + 1.0 : 0.0;
         const double next = m[i] + (1.0 - exp(-dt * weight / tau)) * (ratio - m[i]);
         m[i] = next >= 0.0 ? next : 0.0;
     }

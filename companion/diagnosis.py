@@ -120,8 +120,7 @@ from .build import build_library
 from .compiled import layout, layout_header
 from .config import DiagnosisSettings, Vehicle
 
-__all__ = ["FaultEvent", "ThrustEstimator", "FaultDiagnosis", "GAP_INTERVALS", "GYRO_SATURATED_FRACTION", "LOST_EFFECTIVENESS",
-           "REARM_S"]
+__all__ = ["FaultEvent", "ThrustEstimator", "FaultDiagnosis", "GAP_INTERVALS", "GYRO_SATURATED_FRACTION", "REARM_S"]
 
 GAP_INTERVALS = 3.0
 """A sample more than this many of the last intervals after the previous one follows a gap: it
@@ -130,10 +129,6 @@ restarts the difference quotient instead of entering it."""
 REARM_S = 1.0
 """A rotor whose fault was reported raises another event only after its m_hat has been back within
 tolerance for this long (s)."""
-
-LOST_EFFECTIVENESS = 0.05
-"""A rotor whose effectiveness reads below this is lost (a complete loss reads 0 plus noise; the paper's
-partial faults reach 0.1)."""
 
 GYRO_SATURATED_FRACTION = 0.999
 """A gyro axis reading at least this fraction of the vehicle's ``gyro_limit_radps`` is saturated: an
@@ -210,13 +205,11 @@ WITHOUT_SIZE = 15
 CFG_LAYOUT, CFG_SIZE = layout(
     ("pseudoinverse", 16), ("without", 4 * WITHOUT_SIZE), ("inertia_kgm2", 3), ("drag", 3),
     ("filter_time_constant_s", 1), ("effectiveness_time_constant_s", 1), ("informative_thrust_n", 1),
-    ("lost_effectiveness", 1),
 )
-#: State: the filtered thrust estimate and command (N, each with a flag: started), m_hat, the unexplained yaw
-#: torque (N m), and per rotor the consecutive samples its ratio has read lost (:attr:`FaultDiagnosis.lost_readings`).
+#: State: the filtered thrust estimate and command (N, each with a flag: started), m_hat, the unexplained yaw torque (N m).
 ST_LAYOUT, ST_SIZE = layout(
     ("thrust_n", 4), ("has_thrust", 1), ("command_n", 4), ("has_command", 1), ("effectiveness", 4),
-    ("unexplained_yaw_torque_nm", 1), ("lost_readings", 4),
+    ("unexplained_yaw_torque_nm", 1),
 )
 #: Input: the interval (s), the body-z specific force (m/s^2), the rate now and before (rad/s), the thrust
 #: believed commanded (N), the external torque (N m), the mass (kg) and the lost rotor (index, -1: none).
@@ -245,7 +238,6 @@ def _time_constant_s(cutoff_hz: float) -> float:
 
 
 _M, _U, _F = ST_LAYOUT["effectiveness"], ST_LAYOUT["command_n"], ST_LAYOUT["thrust_n"]
-_LOST = ST_LAYOUT["lost_readings"]
 _YAW = ST_LAYOUT["unexplained_yaw_torque_nm"].start
 
 
@@ -266,7 +258,6 @@ class FaultDiagnosis:
         self._cfg[CFG_LAYOUT["filter_time_constant_s"]] = _time_constant_s(settings.filter_cutoff_hz)
         self._cfg[CFG_LAYOUT["effectiveness_time_constant_s"]] = _time_constant_s(settings.effectiveness_cutoff_hz)
         self._cfg[CFG_LAYOUT["informative_thrust_n"]] = self._informative_n
-        self._cfg[CFG_LAYOUT["lost_effectiveness"]] = LOST_EFFECTIVENESS
         self._st, self._in = np.zeros(ST_SIZE), np.zeros(IN_SIZE)
         self._pointers = (self._cfg.ctypes.data, self._st.ctypes.data, self._in.ctypes.data)
         self.reset()
@@ -330,17 +321,6 @@ class FaultDiagnosis:
     def effectiveness(self) -> np.ndarray:
         """Current filtered m_hat (4)."""
         return self._st[_M].copy()
-
-    @property
-    def lost_readings(self) -> list[int]:
-        """Per rotor, the consecutive samples learnt from whose thrust ratio (the LPF of Fig. 2's thrust
-        estimate over its command's, before m_hat's low-pass) read below :data:`LOST_EFFECTIVENESS` with
-        the rotor commanded at least the informative thrust: a complete loss's fast evidence. m_hat's
-        own low-pass (10 Hz) takes 50-60 ms after a rotor is lost to fall below it, this ratio 20-35 ms;
-        the rotor-loss manoeuvre's plan assumes 20 ms, and every 10 ms it starts later costs about
-        0.1 m (:mod:`companion.rotor_loss`). A partial fault of 0.1 read at least 0.08 over any three
-        consecutive samples (Fig. 4's second fault, sixteen seeds, lagging motors or not)."""
-        return [int(n) for n in self._st[_LOST].tolist()]
 
     @property
     def fault_effectiveness(self) -> list[float]:

@@ -480,7 +480,7 @@ class FaultTolerantController:
             return False
         if self.descent is not None or self.motors_cut_s is not None:
             return False
-        rotor = self.rotor_loss.start(t, x, m_hat, self._target[0], self.diagnosis.lost_readings)
+        rotor = self.rotor_loss.start(t, x, m_hat, self._target[0])
         if rotor is None:
             return False
         self.diagnosis.declare_lost(rotor)

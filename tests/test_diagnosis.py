@@ -7,7 +7,7 @@ import pytest
 
 from companion import model
 from companion.config import load_controller, load_vehicle
-from companion.diagnosis import LOST_EFFECTIVENESS, FaultDiagnosis, ThrustEstimator
+from companion.diagnosis import FaultDiagnosis, ThrustEstimator
 from firmware_bridge.samples import ImuSample, MeasurementError
 from sim.plant import Fault, Plant
 
@@ -206,41 +206,6 @@ def test_noise_free_diagnosis_converges_to_the_true_effectiveness():
     assert [e.rotor for e in diag.events] == [2]
     event = diag.events[0]
     assert 0.2 + SETTINGS.fault_confirm_s <= event.time_s <= 0.2 + SETTINGS.fault_confirm_s + 0.1
-
-
-def _lost_readings_after(effectiveness, command, seconds=0.1, fault_s=0.02):
-    """Noise-free: rotor 1 falls to ``effectiveness`` at ``fault_s``, the commands held; per sample (t, m_hat,
-    lost_readings)."""
-    wide = dataclasses.replace(VEHICLE, gyro_limit_radps=100.0)
-    plant = Plant(wide, faults=(Fault(fault_s, 1, effectiveness),))
-    plant.reset(0.0, model.hover_state((0, 0, 1)))
-    diag, out = FaultDiagnosis(wide, SETTINGS), []
-    for k in range(int(round(seconds / 0.005)) + 1):
-        m_hat = diag.update(ImuSample(k * 0.005, plant.specific_force_mps2, plant.state[model.RATE]), command)
-        out.append((k * 0.005, m_hat, diag.lost_readings))
-        plant.step(command, 0.005)
-    return out
-
-
-def test_a_lost_rotor_reads_lost_within_30_ms_while_its_m_hat_is_still_falling():
-    """The fast evidence of a complete loss (the thrust ratio before m_hat's low-pass): three samples in a
-    row within 30 ms of the loss, when m_hat itself still reads above the threshold (it takes 50-60 ms)."""
-    hover = np.full(4, VEHICLE.hover_thrust_n)
-    history = _lost_readings_after(0.0, hover)
-    third = next(i for i, (_, _, n) in enumerate(history) if n[0] >= 3)
-    t, m_hat, readings = history[third]
-    assert t <= 0.02 + 0.03 + 1e-9 and m_hat[0] > LOST_EFFECTIVENESS, (t, m_hat)  # measured: at 30 ms, m_hat 0.20
-    assert readings[1:] == [0, 0, 0]
-    assert all(n[0] == 0 for t_s, _, n in history if t_s <= 0.02)
-
-
-def test_a_partial_fault_of_0_1_and_a_rotor_at_u_min_never_read_lost():
-    """The paper's deepest partial fault settles on 0.1, never below the threshold; a healthy rotor commanded
-    below the informative thrust (a lost rotor's diagonal partner at u_min) is not counted whatever its ratio."""
-    hover = np.full(4, VEHICLE.hover_thrust_n)
-    assert all(n == [0, 0, 0, 0] for _, _, n in _lost_readings_after(0.1, hover, seconds=0.3))
-    at_min = np.array([VEHICLE.thrust_min_n, *hover[1:]])
-    assert all(n[0] == 0 for _, _, n in _lost_readings_after(0.0, at_min, seconds=0.3))
 
 
 def _open_loop_telling(tell, every, seconds=0.6):

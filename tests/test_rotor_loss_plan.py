@@ -13,7 +13,7 @@ from companion import model
 from companion.equilibrium.solver import circle_radius, solve_equilibrium
 from companion.rotor_loss.cache import PLAN_SETTINGS, load_transitions, lost_rotors_with_hover
 from companion.rotor_loss.tracker import TransitionTracker
-from firmware_bridge.rotations import rotation_matrix
+from firmware_bridge.rotations import quaternion_multiply, rotation_matrix
 from sim.plant import Fault, Plant
 from sim.scenario import load_scenario
 
@@ -102,6 +102,20 @@ def test_the_tracker_flies_the_plan_from_its_start_and_holds_the_circle(plans, w
     assert peak <= (p.peak_m + 0.005 if start_s == 0.02 else 0.3)
     last = e[e[:, 0] > 4.0, 1]
     assert math.sqrt(np.mean(last**2)) == pytest.approx(np.hypot(*p.states[-1, :2]), abs=0.002)
+
+
+@pytest.mark.parametrize("plan_time_s", [0.013, 0.02, 0.031, 0.047])
+def test_the_tracker_starts_at_the_plan_time_the_vehicle_is_at_to_the_millisecond(plans, wide, plan_time_s):
+    """A vehicle on the plan between its 20 ms nodes (the plan's state there, yawed and moved) is started at
+    that plan time, not at the nearest node: half an interval off moved the flown peak by 40-60 mm."""
+    tracker = TransitionTracker(plans[1], wide)
+    x = tracker._continued(plan_time_s)
+    x[model.POSITION] += (1.0, -2.0, 3.0)
+    x[model.QUATERNION] = quaternion_multiply([math.cos(0.35), 0.0, 0.0, math.sin(0.35)], x[model.QUATERNION])  # yawed 0.7 rad
+    assert tracker.start(5.0, x, (1.0, -2.0, 3.0)) == pytest.approx(plan_time_s, abs=1e-3)
+    x_ref, _, _ = tracker.reference(5.0)
+    assert np.allclose(x_ref[model.RATE], x[model.RATE], atol=0.05)
+    assert abs(np.dot(x_ref[model.QUATERNION], x[model.QUATERNION])) == pytest.approx(1.0, abs=1e-3)  # yaw aligned
 
 
 @pytest.mark.parametrize("rotor", [1, 4])  # spinning either way

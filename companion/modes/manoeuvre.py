@@ -2,9 +2,8 @@
 hover (:mod:`companion.rotor_loss`), flown instead of the NMPC (whose continuation solver cannot find
 the spin-up from hover) by its time-varying LQR and then the LQR of the final relaxed hover.
 
-It starts once one rotor reads lost, its m_hat below :data:`LOSS_START` or, sooner, its thrust ratio
-below it for :data:`LOSS_START_SAMPLES` samples in a row (:attr:`companion.diagnosis.FaultDiagnosis.lost_readings`),
-with every other one's m_hat above :data:`LOSS_OTHERS` (the paper's partial faults reach 0.1), and ends when that rotor's m_hat is back
+It starts once one rotor's m_hat is below :data:`LOSS_START` and every other one above
+:data:`LOSS_OTHERS` (the paper's partial faults reach 0.1), and ends when that rotor's m_hat is back
 above :data:`LOSS_END` or another's stays below LOSS_OTHERS for :data:`LOSS_OTHERS_CONFIRM_S` (a
 second fault: the NMPC restarts from the measured state).
 """
@@ -16,15 +15,13 @@ import logging
 import numpy as np
 
 from .. import model
-from ..diagnosis import LOST_EFFECTIVENESS
 from ..rotor_loss.tracker import TransitionTracker
 
-__all__ = ["LOSS_END", "LOSS_OTHERS", "LOSS_OTHERS_CONFIRM_S", "LOSS_START", "LOSS_START_SAMPLES", "RotorLossManoeuvre"]
+__all__ = ["LOSS_END", "LOSS_OTHERS", "LOSS_OTHERS_CONFIRM_S", "LOSS_START", "RotorLossManoeuvre"]
 
 log = logging.getLogger(__name__)
 
-LOSS_START = LOST_EFFECTIVENESS
-LOSS_START_SAMPLES = 3
+LOSS_START = 0.05
 LOSS_END = 0.3
 LOSS_OTHERS = 0.6
 LOSS_OTHERS_CONFIRM_S = 0.1
@@ -74,16 +71,16 @@ class RotorLossManoeuvre:
         self.flown = None
         return False
 
-    def start(self, t_s: float, x, m_hat, hold_position_m, lost_readings=(0, 0, 0, 0)) -> int | None:
-        """Start the manoeuvre when one rotor reads lost (and it has a plan): its m_hat, or its
-        ``lost_readings`` (consecutive samples, :attr:`companion.diagnosis.FaultDiagnosis.lost_readings`);
-        from the measured state ``x`` about ``hold_position_m`` (inertial, m). Returns the rotor (1..4),
-        None: not started."""
-        m = [float(v) for v in m_hat]  # every cycle: plain floats, no numpy on four numbers
-        low = [i for i in range(4) if m[i] < LOSS_START or lost_readings[i] >= LOSS_START_SAMPLES]
-        if len(low) != 1 or any(m[i] < LOSS_OTHERS for i in range(4) if i != low[0]) or low[0] + 1 not in self.trackers:
+    def start(self, t_s: float, x, m_hat, hold_position_m) -> int | None:
+        """Start the manoeuvre when m_hat reads one rotor lost (and it has a plan), from the measured
+        state ``x`` about ``hold_position_m`` (inertial, m); the rotor (1..4), None: not started."""
+        m = np.asarray(m_hat, dtype=float)
+        if min(m.tolist()) >= LOSS_START:  # every cycle without a lost rotor: no numpy on four numbers
             return None
-        rotor = low[0] + 1
+        low = np.flatnonzero(m < LOSS_START)
+        if low.size != 1 or np.any(np.delete(m, low[0]) < LOSS_OTHERS) or int(low[0]) + 1 not in self.trackers:
+            return None
+        rotor = int(low[0]) + 1
         tracker = self.trackers[rotor]
         offset = tracker.start(t_s, x[: model.STATE_SIZE], hold_position_m)
         self.flown = tracker

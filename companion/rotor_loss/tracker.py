@@ -182,11 +182,16 @@ class TransitionTracker:
         x = np.asarray(x, dtype=float)
         tr = self.transition
         last = min(2 * tr.hold_intervals + 2, len(tr.states) - 1)
-        k = int(np.argmin(np.linalg.norm(tr.states[: last + 1, model.RATE] - x[model.RATE], axis=1)))
-        yaw = _yaw_rad(x[model.QUATERNION]) - _yaw_rad(tr.states[k, model.QUATERNION])
-        self._start = (float(t_s), k * tr.dt_s, float(yaw), np.asarray(hold_position_m, dtype=float))
+        # on a 1 ms grid, the rates linear between the plan's nodes: its intervals (20 ms) are coarser than
+        # the samples, and a start matched to the nearest node was up to half an interval off
+        nodes = np.arange(last + 1) * tr.dt_s
+        taus = np.linspace(0.0, nodes[-1], int(round(nodes[-1] / 1e-3)) + 1)
+        rates = np.column_stack([np.interp(taus, nodes, tr.states[: last + 1, model.RATE.start + i]) for i in range(3)])
+        tau = float(taus[int(np.argmin(np.linalg.norm(rates - x[model.RATE], axis=1)))])
+        yaw = _yaw_rad(x[model.QUATERNION]) - _yaw_rad(self._continued(tau)[model.QUATERNION])
+        self._start = (float(t_s), tau, float(yaw), np.asarray(hold_position_m, dtype=float))
         self.final.reset()
-        return k * tr.dt_s
+        return tau
 
     @property
     def started(self) -> bool:
