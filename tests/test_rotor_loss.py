@@ -56,8 +56,8 @@ def test_a_lost_rotor_is_flown_to_the_bar_s_max_error_on_the_least_circle(rotor)
     assert not run.diverged and run.time_s[-1] == pytest.approx(scenario.duration_s, abs=0.01)
     assert [e.rotor for e in run.fault_events][:1] == [rotor]
     assert controller.manoeuvres == 1 and controller.manoeuvre is not None  # still flown at the end
-    assert f["max_error_m"] <= 0.3  # measured 0.185-0.226 m (benchmarks/fault_envelope.py)
-    assert f["max_rate_radps"] < 0.5 * scenario.vehicle.gyro_limit_radps  # measured 14.2-14.3 rad/s
+    assert f["max_error_m"] <= 0.3  # measured 0.170-0.180 m
+    assert f["max_rate_radps"] < 0.5 * scenario.vehicle.gyro_limit_radps  # measured 13.8-14.1 rad/s
     # the relaxed hover: ccw rotors 1, 2 lost spin at +6.9 rad/s, cw rotors 3, 4 at -6.9
     assert f["steady_yaw_rate_radps"] == pytest.approx(6.94 if rotor in (1, 2) else -6.94, abs=0.1)
     least_circle = 0.0276  # m, the equilibrium solver's least radius (tests/test_rotor_loss_plan.py)

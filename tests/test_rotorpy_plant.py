@@ -382,7 +382,7 @@ def test_a_lost_rotor_1_on_rotorpy_is_flown_to_the_bar():
 
     rotor_loss_1 (noisy hover, rotor 1 lost at 1 s, 2000 deg/s Clover), the bars of tests/test_rotor_loss.py:
     no divergence, max error after the fault <= 0.3 m, every body rate under half the gyro range, on the
-    least circle of the relaxed hover. Measured 0.221 m, RMS 2.76 cm over the last 2 s, 14.2 rad/s, spin
+    least circle of the relaxed hover. Measured 0.177 m, RMS 2.76 cm over the last 2 s, 14.0 rad/s, spin
     +6.88 rad/s, as on the paper backend; 10 s against 1 s there.
     """
     scenario, run, controller = fly_scenario("rotor_loss_1")
@@ -440,9 +440,10 @@ def test_a_lost_rotor_1_in_rotorpys_air_is_flown_with_one_manoeuvre():
     rotorpy_rotor_loss_1 (rotor 1 lost at 3 s, the 2000 deg/s Clover, noise) with the plant's 30 ms lag
     told to the controller. Rotor drag damps the relaxed hover's spin beyond the model's d_3; read by a
     four-row fit as thrust, it ended and restarted the manoeuvre 12 times (0.84 m off, 0.36 m RMS over the
-    last 2 s). Measured with the lost rotor held lost: not diverged, one manoeuvre, m_hat of the other
-    three 0.83-1.21, 0.33 m max, 0.18 m RMS over the last 2 s: a limit cycle of the relaxed hover's LQR
-    (spin 5.2-6.5 rad/s against the planned 6.88) that the paper's bars (0.3 m, 5 cm) do not allow yet.
+    last 2 s). Measured with the lost rotor held lost, the relaxed hover that spins as the vehicle does and
+    the plan started at the plan time the vehicle is at: not diverged, one manoeuvre, m_hat of the other
+    three 0.84-1.20, 0.305 m max, 91 mm RMS over the last 2 s, on the 83 mm circle of the relaxed hover
+    at the 5.3 rad/s the air's yaw drag leaves (the paper's 5 cm RMS bar is below that circle).
     """
     scenario = load_scenario("rotorpy_rotor_loss_1")
     lag = {"motor_time_constant_s": scenario.plant_vehicle.motor_time_constant_s}
@@ -455,4 +456,5 @@ def test_a_lost_rotor_1_in_rotorpys_air_is_flown_with_one_manoeuvre():
     m_hat = run.effectiveness_hat[after]
     assert np.all(m_hat[:, 0] == 0.0) and np.abs(m_hat[:, 1:] - 1.0).max() < 0.3
     error = np.linalg.norm(run.state[:, model.POSITION] - run.target_position_m, axis=1)
-    assert error[run.time_s >= 3.0].max() < 0.4  # regression bound over the 0.33 m measured
+    assert error[run.time_s >= 3.0].max() < 0.33  # regression bound over the 0.305 m measured
+    assert math.sqrt(np.mean(error[run.time_s >= 8.0] ** 2)) < 0.1  # measured 0.091 m
