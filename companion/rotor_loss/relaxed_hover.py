@@ -120,8 +120,8 @@ def relaxed_hovers(vehicle: Vehicle, rotor: int, final_state, final_thrust_n) ->
             if not out:
                 raise
             break
-        # more drag, slower spin: a faster one is another branch of solutions (on a vehicle with 1.45 times
-        # the Clover's d_3, at 2.3 times that the continuation jumped from 3.0 to 11.6 rad/s), not this one's
+        # more drag, slower spin: a faster one is another branch of solutions, not this one's (a Clover with
+        # twice its d_1, d_2 and 1.45 times its d_3: at 2.3 times that d_3 the continuation jumped from 3.0 to 11.6 rad/s)
         if out and abs(spin_rate_radps(x_next)) >= abs(spin_rate_radps(x)):
             break
         x, u = x_next, u_next

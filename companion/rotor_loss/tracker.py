@@ -160,7 +160,7 @@ class TransitionTracker:
             p = q + a.T @ p @ (a - b @ gains[k])
             p = 0.5 * (p + p.T)
         self.gains = gains
-        self._start = None  # (t0_s, node time offset s, yaw offset rad, hold point m)
+        self._start = None  # (t0_s, plan time then s, yaw offset rad, hold point m)
 
     def _continued(self, tau_s: float) -> np.ndarray:
         """The plan's reference state at ``tau_s`` (plan time; beyond the end, the final equilibrium
@@ -177,13 +177,13 @@ class TransitionTracker:
 
     def start(self, t_s: float, x, hold_position_m) -> float:
         """Align the plan with the vehicle at ``t_s``: the plan time whose body rates (the fault's
-        signature) best match the measured ones (at most twice the planned delay in), the plan
+        signature) best match the measured ones (at most twice the planned delay in, to 1 ms), the plan
         turned to the measured yaw and centred on ``hold_position_m``. Returns that plan time (s)."""
         x = np.asarray(x, dtype=float)
         tr = self.transition
         last = min(2 * tr.hold_intervals + 2, len(tr.states) - 1)
-        # on a 1 ms grid, the rates linear between the plan's nodes: its intervals (20 ms) are coarser than
-        # the samples, and a start matched to the nearest node was up to half an interval off
+        # the rates linear between the plan's nodes: its intervals (20 ms) are coarser than the samples, and
+        # a start matched to the nearest node, up to 10 ms off, flew RotorPy's rotor losses 15 mm wider
         nodes = np.arange(last + 1) * tr.dt_s
         taus = np.linspace(0.0, nodes[-1], int(round(nodes[-1] / 1e-3)) + 1)
         rates = np.column_stack([np.interp(taus, nodes, tr.states[: last + 1, model.RATE.start + i]) for i in range(3)])
