@@ -20,7 +20,7 @@ import numpy as np
 
 from .build import build_library
 
-__all__ = ["CompiledFunction", "generate_c", "layout", "layout_header", "load_compiled"]
+__all__ = ["CompiledFunction", "generate_c", "layout", "layout_header", "load_compiled", "pack"]
 
 
 def layout(*fields: tuple[str, int]) -> tuple[dict[str, slice], int]:
@@ -30,6 +30,16 @@ def layout(*fields: tuple[str, int]) -> tuple[dict[str, slice], int]:
         out[name] = slice(start, start + width)
         start += width
     return out, start
+
+
+def pack(layout: dict[str, slice], size: int, **values) -> np.ndarray:
+    """A float array of ``size`` with every field of ``layout`` set from ``values`` (all required)."""
+    if set(values) != set(layout):
+        raise ValueError(f"pack: fields {sorted(values)} do not match the layout {sorted(layout)}")
+    out = np.empty(size)
+    for name, sl in layout.items():
+        out[sl] = values[name]
+    return out
 
 
 def layout_header(owner: str, blocks, defines: dict[str, int] | None = None) -> str:

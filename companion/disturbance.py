@@ -122,7 +122,7 @@ from firmware_bridge.samples import float_list
 
 from . import model
 from .build import build_library
-from .compiled import generate_c, layout, layout_header
+from .compiled import generate_c, layout, layout_header, pack
 from .config import DisturbanceSettings, Vehicle
 from .diagnosis import GYRO_SATURATED_FRACTION
 
@@ -231,22 +231,20 @@ class DisturbanceObserver:
             [settings.torque_limit_authority_fraction * span * sum(abs(c) for c in row) for row in vehicle.torque_map()]
         )
         self._update = _load_kernel(vehicle)
-        cfg = {
-            "gap_s": GAP_S,
-            "transient_time_constant_s": settings.transient_time_constant_s,
-            "saturated_radps": GYRO_SATURATED_FRACTION * vehicle.gyro_limit_radps,
-            "hold_s": settings.hold_s,
-            "transient_thrust_n": settings.transient_effectiveness_step * vehicle.hover_thrust_n,
-            "force_bandwidth_radps": settings.force_bandwidth_radps,
-            "torque_bandwidth_radps": settings.torque_bandwidth_radps,
-            "force_limit_weight_fraction": settings.force_limit_weight_fraction,
-            "gravity_mps2": vehicle.gravity_mps2,
-            "inertia_kgm2": vehicle.inertia_diag,
-            "torque_limit_nm": self.torque_limit_nm,
-        }
-        self._cfg = np.zeros(CFG_SIZE)
-        for name, sl in CFG_LAYOUT.items():
-            self._cfg[sl] = cfg[name]
+        self._cfg = pack(
+            CFG_LAYOUT, CFG_SIZE,
+            gap_s=GAP_S,
+            transient_time_constant_s=settings.transient_time_constant_s,
+            saturated_radps=GYRO_SATURATED_FRACTION * vehicle.gyro_limit_radps,
+            hold_s=settings.hold_s,
+            transient_thrust_n=settings.transient_effectiveness_step * vehicle.hover_thrust_n,
+            force_bandwidth_radps=settings.force_bandwidth_radps,
+            torque_bandwidth_radps=settings.torque_bandwidth_radps,
+            force_limit_weight_fraction=settings.force_limit_weight_fraction,
+            gravity_mps2=vehicle.gravity_mps2,
+            inertia_kgm2=vehicle.inertia_diag,
+            torque_limit_nm=self.torque_limit_nm,
+        )
         self._st, self._in = np.zeros(ST_SIZE), np.zeros(IN_SIZE)
         self._pointers = (self._cfg.ctypes.data, self._st.ctypes.data, self._in.ctypes.data)
         self.reset()
@@ -298,7 +296,7 @@ class DisturbanceObserver:
                        float(mass_kg), 1.0 if hold else 0.0]
         self._update(*self._pointers)
         self._read()
-        return DisturbanceEstimate(self.force_n, self.torque_nm, self.held)
+        return self.estimate
 
 
 _FORCE, _TORQUE = ST_LAYOUT["force_n"], ST_LAYOUT["torque_nm"]
