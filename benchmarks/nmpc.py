@@ -193,34 +193,49 @@ VEHICLE = load_vehicle()
 
 
 # --------------------------------------------------------------------------- runs
-def fly(ctrl, x0, duration_s, params_at, faults=(), timed=False, on_update=None):
+def fly(ctrl, x0, duration_s, params_at, faults=(), on_update=None):
     """Closed loop with ``sim.plant.Plant``; returns per-update arrays."""
-    plant = Plant(ctrl.vehicle, rate_hz=1000.0, faults=faults)
-    plant.reset(0.0, x0)
-    u = ctrl.reset(0.0, plant.state, params_at(0.0))
+    return fly_together({"": ctrl}, x0, duration_s, params_at, faults, on_update)[""]
+
+
+def fly_together(ctrls: dict, x0, duration_s, params_at, faults=(), on_update=None) -> dict:
+    """The closed loop of :func:`fly` flown by each of ``ctrls`` (name -> controller), each on its own
+    plant, in lockstep: every period each controller takes its update in turn, the order alternating.
+    Their timings are then taken microseconds apart, so a machine whose speed swings (other tenants,
+    frequency scaling) slows them alike. Returns name -> the per-update arrays of :func:`fly`."""
     n = int(round(duration_s / PERIOD_S))
-    out = {k: np.zeros(n) for k in ("t", "us", "residual", "constraint", "gmres", "unsolved")}
-    out["x"] = np.zeros((n, 13))
-    out["u"] = np.zeros((n, 4))
+    flights = {}
+    for name, ctrl in ctrls.items():
+        plant = Plant(ctrl.vehicle, rate_hz=1000.0, faults=faults)
+        plant.reset(0.0, x0)
+        out = {k: np.zeros(n) for k in ("t", "us", "residual", "constraint", "gmres", "unsolved")}
+        out["x"] = np.zeros((n, 13))
+        out["u"] = np.zeros((n, 4))
+        flights[name] = (ctrl, plant, out, [ctrl.reset(0.0, plant.state, params_at(0.0))])
+    flying = list(ctrls)
     for k in range(n):
-        plant.step(u, PERIOD_S)
-        t, x = plant.time_s, plant.state
-        p = params_at(t)
-        start = time.perf_counter_ns()
-        u = ctrl.update(t, x, p)
-        out["us"][k] = (time.perf_counter_ns() - start) / 1e3
-        if on_update is not None:
-            on_update(k, t, x, p)
-        info = ctrl.last
-        out["t"][k], out["x"][k], out["u"][k] = t, x, u
-        out["residual"][k], out["constraint"][k] = info.residual, info.constraint
-        out["gmres"][k], out["unsolved"][k] = info.gmres_iterations, info.unsolved
-        if not np.all(np.isfinite(x)) or np.abs(x[0:3]).max() > 5.0:
-            for key in out:
-                out[key] = out[key][: k + 1]
-            out["diverged_at_s"] = t
+        for name in flying[:] if k % 2 == 0 else flying[::-1]:
+            ctrl, plant, out, u = flights[name]
+            plant.step(u[0], PERIOD_S)
+            t, x = plant.time_s, plant.state
+            p = params_at(t)
+            start = time.perf_counter_ns()
+            u[0] = ctrl.update(t, x, p)
+            out["us"][k] = (time.perf_counter_ns() - start) / 1e3
+            if on_update is not None:
+                on_update(k, t, x, p)
+            info = ctrl.last
+            out["t"][k], out["x"][k], out["u"][k] = t, x, u[0]
+            out["residual"][k], out["constraint"][k] = info.residual, info.constraint
+            out["gmres"][k], out["unsolved"][k] = info.gmres_iterations, info.unsolved
+            if not np.all(np.isfinite(x)) or np.abs(x[0:3]).max() > 5.0:
+                for key in out:
+                    out[key] = out[key][: k + 1]
+                out["diverged_at_s"] = t
+                flying.remove(name)
+        if not flying:
             break
-    return out
+    return {name: out for name, (_, _, out, _) in flights.items()}
 
 
 def _stats(us):

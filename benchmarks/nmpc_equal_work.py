@@ -11,8 +11,10 @@ same generated problem functions:
   from git, the problem functions it called, the translation unit and header as it had them (no
   ``tanh`` fast path, no sparsity patterns); its build is byte for byte that commit's (same hash).
 
-Settings, each flown by both (one warm-up flight each, then ``--rounds`` flights A B A B ...,
-every update timed with its Python wrapper, medians over all rounds):
+Settings, each flown by both (a warm-up flight, then ``--rounds`` flights; the two builds fly theirs
+in lockstep, ``benchmarks/nmpc.py``'s ``fly_together``: each period both take their update, A B then
+B A, so their timings are taken microseconds apart and a machine whose speed swings slows both
+alike; every update timed with its Python wrapper, medians over all rounds):
 
 - equal work, diagonal: the GMRES tolerances at 0, so every update runs k_max = 20 iterations (as
   AutoGenU does), the current solver with the diagonal preconditioner, the baseline's only one:
@@ -42,7 +44,7 @@ from pathlib import Path
 
 import harness
 import numpy as np
-from nmpc import VEHICLE, fly  # benchmarks/nmpc.py
+from nmpc import VEHICLE, fly_together  # benchmarks/nmpc.py
 
 from companion import model
 from companion.compiled import generate_c
@@ -92,7 +94,7 @@ def _git_show(spec: str) -> str:
 
 
 def flights(builds: dict, solver, rounds: int) -> dict[str, dict]:
-    """Per-update times (us), GMRES iterations and thrusts of every build's flights, interleaved."""
+    """Per-update times (us), GMRES iterations and thrusts of every build's flights, flown in lockstep."""
     vehicle, controller = VEHICLE, load_controller()
     hover = NmpcParameters.hover(vehicle, controller)
     faulty = hover.replace(effectiveness=(0.6, 1.0, 1.0, 1.0))
@@ -102,11 +104,9 @@ def flights(builds: dict, solver, rounds: int) -> dict[str, dict]:
 
     ctrls = {name: NmpcController(build, vehicle, controller, solver) for name, build in builds.items()}
     out = {name: {"us": [], "gmres": [], "u": None} for name in builds}
-    for ctrl in ctrls.values():
-        fly(ctrl, model.hover_state(), 0.3, params_at)  # warm-up: page faults, caches
+    fly_together(ctrls, model.hover_state(), 0.3, params_at)  # warm-up: page faults, caches
     for _ in range(rounds):
-        for name, ctrl in ctrls.items():
-            run = fly(ctrl, model.hover_state(), FLIGHT_S, params_at, (Fault(1.0, 1, 0.6),))
+        for name, run in fly_together(ctrls, model.hover_state(), FLIGHT_S, params_at, (Fault(1.0, 1, 0.6),)).items():
             if "diverged_at_s" in run:
                 raise RuntimeError(f"{name}: the benchmark flight diverged at {run['diverged_at_s']:.3f} s")
             out[name]["us"].append(run["us"])
@@ -142,7 +142,7 @@ def main() -> int:
     figures: dict = {"baseline_commit": BASELINE_COMMIT, "rounds": args.rounds, "cpu": cpu,
                      "updates_per_flight": int(round(FLIGHT_S / 0.005))}
     print(f"C/GMRES NMPC, this checkout against the solver at {BASELINE_COMMIT[:10]}: the closed loop of benchmarks/nmpc.py, "
-          f"{args.rounds} interleaved flights each, pinned to CPU {cpu}")
+          f"{args.rounds} flights each in lockstep, pinned to CPU {cpu}")
     print(f"{'setting':<20} {'GMRES it (cur/base)':>19} {'current us':>11} {'baseline us':>12} {'ratio':>6} {'target':>7} {'max du N':>9}")
     for label, res in results.items():
         cur, base = (float(np.median(np.concatenate(res[k]["us"]))) for k in ("current", "baseline"))
