@@ -34,7 +34,7 @@
 #define NP FTC_NP
 #define NU 4
 
-enum { FN_F, FN_HXU, FN_PHIX, FN_HV0, FN_HV0JAC, FN_LIN, FN_PHIXX, FN_COUNT };
+enum { FN_F, FN_HXU, FN_PHIX, FN_HV0, FN_HV0JAC, FN_LIN, FN_PHIXX, FN_FORWARD, FN_BACKWARD, FN_COUNT };
 
 struct ftc_nmpc {
     ftc_nmpc_settings s;
@@ -61,6 +61,7 @@ struct ftc_nmpc {
      * (A_k = I + dt_k f_x) and of B_k = dt_k f_u, P_{k+1} B_k (NX x NU), S_k^-1 (NU x NU),
      * K_k (NU x NX); column-major */
     double *RA, *RB, *RPB, *RSi, *RK;
+    double *Aux;                    /* per stage, the rollout's lambda-independent values (FTC_NAUX) */
     int riccati_ready;              /* they hold a factorisation (else the diagonal is used) */
     int riccati_age;                /* continuation steps since it was made */
     int riccati_iterations;         /* GMRES iterations of the last continuation step with it */
@@ -129,7 +130,9 @@ static void fn_work(int k, long long int* sa, long long int* sr, long long int* 
         case FN_HV0: ftc_nmpc_hv0_work(sa, sr, si, sw); break;
         case FN_HV0JAC: ftc_nmpc_hv0_jac_work(sa, sr, si, sw); break;
         case FN_LIN: ftc_nmpc_lin_work(sa, sr, si, sw); break;
-        default: ftc_nmpc_phixx_work(sa, sr, si, sw); break;
+        case FN_PHIXX: ftc_nmpc_phixx_work(sa, sr, si, sw); break;
+        case FN_FORWARD: ftc_nmpc_stage_forward_work(sa, sr, si, sw); break;
+        default: ftc_nmpc_stage_backward_work(sa, sr, si, sw); break;
     }
 }
 
@@ -152,6 +155,21 @@ static void eval_hxu(ftc_nmpc* s, const double* x, const double* v, const double
     const double* arg[4] = {x, v, lmd, p};
     double* res[2] = {hx, hv};
     ftc_nmpc_hxu(arg, res, s->iw, s->w, 0);
+}
+
+/* The rollout's stage with (u', mu) eliminated, split at lambda (companion/nmpc/split.py): the forward
+ * recursion's f and the values of H_x, H_u that do not depend on lambda; the backward recursion's rest. */
+static void eval_forward(ftc_nmpc* s, const double* x, const double* v, const double* p, double* xdot, double* aux) {
+    const double* arg[3] = {x, v, p};
+    double* res[2] = {xdot, aux};
+    ftc_nmpc_stage_forward(arg, res, s->iw, s->w, 0);
+}
+
+static void eval_backward(ftc_nmpc* s, const double* aux, const double* x, const double* v, const double* lmd, const double* p,
+                          double* hx, double* hu) {
+    const double* arg[5] = {aux, x, v, lmd, p};
+    double* res[2] = {hx, hu};
+    ftc_nmpc_stage_backward(arg, res, s->iw, s->w, 0);
 }
 
 static void eval_phix(ftc_nmpc* s, const double* x, const double* p, double* phix) {
@@ -223,6 +241,47 @@ static void subtract_scaled(double* restrict y, double a, const double* restrict
 
 static void add_scaled(double* restrict y, double a, const double* restrict x, int n) {
     for (int i = 0; i < n; ++i) y[i] += a * x[i];
+}
+
+/* y -= a x, then dot(y, z) of the updated y: a step of modified Gram-Schmidt and the next step's
+ * dot in one pass over y. The same operations in the same order as subtract_scaled then dot, so
+ * the same values. */
+static double subtract_scaled_dot(double* restrict y, double a, const double* restrict x, const double* restrict z, int n) {
+    double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+    int i = 0;
+#if defined(__GNUC__)
+    typedef double pair __attribute__((vector_size(16)));
+    pair s01 = {0.0, 0.0}, s23 = {0.0, 0.0};
+    for (; i + 4 <= n; i += 4) {
+        pair y01, y23, x01, x23, z01, z23;
+        memcpy(&y01, y + i, sizeof y01);
+        memcpy(&y23, y + i + 2, sizeof y23);
+        memcpy(&x01, x + i, sizeof x01);
+        memcpy(&x23, x + i + 2, sizeof x23);
+        y01 -= a * x01;
+        y23 -= a * x23;
+        memcpy(y + i, &y01, sizeof y01);
+        memcpy(y + i + 2, &y23, sizeof y23);
+        memcpy(&z01, z + i, sizeof z01);
+        memcpy(&z23, z + i + 2, sizeof z23);
+        s01 += y01 * z01;
+        s23 += y23 * z23;
+    }
+    s0 = s01[0], s1 = s01[1], s2 = s23[0], s3 = s23[1];
+#else
+    for (; i + 4 <= n; i += 4) {
+        for (int m = 0; m < 4; ++m) y[i + m] -= a * x[i + m];
+        s0 += y[i] * z[i];
+        s1 += y[i + 1] * z[i + 1];
+        s2 += y[i + 2] * z[i + 2];
+        s3 += y[i + 3] * z[i + 3];
+    }
+#endif
+    for (; i < n; ++i) {
+        y[i] -= a * x[i];
+        s0 += y[i] * z[i];
+    }
+    return (s0 + s1) + (s2 + s3);
 }
 
 static double norm(const double* a, int n) { return sqrt(dot(a, a, n)); }
@@ -357,7 +416,10 @@ FTC_FLATTEN static void rollout(ftc_nmpc* s, double T, const double* x0, const d
     for (int i = 0; i < n; ++i) {
         const double* xi = i == 0 ? x0 : X + (i - 1) * NX;
         const double dtau = stage_s(s, T, i);
-        eval_f(s, xi, U + i * NV, P + i * NP, xdot);
+        if (s->s.eliminate_dummy)
+            eval_forward(s, xi, U + i * NV, P + i * NP, xdot, s->Aux + (size_t)i * FTC_NAUX);
+        else
+            eval_f(s, xi, U + i * NV, P + i * NP, xdot);
         next_stage(X + i * NX, xi, dtau, xdot, rx ? rx + i * NX : NULL);
     }
     double* ln = L + (n - 1) * NX;
@@ -366,7 +428,13 @@ FTC_FLATTEN static void rollout(ftc_nmpc* s, double T, const double* x0, const d
         for (int j = 0; j < NX; ++j) ln[j] -= rl[(n - 1) * NX + j];
     for (int i = n - 1; i >= 0; --i) {
         const double* xi = i == 0 ? x0 : X + (i - 1) * NX;
-        eval_hxu(s, xi, U + i * NV, L + i * NX, P + i * NP, hx, Fu + i * NV);
+        if (s->s.eliminate_dummy) {
+            /* H_u' and H_mu vanish with (u', mu) eliminated (complete_stage solves them) */
+            eval_backward(s, s->Aux + (size_t)i * FTC_NAUX, xi, U + i * NV, L + i * NX, P + i * NP, hx, Fu + i * NV);
+            for (int j = NU; j < NV; ++j) Fu[i * NV + j] = 0.0;
+        } else {
+            eval_hxu(s, xi, U + i * NV, L + i * NX, P + i * NP, hx, Fu + i * NV);
+        }
         if (i > 0) /* lambda_i = lambda_{i+1} + dtau_i H_x(stage i) */
             next_stage(L + (i - 1) * NX, L + i * NX, stage_s(s, T, i), hx, rl ? rl + (i - 1) * NX : NULL);
     }
@@ -422,11 +490,13 @@ static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double atol, double* r
         double* hk = H + k * (kmax + 1);
         precondition(s, c->T, V + k * dim, s->z);
         apply_op(s, c, s->z, vk1);
-        for (int j = 0; j <= k; ++j) { /* modified Gram-Schmidt */
-            double hjk = dot(vk1, V + j * dim, dim);
+        double hjk = dot(vk1, V, dim);
+        for (int j = 0; j < k; ++j) { /* modified Gram-Schmidt */
             hk[j] = hjk;
-            subtract_scaled(vk1, hjk, V + j * dim, dim);
+            hjk = subtract_scaled_dot(vk1, hjk, V + j * dim, V + (j + 1) * dim, dim);
         }
+        hk[k] = hjk;
+        subtract_scaled(vk1, hjk, V + k * dim, dim);
         double hn = norm(vk1, dim);
         hk[k + 1] = hn;
         if (hn > 0.0)
@@ -900,6 +970,7 @@ ftc_nmpc* ftc_nmpc_create(const ftc_nmpc_settings* settings) {
             return NULL;
         }
     }
+    s->Aux = (double*)calloc((size_t)n * FTC_NAUX, sizeof(double));
     s->V = (double*)calloc((size_t)(kmax + 1) * dim, sizeof(double));
     s->Hm = (double*)calloc((size_t)(kmax + 1) * (size_t)kmax, sizeof(double));
     s->cs = (double*)calloc((size_t)kmax + 1, sizeof(double));
@@ -917,7 +988,7 @@ ftc_nmpc* ftc_nmpc_create(const ftc_nmpc_settings* settings) {
     s->deadline_s = INFINITY;
     s->iw = (long long int*)calloc((size_t)mi, sizeof(long long int));
     s->w = (double*)calloc((size_t)mw, sizeof(double));
-    int ok = ma <= 16 && mr <= 16 && s->iw && s->w && s->V && s->Hm && s->cs && s->sn && s->g && s->y;
+    int ok = ma <= 16 && mr <= 16 && s->iw && s->w && s->Aux && s->V && s->Hm && s->cs && s->sn && s->g && s->y;
     for (size_t k = 0; k < sizeof bufs / sizeof bufs[0]; ++k) ok = ok && *bufs[k];
     for (size_t k = 0; k < sizeof sbufs / sizeof sbufs[0]; ++k) ok = ok && *sbufs[k];
     for (size_t k = 0; k < sizeof pbufs / sizeof pbufs[0]; ++k) ok = ok && *pbufs[k];
@@ -932,7 +1003,7 @@ void ftc_nmpc_destroy(ftc_nmpc* s) {
     if (!s) return;
     double* all[] = {s->U, s->Udot, s->Fu, s->Fu1, s->Fut, s->Ut, s->b, s->r, s->Fu1g, s->Fg, s->Minv, s->z, s->X, s->L, s->Fx, s->Fl,
                      s->Xr, s->Lr, s->P0, s->P1, s->Pa, s->Pb, s->V, s->Hm, s->cs, s->sn, s->g, s->y, s->w,
-                     s->Ub, s->Xb, s->Lb, s->Ug, s->RA, s->RB, s->RPB, s->RSi, s->RK};
+                     s->Ub, s->Xb, s->Lb, s->Ug, s->RA, s->RB, s->RPB, s->RSi, s->RK, s->Aux};
     for (size_t k = 0; k < sizeof all / sizeof all[0]; ++k) free(all[k]);
     free(s->iw);
     free(s);

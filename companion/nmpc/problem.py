@@ -47,6 +47,8 @@ import numpy as np
 from companion import model
 from companion.config import ControllerSettings, Vehicle
 
+from .split import split_at
+
 __all__ = [
     "THRUST_SIZE",
     "STAGE_SIZE",
@@ -92,6 +94,11 @@ class Problem:
             state_size)), dense, column-major: the stage's linearisation and its cost's curvature in x,
             the pieces of the Gauss-Newton (Riccati) preconditioner of GMRES.
         phixx: (x, p) -> phi_xx (state_size x state_size, dense), the terminal cost's curvature.
+        stage_forward: (x, v, p) -> (f, aux): the rollout's forward recursion with (u', mu) eliminated,
+            ``f`` and the values of ``(H_x, H_u)`` that do not depend on lambda (:mod:`.split`).
+        stage_backward: (aux, x, v, lmd, p) -> (H_x, H_u (4)): the same values as ``hxu``'s H_x and
+            H_v[0:4], from ``stage_forward``'s ``aux`` at the same (x, v, p).
+        aux_size: the length of ``aux``.
         stage_cost: (x, v, p) -> L of eq. (13).
         terminal_cost: (x, p) -> phi of eq. (12).
         constraint: (v) -> C (4), the dummy-input equalities.
@@ -105,6 +112,9 @@ class Problem:
     hv0_jac: ca.Function
     lin: ca.Function
     phixx: ca.Function
+    stage_forward: ca.Function
+    stage_backward: ca.Function
+    aux_size: int
     stage_cost: ca.Function
     terminal_cost: ca.Function
     constraint: ca.Function
@@ -116,7 +126,8 @@ class Problem:
 
     def generated(self) -> list[ca.Function]:
         """The functions the C solver calls, in a fixed order."""
-        return [self.f, self.hxu, self.phix, self.hv0, self.hv0_jac, self.lin, self.phixx]
+        return [self.f, self.hxu, self.phix, self.hv0, self.hv0_jac, self.lin, self.phixx, self.stage_forward,
+                self.stage_backward]
 
 
 def _rate_penalty(omega, gamma, slope, limit):
@@ -185,6 +196,10 @@ def build_problem(vehicle: Vehicle, controller: ControllerSettings) -> Problem:
     h_v0 = ca.substitute(h_v, lmd, phi_x)
 
     cse = {"cse": True}  # common subexpressions of the reverse-mode gradients: ~4 % fewer operations
+    # the rollout's stage with (u', mu) eliminated: f, then H_x and H_u, split at lambda (Clover: 332
+    # operations a stage instead of f's 95 and hxu's 289)
+    hxu_u = ca.Function("ftc_nmpc_stage", [x, v, lmd, p], [h_x, h_v[0:4]], cse)
+    stage_forward, stage_backward, aux_size = split_at(hxu_u, 2, [xdot], [x, v, lmd, p], "ftc_nmpc_stage")
     return Problem(
         state_size=nx,
         f=ca.Function("ftc_nmpc_f", [x, v, p], [xdot], ["x", "v", "p"], ["xdot"], cse),
@@ -200,6 +215,9 @@ def build_problem(vehicle: Vehicle, controller: ControllerSettings) -> Problem:
             ["x", "v", "p"], ["fx", "fu", "lxx"], cse,
         ),
         phixx=ca.Function("ftc_nmpc_phixx", [x, p], [ca.densify(ca.hessian(phi, x)[0])], ["x", "p"], ["phixx"], cse),
+        stage_forward=stage_forward,
+        stage_backward=stage_backward,
+        aux_size=aux_size,
         stage_cost=ca.Function("stage_cost", [x, v, p], [stage]),
         terminal_cost=ca.Function("terminal_cost", [x, p], [phi]),
         constraint=ca.Function("constraint", [v], [c]),
