@@ -609,11 +609,8 @@ def replay_child(inputs: Path, mode_name: str, cycles: int, result: Path) -> Non
     def send(thrust, time_usec):
         link.send(actuator_message(thrust_model.command(thrust), time_usec))
 
-    if hasattr(ctrl, "cycle"):  # the companion loop's call: update and the cycle's report
-        def control(imu, attitude, position):
-            return ctrl.cycle(imu, attitude, position)[0]
-    else:
-        control = ctrl.update
+    def control(imu, attitude, position):  # the companion loop's call: update and the cycle's report
+        return ctrl.cycle(imu, attitude, position)[0]
     commands, ends = [], []
     flown = {"nmpc": [], "manoeuvre": [], "descent": [], "degraded": []}  # per counted cycle, 0 or 1
 
