@@ -197,6 +197,26 @@ def test_commands_are_finite_and_within_bounds_far_from_hover(nmpc, vehicle, con
     np.testing.assert_allclose(u, vehicle.hover_thrust_n)  # no plan was ever accepted: the thrust reference
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+@pytest.mark.parametrize("where", ["U first", "U last", "X middle", "L last"])
+def test_a_solution_not_finite_anywhere_is_refused_by_the_solver(nmpc_build, vehicle, controller_config, solver_config, bad,
+                                                                  where):
+    # an odd number of stages: X and L have an odd length (49 x 13), so the last element is the check's odd one
+    nmpc = NmpcController(nmpc_build, vehicle, controller_config, dataclasses.replace(solver_config, grid_points=49))
+    nmpc.set_cycle_budget(0.0)
+    params = NmpcParameters.hover(vehicle, controller_config)
+    nmpc.reset(0.0, model.hover_state(), params)
+    nmpc.update(0.005, model.hover_state(), params)
+    u, x, lmd = (np.array(a) for a in nmpc._c.solution())
+    array, index = {"U first": (u, 0), "U last": (u, -1), "X middle": (x, x.size // 2), "L last": (lmd, -1)}[where]
+    array.flat[index] = bad
+    nmpc._c.set_solution(u, x, lmd)
+    assert nmpc._c.update(0.01, model.hover_state(), params.vector) == -1  # FTC_NONFINITE: C checked every element
+    array.flat[index] = 1.0  # the same solution with that element finite is taken
+    nmpc._c.set_solution(u, x, lmd)
+    assert nmpc._c.update(0.01, model.hover_state(), params.vector) != -1
+
+
 def test_parameter_changes_do_not_rebuild_and_are_validated(nmpc, vehicle, controller_config):
     params = NmpcParameters.hover(vehicle, controller_config)
     x = model.hover_state()

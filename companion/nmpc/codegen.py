@@ -43,8 +43,8 @@ GENERATOR_VERSION = 6
 #: -fno-semantic-interposition: calls inside the library (casadi's exported casadi_sq helper,
 #: the problem functions) bind locally and may be inlined instead of going through the PLT.
 #: -fno-trapping-math: no FP traps are enabled, so branch-free min/max selects are allowed;
-#: values are unchanged (no -ffast-math: -std=c99 also keeps -ffp-contract=off, and isfinite
-#: checks stay meaningful).
+#: values are unchanged (no -ffast-math: -std=c99 also keeps -ffp-contract=off, and isfinite and
+#: all_finite's a - a, NaN for an infinite a, stay meaningful).
 EXTRA_FLAGS = ("-O3", "-fno-semantic-interposition", "-fno-trapping-math")
 LIBRARY_NAME = "ftc_nmpc"
 MODEL_NAME = "ftc_nmpc_model"
