@@ -28,8 +28,10 @@ import tempfile
 import time
 from pathlib import Path
 
-# numpy's BLAS threads would spin on the cores the timed solver runs on
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+# numpy's BLAS threads would spin on the cores the timed solver runs on (run as a script; imported, as by
+# nmpc_equal_work.py and the tests, it leaves the environment of the importer's later processes alone)
+if __name__ == "__main__":
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import casadi as ca
 import numpy as np
