@@ -202,66 +202,31 @@ static void eval_phixx(ftc_nmpc* s, const double* x, const double* p, double* ph
 
 /* ------------------------------------------------------------------ small helpers */
 
-static double dot(const double* a, const double* b, int n) {
-    /* four independent partial sums: without -ffast-math the compiler may not reorder one
-     * sum, which would serialise every add on its latency. Under GCC and clang the sums run
-     * as two 2-lane vectors (SSE2, NEON): the same products added in the same order, so the
-     * same result as the scalar form, in half the instructions. */
+/* dot(y, z) after y -= a x (x NULL: no update, y only read). Four independent partial sums: without
+ * -ffast-math the compiler may not reorder one sum, which would serialise every add on its latency.
+ * Under GCC and clang the sums run as two 2-lane vectors (SSE2, NEON): the same products added in
+ * the same order, so the same result as the scalar form, in half the instructions. With an update,
+ * the step of modified Gram-Schmidt and the next step's dot run in one pass over y. Inlined, the
+ * test of x folds away. */
+static inline double updated_dot(double* restrict y, double a, const double* restrict x, const double* restrict z, int n) {
     double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
     int i = 0;
 #if defined(__GNUC__)
     typedef double pair __attribute__((vector_size(16)));
     pair s01 = {0.0, 0.0}, s23 = {0.0, 0.0};
     for (; i + 4 <= n; i += 4) {
-        pair a01, a23, b01, b23;
-        memcpy(&a01, a + i, sizeof a01);
-        memcpy(&a23, a + i + 2, sizeof a23);
-        memcpy(&b01, b + i, sizeof b01);
-        memcpy(&b23, b + i + 2, sizeof b23);
-        s01 += a01 * b01;
-        s23 += a23 * b23;
-    }
-    s0 = s01[0], s1 = s01[1], s2 = s23[0], s3 = s23[1];
-#else
-    for (; i + 4 <= n; i += 4) {
-        s0 += a[i] * b[i];
-        s1 += a[i + 1] * b[i + 1];
-        s2 += a[i + 2] * b[i + 2];
-        s3 += a[i + 3] * b[i + 3];
-    }
-#endif
-    for (; i < n; ++i) s0 += a[i] * b[i];
-    return (s0 + s1) + (s2 + s3);
-}
-
-/* y -= a x and y += a x over n elements; y and x never overlap (restrict: so they vectorise) */
-static void subtract_scaled(double* restrict y, double a, const double* restrict x, int n) {
-    for (int i = 0; i < n; ++i) y[i] -= a * x[i];
-}
-
-static void add_scaled(double* restrict y, double a, const double* restrict x, int n) {
-    for (int i = 0; i < n; ++i) y[i] += a * x[i];
-}
-
-/* y -= a x, then dot(y, z) of the updated y: a step of modified Gram-Schmidt and the next step's
- * dot in one pass over y. The same operations in the same order as subtract_scaled then dot, so
- * the same values. */
-static double subtract_scaled_dot(double* restrict y, double a, const double* restrict x, const double* restrict z, int n) {
-    double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
-    int i = 0;
-#if defined(__GNUC__)
-    typedef double pair __attribute__((vector_size(16)));
-    pair s01 = {0.0, 0.0}, s23 = {0.0, 0.0};
-    for (; i + 4 <= n; i += 4) {
-        pair y01, y23, x01, x23, z01, z23;
+        pair y01, y23, z01, z23;
         memcpy(&y01, y + i, sizeof y01);
         memcpy(&y23, y + i + 2, sizeof y23);
-        memcpy(&x01, x + i, sizeof x01);
-        memcpy(&x23, x + i + 2, sizeof x23);
-        y01 -= a * x01;
-        y23 -= a * x23;
-        memcpy(y + i, &y01, sizeof y01);
-        memcpy(y + i + 2, &y23, sizeof y23);
+        if (x) {
+            pair x01, x23;
+            memcpy(&x01, x + i, sizeof x01);
+            memcpy(&x23, x + i + 2, sizeof x23);
+            y01 -= a * x01;
+            y23 -= a * x23;
+            memcpy(y + i, &y01, sizeof y01);
+            memcpy(y + i + 2, &y23, sizeof y23);
+        }
         memcpy(&z01, z + i, sizeof z01);
         memcpy(&z23, z + i + 2, sizeof z23);
         s01 += y01 * z01;
@@ -270,7 +235,8 @@ static double subtract_scaled_dot(double* restrict y, double a, const double* re
     s0 = s01[0], s1 = s01[1], s2 = s23[0], s3 = s23[1];
 #else
     for (; i + 4 <= n; i += 4) {
-        for (int m = 0; m < 4; ++m) y[i + m] -= a * x[i + m];
+        if (x)
+            for (int m = 0; m < 4; ++m) y[i + m] -= a * x[i + m];
         s0 += y[i] * z[i];
         s1 += y[i + 1] * z[i + 1];
         s2 += y[i + 2] * z[i + 2];
@@ -278,10 +244,22 @@ static double subtract_scaled_dot(double* restrict y, double a, const double* re
     }
 #endif
     for (; i < n; ++i) {
-        y[i] -= a * x[i];
+        if (x) y[i] -= a * x[i];
         s0 += y[i] * z[i];
     }
     return (s0 + s1) + (s2 + s3);
+}
+
+/* a and b may be the same (the norm): updated_dot only reads y without an update */
+static double dot(const double* a, const double* b, int n) { return updated_dot((double*)a, 0.0, NULL, b, n); }
+
+/* y -= a x and y += a x over n elements; y and x never overlap (restrict: so they vectorise) */
+static void subtract_scaled(double* restrict y, double a, const double* restrict x, int n) {
+    for (int i = 0; i < n; ++i) y[i] -= a * x[i];
+}
+
+static void add_scaled(double* restrict y, double a, const double* restrict x, int n) {
+    for (int i = 0; i < n; ++i) y[i] += a * x[i];
 }
 
 static double norm(const double* a, int n) { return sqrt(dot(a, a, n)); }
@@ -501,7 +479,7 @@ static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double atol, double* r
         double hjk = dot(vk1, V, dim);
         for (int j = 0; j < k; ++j) { /* modified Gram-Schmidt */
             hk[j] = hjk;
-            hjk = subtract_scaled_dot(vk1, hjk, V + j * dim, V + (j + 1) * dim, dim);
+            hjk = updated_dot(vk1, hjk, V + j * dim, V + (j + 1) * dim, dim);
         }
         hk[k] = hjk;
         subtract_scaled(vk1, hjk, V + k * dim, dim);

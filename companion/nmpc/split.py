@@ -39,7 +39,7 @@ def split_at(fn: ca.Function, costate: int, forward_outputs: list[ca.SX], inputs
         ValueError: an operation this split does not know (the message names it).
     """
     n = fn.n_instructions()
-    value: dict[int, object] = {}  # work slot -> (expression in inputs, depends on the costate, node id)
+    value: dict[int, tuple] = {}  # work slot -> (expression in inputs or None, depends on the costate, node id)
     aux_exprs: list[ca.SX] = []
     aux_of_node: dict[int, int] = {}  # node id -> index in aux
     aux_sym = ca.SX.sym("aux", n)  # at most one per operation; the used ones are kept
@@ -48,7 +48,7 @@ def split_at(fn: ca.Function, costate: int, forward_outputs: list[ca.SX], inputs
 
     def operand(slot):
         expr, dependent, node = value[slot]
-        if dependent or expr.is_constant() or _is_input(expr, inputs):
+        if dependent or expr.is_constant() or expr.is_symbolic():  # the function's symbols are its inputs
             return back.get(node, expr)
         if node not in aux_of_node:
             aux_of_node[node] = len(aux_exprs)
@@ -67,10 +67,9 @@ def split_at(fn: ca.Function, costate: int, forward_outputs: list[ca.SX], inputs
             table, arity = (_UNARY, 1) if op in _UNARY else (_BINARY, 2)
             slots = ins[:arity]
             dependent = any(value[s][1] for s in slots)
-            expr = table[op](*[value[s][0] for s in slots])
-            if dependent:
+            if dependent:  # in the backward alone: no expression in the inputs is needed
                 back[k] = table[op](*[operand(s) for s in slots])
-            value[outs[0]] = (expr, dependent, k)
+            value[outs[0]] = (None if dependent else table[op](*[value[s][0] for s in slots]), dependent, k)
         else:
             raise ValueError(f"split_at({fn.name()}): operation {_OPERATION_NAMES.get(op, op)} at instruction {k} is not supported")
     aux = ca.vertcat(*aux_exprs) if aux_exprs else ca.SX(0, 1)
@@ -80,7 +79,3 @@ def split_at(fn: ca.Function, costate: int, forward_outputs: list[ca.SX], inputs
     backward = ca.Function(
         f"{name}_backward", [used, *inputs], [ca.vertcat(*column) for column in outputs], {"cse": True})
     return forward, backward, len(aux_exprs)
-
-
-def _is_input(expr: ca.SX, inputs: list[ca.SX]) -> bool:
-    return expr.is_symbolic() and any(ca.depends_on(s, expr) for s in inputs)
