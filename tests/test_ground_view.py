@@ -50,6 +50,11 @@ def test_a_pymavlink_peer_receives_m_hat_the_class_and_the_mode_at_4_hz_and_the_
     app = CompanionApp(settings, _FaultAtHalfSecond(), out=io.StringIO())
     loop = threading.Thread(target=app.run, daemon=True)
     loop.start()
+    for _ in range(500):  # until the companion has bound its port (UDP sent before that is lost)
+        if app.link.is_open:
+            break
+        loop.join(0.01)
+    assert app.link.is_open
     peer = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=contract.AUTOPILOT_SYSTEM_ID,
                                       source_component=contract.AUTOPILOT_COMPONENT_ID, dialect="common")
     heard = []
@@ -59,6 +64,7 @@ def test_a_pymavlink_peer_receives_m_hat_the_class_and_the_mode_at_4_hz_and_the_
         answered = 0
         for k in range(1, 301):  # 1.5 s of the autopilot's clock, each sample answered before the next (lockstep)
             t = k * PERIOD
+            assert loop.is_alive(), f"the companion's loop stopped before sample {k}"
             if k % 40 == 1:
                 peer.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, custom, mavlink.MAV_STATE_ACTIVE)
             for msg in (telemetry.encode_local_position_ned(PositionSample(t, np.array([0.0, 0.0, 1.0]), np.zeros(3))),
