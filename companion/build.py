@@ -16,7 +16,8 @@ equilibrium search and the reference-table query) goes through :func:`build_libr
   code), the machine and any build-specific ``key`` entries, so a changed input never
   reuses a stale library and an unchanged one is loaded without compiling;
 * install: sources are written and compiled in a private folder, then renamed into place,
-  the manifest last, so a concurrent builder or loader never sees a partial entry.
+  the manifest last, so a concurrent loader never sees a partial entry; processes that need the
+  same missing entry at once compile it once (:func:`companion.cache.building`).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from .cache import cache_dir, content_hash
+from .cache import building, cache_dir, content_hash
 
 __all__ = ["BASE_FLAGS", "TARGET_FLAGS_ENV", "CompilerNotFoundError", "BuildError", "Build", "find_compiler", "build_library",
            "target_flags"]
@@ -157,15 +158,31 @@ def build_library(
     folder = root / f"{name}-{digest[:16]}"
     library = folder / f"lib{name}.so"
     manifest_path = folder / "manifest.json"
-    if library.is_file() and manifest_path.is_file():
-        try:
-            cached = json.loads(manifest_path.read_text())
-        except (OSError, json.JSONDecodeError):
-            cached = None
-        if cached is not None and cached.get("hash") == digest:
+    cached = _cached_manifest(library, manifest_path, digest)
+    if cached is not None:
+        return Build(library, cached, compiled=False, seconds=time.perf_counter() - start)
+    with building(folder):
+        cached = _cached_manifest(library, manifest_path, digest)  # built by another process meanwhile
+        if cached is not None:
             return Build(library, cached, compiled=False, seconds=time.perf_counter() - start)
-        log.warning("cache entry %s has a different manifest: rebuilding", folder)
+        return _compile(name, sources, units, cc, manifest, folder, library, manifest_path, notes, start)
 
+
+def _cached_manifest(library: Path, manifest_path: Path, digest: str) -> dict | None:
+    """The manifest of a complete cache entry of hash ``digest``, None if there is none."""
+    if not (library.is_file() and manifest_path.is_file()):
+        return None
+    try:
+        cached = json.loads(manifest_path.read_text())
+    except (OSError, json.JSONDecodeError):
+        cached = None
+    if cached is not None and cached.get("hash") == digest:
+        return cached
+    log.warning("cache entry %s has a different manifest: rebuilding", library.parent)
+    return None
+
+
+def _compile(name, sources, units, cc, manifest, folder: Path, library: Path, manifest_path: Path, notes, start) -> Build:
     folder.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=folder, prefix=".build-") as tmp:
         work = Path(tmp)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -13,6 +14,17 @@ from companion.config import load_controller, load_solver, load_vehicle
 # ``python benchmarks/NAME.py``, whose folder is then on the path: the one place the tests add it.
 BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
 sys.path.append(str(BENCHMARKS))
+
+
+#: the default tier, as pyproject.toml's addopts select it
+FAST_TIER = "not slow and not realtime"
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto`` (pyproject.toml): the fast tier on two workers, whatever else is asked serially. The slow
+    tier's multi-process flights and the realtime tier's wall-clock tests are each a machine's whole load
+    (the realtime tier must run alone), and a worker's start-up costs more than a few selected tests take."""
+    return min(2, os.cpu_count() or 1) if config.option.markexpr == FAST_TIER else 0
 
 
 @pytest.fixture(scope="session")

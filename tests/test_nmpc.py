@@ -373,6 +373,7 @@ def test_a_spent_cycle_budget_sends_the_plan_and_keeps_the_work(vehicle, control
     assert not nmpc.last.unsolved, "the work of the cut updates must add up to an accepted solution"
 
 
+@pytest.mark.realtime  # a 3 ms wall-clock budget: what fits in it depends on what else the machine runs
 def test_one_preempted_newton_iteration_does_not_forbid_newton_for_good(vehicle, controller_config):
     """The budget's duration estimates are learned from the work they let run. The process is
     stopped (SIGSTOP, as a preemption would) for 30 ms in the middle of a re-initialisation, so

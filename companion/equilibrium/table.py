@@ -74,7 +74,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cache import cache_dir, content_hash
+from ..cache import building, cache_dir, content_hash
 from ..config import Vehicle, config_hash
 from .kernels import (
     CLASS_LETTERS,
@@ -377,17 +377,32 @@ def load_table(
     """
     key = table_key(vehicle, axis)
     path = table_path(vehicle, axis)
-    if path.exists():
-        with np.load(path, allow_pickle=False) as data:
-            meta = json.loads(str(data["meta"]))
-            if meta.get("key") == key:
-                return ReferenceTable(vehicle, data["axis"], data["values"], key)
-        log.warning("reference table %s has a different key; rebuilding", path)
+    table = _cached_table(vehicle, path, key)
+    if table is not None:
+        return table
     if not build:
         raise FileNotFoundError(
             f"no equilibrium reference table for vehicle {vehicle.name!r} at {path}; "
             "build it with 'python -m companion table build'"
         )
+    with building(path):
+        table = _cached_table(vehicle, path, key)  # built by another process meanwhile
+        return table if table is not None else _build_and_save(vehicle, axis, key, path, workers, progress)
+
+
+def _cached_table(vehicle: Vehicle, path: Path, key: str) -> ReferenceTable | None:
+    """The table saved at ``path`` if its key is ``key``, else None."""
+    if not path.exists():
+        return None
+    with np.load(path, allow_pickle=False) as data:
+        meta = json.loads(str(data["meta"]))
+        if meta.get("key") == key:
+            return ReferenceTable(vehicle, data["axis"], data["values"], key)
+    log.warning("reference table %s has a different key; rebuilding", path)
+    return None
+
+
+def _build_and_save(vehicle: Vehicle, axis, key: str, path: Path, workers: int, progress: bool) -> ReferenceTable:
     log.info("building the equilibrium reference table (%d nodes) into %s", len(axis) ** 4, path)
     values = build_table(vehicle, axis, workers=workers, progress=progress)
     meta = {"key": key, "vehicle": vehicle.name, "vehicle_config_sha256": config_hash(vehicle),

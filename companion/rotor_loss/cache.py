@@ -18,7 +18,7 @@ import numpy as np
 from firmware_bridge import rotations
 
 from .. import model
-from ..cache import cache_dir, content_hash
+from ..cache import building, cache_dir, content_hash
 from ..config import EquilibriumObjective, Vehicle, config_hash
 from . import plan as plan_module
 from .plan import Transition, plan_transition
@@ -98,17 +98,9 @@ def load_transitions(vehicle: Vehicle, *, workers: int = 2) -> dict[int, Transit
     solve = [r for r in rotors if not (partners.get(r, r) < r and partners[r] in rotors)]
     folder = cache_dir("rotor_loss")
     paths = {r: folder / f"plan-{_plan_key(vehicle, r)[:20]}.npz" for r in solve}
-    missing = [r for r in solve if not paths[r].exists()]
-    if missing:
-        guesses = {}
-        if vehicle.motor_time_constant_s > 0.0:
-            guesses = load_transitions(dataclasses.replace(vehicle, motor_time_constant_s=0.0), workers=workers)
-        log.info("planning the rotor-loss manoeuvres of rotors %s (IPOPT, ~20 s each)", missing)
-        with ProcessPoolExecutor(max_workers=max(1, min(workers, len(missing)))) as pool:
-            for rotor, plan in zip(missing, pool.map(_plan_rotor, [(vehicle, r, guesses.get(r)) for r in missing])):
-                tmp = paths[rotor].with_name(paths[rotor].name + f".{os.getpid()}.tmp.npz")
-                np.savez(tmp, **(plan.as_arrays() if isinstance(plan, Transition) else {"failed": np.array(plan)}))
-                os.replace(tmp, paths[rotor])
+    if any(not paths[r].exists() for r in solve):
+        with building(paths[solve[0]]):
+            _plan_missing(vehicle, [r for r in solve if not paths[r].exists()], paths, workers)  # others' plans kept
     out = {}
     for rotor in solve:
         with np.load(paths[rotor], allow_pickle=False) as data:
@@ -119,3 +111,18 @@ def load_transitions(vehicle: Vehicle, *, workers: int = 2) -> dict[int, Transit
         if partners.get(rotor, rotor) != rotor and partners[rotor] in rotors:
             out[partners[rotor]] = half_turned(out[rotor], partners)
     return dict(sorted(out.items()))
+
+
+def _plan_missing(vehicle: Vehicle, missing: list[int], paths: dict, workers: int) -> None:
+    """Plan the manoeuvres of the ``missing`` rotors and save each at ``paths[rotor]``."""
+    if not missing:
+        return
+    guesses = {}
+    if vehicle.motor_time_constant_s > 0.0:
+        guesses = load_transitions(dataclasses.replace(vehicle, motor_time_constant_s=0.0), workers=workers)
+    log.info("planning the rotor-loss manoeuvres of rotors %s (IPOPT, ~20 s each)", missing)
+    with ProcessPoolExecutor(max_workers=max(1, min(workers, len(missing)))) as pool:
+        for rotor, plan in zip(missing, pool.map(_plan_rotor, [(vehicle, r, guesses.get(r)) for r in missing])):
+            tmp = paths[rotor].with_name(paths[rotor].name + f".{os.getpid()}.tmp.npz")
+            np.savez(tmp, **(plan.as_arrays() if isinstance(plan, Transition) else {"failed": np.array(plan)}))
+            os.replace(tmp, paths[rotor])
