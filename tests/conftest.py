@@ -21,10 +21,12 @@ FAST_TIER = "not slow and not realtime"
 
 
 def pytest_xdist_auto_num_workers(config):
-    """``-n auto`` (pyproject.toml): the fast tier on two workers, whatever else is asked serially. The slow
-    tier's multi-process flights and the realtime tier's wall-clock tests are each a machine's whole load
-    (the realtime tier must run alone), and a worker's start-up costs more than a few selected tests take."""
-    return min(2, os.cpu_count() or 1) if config.option.markexpr == FAST_TIER else 0
+    """``-n auto`` (pyproject.toml): the whole fast tier on two workers, whatever else is asked serially.
+    The slow tier's multi-process flights and the realtime tier's wall-clock tests are each a machine's
+    whole load (the realtime tier must run alone), and tests named on the command line take less than
+    the workers' start-up."""
+    whole_tier = config.option.markexpr == FAST_TIER and config.args_source == pytest.Config.ArgsSource.TESTPATHS
+    return min(2, os.cpu_count() or 1) if whole_tier else 0
 
 
 @pytest.fixture(scope="session")
