@@ -162,14 +162,15 @@ def build_library(
     if cached is not None:
         return Build(library, cached, compiled=False, seconds=time.perf_counter() - start)
     with building(folder):
-        cached = _cached_manifest(library, manifest_path, digest)  # built by another process meanwhile
+        cached = _cached_manifest(library, manifest_path, digest, quiet=True)  # built by another process meanwhile
         if cached is not None:
             return Build(library, cached, compiled=False, seconds=time.perf_counter() - start)
         return _compile(name, sources, units, cc, manifest, folder, library, manifest_path, notes, start)
 
 
-def _cached_manifest(library: Path, manifest_path: Path, digest: str) -> dict | None:
-    """The manifest of a complete cache entry of hash ``digest``, None if there is none."""
+def _cached_manifest(library: Path, manifest_path: Path, digest: str, quiet: bool = False) -> dict | None:
+    """The manifest of a complete cache entry of hash ``digest``, None if there is none (a stale one
+    logged unless ``quiet``)."""
     if not (library.is_file() and manifest_path.is_file()):
         return None
     try:
@@ -178,7 +179,8 @@ def _cached_manifest(library: Path, manifest_path: Path, digest: str) -> dict | 
         cached = None
     if cached is not None and cached.get("hash") == digest:
         return cached
-    log.warning("cache entry %s has a different manifest: rebuilding", library.parent)
+    if not quiet:
+        log.warning("cache entry %s has a different manifest: rebuilding", library.parent)
     return None
 
 

@@ -386,19 +386,20 @@ def load_table(
             "build it with 'python -m companion table build'"
         )
     with building(path):
-        table = _cached_table(vehicle, path, key)  # built by another process meanwhile
+        table = _cached_table(vehicle, path, key, quiet=True)  # built by another process meanwhile
         return table if table is not None else _build_and_save(vehicle, axis, key, path, workers, progress)
 
 
-def _cached_table(vehicle: Vehicle, path: Path, key: str) -> ReferenceTable | None:
-    """The table saved at ``path`` if its key is ``key``, else None."""
+def _cached_table(vehicle: Vehicle, path: Path, key: str, quiet: bool = False) -> ReferenceTable | None:
+    """The table saved at ``path`` if its key is ``key``, else None (a stale one logged unless ``quiet``)."""
     if not path.exists():
         return None
     with np.load(path, allow_pickle=False) as data:
         meta = json.loads(str(data["meta"]))
         if meta.get("key") == key:
             return ReferenceTable(vehicle, data["axis"], data["values"], key)
-    log.warning("reference table %s has a different key; rebuilding", path)
+    if not quiet:
+        log.warning("reference table %s has a different key; rebuilding", path)
     return None
 
 
