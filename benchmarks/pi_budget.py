@@ -13,10 +13,11 @@ times (the cuts depend on the wall clock), and, as the baseline in the same run,
 budget: the reproducible flight of the tests and the README.
 
 Which slowdown is a Raspberry Pi 4: ``benchmarks/cycle_cost.py`` counts the instructions of a cycle
-and estimates 0.75-2.26 ms per healthy-hover cycle on a Pi 4 (its docstring states the
-instructions-per-clock assumption), against 266-400 us measured for the same replay on the 2-core
-x86-64 machine of the recorded runs: 2 to 8 times slower, the default slowdowns. An estimate, not a
-measurement on a Pi.
+and estimates its time on a Pi 4 (its docstring states the instructions-per-clock assumption); its
+recorded run (docs/results.md) puts the four modes at 0.48-3.77 ms per cycle on a Pi 4 against
+249-449 us measured natively for the same replays on the 2-core x86-64 machine of the recorded runs,
+1.4 to 8.4 times slower depending on the mode and the end of the estimate: the default slowdowns
+2, 4 and 8 span that. An estimate, not a measurement on a Pi.
 
 Default scenarios: the paper's Fig. 4 (``fig4``) and its noisy twin, a noisy healthy hover, the
 complete loss of rotor 1 (``rotor_loss_1``: the NMPC's updates at the loss and its restart after the
