@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -27,6 +28,27 @@ def pytest_xdist_auto_num_workers(config):
     the workers' start-up."""
     whole_tier = config.option.markexpr == FAST_TIER and config.args_source == pytest.Config.ArgsSource.TESTPATHS
     return min(2, os.cpu_count() or 1) if whole_tier else 0
+
+
+#: the packaged controller's builds (the NMPC, the equilibrium table, the kernels), what most tests load
+_PREBUILD = "from companion.ftc import FaultTolerantController; FaultTolerantController.build('proposed', progress=False)"
+
+
+def pytest_sessionstart(session):
+    """With workers: build what most tests load in a process of its own from the start. A cold cache's
+    table takes a worker most of a minute, and the other worker, needing it too, would wait for it
+    (companion.cache.building) instead of running the tests that need none of it."""
+    config = session.config
+    if hasattr(config, "workerinput") or not getattr(config.option, "numprocesses", 0):
+        return
+    config.prebuild = subprocess.Popen([sys.executable, "-c", _PREBUILD], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def pytest_sessionfinish(session):
+    prebuild = getattr(session.config, "prebuild", None)
+    if prebuild is not None and prebuild.poll() is None:  # the session ended before the builds did
+        prebuild.kill()
+        prebuild.wait()
 
 
 @pytest.fixture(scope="session")
