@@ -32,23 +32,24 @@ def pytest_xdist_auto_num_workers(config):
 
 #: the packaged controller's builds (the NMPC, the equilibrium table, the kernels), what most tests load
 _PREBUILD = "from companion.ftc import FaultTolerantController; FaultTolerantController.build('proposed', progress=False)"
+_prebuild: subprocess.Popen | None = None  # the process building them (the xdist controller's)
 
 
 def pytest_sessionstart(session):
     """With workers: build what most tests load in a process of its own from the start. A cold cache's
     table takes a worker most of a minute, and the other worker, needing it too, would wait for it
     (companion.cache.building) instead of running the tests that need none of it."""
+    global _prebuild
     config = session.config
-    if hasattr(config, "workerinput") or not getattr(config.option, "numprocesses", 0):
+    if hasattr(config, "workerinput") or not config.option.numprocesses:  # a worker, or no workers
         return
-    config.prebuild = subprocess.Popen([sys.executable, "-c", _PREBUILD], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _prebuild = subprocess.Popen([sys.executable, "-c", _PREBUILD], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def pytest_sessionfinish(session):
-    prebuild = getattr(session.config, "prebuild", None)
-    if prebuild is not None and prebuild.poll() is None:  # the session ended before the builds did
-        prebuild.kill()
-        prebuild.wait()
+    if _prebuild is not None and _prebuild.poll() is None:  # the session ended before the builds did
+        _prebuild.kill()
+        _prebuild.wait()
 
 
 @pytest.fixture(scope="session")
