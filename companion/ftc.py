@@ -206,7 +206,7 @@ class FaultTolerantController:
         self._degraded_due: tuple | None = None  # (t, params) of the degraded mode's preparation still to do
         self.emergency_descent = EmergencyDescent(np.arange(nmpc.grid_points + 1) / nmpc.grid_points)
         self.motor_cut = MotorCut(self.vehicle.thrust_min_n)
-        self.rotor_loss = RotorLossManoeuvre(trackers or {})
+        self.rotor_loss = RotorLossManoeuvre(trackers or {}, self.vehicle.hover_thrust_n)
         # m_hat within [0, GRID_SLACK x the table's largest m]: a diagnosis to act on (the healthy rotors of a
         # spinning vehicle read up to 1.3 while the fault is diagnosed; a link that loses the commands, 12)
         self._grid_top = GRID_SLACK * float(table.axis[-1]) if table is not None else math.inf
@@ -419,7 +419,7 @@ class FaultTolerantController:
         if self._ref is not None and self.motors_cut_s is None and (
                 self.descent is not None or self.emergency_descent.confirmed(t, x, self._ref, self._in_grid)):
             params, trajectory = self._descent_reference(t, x, params)
-        if self._manoeuvre_flown(t, x, m_hat):
+        if self._manoeuvre_flown(t, x, m_hat, expected):
             u = self._safe_command(self.rotor_loss.command(t, x))
             self._command_before, self._command = self._command, u
             self.last = CycleRecord(t, x[: model.STATE_SIZE], m_hat, u.copy(), params, class_letter, float("nan"), 0.0)
@@ -471,10 +471,11 @@ class FaultTolerantController:
             self.degraded_mode.prepare(t, params)
 
     # ------------------------------------------------------------------ the modes' wiring
-    def _manoeuvre_flown(self, t: float, x, m_hat) -> bool:
-        """Start, continue or end the planned manoeuvre of a lost rotor; True while it is flown."""
+    def _manoeuvre_flown(self, t: float, x, m_hat, thrust_n) -> bool:
+        """Start, continue or end the planned manoeuvre of a lost rotor (``m_hat`` diagnosed with the
+        thrusts ``thrust_n`` acting, N); True while it is flown."""
         if self.manoeuvre is not None:
-            if self.rotor_loss.continues(t, m_hat):
+            if self.rotor_loss.continues(t, m_hat, thrust_n):
                 return True
             self._needs_reset = self._reset_resumes = True  # the NMPC restarts from the measured state, in flight
             return False
