@@ -6,15 +6,17 @@
 whether it follows a gap) and returns the rotor thrusts with a :class:`CycleReport`: the mode flown,
 m_hat, the mass estimate, the equilibrium's class, the solver's health, the lagged rotor thrusts and
 the :data:`Event` s of the cycle (fault diagnosed, manoeuvre started / ended, descent started,
-motors cut). The loop announces, logs and shows what the reports say, and nothing else of the
-controller: :class:`companion.ftc.FaultTolerantController` implements it.
+motors cut). The three built every cycle (:class:`CycleInputs`, :class:`SolverHealth`, :class:`CycleReport`)
+are NamedTuples rather than frozen dataclasses: as immutable, at a fifth of the construction cost (a frozen
+dataclass's ``__init__`` sets each field through ``object.__setattr__``). The loop announces, logs and
+shows what the reports say, and nothing else of the controller: :class:`companion.ftc.FaultTolerantController` implements it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -31,6 +33,7 @@ __all__ = [
     "SolverHealth",
     "CycleInputs",
     "CycleReport",
+    "NO_INPUTS",
     "Controller",
     "ThrustOnly",
 ]
@@ -90,8 +93,7 @@ class MotorsCut:
 Event = FaultDiagnosed | ManoeuvreStarted | ManoeuvreEnded | DescentStarted | MotorsCut
 
 
-@dataclass(frozen=True)
-class SolverHealth:
+class SolverHealth(NamedTuple):
     """The NMPC's part in the cycle.
 
     ``active``: the NMPC ran (False while a manoeuvre is flown, or for a controller without one);
@@ -106,8 +108,7 @@ class SolverHealth:
     residual: float = float("nan")
 
 
-@dataclass(frozen=True)
-class CycleInputs:
+class CycleInputs(NamedTuple):
     """What the loop tells the controller with a sample.
 
     ``command_delay_s``: how long after the previous sample its command left for the motors (s; the
@@ -121,8 +122,7 @@ class CycleInputs:
     after_gap: bool = False
 
 
-@dataclass(frozen=True)
-class CycleReport:
+class CycleReport(NamedTuple):
     """What one control cycle decided, for the loop to announce, log and show.
 
     ``time_s``: the sample's time (s, autopilot clock); ``mode``: :class:`Mode`; ``m_hat``: the rotor
@@ -144,6 +144,10 @@ class CycleReport:
     motors_cut_s: float | None = None
     manoeuvre_rotor: int | None = None
     events: tuple[Event, ...] = ()
+
+
+#: the inputs of a cycle the loop says nothing about
+NO_INPUTS = CycleInputs()
 
 
 @runtime_checkable

@@ -48,15 +48,16 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
-from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample, check_finite, finite_floats
+from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample, check_finite, finite_floats, float_list
 
 from . import model
 from .config import ControllerSettings, DisturbanceSettings, SolverSettings, Vehicle, load_controller, load_solver, load_vehicle
 from .controller import (
+    NO_INPUTS,
     CycleInputs,
     CycleReport,
     DescentStarted,
@@ -90,9 +91,9 @@ log = logging.getLogger(__name__)
 GRID_SLACK = 1.25
 
 
-@dataclass(frozen=True)
-class CycleRecord:
-    """What one control cycle saw and decided (for logs, plots and metrics)."""
+class CycleRecord(NamedTuple):
+    """What one control cycle saw and decided (for logs, plots and metrics); a NamedTuple, built every cycle
+    (:mod:`companion.controller` says why)."""
 
     time_s: float
     state: np.ndarray  # the 13-state measured (the NMPC also gets the lag model's thrusts)
@@ -151,23 +152,15 @@ def equilibrium_parameters(
             force and, given the rotors' ``thrust_per_torque`` (4 x 3), the torque
             (:func:`companion.disturbance.disturbed_reference`, with ``gravity_mps2``).
     """
+    m = float_list(m_hat)
     thrust, tilt = reference.thrust_n, reference.tilt
     force, torque = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
     if disturbance is not None:
         force, torque = disturbance.force_n, disturbance.torque_nm
-        thrust, tilt = disturbed_reference(thrust, tilt, reference.rate_radps, force, mass_kg, gravity_mps2, torque, m_hat, thrust_per_torque)
-    return NmpcParameters(
-        effectiveness=tuple(float(v) for v in m_hat),
-        position_ref_m=position_ref_m,
-        velocity_ref_mps=velocity_ref_mps,
-        rate_ref_radps=reference.rate_radps,
-        thrust_ref_n=thrust,
-        tilt_ref=tilt,
-        rate_penalty_gain=gain,
-        mass_kg=mass_kg,
-        force_ext_n=force,
-        torque_ext_nm=torque,
-    )
+        thrust, tilt = disturbed_reference(thrust, tilt, reference.rate_radps, force, mass_kg, gravity_mps2, torque, m, thrust_per_torque)
+    # positional, in the order of NmpcParameters' fields: effectiveness, position, velocity, rate, thrust, tilt, gain,
+    # mass, force, torque
+    return NmpcParameters(m, position_ref_m, velocity_ref_mps, reference.rate_radps, thrust, tilt, gain, mass_kg, force, torque)
 
 
 class FaultTolerantController:
@@ -332,56 +325,67 @@ class FaultTolerantController:
         """One control cycle for the companion's loop (:class:`companion.controller.Controller`): the loop's
         ``inputs`` applied (command delay, the diagnosis skipping the sample or restarting after a gap),
         :meth:`update`, and the cycle's :class:`~companion.controller.CycleReport`."""
-        inputs = inputs if inputs is not None else CycleInputs()
+        inputs = NO_INPUTS if inputs is None else inputs
         self.command_delay_s = inputs.command_delay_s
-        if inputs.after_gap:
-            self.diagnosis.mark_gap()
-        if not inputs.learn:
-            self.diagnosis.skip_next()
         if inputs.after_gap or not inputs.learn:
+            if inputs.after_gap:
+                self.diagnosis.mark_gap()
+            if not inputs.learn:
+                self.diagnosis.skip_next()
             # nor does the disturbance observer learn from it: over the interval the thrust was not the one
             # believed (a late command) or the state was predicted, and the difference is no disturbance
             self.disturbance.restart()
-        faults_before = len(self.diagnosis.events)
-        manoeuvre, descent, cut = self.manoeuvre, self.descent, self.motors_cut_s
+        # the modes' state machines read directly, before and after (the properties cost a call each)
+        rotor_loss, emergency, motor_cut, diagnosis = self.rotor_loss, self.emergency_descent, self.motor_cut, self.diagnosis
+        faults_before = len(diagnosis.events)
+        manoeuvre_before, descent_before, cut_before = rotor_loss.flown, emergency.descent, motor_cut.cut_s
         u = self.update(imu, attitude, position)
         r = self.last
-        events: list[Event] = [FaultDiagnosed(e.time_s, e.rotor, e.effectiveness) for e in self.diagnosis.events[faults_before:]]
-        if self.manoeuvre is not manoeuvre:
-            if manoeuvre is not None:
-                events.append(ManoeuvreEnded(r.time_s, manoeuvre.transition.rotor))
-            if self.manoeuvre is not None:
-                events.append(ManoeuvreStarted(r.time_s, self.manoeuvre.transition.rotor))
-        if self.descent is not descent and self.descent is not None:
-            events.append(DescentStarted(self.descent.start_time_s, self.descent.start_acceleration_mps2))
-        if cut is None and self.motors_cut_s is not None:
-            events.append(MotorsCut(self.motors_cut_s))
+        manoeuvre, descent, cut = rotor_loss.flown, emergency.descent, motor_cut.cut_s
+        events = ()
+        if (len(diagnosis.events) > faults_before or manoeuvre is not manoeuvre_before
+                or (descent is not descent_before and descent is not None) or (cut_before is None and cut is not None)):
+            events = self._events(r.time_s, faults_before, manoeuvre_before, descent_before, cut_before)
         info = self.nmpc.last
-        active = self.manoeuvre is None and info is not None
-        if self.manoeuvre is not None:
+        active = manoeuvre is None and info is not None
+        if manoeuvre is not None:
             mode = Mode.MANOEUVRE
-        elif self.motors_cut_s is not None:
+        elif cut is not None:
             mode = Mode.MOTORS_CUT
-        elif self.degraded:
+        elif self.degraded_mode.active:
             mode = Mode.DEGRADED
-        elif self.descent is not None:
+        elif descent is not None:
             mode = Mode.DESCENT
         else:
             mode = Mode.NMPC
+        # positional, in the order of CycleReport's fields: time, mode, m_hat, mass, equilibrium, solver, rotor
+        # thrusts, descent, motors cut, manoeuvre, events
         report = CycleReport(
-            time_s=r.time_s,
-            mode=mode,
-            m_hat=tuple(r.effectiveness.tolist()),
-            mass_kg=self.diagnosis.mass_kg,
-            equilibrium=r.class_letter,
-            solver=SolverHealth(active, not (active and info.unsolved), self.nmpc.budget_count, r.solve_time_s, r.residual),
-            rotor_thrust_n=tuple(self._rotor_thrust.tolist()) if self.vehicle.motor_time_constant_s > 0.0 else None,
-            descent_acceleration_mps2=self.descent.acceleration_mps2 if self.descent is not None else None,
-            motors_cut_s=self.motors_cut_s,
-            manoeuvre_rotor=self.manoeuvre.transition.rotor if self.manoeuvre is not None else None,
-            events=tuple(events),
+            r.time_s, mode, tuple(r.effectiveness.tolist()), diagnosis.mass_kg, r.class_letter,
+            SolverHealth(active, not (active and info.unsolved), self.nmpc.budget_count, r.solve_time_s, r.residual),
+            tuple(self._rotor_thrust.tolist()) if self.vehicle.motor_time_constant_s > 0.0 else None,
+            descent.acceleration_mps2 if descent is not None else None,
+            cut,
+            manoeuvre.transition.rotor if manoeuvre is not None else None,
+            events,
         )
         return u, report
+
+    def _events(self, time_s: float, faults_before: int, manoeuvre_before, descent_before, cut_before) -> tuple[Event, ...]:
+        """What happened in the cycle at ``time_s``, from the modes' state before it: the faults diagnosed
+        after the first ``faults_before``, a manoeuvre ended or started, a descent started, the motors cut."""
+        events: list[Event] = [FaultDiagnosed(e.time_s, e.rotor, e.effectiveness) for e in self.diagnosis.events[faults_before:]]
+        manoeuvre = self.manoeuvre
+        if manoeuvre is not manoeuvre_before:
+            if manoeuvre_before is not None:
+                events.append(ManoeuvreEnded(time_s, manoeuvre_before.transition.rotor))
+            if manoeuvre is not None:
+                events.append(ManoeuvreStarted(time_s, manoeuvre.transition.rotor))
+        if self.descent is not descent_before and self.descent is not None:
+            events.append(DescentStarted(self.descent.start_time_s, self.descent.start_acceleration_mps2))
+        if cut_before is None and self.motors_cut_s is not None:
+            events.append(MotorsCut(self.motors_cut_s))
+        return tuple(events)
 
     def update(self, imu: ImuSample, attitude: AttitudeSample, position: PositionSample) -> np.ndarray:
         """One control cycle; returns the rotor thrusts (4, N, PX4 motor order) to command.
@@ -391,23 +395,26 @@ class FaultTolerantController:
         cycle_start = time.perf_counter()
         if self._target is None:
             raise RuntimeError("FaultTolerantController.update before engage()")
-        # plain floats, then one array: four numpy checks and a concatenate cost more than the numbers
-        x = np.array(
-            finite_floats("position", position.position_m)
-            + finite_floats("velocity", position.velocity_mps)
-            + finite_floats("IMU body rate", imu.rate_radps)
-            + finite_floats("attitude quaternion", attitude.quaternion)
-        )
-        q = x[model.QUATERNION]
-        q /= math.sqrt(q.dot(q))  # what np.linalg.norm computes for a vector, without its checks
+        # plain floats, then one array: numpy checks, a concatenate and a normalisation in place cost more than the numbers
+        values = (finite_floats("position", position.position_m) + finite_floats("velocity", position.velocity_mps)
+                  + finite_floats("IMU body rate", imu.rate_radps))
+        q0, q1, q2, q3 = finite_floats("attitude quaternion", attitude.quaternion)
+        norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)  # summed in order, as numpy's dot of four: the same bits
+        values += [q0 / norm, q1 / norm, q2 / norm, q3 / norm] if norm > 0.0 else [math.nan] * 4  # 0 / 0 as numpy divides it
+        x = np.array(values)
         t = float(imu.time_s)
         tau = self.vehicle.motor_time_constant_s
-        dt = t - self._t_prev if self._t_prev is not None and t > self._t_prev else 0.0
-        expected, thrust_now = model.mean_delayed_thrust(self._rotor_thrust, self._command_before, self._command, dt,
-                                                         self.command_delay_s, tau)
+        t_prev = self._t_prev
+        dt = t - t_prev if t_prev is not None and t > t_prev else 0.0
+        if tau > 0.0 or not self.command_delay_s <= 0.0:
+            expected, thrust_now = model.mean_delayed_thrust(self._rotor_thrust, self._command_before, self._command, dt,
+                                                             self.command_delay_s, tau)
+        else:  # no lag and no delay: the command acted over the whole interval (not copied: nothing writes to it)
+            expected = self._command
+        rotor_loss, emergency, motor_cut = self.rotor_loss, self.emergency_descent, self.motor_cut
         # the external force and torque beyond the fault-aware model, held while a fault's diagnosis
         # is transient and while the manoeuvre of a lost rotor, a descent or the cut motors are flown
-        hold = self.manoeuvre is not None or self.descent is not None or self.motors_cut_s is not None
+        hold = rotor_loss.flown is not None or emergency.descent is not None or motor_cut.cut_s is not None
         m_hat, self._disturbance = diagnose(self.diagnosis, self.disturbance, imu, x, expected, self._disturbance, hold)
         if tau > 0.0:
             self._rotor_thrust = thrust_now
@@ -416,13 +423,14 @@ class FaultTolerantController:
         params, class_letter = self._parameters(m_hat)
         trajectory = None
         # once the motors are cut no descent starts: with every rotor at u_min the diagnosis reads noise
-        if self._ref is not None and self.motors_cut_s is None and (
-                self.descent is not None or self.emergency_descent.confirmed(t, x, self._ref, self._in_grid)):
+        if self._ref is not None and motor_cut.cut_s is None and (
+                emergency.descent is not None or emergency.confirmed(t, x, self._ref, self._in_grid)):
             params, trajectory = self._descent_reference(t, x, params)
         if self._manoeuvre_flown(t, x, m_hat, expected):
-            u = self._safe_command(self.rotor_loss.command(t, x))
+            u = self._safe_command(rotor_loss.command(t, x))
             self._command_before, self._command = self._command, u
-            self.last = CycleRecord(t, x[: model.STATE_SIZE], m_hat, u.copy(), params, class_letter, float("nan"), 0.0)
+            # the record keeps the command itself (nothing writes to it), the caller gets a copy
+            self.last = CycleRecord(t, x[: model.STATE_SIZE], m_hat, u, params, class_letter, math.nan, 0.0)
             if self.recording:
                 self.records.append(self.last)
             return u.copy()
@@ -433,24 +441,26 @@ class FaultTolerantController:
             # telemetry comes slower than configured; the NMPC gets what is left (0.1 ms at least)
             budget = self._budget_s * max(1.0, dt / self.settings.sampling_period_s)
             self.nmpc.set_cycle_budget(max(budget - (start - cycle_start), 1e-4))
+        nmpc = self.nmpc
         if self._needs_reset:
-            u = self.nmpc.reset(t, x, params, reference_trajectory=trajectory, resumed=self._reset_resumes)
+            u = nmpc.reset(t, x, params, reference_trajectory=trajectory, resumed=self._reset_resumes)
             self._needs_reset = False
         else:
-            u = self.nmpc.update(t, x, params, reference_trajectory=trajectory)
-        if self.nmpc.last.unsolved:
+            u = nmpc.update(t, x, params, reference_trajectory=trajectory)
+        info = nmpc.last
+        if info.unsolved:
             self.degraded_mode.prepare(t, params)
             u = self.degraded_mode.command(t, x[: model.STATE_SIZE], params, u)
         else:
             self.degraded_mode.end(t)
             self._degraded_due = (t, params)
         elapsed = time.perf_counter() - start
-        if self._ref is not None and (self.motors_cut_s is not None or self.motor_cut.confirmed(t, x, self._ref, self._in_grid)):
-            u = self.motor_cut.command(t, self.diagnosis.effectiveness)
+        if self._ref is not None and (motor_cut.cut_s is not None or motor_cut.confirmed(t, x, self._ref, self._in_grid)):
+            u = motor_cut.command(t, self.diagnosis.effectiveness)
         u = self._safe_command(u)
         self._command_before, self._command = self._command, u
-        info = self.nmpc.last
-        self.last = CycleRecord(t, x[: model.STATE_SIZE], m_hat, u.copy(), params, class_letter, info.residual if info else float("nan"), elapsed)
+        # the record keeps the command itself (nothing writes to it), the caller gets a copy
+        self.last = CycleRecord(t, x[: model.STATE_SIZE], m_hat, u, params, class_letter, info.residual, elapsed)
         if self.recording:
             self.records.append(self.last)
         return u.copy()
@@ -474,12 +484,12 @@ class FaultTolerantController:
     def _manoeuvre_flown(self, t: float, x, m_hat, thrust_n) -> bool:
         """Start, continue or end the planned manoeuvre of a lost rotor (``m_hat`` diagnosed with the
         thrusts ``thrust_n`` acting, N); True while it is flown."""
-        if self.manoeuvre is not None:
+        if self.rotor_loss.flown is not None:
             if self.rotor_loss.continues(t, m_hat, thrust_n):
                 return True
             self._needs_reset = self._reset_resumes = True  # the NMPC restarts from the measured state, in flight
             return False
-        if self.descent is not None or self.motors_cut_s is not None:
+        if self.emergency_descent.descent is not None or self.motor_cut.cut_s is not None:
             return False
         rotor = self.rotor_loss.start(t, x, m_hat, self._target[0])
         if rotor is None:
@@ -534,16 +544,17 @@ class FaultTolerantController:
         mass = self.diagnosis.mass_kg
         d = self._disturbance
         if self.variant != "proposed":
-            m = tuple(float(v) for v in m_hat)
+            m = float_list(m_hat)
             h = self._hover
             thrust, tilt = disturbed_reference(h.thrust_ref_n, h.tilt_ref, h.rate_ref_radps, d.force_n, mass, self.vehicle.gravity_mps2,
                                                d.torque_nm, m, self._thrust_per_torque)
             return h.replace(effectiveness=m, position_ref_m=position, velocity_ref_mps=velocity, mass_kg=mass, thrust_ref_n=thrust,
                              tilt_ref=tilt, force_ext_n=d.force_n, torque_ext_nm=d.torque_nm), "-"
-        query = m_hat / self.diagnosis.mass_scale
+        scale = self.diagnosis.mass_scale
+        q0, q1, q2, q3 = query = [m / scale for m in float_list(m_hat)]  # plain floats: no numpy on four numbers
         ref = self._ref = self.table.query(query)
         top = self._grid_top
-        self._in_grid = 0.0 <= query[0] <= top and 0.0 <= query[1] <= top and 0.0 <= query[2] <= top and 0.0 <= query[3] <= top
+        self._in_grid = 0.0 <= q0 <= top and 0.0 <= q1 <= top and 0.0 <= q2 <= top and 0.0 <= q3 <= top
         return (equilibrium_parameters(m_hat, ref, position, velocity, self._gain, mass, d, self.vehicle.gravity_mps2,
                                       self._thrust_per_torque),
                 ref.class_letter)

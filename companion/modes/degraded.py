@@ -84,9 +84,11 @@ class DegradedMode:
         if point is None:
             due = True
         else:
-            # plain floats on 4 + 3 numbers: six numpy calls cost more than the comparison
-            dm = max(abs(a - b) for a, b in zip(point[0].tolist(), params.effectiveness))
-            dw = max(abs(a - b) for a, b in zip(point[1].tolist(), params.rate_ref_radps))
+            # plain floats on 4 + 3 numbers, written out: numpy calls or generators cost more than the comparison
+            (m0, m1, m2, m3), (w0, w1, w2) = point[0].tolist(), point[1].tolist()
+            (e0, e1, e2, e3), (r0, r1, r2) = params.effectiveness, params.rate_ref_radps
+            dm = max(abs(m0 - e0), abs(m1 - e1), abs(m2 - e2), abs(m3 - e3))
+            dw = max(abs(w0 - r0), abs(w1 - r1), abs(w2 - r2))
             due = (dm > 0.2 or dw > 0.5) and t_s - self._designed_at_s >= _LQR_FOLLOW_S
         if due:
             self.lqr.design(params.effectiveness, params.rate_ref_radps, params.thrust_ref_n, params.mass_kg)

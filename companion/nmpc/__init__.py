@@ -93,6 +93,7 @@ the stale warm start.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -143,7 +144,21 @@ _VECTORS = (
 )
 
 
-@dataclass(frozen=True)
+def _refuse(fields: dict) -> None:
+    """Raise the ValueError naming the first of NmpcParameters' ``fields`` (converted) that is out of range."""
+    for name, _, nonneg in _VECTORS:
+        vals = fields[name]
+        if not all(map(math.isfinite, vals)) or (nonneg and min(vals) < 0.0):
+            raise ValueError(f"NmpcParameters.{name}: must be finite{' and >= 0' if nonneg else ''}, got {list(vals)}")
+    for name in ("tilt_ref", "rate_penalty_gain", "mass_kg"):
+        if not math.isfinite(fields[name]) or fields[name] < 0:
+            raise ValueError(f"NmpcParameters.{name}: must be finite and >= 0, got {fields[name]}")
+    if not fields["mass_kg"] > 0.0:
+        raise ValueError(f"NmpcParameters.mass_kg: must be > 0, got {fields['mass_kg']}")
+    raise ValueError(f"NmpcParameters.tilt_ref: q1^2 + q2^2 is at most 1, got {fields['tilt_ref']}")
+
+
+@dataclass(frozen=True, init=False)
 class NmpcParameters:
     """Runtime parameters of the NMPC: fault estimate and references (no recompilation).
 
@@ -159,6 +174,8 @@ class NmpcParameters:
         force_ext_n: external force of the prediction model (3, N, inertial z up; the
             disturbance observer's estimate, constant over the horizon), default none.
         torque_ext_nm: external torque of the prediction model (3, N m, body), default none.
+        values: every number above as one tuple of floats, in the order of
+            :data:`problem.PARAMETER_LAYOUT` (what the solver reads; :attr:`vector` as an array).
     """
 
     effectiveness: tuple[float, float, float, float]
@@ -172,29 +189,23 @@ class NmpcParameters:
     force_ext_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
     torque_ext_nm: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
-    def __post_init__(self):
-        # one is built every control cycle: the validated values are written to the instance
-        # dict directly (what object.__setattr__ does for a frozen dataclass, ~2x faster here)
-        d = self.__dict__
-        for name, size, _ in _VECTORS:
-            d[name] = _vec(name, d[name], size)
-        for name in ("tilt_ref", "rate_penalty_gain", "mass_kg"):
-            d[name] = float(d[name])
-        # one check of every number; which field failed is looked up only then
-        values = [v for name, _, _ in _VECTORS for v in d[name]] + [d["tilt_ref"], d["rate_penalty_gain"], d["mass_kg"]]
-        if not all(map(math.isfinite, values)) or min(values[0:4]) < 0.0 or min(values[13:17]) < 0.0 or min(values[-3:]) < 0.0:
-            for name, _, nonneg in _VECTORS:
-                vals = d[name]
-                if not all(map(math.isfinite, vals)) or (nonneg and min(vals) < 0.0):
-                    raise ValueError(f"NmpcParameters.{name}: must be finite{' and >= 0' if nonneg else ''}, got {list(vals)}")
-            for name in ("tilt_ref", "rate_penalty_gain", "mass_kg"):
-                if not math.isfinite(d[name]) or d[name] < 0:
-                    raise ValueError(f"NmpcParameters.{name}: must be finite and >= 0, got {d[name]}")
-        if not self.mass_kg > 0.0:
-            raise ValueError(f"NmpcParameters.mass_kg: must be > 0, got {self.mass_kg}")
-        if self.tilt_ref > 1.0:
-            raise ValueError(f"NmpcParameters.tilt_ref: q1^2 + q2^2 is at most 1, got {self.tilt_ref}")
-        d["_vector"] = self._pack()
+    def __init__(self, effectiveness, position_ref_m, velocity_ref_mps, rate_ref_radps, thrust_ref_n, tilt_ref,
+                 rate_penalty_gain, mass_kg, force_ext_n=(0.0, 0.0, 0.0), torque_ext_nm=(0.0, 0.0, 0.0)):
+        # one is built every control cycle: the converted values are written to the instance dict directly
+        # (what object.__setattr__ does for a frozen dataclass, at a fifth of the cost of its generated
+        # __init__) and checked in one pass over the flat tuple; which field failed is looked up only then
+        e, p, v = _vec("effectiveness", effectiveness, 4), _vec("position_ref_m", position_ref_m, 3), _vec("velocity_ref_mps", velocity_ref_mps, 3)
+        w, u = _vec("rate_ref_radps", rate_ref_radps, 3), _vec("thrust_ref_n", thrust_ref_n, 4)
+        f, tq = _vec("force_ext_n", force_ext_n, 3), _vec("torque_ext_nm", torque_ext_nm, 3)
+        tilt, gain, mass = float(tilt_ref), float(rate_penalty_gain), float(mass_kg)
+        values = e + p + v + w + u + (tilt, gain, mass) + f + tq  # the order of problem.PARAMETER_LAYOUT
+        if (not all(map(math.isfinite, values)) or min(e) < 0.0 or min(u) < 0.0 or tilt < 0.0 or gain < 0.0
+                or not mass > 0.0 or tilt > 1.0):
+            _refuse(dict(effectiveness=e, position_ref_m=p, velocity_ref_mps=v, rate_ref_radps=w, thrust_ref_n=u,
+                         force_ext_n=f, torque_ext_nm=tq, tilt_ref=tilt, rate_penalty_gain=gain, mass_kg=mass))
+        self.__dict__.update(effectiveness=e, position_ref_m=p, velocity_ref_mps=v, rate_ref_radps=w, thrust_ref_n=u,
+                             tilt_ref=tilt, rate_penalty_gain=gain, mass_kg=mass, force_ext_n=f, torque_ext_nm=tq,
+                             values=values)
 
     @classmethod
     def hover(cls, vehicle: Vehicle, controller: ControllerSettings, position_m=(0.0, 0.0, 0.0)) -> NmpcParameters:
@@ -214,20 +225,12 @@ class NmpcParameters:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
 
-    def _pack(self) -> np.ndarray:
-        # order of problem.PARAMETER_LAYOUT
-        p = np.array(
-            self.effectiveness + self.position_ref_m + self.velocity_ref_mps + self.rate_ref_radps
-            + self.thrust_ref_n + (self.tilt_ref, self.rate_penalty_gain, self.mass_kg)
-            + self.force_ext_n + self.torque_ext_nm
-        )
+    @functools.cached_property
+    def vector(self) -> np.ndarray:
+        """The vector of :data:`problem.PARAMETER_LAYOUT` (read-only; built on first use: the solver reads :attr:`values`)."""
+        p = np.array(self.values)
         p.setflags(write=False)
         return p
-
-    @property
-    def vector(self) -> np.ndarray:
-        """The vector of :data:`problem.PARAMETER_LAYOUT` (read-only)."""
-        return self._vector
 
 
 class UpdateInfo(NamedTuple):
@@ -286,6 +289,8 @@ class NmpcController:
         self._params: NmpcParameters | None = None
         self._traj: np.ndarray | None = None
         self._x = self._c.state_buffer  # the measured state, normalised, as the C solver reads it
+        self._state_shape = (self._c.state_size,)
+        self._info, self._thrust = self._c.info, self._c.thrust_n  # the C solver's figures and first thrusts (views)
         self._needs_reset = False
         self._unsolved_run = 0  # consecutive updates without an accepted solution
         self.unsolved_count = 0  # updates that sent the plan instead of a solution
@@ -371,7 +376,7 @@ class NmpcController:
     def _state(self, x):
         # plain Python on the 13 or 17 numbers: several numpy calls here cost ~15 us per cycle
         x = np.asarray(x, dtype=float)
-        if x.shape != (self._c.state_size,):
+        if x.shape != self._state_shape:
             raise ValueError(f"state must have {self._c.state_size} elements, got shape {x.shape}")
         vals = x.tolist()
         if not all(map(math.isfinite, vals)):
@@ -384,12 +389,12 @@ class NmpcController:
         return qn > 0.0
 
     def _finish(self, t, rc, finite_state) -> np.ndarray:
-        v = self._c.info.tolist()
+        v = self._info.tolist()
         recovery = RECOVERY_TEXT.get(int(v[9]), "") if finite_state else ""
         if recovery == "re-initialised" or rc == STATUS_GAP:  # the C side restarted the horizon at (t, x)
             self._restarted(t, True, v[_HORIZON])
         status = STATUS_TEXT.get(rc, f"status {rc}") if finite_state else "state not finite"
-        u = self._c.thrust_n
+        u = self._thrust
         unsolved = rc not in (0, STATUS_GAP) or not finite_state or not all(map(math.isfinite, u.tolist()))
         if unsolved:
             u = self._c.plan_n if self._c.plan(float(t)) >= 0 else np.clip(np.asarray(self._params.thrust_ref_n), self._lo, self._hi)
@@ -447,7 +452,7 @@ class NmpcController:
 
     def _reset(self, t0, resumed: bool) -> np.ndarray:
         self._restarted(t0, resumed)
-        rows = self._shaper.reset(t0, self._x[0:3], self._x[3:6], self._params.vector, self._horizon(t0))
+        rows = self._shaper.reset(t0, self._x[0:3], self._x[3:6], self._params.values, self._horizon(t0))
         rc = self._c.reset(float(t0), self._x, self._rows(rows, self._traj), resumed)
         self._start_s = float(self._c.info[_HORIZON])  # a restart in flight may have begun on a longer horizon
         return self._finish(t0, rc, True)
@@ -474,7 +479,7 @@ class NmpcController:
         if self._needs_reset:
             self._needs_reset = False
             return self._reset(t, True)
-        rows = self._shaper.advance(t, params.vector, self._horizon(t))
+        rows = self._shaper.advance(t, params.values, self._horizon(t))
         rc = self._c.update(float(t), self._x, self._rows(rows, self._traj))
         return self._finish(t, rc, finite)
 

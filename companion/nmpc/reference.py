@@ -65,8 +65,9 @@ class ReferenceShaper:
         px, ps, pc, pr = self._ptr
         self._fn(self.n, horizon_s, self.omega, self.tau, dt, reset, px, ps, pc, pr)
 
-    def reset(self, t0: float, position_m, velocity_mps, command: np.ndarray, horizon_s: float) -> np.ndarray:
-        """Start the filters (position reference at the measured position and velocity); rows at t0."""
+    def reset(self, t0: float, position_m, velocity_mps, command, horizon_s: float) -> np.ndarray:
+        """Start the filters (position reference at the measured position and velocity); rows at t0.
+        ``command``: the parameter vector (PARAMETER_SIZE numbers, e.g. :attr:`NmpcParameters.values`)."""
         self._t = float(t0)
         self._x[0:3] = position_m
         self._x[3:6] = velocity_mps
@@ -74,7 +75,7 @@ class ReferenceShaper:
         self._call(horizon_s, 0.0, 1)
         return self.rows
 
-    def advance(self, t: float, command: np.ndarray, horizon_s: float) -> np.ndarray:
+    def advance(self, t: float, command, horizon_s: float) -> np.ndarray:
         """Integrate the filters to ``t`` (``command`` held since the last call, its position
         moving at its velocity) and return the stage rows for the horizon ``horizon_s``."""
         dt = max(0.0, float(t) - self._t)
