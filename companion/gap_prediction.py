@@ -15,7 +15,7 @@ from collections import deque
 import numpy as np
 
 from firmware_bridge.rotations import normalized, rotate
-from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample
+from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample, float_list
 
 from . import model
 from .config import Vehicle
@@ -62,23 +62,25 @@ class ImuHistory:
             samples.pop()  # the same sample again, or time went back: the newer ones no longer apply
         while samples and samples[0][0] < t - MAX_PROPAGATION_S:
             samples.popleft()
-        rate = [float(v) for v in imu.rate_radps]
+        # plain floats throughout: the arithmetic on numpy scalars of the samples' arrays costs several times more
+        rate = float_list(imu.rate_radps)
         t0 = float(attitude.time_s)
+        q = float_list(attitude.quaternion)
         if 0.0 < t - t0 <= MAX_PROPAGATION_S:
-            q = [float(v) for v in attitude.quaternion]
             for ts, w, _ in samples:
                 if ts > t0:
                     q = _rotated(q, w, ts - t0)
                     t0 = ts
             q = _rotated(q, rate, t - t0)
             n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-            attitude = AttitudeSample(t, np.array([c / n for c in q]), imu.rate_radps)
-        accel = rotate(attitude.quaternion, [float(v) for v in imu.specific_force_mps2])
+            q = [c / n for c in q]
+            attitude = AttitudeSample(t, np.array(q), imu.rate_radps)
+        accel = rotate(q, float_list(imu.specific_force_mps2))
         accel[2] -= self.gravity_mps2
         t0 = float(position.time_s)
         if 0.0 < t - t0 <= MAX_PROPAGATION_S:
-            p = [float(v) for v in position.position_m]
-            v = [float(c) for c in position.velocity_mps]
+            p = float_list(position.position_m)
+            v = float_list(position.velocity_mps)
             for ts, _, a in (*(s for s in samples if s[0] > t0), (t, None, accel)):
                 h = ts - t0
                 p = [p[k] + v[k] * h + 0.5 * a[k] * h * h for k in range(3)]
