@@ -136,6 +136,8 @@ class _Check:
 
     def note(self, residual: float, threshold: float, time_s: float) -> bool:
         """Note a residual at ``time_s``; True when this sample is to be refused."""
+        if residual <= threshold and self.last_bad_s is None:
+            return False  # the common case, in short: no run to end, nothing to note
         s = self.settings
         if self.last_bad_s is not None and (time_s - self.last_bad_s > s.quiet_s or time_s < self.since_s):
             self.since_s = self.last_bad_s = None
@@ -167,7 +169,9 @@ class ConsistencyChecker:
         self.checks = {name: _Check(name, self.settings) for name in ("gyro", "attitude", "accel")}
         self.refused = 0
         self._horizon_s = max(s.quaternion_baseline_s, s.derivative_baseline_s) + s.max_carry_s
-        self._attitudes: deque[tuple[float, list[float], list[float]]] = deque()  # (time s, quaternion, rate rad/s)
+        # (time s, quaternion, rate rad/s, |rate|^2, the rates' trapezoid (rad) over the interval back to the entry before
+        # it: 0.5 (rate + its rate) x the time between, None for the first after a clock restart), each computed once
+        self._attitudes: deque[tuple[float, list[float], list[float], float, tuple | None]] = deque()
         self._positions: deque[tuple[float, list[float]]] = deque()  # (time s, velocity m/s)
         # (time s, a = R f - g e3, m/s^2) of accepted IMU samples, in time order (cleared when the clock restarts)
         self._accels: deque[tuple[float, tuple[float, float, float]]] = deque(maxlen=200)
@@ -183,9 +187,11 @@ class ConsistencyChecker:
         if isinstance(sample, ImuSample):
             self._check_imu(sample)
         elif isinstance(sample, AttitudeSample):
-            entry = (float(sample.time_s), float_list(sample.quaternion), float_list(sample.rate_radps))
-            self._check_attitude(entry)
-            self._keep(self._attitudes, entry)
+            time_s, quaternion, rate = float(sample.time_s), float_list(sample.quaternion), float_list(sample.rate_radps)
+            r0, r1, r2 = rate
+            spin2 = r0 * r0 + r1 * r1 + r2 * r2
+            interval = self._check_attitude(time_s, quaternion, rate, spin2)
+            self._keep(self._attitudes, (time_s, quaternion, rate, spin2, interval))
         elif isinstance(sample, PositionSample):
             entry = (float(sample.time_s), float_list(sample.velocity_mps))
             self._check_position(entry)
@@ -231,11 +237,11 @@ class ConsistencyChecker:
         atts = self._attitudes
         if not atts:
             return None
-        last_s, _, rate = atts[-1]
+        last_s, _, rate, _, _ = atts[-1]
         if abs(time_s - last_s) > self.settings.witness_window_s:
             return None
         baseline = self.settings.derivative_baseline_s
-        for base_s, _, base_rate in reversed(atts):  # noqa: B007 - the loop stops at the base
+        for base_s, _, base_rate, _, _ in reversed(atts):  # noqa: B007 - the loop stops at the base
             if last_s - base_s >= baseline:
                 break
         else:
@@ -307,33 +313,40 @@ class ConsistencyChecker:
             self._refuse(self.checks["accel"], "HIGHRES_IMU", "accelerometer contradicts LOCAL_POSITION_NED's velocity "
                          "differences", r, s.accel_threshold_mps2, "m/s^2", time_s, refuse=False)
 
-    def _check_attitude(self, att: tuple[float, list[float], list[float]]) -> None:
+    def _check_attitude(self, time_s: float, quaternion: list[float], rate: list[float], spin2: float) -> tuple | None:
+        """The attitude stream against itself (its rates against its quaternion's derivative); ``spin2``: |rate|^2.
+        Returns the sample's trapezoid back to the newest kept entry, None without one (or before it: a restart)."""
         s = self.settings
-        time_s, quaternion, (p0, p1, p2) = att
+        atts = self._attitudes
+        if not atts:
+            return None
         # back from this sample to the base (the newest at least a baseline older): the largest |rate|^2 and the
-        # integral of the rates over the span (trapezoids)
-        spin2 = p0 * p0 + p1 * p1 + p2 * p2
+        # integral of the rates over the span (trapezoids, this sample's computed here, the kept entries' stored)
+        (p0, p1, p2), (newest_s, _, (r0, r1, r2), _, _) = rate, atts[-1]
+        h = time_s - newest_s
+        d0, d1, d2 = interval = (0.5 * (p0 + r0) * h, 0.5 * (p1 + r1) * h, 0.5 * (p2 + r2) * h)
+        kept = None if time_s < newest_s else interval  # the entry's own once kept: none for a restarted clock's first
         m0 = m1 = m2 = 0.0
-        t1 = time_s
-        for t0, base_quaternion, (r0, r1, r2) in reversed(self._attitudes):  # noqa: B007 - the loop stops at the base
-            n2 = r0 * r0 + r1 * r1 + r2 * r2
+        baseline = s.quaternion_baseline_s
+        for t0, base_quaternion, _, n2, older in reversed(atts):  # noqa: B007 - the loop stops at the base
             if n2 > spin2:
                 spin2 = n2
-            h = t1 - t0
-            m0 += 0.5 * (p0 + r0) * h
-            m1 += 0.5 * (p1 + r1) * h
-            m2 += 0.5 * (p2 + r2) * h
-            if time_s - t0 >= s.quaternion_baseline_s:
+            m0 += d0
+            m1 += d1
+            m2 += d2
+            if time_s - t0 >= baseline:
                 break
-            t1, p0, p1, p2 = t0, r0, r1, r2
+            if older is None:  # the oldest entry (the first after a restart): no base
+                return kept
+            d0, d1, d2 = older
         else:
-            return
+            return kept
         dt = time_s - t0
         if dt > 2 * s.quaternion_baseline_s + s.max_carry_s:
-            return
+            return kept
         spin = math.sqrt(spin2)
         if spin * dt > 1.0:
-            return  # more than a radian between the two: the derivative would alias
+            return kept  # more than a radian between the two: the derivative would alias
         w0, w1, w2 = quaternion_rate(base_quaternion, quaternion, dt)
         # the mean of a turning rate vector is not the rate of the composed rotation (coning): |w|^2 dt / 2 allowed
         threshold = s.attitude_threshold_radps + 0.5 * spin * spin * dt
@@ -342,3 +355,4 @@ class ConsistencyChecker:
         if self.checks["attitude"].note(r, threshold, time_s):
             self._refuse(self.checks["attitude"], "ATTITUDE_QUATERNION", "its rates contradict its quaternion's derivative",
                          r, threshold, "rad/s", time_s, refuse=False)
+        return kept

@@ -25,7 +25,6 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from . import contract
-from .samples import clip
 
 __all__ = [
     "MotorCommandError",
@@ -65,13 +64,19 @@ class ThrustModel:
         """Normalised command in [0, 1] of each motor for the thrusts ``thrust_n`` (N)."""
         # plain float arithmetic on the four motors (the same operations as numpy's, element by element):
         # numpy's per-call overhead on a 4-vector is most of the cost of a cycle's command otherwise
+        # (the clips to [0, 1] written out as clip() computes them: a call per clip costs more than the root)
         F, u_max = self.factor, self.thrust_max_n
         b = 1.0 - F
+        linear = F < 1e-9
         out = []
         for f in _floats("thrust_n", thrust_n):
-            ratio = clip(f / u_max, 0.0, 1.0)
+            ratio = f / u_max
+            ratio = ratio if ratio > 0.0 else 0.0
+            ratio = ratio if ratio < 1.0 else 1.0
             # numerically stable root of F c^2 + b c - ratio = 0 (no cancellation near ratio = 0)
-            out.append(clip(ratio if F < 1e-9 else 2.0 * ratio / (b + math.sqrt(b * b + 4.0 * F * ratio)), 0.0, 1.0))
+            c = ratio if linear else 2.0 * ratio / (b + math.sqrt(b * b + 4.0 * F * ratio))
+            c = c if c > 0.0 else 0.0
+            out.append(c if c < 1.0 else 1.0)
         return np.array(out)
 
 
@@ -102,8 +107,8 @@ def actuator_message(
     ``command`` must already be finite and in [0, 1] (as :meth:`ThrustModel.command` returns);
     anything else raises MotorCommandError rather than being sent.
     """
-    c = _floats("command", command)
-    if not all(0.0 <= v <= 1.0 for v in c):
+    c = _floats("command", command)  # finite, or MotorCommandError
+    if not (min(c) >= 0.0 and max(c) <= 1.0):
         raise MotorCommandError(f"command must be in [0, 1], got {c}")
     return mavlink.MAVLink_set_actuator_control_target_message(
         int(time_usec), 0, int(target_system), int(target_component), c + [0.0] * 4

@@ -66,8 +66,17 @@ def rotation_matrix(q) -> np.ndarray:
 
 def rotate(q, v) -> list:
     """Q(q) v, the body vector ``v`` (3) in the inertial frame, as a list of three scalars (numbers or
-    casadi symbols, as ``q`` and ``v`` are)."""
-    return [row[0] * v[0] + row[1] * v[1] + row[2] * v[2] for row in rotation_rows(q)]
+    casadi symbols, as ``q`` and ``v`` are).
+
+    :func:`rotation_rows` times ``v`` written out (the same operations in the same order): it runs on
+    every telemetry sample, where building the rows costs more than the products."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    v0, v1, v2 = v[0], v[1], v[2]
+    return [
+        (1 - 2 * (y * y + z * z)) * v0 + 2 * (x * y - w * z) * v1 + 2 * (x * z + w * y) * v2,
+        2 * (x * y + w * z) * v0 + (1 - 2 * (x * x + z * z)) * v1 + 2 * (y * z - w * x) * v2,
+        2 * (x * z - w * y) * v0 + 2 * (y * z + w * x) * v1 + (1 - 2 * (x * x + y * y)) * v2,
+    ]
 
 
 def quaternion_multiply(a, b) -> np.ndarray:

@@ -87,33 +87,41 @@ class TelemetryValidator:
         self._last: dict[str, tuple[float, float]] = {}  # stream -> (sample time s, wall time accepted s)
         self._time_refused_since: dict[str, float] = {}  # stream -> wall time of the first of a run of time refusals
         self.resyncs = 0
+        # sample type -> (its stream, its value checks): one lookup per sample
+        self._value_checks = {ImuSample: (_STREAM[ImuSample], self._check_imu),
+                              AttitudeSample: (_STREAM[AttitudeSample], self._check_rate),
+                              PositionSample: (_STREAM[PositionSample], self._check_position)}
 
     def check(self, sample) -> None:
         """Accept ``sample`` (an ImuSample, AttitudeSample or PositionSample) or raise TelemetryError."""
-        stream = _STREAM[type(sample)]
-        self._check_values(stream, sample)
+        stream, check_values = self._value_checks[type(sample)]
+        check_values(stream, sample)
         self._check_time(stream, sample.time_s)
 
-    def _check_values(self, stream: str, sample) -> None:
-        # plain float arithmetic on the 3-vectors: numpy's per-call overhead is most of the cost otherwise
+    # each sample type's own checks, in plain float arithmetic on the 3-vectors: numpy's per-call overhead
+    # is most of the cost otherwise
+    def _check_imu(self, stream: str, sample: ImuSample) -> None:
         lim = self.limits
-        if isinstance(sample, ImuSample):
-            fx, fy, fz = float_list(sample.specific_force_mps2)
-            force = math.sqrt(fx * fx + fy * fy + fz * fz)
-            if force > lim.specific_force_max_mps2:
-                raise TelemetryError(f"{stream}: |specific force| {force:.6g} m/s^2 above {lim.specific_force_max_mps2:.6g}")
-        if isinstance(sample, (ImuSample, AttitudeSample)):
-            rate = max(map(abs, float_list(sample.rate_radps)))
-            if rate > lim.gyro_range_radps:
-                raise TelemetryError(f"{stream}: body rate {rate:.6g} rad/s beyond the gyro range {lim.gyro_range_radps:.6g}")
-        if isinstance(sample, PositionSample):
-            p = float_list(sample.position_m)
-            if any(v < lo or v > hi for lo, v, hi in zip(self._lo, p, self._hi)):
-                raise TelemetryError(f"{stream}: position {p} m outside the box {self._lo} .. {self._hi}")
-            vx, vy, vz = float_list(sample.velocity_mps)
-            speed = math.sqrt(vx * vx + vy * vy + vz * vz)
-            if speed > lim.speed_max_mps:
-                raise TelemetryError(f"{stream}: speed {speed:.6g} m/s above {lim.speed_max_mps:.6g}")
+        fx, fy, fz = float_list(sample.specific_force_mps2)
+        force = math.sqrt(fx * fx + fy * fy + fz * fz)
+        if force > lim.specific_force_max_mps2:
+            raise TelemetryError(f"{stream}: |specific force| {force:.6g} m/s^2 above {lim.specific_force_max_mps2:.6g}")
+        self._check_rate(stream, sample)
+
+    def _check_rate(self, stream: str, sample: ImuSample | AttitudeSample) -> None:
+        rate = max(map(abs, float_list(sample.rate_radps)))
+        if rate > self.limits.gyro_range_radps:
+            raise TelemetryError(f"{stream}: body rate {rate:.6g} rad/s beyond the gyro range {self.limits.gyro_range_radps:.6g}")
+
+    def _check_position(self, stream: str, sample: PositionSample) -> None:
+        p = float_list(sample.position_m)
+        (x, y, z), (lo_x, lo_y, lo_z), (hi_x, hi_y, hi_z) = p, self._lo, self._hi
+        if x < lo_x or x > hi_x or y < lo_y or y > hi_y or z < lo_z or z > hi_z:
+            raise TelemetryError(f"{stream}: position {p} m outside the box {self._lo} .. {self._hi}")
+        vx, vy, vz = float_list(sample.velocity_mps)
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        if speed > self.limits.speed_max_mps:
+            raise TelemetryError(f"{stream}: speed {speed:.6g} m/s above {self.limits.speed_max_mps:.6g}")
 
     def _check_time(self, stream: str, time_s: float) -> None:
         now = self._clock()
@@ -132,5 +140,6 @@ class TelemetryValidator:
                 if now - since < self.limits.resync_after_s:
                     raise TelemetryError(f"{stream} time {time_s:.6f} s {why}", kind)
                 self.resyncs += 1
-        self._time_refused_since.pop(stream, None)
+        if self._time_refused_since:
+            self._time_refused_since.pop(stream, None)
         self._last[stream] = (time_s, now)

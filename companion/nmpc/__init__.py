@@ -97,6 +97,7 @@ import functools
 import logging
 import math
 from dataclasses import dataclass
+from itertools import chain
 from typing import NamedTuple
 
 import numpy as np
@@ -142,6 +143,9 @@ _VECTORS = (
     ("force_ext_n", 3, False),
     ("torque_ext_nm", 3, False),
 )
+
+
+_SIZES = tuple(size for _, size, _ in _VECTORS)
 
 
 def _refuse(fields: dict) -> None:
@@ -191,14 +195,22 @@ class NmpcParameters:
 
     def __init__(self, effectiveness, position_ref_m, velocity_ref_mps, rate_ref_radps, thrust_ref_n, tilt_ref,
                  rate_penalty_gain, mass_kg, force_ext_n=(0.0, 0.0, 0.0), torque_ext_nm=(0.0, 0.0, 0.0)):
-        # one is built every control cycle: the converted values are written to the instance dict directly
-        # (what object.__setattr__ does for a frozen dataclass, at a fifth of the cost of its generated
-        # __init__) and checked in one pass over the flat tuple; which field failed is looked up only then
-        e, p, v = _vec("effectiveness", effectiveness, 4), _vec("position_ref_m", position_ref_m, 3), _vec("velocity_ref_mps", velocity_ref_mps, 3)
-        w, u = _vec("rate_ref_radps", rate_ref_radps, 3), _vec("thrust_ref_n", thrust_ref_n, 4)
-        f, tq = _vec("force_ext_n", force_ext_n, 3), _vec("torque_ext_nm", torque_ext_nm, 3)
-        tilt, gain, mass = float(tilt_ref), float(rate_penalty_gain), float(mass_kg)
-        values = e + p + v + w + u + (tilt, gain, mass) + f + tq  # the order of problem.PARAMETER_LAYOUT
+        # one is built every control cycle: every number converted in one pass in the order of
+        # problem.PARAMETER_LAYOUT and checked in one more, the fields sliced from it and written to the instance
+        # dict directly (what object.__setattr__ does for a frozen dataclass, at a fraction of the cost of its
+        # generated __init__); which field failed, and how, is looked up only then
+        vectors = (effectiveness, position_ref_m, velocity_ref_mps, rate_ref_radps, thrust_ref_n, force_ext_n, torque_ext_nm)
+        try:
+            sized = tuple(map(len, vectors)) == _SIZES
+            values = tuple(map(float, chain(effectiveness, position_ref_m, velocity_ref_mps, rate_ref_radps, thrust_ref_n,
+                                            (tilt_ref, rate_penalty_gain, mass_kg), force_ext_n, torque_ext_nm))) if sized else ()
+        except (TypeError, ValueError):
+            sized = False
+        if not sized:
+            e, p, v, w, u, f, tq = [_vec(name, value, size) for (name, size, _), value in zip(_VECTORS, vectors)]
+            values = e + p + v + w + u + (float(tilt_ref), float(rate_penalty_gain), float(mass_kg)) + f + tq
+        e, p, v, w, u, (tilt, gain, mass), f, tq = (values[0:4], values[4:7], values[7:10], values[10:13], values[13:17],
+                                                     values[17:20], values[20:23], values[23:26])
         if (not all(map(math.isfinite, values)) or min(e) < 0.0 or min(u) < 0.0 or tilt < 0.0 or gain < 0.0
                 or not mass > 0.0 or tilt > 1.0):
             _refuse(dict(effectiveness=e, position_ref_m=p, velocity_ref_mps=v, rate_ref_radps=w, thrust_ref_n=u,
