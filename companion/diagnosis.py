@@ -109,6 +109,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import math
+import struct
 from dataclasses import dataclass
 from importlib import resources
 
@@ -259,7 +260,10 @@ class FaultDiagnosis:
         self._cfg[CFG_LAYOUT["effectiveness_time_constant_s"]] = _time_constant_s(settings.effectiveness_cutoff_hz)
         self._cfg[CFG_LAYOUT["informative_thrust_n"]] = self._informative_n
         self._st, self._in = np.zeros(ST_SIZE), np.zeros(IN_SIZE)
+        self._write_in = struct.Struct(f"{IN_SIZE}d").pack_into  # floats into _in: half the cost of numpy's sequence assignment
         self._pointers = (self._cfg.ctypes.data, self._st.ctypes.data, self._in.ctypes.data)
+        # views of m_hat and f_hat in the state the C step reads and writes (never reallocated): scaled in place
+        self._m_view, self._f_view = self._st[_M], self._st[_F]
         self.reset()
 
     def reset(self, quiet_s: float = 0.0) -> None:
@@ -386,7 +390,7 @@ class FaultDiagnosis:
         # (u / informative)^2 (a least-squares weight), so that a rotor held at u_min keeps its m_hat instead of
         # reading noise (measured on a lost rotor's diagonal partner at u_min: 0.54 .. 1.52)
         lost = self.lost
-        self._in[:] = [dt, force[2], *rate, *rate_prev, *command, *external, self.mass_kg, -1.0 if lost is None else lost]
+        self._write_in(self._in, 0, dt, force[2], *rate, *rate_prev, *command, *external, self.mass_kg, -1.0 if lost is None else lost)
         self._step(*self._pointers)
         state = self._st.tolist()
         u_filtered, m_hat = state[_U], state[_M]
@@ -423,8 +427,8 @@ class FaultDiagnosis:
         self.mass_kg = new_mass
         # f_hat scales with the mass row only in its common part; dividing m_hat by the same
         # factor keeps the filtered ratio consistent with the new mass from the next sample on
-        self._st[_M] /= scale
-        self._st[_F] /= scale
+        self._m_view /= scale
+        self._f_view /= scale
 
     def isolated_fault(self, m_hat, thrust_n) -> np.ndarray:
         """Each rotor's fault depth (4; 1 - m, a loss positive; 0 for a rotor no fault explains): the

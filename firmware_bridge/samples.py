@@ -9,12 +9,16 @@ other way round.
 Frames: inertial x north, y west, z up (NED rotated by 180 degrees about north);
 body x forward, y left, z up (FRD rotated by 180 degrees about forward). Quaternions are
 scalar first and rotate body vectors into the inertial frame.
+
+The samples are NamedTuples rather than frozen dataclasses: as immutable, and three or more are
+built every control cycle, where a frozen dataclass's ``__init__`` (a ``object.__setattr__`` per
+field) costs four times a NamedTuple's.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -53,8 +57,7 @@ def finite_floats(name: str, value) -> list[float]:
     return values
 
 
-@dataclass(frozen=True)
-class ImuSample:
+class ImuSample(NamedTuple):
     """One IMU reading: specific force (m/s^2, body; +g on z at rest) and body rates (rad/s)."""
 
     time_s: float
@@ -62,8 +65,7 @@ class ImuSample:
     rate_radps: np.ndarray
 
 
-@dataclass(frozen=True)
-class AttitudeSample:
+class AttitudeSample(NamedTuple):
     """Attitude estimate: unit quaternion body to inertial, and body rates (rad/s)."""
 
     time_s: float
@@ -71,8 +73,7 @@ class AttitudeSample:
     rate_radps: np.ndarray
 
 
-@dataclass(frozen=True)
-class PositionSample:
+class PositionSample(NamedTuple):
     """Position (m) and velocity (m/s) estimate, inertial frame, z up."""
 
     time_s: float

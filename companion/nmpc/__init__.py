@@ -96,6 +96,7 @@ import dataclasses
 import functools
 import logging
 import math
+import struct
 from dataclasses import dataclass
 from itertools import chain
 from typing import NamedTuple
@@ -302,6 +303,7 @@ class NmpcController:
         self._traj: np.ndarray | None = None
         self._x = self._c.state_buffer  # the measured state, normalised, as the C solver reads it
         self._state_shape = (self._c.state_size,)
+        self._write_state = struct.Struct(f"{self._c.state_size}d").pack_into  # floats into _x: half numpy's sequence assignment
         self._info, self._thrust = self._c.info, self._c.thrust_n  # the C solver's figures and first thrusts (views)
         self._needs_reset = False
         self._unsolved_run = 0  # consecutive updates without an accepted solution
@@ -397,7 +399,7 @@ class NmpcController:
         qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
         if qn > 0.0:
             vals[9:13] = (q0 / qn, q1 / qn, q2 / qn, q3 / qn)
-        self._x[:] = vals
+        self._write_state(self._x, 0, *vals)
         return qn > 0.0
 
     def _finish(self, t, rc, finite_state) -> np.ndarray:
@@ -405,7 +407,7 @@ class NmpcController:
         recovery = RECOVERY_TEXT.get(int(v[9]), "") if finite_state else ""
         if recovery == "re-initialised" or rc == STATUS_GAP:  # the C side restarted the horizon at (t, x)
             self._restarted(t, True, v[_HORIZON])
-        status = STATUS_TEXT.get(rc, f"status {rc}") if finite_state else "state not finite"
+        status = (STATUS_TEXT.get(rc) or f"status {rc}") if finite_state else "state not finite"  # the f-string only when used
         u = self._thrust
         unsolved = rc not in (0, STATUS_GAP) or not finite_state or not all(map(math.isfinite, u.tolist()))
         if unsolved:

@@ -23,6 +23,8 @@ is ``ftc_nmpc_shape`` in ``cgmres.c`` (about 50x cheaper than the same numpy cod
 
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 
 from .problem import PARAMETER_SIZE
@@ -53,6 +55,7 @@ class ReferenceShaper:
         self._state = np.zeros(6 + PARAMETER_SIZE)  # r (3), r' (3), filtered parameters
         self._x = np.zeros(6)
         self._cmd = np.zeros(PARAMETER_SIZE)
+        self._write_cmd = struct.Struct(f"{PARAMETER_SIZE}d").pack_into  # numbers into _cmd: half the cost of numpy's sequence assignment
         shape = (grid_points + 1, PARAMETER_SIZE)
         if rows is None:
             rows = np.zeros(shape)
@@ -71,7 +74,7 @@ class ReferenceShaper:
         self._t = float(t0)
         self._x[0:3] = position_m
         self._x[3:6] = velocity_mps
-        self._cmd[:] = command
+        self._write_cmd(self._cmd, 0, *command)
         self._call(horizon_s, 0.0, 1)
         return self.rows
 
@@ -80,7 +83,7 @@ class ReferenceShaper:
         moving at its velocity) and return the stage rows for the horizon ``horizon_s``."""
         dt = max(0.0, float(t) - self._t)
         self._t = float(t)
-        self._cmd[:] = command
+        self._write_cmd(self._cmd, 0, *command)
         self._call(horizon_s, dt, 0)
         return self.rows
 
