@@ -115,7 +115,7 @@ from importlib import resources
 
 import numpy as np
 
-from firmware_bridge.samples import ImuSample, finite_floats
+from firmware_bridge.samples import ImuSample, finite_floats, float_list
 
 from .build import build_library
 from .compiled import layout, layout_header
@@ -331,7 +331,9 @@ class FaultDiagnosis:
         """The effectiveness (4) that faults explain: m_hat for a rotor a fault is reported on or the lost
         one, 1 for the others. What the rest of m_hat departs by is a torque the model lacks, for the
         disturbance observer to learn (see :mod:`companion.disturbance`)."""
-        return [m if self._reported[i] or i == self.lost else 1.0 for i, m in enumerate(self._st[_M].tolist())]
+        if self.lost is None and not any(self._reported):
+            return [1.0, 1.0, 1.0, 1.0]  # no fault: the common case, without reading the state
+        return [m if self._reported[i] or i == self.lost else 1.0 for i, m in enumerate(self._m_view.tolist())]
 
     @property
     def mass_scale(self) -> float:
@@ -346,10 +348,12 @@ class FaultDiagnosis:
         to. Returns m_hat (4). Non-finite input raises MeasurementError and leaves the state untouched.
         """
         # plain floats on the way in: numpy's per-call overhead on 3- and 4-vectors costs more than the products
-        force = finite_floats("IMU specific force", imu.specific_force_mps2)
-        rate = finite_floats("IMU body rate", imu.rate_radps)
-        command = finite_floats("expected rotor thrust", expected_thrust_n)
-        external = finite_floats("external torque", external_torque_nm)
+        force, rate = float_list(imu.specific_force_mps2), float_list(imu.rate_radps)
+        command, external = float_list(expected_thrust_n), float_list(external_torque_nm)
+        if not all(map(math.isfinite, [*force, *rate, *command, *external])):  # one check; the field named only then
+            for name, value in (("IMU specific force", force), ("IMU body rate", rate), ("expected rotor thrust", command),
+                                ("external torque", external)):
+                finite_floats(name, value)  # raises MeasurementError naming the first that is not finite
         t = float(imu.time_s)
         if self._prev is None:
             self._prev = (t, rate)

@@ -396,9 +396,12 @@ class FaultTolerantController:
         if self._target is None:
             raise RuntimeError("FaultTolerantController.update before engage()")
         # plain floats, then one array: numpy checks, a concatenate and a normalisation in place cost more than the numbers
-        values = (finite_floats("position", position.position_m) + finite_floats("velocity", position.velocity_mps)
-                  + finite_floats("IMU body rate", imu.rate_radps))
-        q0, q1, q2, q3 = finite_floats("attitude quaternion", attitude.quaternion)
+        values = float_list(position.position_m) + float_list(position.velocity_mps) + float_list(imu.rate_radps)
+        q0, q1, q2, q3 = quaternion = float_list(attitude.quaternion)
+        if not (all(map(math.isfinite, values)) and all(map(math.isfinite, quaternion))):
+            for name, value in (("position", position.position_m), ("velocity", position.velocity_mps),
+                                ("IMU body rate", imu.rate_radps), ("attitude quaternion", attitude.quaternion)):
+                finite_floats(name, value)  # raises MeasurementError naming the first that is not finite
         norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)  # summed in order, as numpy's dot of four: the same bits
         values += [q0 / norm, q1 / norm, q2 / norm, q3 / norm] if norm > 0.0 else [math.nan] * 4  # 0 / 0 as numpy divides it
         x = np.array(values)

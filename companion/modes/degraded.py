@@ -43,6 +43,8 @@ class DegradedMode:
         self.lqr = self._hover_lqr
         self._descent_mps2 = 0.0  # the descent the current LQR is linearised for (0: none)
         self._designed_at_s = -math.inf
+        self._point: tuple | None = None  # the LQR's design point, and its m_hat and omega_de as floats (read each cycle)
+        self._point_floats: tuple[list[float], list[float]] = ([], [])
         self.active = False
         self.cycles = 0
         self.episodes = 0
@@ -85,7 +87,9 @@ class DegradedMode:
             due = True
         else:
             # plain floats on 4 + 3 numbers, written out: numpy calls or generators cost more than the comparison
-            (m0, m1, m2, m3), (w0, w1, w2) = point[0].tolist(), point[1].tolist()
+            if point is not self._point:  # a new design: its point as floats, once
+                self._point, self._point_floats = point, (point[0].tolist(), point[1].tolist())
+            (m0, m1, m2, m3), (w0, w1, w2) = self._point_floats
             (e0, e1, e2, e3), (r0, r1, r2) = params.effectiveness, params.rate_ref_radps
             dm = max(abs(m0 - e0), abs(m1 - e1), abs(m2 - e2), abs(m3 - e3))
             dw = max(abs(w0 - r0), abs(w1 - r1), abs(w2 - r2))
