@@ -115,7 +115,7 @@ from importlib import resources
 
 import numpy as np
 
-from firmware_bridge.samples import ImuSample, finite_floats, float_list
+from firmware_bridge.samples import ImuSample, all_finite, finite_floats, float_list
 
 from .build import build_library
 from .compiled import layout, layout_header
@@ -350,7 +350,7 @@ class FaultDiagnosis:
         # plain floats on the way in: numpy's per-call overhead on 3- and 4-vectors costs more than the products
         force, rate = float_list(imu.specific_force_mps2), float_list(imu.rate_radps)
         command, external = float_list(expected_thrust_n), float_list(external_torque_nm)
-        if not all(map(math.isfinite, [*force, *rate, *command, *external])):  # one check; the field named only then
+        if not all_finite([*force, *rate, *command, *external]):  # one check; the field named only then
             for name, value in (("IMU specific force", force), ("IMU body rate", rate), ("expected rotor thrust", command),
                                 ("external torque", external)):
                 finite_floats(name, value)  # raises MeasurementError naming the first that is not finite

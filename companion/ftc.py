@@ -52,7 +52,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample, check_finite, finite_floats, float_list
+from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample, all_finite, check_finite, finite_floats, float_list
 
 from . import model
 from .config import ControllerSettings, DisturbanceSettings, SolverSettings, Vehicle, load_controller, load_solver, load_vehicle
@@ -398,7 +398,7 @@ class FaultTolerantController:
         # plain floats, then one array: numpy checks, a concatenate and a normalisation in place cost more than the numbers
         values = float_list(position.position_m) + float_list(position.velocity_mps) + float_list(imu.rate_radps)
         q0, q1, q2, q3 = quaternion = float_list(attitude.quaternion)
-        if not (all(map(math.isfinite, values)) and all(map(math.isfinite, quaternion))):
+        if not (all_finite(values) and all_finite(quaternion)):
             for name, value in (("position", position.position_m), ("velocity", position.velocity_mps),
                                 ("IMU body rate", imu.rate_radps), ("attitude quaternion", attitude.quaternion)):
                 finite_floats(name, value)  # raises MeasurementError naming the first that is not finite

@@ -25,6 +25,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from . import contract
+from .samples import all_finite
 
 __all__ = [
     "MotorCommandError",
@@ -94,7 +95,7 @@ def _floats(name, value) -> list[float]:
     if not (isinstance(value, np.ndarray) and value.shape == (MOTOR_COUNT,) and value.dtype == np.float64):
         return _vector(name, value).tolist()
     values = value.tolist()
-    if not all(map(math.isfinite, values)):
+    if not all_finite(values):
         raise MotorCommandError(f"{name} is not finite: {values}")
     return values
 

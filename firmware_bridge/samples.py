@@ -22,7 +22,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["ImuSample", "AttitudeSample", "PositionSample", "MeasurementError", "check_finite", "clip", "finite_floats", "float_list"]
+__all__ = ["ImuSample", "AttitudeSample", "PositionSample", "MeasurementError", "all_finite", "check_finite", "clip", "finite_floats",
+           "float_list"]
 
 
 class MeasurementError(ValueError):
@@ -49,10 +50,18 @@ def clip(x: float, lo: float, hi: float) -> float:
     return x if x < hi else hi
 
 
+def all_finite(values) -> bool:
+    """Whether every number of ``values`` (a sequence) is finite: ``all(map(math.isfinite, values))``, at half its cost
+    for a cycle's vectors. A finite sum means every term is finite (a NaN or an infinity makes the sum NaN or
+    infinite); only a sum that is not (a term that is not finite, or finite terms whose sum overflows) is checked
+    term by term."""
+    return math.isfinite(sum(values)) or all(map(math.isfinite, values))
+
+
 def finite_floats(name: str, value) -> list[float]:
     """:func:`check_finite` as Python floats (:func:`float_list`)."""
     values = float_list(value)
-    if not all(map(math.isfinite, values)):
+    if not all_finite(values):
         raise MeasurementError(f"{name} is not finite: {values}")
     return values
 

@@ -24,7 +24,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from . import frames
-from .samples import AttitudeSample, ImuSample, MeasurementError, PositionSample
+from .samples import AttitudeSample, ImuSample, MeasurementError, PositionSample, all_finite
 
 __all__ = [
     "REJECTION_KINDS",
@@ -73,7 +73,7 @@ def _fields(msg, names: tuple[str, ...]):
     ("non_finite") naming the first that is not one."""
     values = operator.attrgetter(*names)(msg)
     try:
-        if all(map(math.isfinite, values)):
+        if all_finite(values):
             return values
     except (TypeError, ValueError):
         pass

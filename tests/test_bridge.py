@@ -37,7 +37,7 @@ from firmware_bridge.link import (
 )
 from firmware_bridge.motors import MotorCommandError, ThrustModel, actuator_message, decode_actuator_message
 from firmware_bridge.rotations import quaternion_from_euler, rotation_matrix
-from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample
+from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample, all_finite
 from firmware_bridge.scheduling import pin_to_cpu, set_realtime_priority
 from firmware_bridge.transport import open_link
 from sim.autopilot import AutopilotCore, AutopilotSettings
@@ -588,3 +588,12 @@ def test_forged_commands_to_a_signing_autopilot_are_refused_and_counted_and_not_
     assert len(commands) == 1 and np.allclose(commands[0], 0.5)
     _, unsigned_commands = applied(signing=False)
     assert np.allclose(unsigned_commands[0], 0.0)  # the negative control: the forged zero thrust flies
+
+
+def test_all_finite_is_the_term_by_term_check():
+    """all_finite's shortcut through the sum must agree with math.isfinite term by term, including the sums that
+    are not finite although every term is (overflow) and the infinities that cancel to NaN."""
+    special = [0.0, -2.5, 1e308, -1e308, math.inf, -math.inf, math.nan]
+    for n in range(4):
+        for values in itertools.product(special, repeat=n):
+            assert all_finite(list(values)) == all(map(math.isfinite, values)), values

@@ -104,6 +104,7 @@ from typing import NamedTuple
 import numpy as np
 
 from companion.config import ControllerSettings, SolverSettings, Vehicle, load_controller, load_solver, load_vehicle
+from firmware_bridge.samples import all_finite
 
 from .codegen import Build, BuildError, CompilerNotFoundError, build_solver_library
 from .reference import ReferenceShaper
@@ -212,7 +213,7 @@ class NmpcParameters:
             values = e + p + v + w + u + (float(tilt_ref), float(rate_penalty_gain), float(mass_kg)) + f + tq
         e, p, v, w, u, (tilt, gain, mass), f, tq = (values[0:4], values[4:7], values[7:10], values[10:13], values[13:17],
                                                      values[17:20], values[20:23], values[23:26])
-        if (not all(map(math.isfinite, values)) or min(e) < 0.0 or min(u) < 0.0 or tilt < 0.0 or gain < 0.0
+        if (not all_finite(values) or min(e) < 0.0 or min(u) < 0.0 or tilt < 0.0 or gain < 0.0
                 or not mass > 0.0 or tilt > 1.0):
             _refuse(dict(effectiveness=e, position_ref_m=p, velocity_ref_mps=v, rate_ref_radps=w, thrust_ref_n=u,
                          force_ext_n=f, torque_ext_nm=tq, tilt_ref=tilt, rate_penalty_gain=gain, mass_kg=mass))
@@ -393,7 +394,7 @@ class NmpcController:
         if x.shape != self._state_shape:
             raise ValueError(f"state must have {self._c.state_size} elements, got shape {x.shape}")
         vals = x.tolist()
-        if not all(map(math.isfinite, vals)):
+        if not all_finite(vals):
             return False
         q0, q1, q2, q3 = vals[9:13]
         qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
@@ -409,7 +410,7 @@ class NmpcController:
             self._restarted(t, True, v[_HORIZON])
         status = (STATUS_TEXT.get(rc) or f"status {rc}") if finite_state else "state not finite"  # the f-string only when used
         u = self._thrust
-        unsolved = rc not in (0, STATUS_GAP) or not finite_state or not all(map(math.isfinite, u.tolist()))
+        unsolved = rc not in (0, STATUS_GAP) or not finite_state or not all_finite(u.tolist())
         if unsolved:
             u = self._c.plan_n if self._c.plan(float(t)) >= 0 else np.clip(np.asarray(self._params.thrust_ref_n), self._lo, self._hi)
             self.unsolved_count += 1
