@@ -483,7 +483,8 @@ class NmpcController:
         if self._params is None:
             raise RuntimeError("NmpcController.update called before reset")
         if params is not None:
-            self._check(params, None)
+            if not isinstance(params, NmpcParameters):  # _check's, without its call: the trajectory is checked below
+                raise TypeError(f"params must be NmpcParameters, got {type(params).__name__}")
             self._params = params
         if reference_trajectory is not None:
             self._traj = self._check(self._params, reference_trajectory)
@@ -495,7 +496,9 @@ class NmpcController:
             self._needs_reset = False
             return self._reset(t, True)
         rows = self._shaper.advance(t, params.values, self._horizon(t))
-        rc = self._c.update(float(t), self._x, self._rows(rows, self._traj))
+        if self._traj is not None:  # _rows
+            rows[:, 4:10] = self._traj
+        rc = self._c.update(float(t), self._x, rows)
         return self._finish(t, rc, finite)
 
     def converge(self, t: float, x, iterations: int = 20, tolerance: float = 1e-8) -> UpdateInfo:
