@@ -24,6 +24,8 @@ import logging
 
 import numpy as np
 
+from firmware_bridge.samples import float_list
+
 from .. import model
 from ..rotor_loss.tracker import TransitionTracker
 
@@ -68,10 +70,10 @@ class RotorLossManoeuvre:
         (4, N: what acted over the diagnosis' interval); False: it has ended (now or before)."""
         if self.flown is None:
             return False
-        m = np.asarray(m_hat, dtype=float)
+        # plain floats on four numbers (every cycle of the manoeuvre): numpy's scalars cost more than the test
+        m, u = float_list(m_hat), float_list(thrust_n)
         rotor = self.flown.transition.rotor
-        others = [j for j in range(4) if j != rotor - 1]
-        lost = [m[j] < LOSS_OTHERS and (1.0 - m[j]) * thrust_n[j] > self._lost_thrust_n for j in others]
+        lost = [m[j] < LOSS_OTHERS and (1.0 - m[j]) * u[j] > self._lost_thrust_n for j in range(4) if j != rotor - 1]
         if m[rotor - 1] <= LOSS_END and not any(lost):
             self._others_low_since_s = None
             return True
