@@ -554,7 +554,8 @@ class FaultTolerantController:
             return h.replace(effectiveness=m, position_ref_m=position, velocity_ref_mps=velocity, mass_kg=mass, thrust_ref_n=thrust,
                              tilt_ref=tilt, force_ext_n=d.force_n, torque_ext_nm=d.torque_nm), "-"
         scale = self.diagnosis.mass_scale
-        q0, q1, q2, q3 = query = [m / scale for m in float_list(m_hat)]  # plain floats: no numpy on four numbers
+        m0, m1, m2, m3 = float_list(m_hat)  # plain floats: no numpy on four numbers
+        q0, q1, q2, q3 = query = [m0 / scale, m1 / scale, m2 / scale, m3 / scale]
         ref = self._ref = self.table.query(query)
         top = self._grid_top
         self._in_grid = 0.0 <= q0 <= top and 0.0 <= q1 <= top and 0.0 <= q2 <= top and 0.0 <= q3 <= top

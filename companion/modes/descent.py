@@ -166,7 +166,7 @@ class EmergencyDescent:
         # cannot descend slower than at a, so a reference it has fallen behind could never be caught
         # up with (the NMPC would saturate and lose its solution), and one it is ahead of would pull
         # it down faster
-        z, vz = float(x[model.POSITION][2]), float(x[model.VELOCITY][2])
+        z, vz = float(x[model.POSITION.start + 2]), float(x[model.VELOCITY.start + 2])  # no views of x for two numbers
         tau = horizon_s * self._stages
         trajectory = np.zeros((tau.size, 6))
         trajectory[:, 0], trajectory[:, 1] = d.hold_xy_m
