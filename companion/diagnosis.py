@@ -404,10 +404,14 @@ class FaultDiagnosis:
         common_mode = max(m_hat) - min(m_hat) <= spread
         # the collective scale is the common mode of the rotors no fault is reported on: a reported rotor's
         # m_hat is relative to it, and the air's share of the thrust moves with the operating point a fault sets
-        healthy = [m for i, m in enumerate(m_hat) if not self._reported[i] and i != lost]
+        no_fault = lost is None and not any(self._reported)  # the common case: every rotor healthy, none reported
+        healthy = m_hat if no_fault else [m for i, m in enumerate(m_hat) if not self._reported[i] and i != lost]
         if len(healthy) >= 3 and max(healthy) - min(healthy) <= spread:
             self._calibrate(t, dt, healthy)
-        self._detect(t, m_hat, u_filtered, common_mode)
+        if common_mode and no_fault:
+            self._since = [None] * 4  # what _detect concludes then: no rotor departs, none was reported
+        else:
+            self._detect(t, m_hat, u_filtered, common_mode)
         return np.array(m_hat)
 
     def _calibrate(self, t, dt, m_hat):
