@@ -479,8 +479,9 @@ class FaultDiagnosis:
         others' components (none with four rotors faulty: then v lies in their span)."""
         v = self._yaw
         others = [k for k in range(4) if k not in rotors]
-        vv = sum(v[k] * v[k] for k in others)
-        beta = sum(v[k] * departure[k] * u[k] for k in others) / vv if vv > 1e-12 else 0.0
+        # the sums over lists, not generators: the same terms in the same order, without a generator's resume per term
+        vv = sum([v[k] * v[k] for k in others])
+        beta = sum([v[k] * departure[k] * u[k] for k in others]) / vv if vv > 1e-12 else 0.0
         return [-(departure[i] * u[i] - beta * v[i]) / u[i] for i in rotors]
 
     def _detect(self, t, m_hat, thrust_n, common_mode):
