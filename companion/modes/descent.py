@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -87,11 +88,11 @@ class Descent:
         }
 
 
-@dataclass(frozen=True)
-class DescentStep:
+class DescentStep(NamedTuple):
     """One cycle of the descent: the NMPC's parameters (position and velocity references: the degraded
     mode's) and its per-stage (N+1, 6) position/velocity reference; ``trajectory`` None once it has
-    ended (``ended``: in this cycle; the vehicle then holds where it is)."""
+    ended (``ended``: in this cycle; the vehicle then holds where it is). A NamedTuple: one is built
+    every cycle of a descent (:mod:`companion.controller` says why)."""
 
     params: NmpcParameters
     trajectory: np.ndarray | None
@@ -169,7 +170,7 @@ class EmergencyDescent:
         z, vz = float(x[model.POSITION.start + 2]), float(x[model.VELOCITY.start + 2])  # no views of x for two numbers
         tau = horizon_s * self._stages
         trajectory = np.zeros((tau.size, 6))
-        trajectory[:, 0], trajectory[:, 1] = d.hold_xy_m
+        trajectory[:, 0:2] = d.hold_xy_m
         trajectory[:, 2] = z + vz * tau - 0.5 * a * tau * tau
         trajectory[:, 5] = vz - a * tau
         # the degraded mode's LQR (and the records) get the descent flown from the start, at most
