@@ -68,17 +68,33 @@ class TelemetryError(MeasurementError):
         self.kind = kind
 
 
-def _fields(msg, names: tuple[str, ...]):
-    """The fields ``names`` of ``msg``, finite numbers (as floats where they are not numbers already); TelemetryError
+class _Fields:
+    """Names of a message's fields and their getter (``operator.attrgetter``, made once: making one per message
+    costs as much as reading the fields)."""
+
+    __slots__ = ("names", "get")
+
+    def __init__(self, *names: str):
+        self.names, self.get = names, operator.attrgetter(*names)
+
+
+_IMU_FIELDS = _Fields("xacc", "yacc", "zacc", "xgyro", "ygyro", "zgyro")
+_QUATERNION_FIELDS = _Fields("q1", "q2", "q3", "q4")
+_RATE_FIELDS = _Fields("rollspeed", "pitchspeed", "yawspeed")
+_POSITION_FIELDS = _Fields("x", "y", "z", "vx", "vy", "vz")
+
+
+def _fields(msg, fields: _Fields):
+    """The ``fields`` of ``msg``, finite numbers (as floats where they are not numbers already); TelemetryError
     ("non_finite") naming the first that is not one."""
-    values = operator.attrgetter(*names)(msg)
+    values = fields.get(msg)
     try:
         if all_finite(values):
             return values
     except (TypeError, ValueError):
         pass
     out = []
-    for name, value in zip(names, values):
+    for name, value in zip(fields.names, values):
         try:
             value = float(value)
         except (TypeError, ValueError):
@@ -98,52 +114,55 @@ def _check_type(msg, expected):
 def decode_highres_imu(msg) -> ImuSample:
     """HIGHRES_IMU -> ImuSample (specific force and body rates, paper body frame)."""
     _check_type(msg, "HIGHRES_IMU")
+    return _highres_imu(msg)
+
+
+def _highres_imu(msg) -> ImuSample:
     if (msg.fields_updated & HIGHRES_IMU_ACCEL_GYRO_BITS) != HIGHRES_IMU_ACCEL_GYRO_BITS:
         raise TelemetryError(
             f"HIGHRES_IMU.fields_updated = {msg.fields_updated:#06x}: accelerometer/gyro bits 0-5 not all set (stale sample)",
             "incomplete",
         )
-    ax, ay, az, gx, gy, gz = _fields(msg, ("xacc", "yacc", "zacc", "xgyro", "ygyro", "zgyro"))
-    return ImuSample(
-        time_s=msg.time_usec * 1e-6,
-        specific_force_mps2=frames.flipped(ax, ay, az),
-        rate_radps=frames.flipped(gx, gy, gz),
-    )
+    ax, ay, az, gx, gy, gz = _fields(msg, _IMU_FIELDS)
+    return ImuSample(msg.time_usec * 1e-6, frames.flipped(ax, ay, az), frames.flipped(gx, gy, gz))  # time, force, rate
 
 
 def decode_attitude_quaternion(msg) -> AttitudeSample:
     """ATTITUDE_QUATERNION -> AttitudeSample (unit quaternion body->inertial, paper frames)."""
     _check_type(msg, "ATTITUDE_QUATERNION")
-    w, x, y, z = _fields(msg, ("q1", "q2", "q3", "q4"))
+    return _attitude_quaternion(msg)
+
+
+def _attitude_quaternion(msg) -> AttitudeSample:
+    w, x, y, z = _fields(msg, _QUATERNION_FIELDS)
     norm = math.sqrt(w * w + x * x + y * y + z * z)
     if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
         raise TelemetryError(
             f"ATTITUDE_QUATERNION.q1..q4 has norm {norm:.6g}, not a rotation (expected 1 +/- {QUATERNION_NORM_TOLERANCE:g})",
             "quaternion_norm",
         )
-    roll, pitch, yaw = _fields(msg, ("rollspeed", "pitchspeed", "yawspeed"))
-    return AttitudeSample(
-        time_s=msg.time_boot_ms * 1e-3,
-        quaternion=frames.quaternion_flipped(w / norm, x / norm, y / norm, z / norm),
-        rate_radps=frames.flipped(roll, pitch, yaw),
-    )
+    roll, pitch, yaw = _fields(msg, _RATE_FIELDS)
+    # time, quaternion, rate
+    return AttitudeSample(msg.time_boot_ms * 1e-3, frames.quaternion_flipped(w / norm, x / norm, y / norm, z / norm),
+                          frames.flipped(roll, pitch, yaw))
 
 
 def decode_local_position_ned(msg) -> PositionSample:
     """LOCAL_POSITION_NED -> PositionSample (paper inertial frame, z up)."""
     _check_type(msg, "LOCAL_POSITION_NED")
-    x, y, z, vx, vy, vz = _fields(msg, ("x", "y", "z", "vx", "vy", "vz"))
-    return PositionSample(
-        time_s=msg.time_boot_ms * 1e-3,
-        position_m=frames.flipped(x, y, z),
-        velocity_mps=frames.flipped(vx, vy, vz),
-    )
+    return _local_position_ned(msg)
 
 
+def _local_position_ned(msg) -> PositionSample:
+    x, y, z, vx, vy, vz = _fields(msg, _POSITION_FIELDS)
+    return PositionSample(msg.time_boot_ms * 1e-3, frames.flipped(x, y, z), frames.flipped(vx, vy, vz))  # time, position, velocity
+
+
+#: by type: the decoders without the check of the type they were chosen by
 _DECODERS = {
-    "HIGHRES_IMU": decode_highres_imu,
-    "ATTITUDE_QUATERNION": decode_attitude_quaternion,
-    "LOCAL_POSITION_NED": decode_local_position_ned,
+    "HIGHRES_IMU": _highres_imu,
+    "ATTITUDE_QUATERNION": _attitude_quaternion,
+    "LOCAL_POSITION_NED": _local_position_ned,
 }
 
 
