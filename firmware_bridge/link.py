@@ -282,6 +282,10 @@ def companion_heartbeat():
     )
 
 
+#: the message types that change the link's own state (:meth:`MavlinkLink._on_message`)
+_LINK_STATE_TYPES = frozenset(("HEARTBEAT", "PARAM_VALUE", "COMMAND_ACK"))
+
+
 @dataclass
 class LinkStats:
     """Counters of the link since connect().
@@ -759,8 +763,11 @@ class MavlinkLink:
 
     def _on_message(self, msg) -> None:
         self.stats.received += 1
-        self._record(msg.get_msgbuf())
+        if self._tlog is not None:
+            self._record(msg.get_msgbuf())
         mtype = msg.get_type()
+        if mtype not in _LINK_STATE_TYPES:
+            return  # telemetry, 600 a second: nothing of the link's own state in it
         from_peer = msg.get_srcSystem() == self.peer_system and msg.get_srcComponent() == self.peer_component
         if mtype == "HEARTBEAT" and from_peer and self._trusted(msg):
             self.peer.update(msg, time.monotonic())
