@@ -40,10 +40,11 @@ def crc16(data: bytes, extra: int) -> int:
 class _Layout:
     """How one message class is unpacked into its fields and packed from them (as its generated code does)."""
 
-    __slots__ = ("cls", "crc_extra", "unpacker", "size", "declared", "arrays", "static", "wire")
+    __slots__ = ("cls", "crc_extra", "unpacker", "size", "fieldnames", "declared", "arrays", "static", "wire")
 
     def __init__(self, cls):
         self.cls, self.crc_extra, self.unpacker, self.size = cls, cls.crc_extra, cls.unpacker, cls.unpacker.size
+        self.fieldnames = cls.fieldnames
         lengths, orders = cls.lengths, cls.orders
         # the declared fields from the unpacked tuple (wire order): pymavlink's decode, field by field
         starts = [sum(lengths[: orders[i]]) for i in range(len(cls.fieldnames))]
@@ -59,17 +60,17 @@ class _Layout:
         self.static = {k: v for k, v in vars(proto).items() if k != "_header"}
         self.wire = list(zip(cls.ordered_fieldnames, cls.array_lengths))
 
-    def message(self, payload: bytes, frame: bytes, signature_len: int, header):
+    def message(self, payload: bytes, frame: bytes, signature_len: int, header, crc: int):
         t = self.unpacker.unpack(payload)
         d = self.static.copy()
         if self.declared is not None:
-            d.update(zip(self.cls.fieldnames, self.declared(t)))
+            d.update(zip(self.fieldnames, self.declared(t)))
         else:
             for name, start, n in self.arrays:
                 d[name] = t[start] if n == 1 else list(t[start:start + n])
         msgbuf = bytearray(frame)
         d["_header"], d["_msgbuf"], d["_payload"] = header, msgbuf, msgbuf[6:-(2 + signature_len)]
-        d["_crc"] = frame[-(2 + signature_len)] | frame[-(1 + signature_len)] << 8
+        d["_crc"] = crc
         msg = object.__new__(self.cls)
         msg.__dict__ = d
         return msg
@@ -106,7 +107,8 @@ def decode_datagram(data: bytes) -> list | None:
             return None
         body_end = i + 10 + plen
         frame = data[i:end]
-        if data[body_end] | data[body_end + 1] << 8 != crc16(data[i + 1:body_end], layout.crc_extra):
+        crc = data[body_end] | data[body_end + 1] << 8
+        if crc != crc16(data[i + 1:body_end], layout.crc_extra):
             return None
         payload = data[i + 10:body_end]
         if plen != layout.size:  # MAVLink 2 cuts a payload's trailing zeros
@@ -114,7 +116,7 @@ def decode_datagram(data: bytes) -> list | None:
         header = object.__new__(mavlink.MAVLink_header)
         header.__dict__ = {"mlen": plen, "seq": seq, "srcSystem": system, "srcComponent": component,
                            "msgId": low | high << 16, "incompat_flags": incompat, "compat_flags": compat}
-        out.append(layout.message(payload, frame, signature_len, header))
+        out.append(layout.message(payload, frame, signature_len, header, crc))
         i = end
     return out
 
