@@ -215,6 +215,8 @@ class FaultTolerantController:
         self.command_delay_s = 0.0
         self._disturbance = DisturbanceEstimate.zero()  # the observer's last estimate
         self._thrust_per_torque = thrust_per_torque(self.vehicle)  # 4 x 3, N per N m: the torque's reference correction
+        # u_min, u_max and the hover thrust (N; the last a property computed on each read): _safe_command's, every cycle
+        self._thrust_bounds_n = (self.vehicle.thrust_min_n, self.vehicle.thrust_max_n, self.vehicle.hover_thrust_n)
         self.last: CycleRecord | None = None
         self.recording = False  # keep every CycleRecord (for save_records)
         self.records: list[CycleRecord] = []
@@ -518,8 +520,7 @@ class FaultTolerantController:
     def _safe_command(self, u) -> np.ndarray:
         """u with NaN -> hover thrust, clipped to [u_min, u_max] (plain Python on four numbers:
         np.nan_to_num + np.clip cost ~25 us per cycle here)."""
-        v = self.vehicle
-        lo, hi, hover = v.thrust_min_n, v.thrust_max_n, v.hover_thrust_n
+        lo, hi, hover = self._thrust_bounds_n
         out = [hover if c != c else (lo if c < lo else hi if c > hi else c) for c in np.asarray(u, dtype=float).tolist()]
         return np.array(out)
 
