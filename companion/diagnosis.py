@@ -398,6 +398,7 @@ class FaultDiagnosis:
         self._step(*self._pointers)
         state = self._st.tolist()
         u_filtered, m_hat = state[_U], state[_M]
+        m_hat_array = self._m_view.copy()  # m_hat as an array, before the mass step below scales the state
         if lost is not None:
             self.unexplained_yaw_torque_nm = state[_YAW]
         spread = self.settings.collective_spread
@@ -412,7 +413,7 @@ class FaultDiagnosis:
             self._since = [None] * 4  # what _detect concludes then: no rotor departs, none was reported
         else:
             self._detect(t, m_hat, u_filtered, common_mode)
-        return np.array(m_hat)
+        return m_hat_array
 
     def _calibrate(self, t, dt, m_hat):
         """Move the mass estimate so that the common mode of ``m_hat`` (those of three or four rotors)
