@@ -158,9 +158,9 @@ def equilibrium_parameters(
     if disturbance is not None:
         force, torque = disturbance.force_n, disturbance.torque_nm
         thrust, tilt = disturbed_reference(thrust, tilt, reference.rate_radps, force, mass_kg, gravity_mps2, torque, m, thrust_per_torque)
-    # positional, in the order of NmpcParameters' fields: effectiveness, position, velocity, rate, thrust, tilt, gain,
-    # mass, force, torque
-    return NmpcParameters(m, position_ref_m, velocity_ref_mps, reference.rate_radps, thrust, tilt, gain, mass_kg, force, torque)
+    return NmpcParameters(effectiveness=m, position_ref_m=position_ref_m, velocity_ref_mps=velocity_ref_mps,
+                          rate_ref_radps=reference.rate_radps, thrust_ref_n=thrust, tilt_ref=tilt, rate_penalty_gain=gain,
+                          mass_kg=mass_kg, force_ext_n=force, torque_ext_nm=torque)
 
 
 class FaultTolerantController:
@@ -360,16 +360,18 @@ class FaultTolerantController:
             mode = Mode.DESCENT
         else:
             mode = Mode.NMPC
-        # positional, in the order of CycleReport's fields: time, mode, m_hat, mass, equilibrium, solver, rotor
-        # thrusts, descent, motors cut, manoeuvre, events
         report = CycleReport(
-            r.time_s, mode, tuple(r.effectiveness.tolist()), diagnosis.mass_kg, r.class_letter,
-            SolverHealth(active, not (active and info.unsolved), self.nmpc.budget_count, r.solve_time_s, r.residual),
-            tuple(self._rotor_thrust.tolist()) if self.vehicle.motor_time_constant_s > 0.0 else None,
-            descent.acceleration_mps2 if descent is not None else None,
-            cut,
-            manoeuvre.transition.rotor if manoeuvre is not None else None,
-            events,
+            time_s=r.time_s,
+            mode=mode,
+            m_hat=tuple(r.effectiveness.tolist()),
+            mass_kg=diagnosis.mass_kg,
+            equilibrium=r.class_letter,
+            solver=SolverHealth(active, not (active and info.unsolved), self.nmpc.budget_count, r.solve_time_s, r.residual),
+            rotor_thrust_n=tuple(self._rotor_thrust.tolist()) if self.vehicle.motor_time_constant_s > 0.0 else None,
+            descent_acceleration_mps2=descent.acceleration_mps2 if descent is not None else None,
+            motors_cut_s=cut,
+            manoeuvre_rotor=manoeuvre.transition.rotor if manoeuvre is not None else None,
+            events=events,
         )
         return u, report
 
