@@ -1,6 +1,6 @@
 """The flights as a slower computer would fly them: the cycle budget divided by its slowdown.
 
-    python benchmarks/pi_budget.py [--slowdowns 2 4 8] [--rounds 2] [SCENARIO ...]
+    python benchmarks/pi_budget.py [--slowdowns 2 4 8 12] [--rounds 2] [SCENARIO ...]
 
 The companion bounds each cycle to ``cycle_budget_fraction`` of the period, wall clock (3 ms of the
 5 ms period with the packaged solver file): the NMPC gets what the cycle's earlier work left of it,
@@ -14,10 +14,11 @@ budget: the reproducible flight of the tests and the README.
 
 Which slowdown is a Raspberry Pi 4: ``benchmarks/cycle_cost.py`` counts the instructions of a cycle
 and estimates its time on a Pi 4 (its docstring states the instructions-per-clock assumption); its
-recorded run (docs/results.md) puts the four modes at 0.48-3.77 ms per cycle on a Pi 4 against
-249-449 us measured natively for the same replays on the 2-core x86-64 machine of the recorded runs,
-1.4 to 8.4 times slower depending on the mode and the end of the estimate: the default slowdowns
-2, 4 and 8 span that. An estimate, not a measurement on a Pi.
+recorded run (docs/results.md) puts the four modes at 0.36-3.35 ms per cycle on a Pi 4 against
+161-315 us measured natively for the same replays on the 2-core x86-64 machine of the recorded runs,
+2.3 to 10.7 times slower depending on the mode and the end of the estimate (an earlier run, natively
+249-449 us on the same machine under load, gave 1.4 to 8.4): the default slowdowns 2, 4, 8 and 12
+span both. An estimate, not a measurement on a Pi.
 
 Default scenarios: the paper's Fig. 4 (``fig4``) and its noisy twin, a noisy healthy hover, the
 complete loss of rotor 1 (``rotor_loss_1``: the NMPC's updates at the loss and its restart after the
@@ -47,7 +48,7 @@ from sim.runner import run_scenario  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
 
 SCENARIOS = ("fig4", "fig4_noisy", "hover_healthy_noisy", "rotor_loss_1", "descent_front_pair")
-SLOWDOWNS = (2.0, 4.0, 8.0)
+SLOWDOWNS = (2.0, 4.0, 8.0, 12.0)
 
 
 def fly(scenario, budget_s: float | None) -> dict:
