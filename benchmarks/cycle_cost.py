@@ -77,6 +77,10 @@ a C function of a small extension module compiled for this benchmark (into the b
 
 No marker runs inside another (the module counts nested calls; the run fails if any).
 
+``controller``: the total without the bridge's share (parse, checks, encode), i.e. the cycle of the
+controller as an in-process flight runs it (``sim.runner`` hands it the samples directly), the
+replay loop's own instructions in glue included.
+
 Raspberry Pi 4 estimate: ms per cycle = instructions / (IPC x clock), against the 5 ms period.
 Assumptions, stated, not measured: the Pi 4's BCM2711 has four Arm Cortex-A72 cores at 1.5 GHz
 (1.8 GHz on later boards and firmware); the Cortex-A72 is a 3-wide out-of-order core (Arm's
@@ -133,6 +137,12 @@ CLOCK_BAND_HZ = (1.5e9, 1.8e9)  # Raspberry Pi 4: 1.5 GHz, 1.8 GHz on later boar
 THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 BUCKETS = ("parse", "checks", "diagnosis", "disturbance", "table", "nmpc", "lqr", "encode")
 SPLIT = (*BUCKETS, "glue")
+BRIDGE = ("parse", "checks", "encode")  # not in an in-process flight's cycle
+
+
+def controller_instructions(split: dict) -> float:
+    """The cycle's instructions without the bridge's buckets (module docstring: ``controller``)."""
+    return split["total"] - sum(split[b] for b in BRIDGE)
 MARKER_PREFIX = "ftc_cc_"
 REPLAY_MARKER = MARKER_PREFIX + "replay"
 
@@ -846,14 +856,14 @@ def report(rows: list[dict], cycles: int, reference: dict, verdict: dict, wall_s
           f"period {PERIOD_S * 1e3:.0f} ms")
     print(f"Raspberry Pi 4 estimate: instructions / (IPC x clock), IPC {IPC_BAND[0]}-{IPC_BAND[1]}, "
           f"{CLOCK_BAND_HZ[0] / 1e9:.1f}-{CLOCK_BAND_HZ[1] / 1e9:.1f} GHz (x86 counts as a proxy for aarch64)\n")
-    head = f"{'mode':<11}{'instr/cycle':>12}" + "".join(f"{b:>12}" for b in SPLIT) + f"{'Pi4 ms':>14}{'of 5 ms':>10}{'x86 us':>8}{'vs ref':>8}"
+    head = f"{'mode':<11}{'instr/cycle':>12}" + "".join(f"{b:>12}" for b in SPLIT) + f"{'controller':>12}{'Pi4 ms':>14}{'of 5 ms':>10}{'x86 us':>8}{'vs ref':>8}"
     print(head)
     for r in rows:
         s, name = r["split"], r["mode"].name
         lo, hi = pi4_band(s["total"])
         ratio = verdict[name]["ratio"]
         print(f"{name:<11}{s['total']:>12,.0f}" + "".join(f"{s[b]:>12,.0f}" for b in SPLIT)
-              + f"{f'{lo:.2f}-{hi:.2f}':>14}{f'{lo / (PERIOD_S * 1e3):.0%}-{hi / (PERIOD_S * 1e3):.0%}':>10}"
+              + f"{controller_instructions(s):>12,.0f}" + f"{f'{lo:.2f}-{hi:.2f}':>14}{f'{lo / (PERIOD_S * 1e3):.0%}-{hi / (PERIOD_S * 1e3):.0%}':>10}"
               + f"{r['native_us']:>8.0f}"
               + f"{'-' if ratio is None else f'{ratio:.3f}':>8}")
     print()
@@ -878,6 +888,7 @@ def report(rows: list[dict], cycles: int, reference: dict, verdict: dict, wall_s
         figures[f"{name}_instructions_per_cycle"] = round(s["total"])
         for b in SPLIT:
             figures[f"{name}_{b}_instructions_per_cycle"] = round(s[b])
+        figures[f"{name}_controller_instructions_per_cycle"] = round(controller_instructions(s))
         figures[f"{name}_pi4_ms_per_cycle_low"] = round(lo, 3)
         figures[f"{name}_pi4_ms_per_cycle_high"] = round(hi, 3)
         figures[f"{name}_pi4_period_fraction_high"] = round(hi / (PERIOD_S * 1e3), 3)
