@@ -124,9 +124,9 @@ def main(argv=None) -> int:
         for k in args.slowdowns:
             flights = [fly(scenario, budget_s / k) for _ in range(args.rounds)]
             w = worst(flights)
-            row[f"x{k:g}"] = {"budget_ms": round(budget_s / k * 1e3, 3), "worst": w, "ratio_to_unbounded": ratios(w, baseline),
-                              "flights": flights}
-            print(_row(f"x{k:g} ({budget_s / k * 1e3:.2f} ms)", w, ratios(w, baseline)))
+            ratio = ratios(w, baseline)
+            row[f"x{k:g}"] = {"budget_ms": round(budget_s / k * 1e3, 3), "worst": w, "ratio_to_unbounded": ratio, "flights": flights}
+            print(_row(f"x{k:g} ({budget_s / k * 1e3:.2f} ms)", w, ratio))
         out[name] = row
         print(flush=True)
     figures = {"slowdowns": args.slowdowns, "rounds": args.rounds, "scenarios": out, "wall_s": round(time.perf_counter() - start, 1)}

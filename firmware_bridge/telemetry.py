@@ -124,7 +124,7 @@ def _highres_imu(msg) -> ImuSample:
             "incomplete",
         )
     ax, ay, az, gx, gy, gz = _fields(msg, _IMU_FIELDS)
-    return ImuSample(msg.time_usec * 1e-6, frames.flipped(ax, ay, az), frames.flipped(gx, gy, gz))  # time, force, rate
+    return ImuSample(time_s=msg.time_usec * 1e-6, specific_force_mps2=frames.flipped(ax, ay, az), rate_radps=frames.flipped(gx, gy, gz))
 
 
 def decode_attitude_quaternion(msg) -> AttitudeSample:
@@ -142,9 +142,8 @@ def _attitude_quaternion(msg) -> AttitudeSample:
             "quaternion_norm",
         )
     roll, pitch, yaw = _fields(msg, _RATE_FIELDS)
-    # time, quaternion, rate
-    return AttitudeSample(msg.time_boot_ms * 1e-3, frames.quaternion_flipped(w / norm, x / norm, y / norm, z / norm),
-                          frames.flipped(roll, pitch, yaw))
+    return AttitudeSample(time_s=msg.time_boot_ms * 1e-3, quaternion=frames.quaternion_flipped(w / norm, x / norm, y / norm, z / norm),
+                          rate_radps=frames.flipped(roll, pitch, yaw))
 
 
 def decode_local_position_ned(msg) -> PositionSample:
@@ -155,7 +154,7 @@ def decode_local_position_ned(msg) -> PositionSample:
 
 def _local_position_ned(msg) -> PositionSample:
     x, y, z, vx, vy, vz = _fields(msg, _POSITION_FIELDS)
-    return PositionSample(msg.time_boot_ms * 1e-3, frames.flipped(x, y, z), frames.flipped(vx, vy, vz))  # time, position, velocity
+    return PositionSample(time_s=msg.time_boot_ms * 1e-3, position_m=frames.flipped(x, y, z), velocity_mps=frames.flipped(vx, vy, vz))
 
 
 #: by type: the decoders without the check of the type they were chosen by

@@ -58,7 +58,7 @@ class RotorLossManoeuvre:
         self._lost_thrust_n = (1.0 - LOSS_OTHERS) * hover_thrust_n
         self.flown: TransitionTracker | None = None
         self.count = 0
-        self._others_low_since_s: float | None = None  # since when another rotor's m_hat is below LOSS_OTHERS
+        self._others_low_since_s: float | None = None  # since when another rotor reads as having lost its thrust
 
     def reset(self) -> None:
         """On engagement: none flown."""
