@@ -14,11 +14,12 @@ budget: the reproducible flight of the tests and the README.
 
 Which slowdown is a Raspberry Pi 4: ``benchmarks/cycle_cost.py`` counts the instructions of a cycle
 and estimates its time on a Pi 4 (its docstring states the instructions-per-clock assumption); its
-recorded run (docs/results.md) puts the four modes at 0.36-3.35 ms per cycle on a Pi 4 against
-156-311 us measured natively for the same replays on the 2-core x86-64 machine of the recorded runs,
-2.3 to 10.8 times slower depending on the mode and the end of the estimate (an earlier run, natively
-249-449 us on the same machine under load, gave 1.4 to 8.4): the default slowdowns 2, 4, 8 and 12
-span both. An estimate, not a measurement on a Pi.
+recorded run (docs/results.md) puts the four modes at 0.37-3.36 ms per cycle on a Pi 4 against
+161-306 us measured natively for the same replays on the 2-core x86-64 machine of the recorded runs,
+2.3 to 11.0 times slower depending on the mode and the end of the estimate (an earlier run, natively
+249-449 us on the same machine under load, gave 1.4 to 8.4; the native figure is that machine's
+wall clock, the ratio moves with it): the default slowdowns 2, 4, 8 and 12 span both. An estimate,
+not a measurement on a Pi.
 
 Default scenarios: the paper's Fig. 4 (``fig4``) and its noisy twin, a noisy healthy hover, the
 complete loss of rotor 1 (``rotor_loss_1``: the NMPC's updates at the loss and its restart after the
