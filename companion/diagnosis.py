@@ -270,8 +270,14 @@ class FaultDiagnosis:
         """Forget history: m_hat = 1 (healthy) until evidence arrives. ``quiet_s``: no fault is confirmed
         until this long (s) after the first sample (:meth:`quiet_until`): the time a disturbance estimate
         that starts from zero needs to take up a torque that was there before (a centre of mass off the
-        rotors' centre reads, until then, as two rotors weaker and two stronger)."""
+        rotors' centre reads, until then, as two rotors weaker and two stronger). The same after each
+        fault event, counted from the last sample on which the estimate's torque was held (see
+        :meth:`update`): a fault moves the operating point (the spin, the rotor speeds), the air's torque
+        moves with it, and until the estimate has taken that up it reads as the other rotors' effectiveness
+        (on RotorPy's air, Fig. 4's second fault in a (-1.5, 2.5, 0) m/s wind: rotor 2 read 0.88 for a
+        second while the torque was held, and was reported)."""
         self._quiet_after_first_s = float(quiet_s)
+        self._settling = False  # since a fault event, until the quiet after the torque's last hold has passed
         self._prev = None  # (time, rate) of the previous IMU sample
         self._st[:] = 0.0  # the low-passes of the thrust estimate and the command start at their first sample
         self._st[_M] = 1.0
@@ -340,12 +346,15 @@ class FaultDiagnosis:
         """Estimated mass over the vehicle's: the collective scale (1 = as configured)."""
         return self.mass_kg / self.vehicle.mass_kg
 
-    def update(self, imu: ImuSample, expected_thrust_n, external_torque_nm=(0.0, 0.0, 0.0)) -> np.ndarray:
+    def update(self, imu: ImuSample, expected_thrust_n, external_torque_nm=(0.0, 0.0, 0.0),
+               external_torque_held: bool = False) -> np.ndarray:
         """Process one IMU sample; ``expected_thrust_n`` (4, N) is the thrust healthy rotors would
         have produced over the interval that ended at this sample (the previous command, or the
         lag model's mean over the interval); ``external_torque_nm`` (3, N m, body frame) the torque
         estimated beyond the rotors' (:mod:`companion.disturbance`), left out of what they are fitted
-        to. Returns m_hat (4). Non-finite input raises MeasurementError and leaves the state untouched.
+        to; ``external_torque_held``: that estimate is frozen (it takes up no change meanwhile; after a
+        fault event, no other fault is confirmed until ``quiet_s`` of :meth:`reset` after the last such
+        sample). Returns m_hat (4). Non-finite input raises MeasurementError and leaves the state untouched.
         """
         # plain floats on the way in: numpy's per-call overhead on 3- and 4-vectors costs more than the products
         force, rate = float_list(imu.specific_force_mps2), float_list(imu.rate_radps)
@@ -355,6 +364,11 @@ class FaultDiagnosis:
                                 ("external torque", external)):
                 finite_floats(name, value)  # raises MeasurementError naming the first that is not finite
         t = float(imu.time_s)
+        if self._settling:
+            if external_torque_held:
+                self._quiet_until_s = max(self._quiet_until_s, t + self._quiet_after_first_s)
+            elif t >= self._quiet_until_s:
+                self._settling = False
         if self._prev is None:
             self._prev = (t, rate)
             self._calibrating_from = t
@@ -514,4 +528,5 @@ class FaultDiagnosis:
             if not self._reported[i] and t - self._since[i] >= s.fault_confirm_s:
                 self._reported[i] = True
                 self._calibrating_from = t  # a new operating point: the collective converges afresh
+                self._settling = True  # and the air's torque moves to it (reset's docstring)
                 self.events.append(FaultEvent(t, i + 1, float(m_hat[i])))

@@ -101,6 +101,35 @@ def test_no_fault_is_confirmed_in_the_quiet_time_after_the_first_sample_and_it_i
     assert first <= diag.events[0].time_s <= first + 0.05
 
 
+def _second_fault_confirmed_s(second_at_s: float, torque_held) -> list[float]:
+    """Event times of rotor 2's fault at 0.2 s and rotor 3's at ``second_at_s``, the diagnosis reset with
+    a 0.3 s quiet and told the disturbance estimate's torque is held when ``torque_held(t)``."""
+    wide = dataclasses.replace(VEHICLE, gyro_limit_radps=100.0)
+    plant = Plant(wide, faults=(Fault(0.2, 2, 0.45), Fault(second_at_s, 3, 0.5)))
+    plant.reset(0.0, model.hover_state((0, 0, 1)))
+    diag, command = FaultDiagnosis(wide, SETTINGS), np.full(4, VEHICLE.hover_thrust_n)
+    diag.reset(0.3)
+    for k in range(int(round((second_at_s + 0.6) / 0.005)) + 1):
+        t = k * 0.005
+        diag.update(ImuSample(t, plant.specific_force_mps2, plant.state[model.RATE]), command, (0.0, 0.0, 0.0), torque_held(t))
+        plant.step(command, 0.005)
+    assert [e.rotor for e in diag.events] == [2, 3]
+    return [e.time_s for e in diag.events]
+
+
+def test_after_a_fault_event_no_other_fault_is_confirmed_until_the_quiet_after_the_torques_hold():
+    """Rotor 3's fault 0.1 s after rotor 2's event: confirmed on time while the torque estimate learns,
+    and only 0.3 s (the quiet) after its last held sample while it is held; a fault after that settling
+    is confirmed on time whether the estimate is held or not (a fault's own onset holds it)."""
+    confirm = SETTINGS.fault_confirm_s
+    first, second = _second_fault_confirmed_s(0.45, lambda t: False)
+    assert 0.3 + confirm <= first <= 0.3 + confirm + 0.05 and 0.45 + confirm <= second <= 0.45 + confirm + 0.05
+    _, second = _second_fault_confirmed_s(0.45, lambda t: t <= 0.6)
+    assert 0.6 + 0.3 + confirm <= second <= 0.6 + 0.3 + confirm + 0.05
+    _, second = _second_fault_confirmed_s(1.2, lambda t: t <= 0.6 or t >= 1.2)
+    assert 1.2 + confirm <= second <= 1.2 + confirm + 0.05
+
+
 def _spinning_without_rotor_1(declared: bool, extra_nm=-0.03, seconds: float = 0.5):
     """The diagnosis fed a vehicle with rotor 1 lost and ``extra_nm`` of yaw torque its model lacks (N m,
     or a function of time s -> N m; rotor drag of a spinning vehicle, say), the rates integrated from

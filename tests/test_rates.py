@@ -111,9 +111,9 @@ def test_motor_lag_model_and_diagnosis_integrate_the_measured_interval_not_the_c
     seen = []
     update = ftc.diagnosis.update
 
-    def spy(imu, expected_thrust_n, external_torque_nm):
+    def spy(imu, expected_thrust_n, *disturbance):
         seen.append((imu.time_s, np.array(expected_thrust_n)))
-        return update(imu, expected_thrust_n, external_torque_nm)
+        return update(imu, expected_thrust_n, *disturbance)
 
     ftc.diagnosis.update = spy
     ftc.engage([0.0, 0.0, 1.0])
