@@ -29,8 +29,9 @@ diverged (it left the 10 m box or tilted past 90 deg: the flight stops there); R
 1-3 s, before any fault (none if a fault comes earlier); the steady offset, |mean e| from 1 s to
 the first fault (to the end without faults); max |e| after each fault (to the next, or the end);
 RMS |e| over the last 2 s flown; after a rotor loss, the mean spin (inertial yaw rate) over the
-last 2 s and the least circle a relaxed hover spinning at it flies (the final RMS's floor, set by
-the air's yaw drag); rotor-loss manoeuvres started (``controller.manoeuvres``); fault
+last 2 s and the least circle a relaxed hover spinning at it flies (the final RMS's floor for the
+near-level hovers the controller flies, set by the air's yaw drag; ``benchmarks/relaxed_hover_air.py``
+solves them on RotorPy's own physics); rotor-loss manoeuvres started (``controller.manoeuvres``); fault
 events of the diagnosis and, of those, false alarms (``sim.metrics.run_metrics``: before the
 first fault or on a healthy rotor). Prints a table; the last line is one JSON object of the figures.
 
@@ -120,8 +121,9 @@ def figures(run, controller) -> dict:
 def _circle_floor(run, controller, last) -> dict:
     """After a rotor loss, the vehicle's spin over the last seconds and the least circle (m) a relaxed
     hover spinning at it can fly (interpolated between the controller's solved relaxed hovers): the
-    floor of the final RMS error that no controller of three rotors goes below, since the spin is
-    set by the air's yaw drag, not by the controller. Empty without a manoeuvre flown to the end."""
+    floor of the final RMS error of a near-level relaxed hover, whose spin is set by the air's yaw drag,
+    not by the controller (steep, fast-spinning hovers with a rotor at full speed fly smaller circles:
+    ``benchmarks/relaxed_hover_air.py``). Empty without a manoeuvre flown to the end."""
     tracker = controller.manoeuvre
     if tracker is None or run.diverged:
         return {}

@@ -29,7 +29,7 @@ with a rotor at its greatest speed, which fly smaller circles in air.
 Reading it against ``benchmarks/independent_plant.py``, whose rotor-loss flights settle on the near-level
 branch at the spin of their air: aerodynamics off, that hover is the controller's own
 (companion.rotor_loss: 6.94 rad/s, 27.6 mm); with air, the circle its flights cannot fly inside.
-Takes about 6 minutes (RotorPy's wrench in Python, 72 starts per air).
+Takes about 9 minutes (RotorPy's wrench in Python, 72 starts per air).
 Prints a table; the last line is one JSON object of the figures (units in the keys).
 """
 
@@ -41,10 +41,9 @@ import logging
 import time
 from dataclasses import dataclass
 
+import harness
 import numpy as np
 from scipy.optimize import least_squares, minimize
-
-import harness
 
 harness.measure_this_checkout()
 

@@ -120,7 +120,10 @@ def diagnose(diagnosis: FaultDiagnosis, observer: DisturbanceObserver, imu: ImuS
     body rate rad/s, quaternion); ``thrust_n`` (4, N): the thrust believed to have acted over the sample's
     interval; ``hold``: freeze the estimate. Returns (m_hat, the estimate)."""
     separate = observer.settings.separate_torque_from_faults
-    m_hat = diagnosis.update(imu, thrust_n, previous.torque_nm if separate else (0.0, 0.0, 0.0), separate and previous.held)
+    # the estimate held by its own diagnosis transient or a saturated gyro, not by the caller (a manoeuvre or a
+    # descent, which set their own terms for the diagnosis): the torque it has not taken up delays a second fault
+    m_hat = diagnosis.update(imu, thrust_n, previous.torque_nm if separate else (0.0, 0.0, 0.0),
+                             separate and previous.held and not hold)
     estimate = observer.update(float(imu.time_s), x, thrust_n, m_hat, diagnosis.mass_kg, hold,
                                diagnosis.fault_effectiveness if separate else None)
     return m_hat, estimate
