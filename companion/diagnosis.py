@@ -271,13 +271,16 @@ class FaultDiagnosis:
         until this long (s) after the first sample (:meth:`quiet_until`): the time a disturbance estimate
         that starts from zero needs to take up a torque that was there before (a centre of mass off the
         rotors' centre reads, until then, as two rotors weaker and two stronger). The same after each
-        fault event, counted from the last sample on which the estimate's torque was held (see
-        :meth:`update`): a fault moves the operating point (the spin, the rotor speeds), the air's torque
-        moves with it, and until the estimate has taken that up it reads as the other rotors' effectiveness
-        (on RotorPy's air, Fig. 4's second fault in a (-1.5, 2.5, 0) m/s wind: rotor 2 read 0.88 for a
-        second while the torque was held, and was reported)."""
+        fault event for a departure that begins after it, counted from the last sample on which the
+        estimate's torque was held (see :meth:`update`): a fault moves the operating point (the spin, the
+        rotor speeds), the air's torque moves with it, and until the estimate has taken that up it reads
+        as the other rotors' effectiveness (on RotorPy's air, Fig. 4's second fault in a (-1.5, 2.5, 0) m/s
+        wind: rotor 2 read 0.88 for a second while the torque was held, and was reported). Rotors that
+        were departing already when the event came (faults at the same time) are confirmed as before."""
         self._quiet_after_first_s = float(quiet_s)
         self._settling = False  # since a fault event, until the quiet after the torque's last hold has passed
+        self._settle_from_s = -math.inf  # the last fault event: departures begun after it wait ...
+        self._settle_until_s = -math.inf  # ... until then
         self._prev = None  # (time, rate) of the previous IMU sample
         self._st[:] = 0.0  # the low-passes of the thrust estimate and the command start at their first sample
         self._st[_M] = 1.0
@@ -353,8 +356,8 @@ class FaultDiagnosis:
         lag model's mean over the interval); ``external_torque_nm`` (3, N m, body frame) the torque
         estimated beyond the rotors' (:mod:`companion.disturbance`), left out of what they are fitted
         to; ``external_torque_held``: that estimate is frozen (it takes up no change meanwhile; after a
-        fault event, no other fault is confirmed until ``quiet_s`` of :meth:`reset` after the last such
-        sample). Returns m_hat (4). Non-finite input raises MeasurementError and leaves the state untouched.
+        fault event, a departure begun after it is not confirmed until ``quiet_s`` of :meth:`reset` after
+        the last such sample). Returns m_hat (4). Non-finite input raises MeasurementError and leaves the state untouched.
         """
         # plain floats on the way in: numpy's per-call overhead on 3- and 4-vectors costs more than the products
         force, rate = float_list(imu.specific_force_mps2), float_list(imu.rate_radps)
@@ -366,8 +369,8 @@ class FaultDiagnosis:
         t = float(imu.time_s)
         if self._settling:
             if external_torque_held:
-                self._quiet_until_s = max(self._quiet_until_s, t + self._quiet_after_first_s)
-            elif t >= self._quiet_until_s:
+                self._settle_until_s = max(self._settle_until_s, t + self._quiet_after_first_s)
+            elif t >= self._settle_until_s:
                 self._settling = False
         if self._prev is None:
             self._prev = (t, rate)
@@ -525,8 +528,11 @@ class FaultDiagnosis:
             self._back_since[i] = None
             if self._since[i] is None:
                 self._since[i] = t
+            if t < self._settle_until_s and self._since[i] > self._settle_from_s:
+                self._since[i] = None  # begun after the last event, while the air's torque settles (reset)
+                continue
             if not self._reported[i] and t - self._since[i] >= s.fault_confirm_s:
                 self._reported[i] = True
                 self._calibrating_from = t  # a new operating point: the collective converges afresh
-                self._settling = True  # and the air's torque moves to it (reset's docstring)
+                self._settling, self._settle_from_s = True, t  # and the air's torque moves to it (reset's docstring)
                 self.events.append(FaultEvent(t, i + 1, float(m_hat[i])))

@@ -101,11 +101,11 @@ def test_no_fault_is_confirmed_in_the_quiet_time_after_the_first_sample_and_it_i
     assert first <= diag.events[0].time_s <= first + 0.05
 
 
-def _second_fault_confirmed_s(second_at_s: float, torque_held) -> list[float]:
-    """Event times of rotor 2's fault at 0.2 s and rotor 3's at ``second_at_s``, the diagnosis reset with
-    a 0.3 s quiet and told the disturbance estimate's torque is held when ``torque_held(t)``."""
+def _second_fault_confirmed_s(second_at_s: float, torque_held, first_at_s: float = 0.2) -> list[float]:
+    """Event times of rotor 2's fault at ``first_at_s`` and rotor 3's at ``second_at_s``, the diagnosis reset
+    with a 0.3 s quiet and told the disturbance estimate's torque is held when ``torque_held(t)``."""
     wide = dataclasses.replace(VEHICLE, gyro_limit_radps=100.0)
-    plant = Plant(wide, faults=(Fault(0.2, 2, 0.45), Fault(second_at_s, 3, 0.5)))
+    plant = Plant(wide, faults=(Fault(first_at_s, 2, 0.45), Fault(second_at_s, 3, 0.5)))
     plant.reset(0.0, model.hover_state((0, 0, 1)))
     diag, command = FaultDiagnosis(wide, SETTINGS), np.full(4, VEHICLE.hover_thrust_n)
     diag.reset(0.3)
@@ -120,7 +120,8 @@ def _second_fault_confirmed_s(second_at_s: float, torque_held) -> list[float]:
 def test_after_a_fault_event_no_other_fault_is_confirmed_until_the_quiet_after_the_torques_hold():
     """Rotor 3's fault 0.1 s after rotor 2's event: confirmed on time while the torque estimate learns,
     and only 0.3 s (the quiet) after its last held sample while it is held; a fault after that settling
-    is confirmed on time whether the estimate is held or not (a fault's own onset holds it)."""
+    is confirmed on time whether the estimate is held or not (a fault's own onset holds it), and so is
+    one that came with the first."""
     confirm = SETTINGS.fault_confirm_s
     first, second = _second_fault_confirmed_s(0.45, lambda t: False)
     assert 0.3 + confirm <= first <= 0.3 + confirm + 0.05 and 0.45 + confirm <= second <= 0.45 + confirm + 0.05
@@ -128,6 +129,9 @@ def test_after_a_fault_event_no_other_fault_is_confirmed_until_the_quiet_after_t
     assert 0.6 + 0.3 + confirm <= second <= 0.6 + 0.3 + confirm + 0.05
     _, second = _second_fault_confirmed_s(1.2, lambda t: t <= 0.6 or t >= 1.2)
     assert 1.2 + confirm <= second <= 1.2 + confirm + 0.05
+    # faults 10 ms apart are one change of the operating point: the second is confirmed with the first
+    first, second = _second_fault_confirmed_s(0.41, lambda t: True, first_at_s=0.4)
+    assert 0.4 + confirm <= first <= 0.4 + confirm + 0.05 and first < second <= 0.41 + confirm + 0.05
 
 
 def _spinning_without_rotor_1(declared: bool, extra_nm=-0.03, seconds: float = 0.5):
