@@ -503,6 +503,10 @@ def _sitl_deviation(folder, quiet_folder):
 
 
 LITERAL = ("--literal-contract",)  # the mock flies the first command after each sample: an answer to a forged one would fly
+# At most this share of the forged frames may reach the companion after the next genuine sample (then refused as
+# time_backwards, not as their own kind): how the two cores schedule the forger, the mock and the companion decides
+# it (within 1 % in the earlier CI runs, 13 of 570 in one clean-clone run on 2 cores); the rest reach their own validators.
+LATE_FRACTION = 0.05
 
 
 def _forged_flight(scenario, folder):
@@ -539,7 +543,7 @@ def test_forged_frames_from_the_autopilots_own_address_during_a_rotor_fault_are_
     refused = {k: got[k] - base[k] for k in telemetry.REJECTION_KINDS}
     skipped = int(_companion_summary(tmp_path / "attacked")["imu_skipped"]) - int(_companion_summary(tmp_path / "quiet")["imu_skipped"])
     late = forger.late  # forged frames the sniffer saw reach the companion after the next genuine sample
-    assert min(sent.values()) >= 10 and forger.attacked_periods >= 300 and late <= 0.01 * sum(sent.values()), (sent, forger.attacked_periods, late)
+    assert min(sent.values()) >= 10 and forger.attacked_periods >= 300 and late <= LATE_FRACTION * sum(sent.values()), (sent, forger.attacked_periods, late)
     # the quiet flight's wrong_source count is its datagrams before the pin, how many varies: checked on its own
     assert sent["wrong_source"] <= got["wrong_source"] <= sent["wrong_source"] + forger.genuine_before_pin, (got, sent)
     # A frame that reaches the queue after the next genuine sample (which the sniffer cannot always see: two cores
@@ -549,7 +553,7 @@ def test_forged_frames_from_the_autopilots_own_address_during_a_rotor_fault_are_
     assert sum(refused[k] for k in counted) == sum(sent[k] for k in counted), (refused, sent)
     moved = sum(sent[k] - refused[k] for k in counted if k != "time_backwards")
     assert all(refused[k] <= sent[k] for k in counted if k != "time_backwards"), (refused, sent)
-    assert moved == refused["time_backwards"] - sent["time_backwards"] <= 0.01 * sum(sent.values()), (refused, sent, late)
+    assert moved == refused["time_backwards"] - sent["time_backwards"] <= LATE_FRACTION * sum(sent.values()), (refused, sent, late)
     assert skipped == 0 and forger.answers_to_forged == 0 and forger.stray == 0  # no forged sample timed, queued or answered
     for m in (quiet, attacked):
         assert not m["diverged"]
