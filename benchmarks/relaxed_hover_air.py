@@ -49,6 +49,7 @@ harness.measure_this_checkout()
 
 from independent_plant import flight_scenario  # noqa: E402  (benchmarks/independent_plant.py)
 
+from companion.rotor_loss.plan import diagonal_partner  # noqa: E402
 from sim.rotorpy_plant import RotorpyPlant  # noqa: E402
 
 RESIDUAL_TOLERANCE = 1e-9  # N and N m: the largest equation residual of a solution
@@ -83,10 +84,8 @@ class RelaxedHovers:
         self.k_eta = params["k_eta"]
         self.inertia = np.array(self.vehicle.inertia_diag)
         self.lost = rotor - 1
-        position = [np.array(r.position_m) for r in self.vehicle.rotors]
-        running = [i for i in range(4) if i != self.lost]
-        self.partner = max(running, key=lambda i: np.linalg.norm(position[i] - position[self.lost]))
-        self.adjacent = [i for i in running if i != self.partner]
+        self.partner = diagonal_partner(self.vehicle, rotor) - 1
+        self.adjacent = [i for i in range(4) if i not in (self.lost, self.partner)]
         # the lost rotor's reaction torque is missing: the vehicle turns the other way
         self.spin_sign = -float(params["rotor_directions"][self.lost])
 

@@ -115,7 +115,7 @@ from importlib import resources
 
 import numpy as np
 
-from firmware_bridge.samples import ImuSample, all_finite, finite_floats, float_list
+from firmware_bridge.samples import ImuSample, all_finite, float_list, require_finite
 
 from .build import build_library
 from .compiled import layout, layout_header
@@ -363,9 +363,8 @@ class FaultDiagnosis:
         force, rate = float_list(imu.specific_force_mps2), float_list(imu.rate_radps)
         command, external = float_list(expected_thrust_n), float_list(external_torque_nm)
         if not all_finite([*force, *rate, *command, *external]):  # one check; the field named only then
-            for name, value in (("IMU specific force", force), ("IMU body rate", rate), ("expected rotor thrust", command),
-                                ("external torque", external)):
-                finite_floats(name, value)  # raises MeasurementError naming the first that is not finite
+            require_finite(("IMU specific force", force), ("IMU body rate", rate), ("expected rotor thrust", command),
+                           ("external torque", external))
         t = float(imu.time_s)
         if self._settling:
             if external_torque_held:

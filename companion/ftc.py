@@ -52,7 +52,15 @@ from typing import NamedTuple
 
 import numpy as np
 
-from firmware_bridge.samples import AttitudeSample, ImuSample, PositionSample, all_finite, check_finite, finite_floats, float_list
+from firmware_bridge.samples import (
+    AttitudeSample,
+    ImuSample,
+    PositionSample,
+    all_finite,
+    check_finite,
+    float_list,
+    require_finite,
+)
 
 from . import model
 from .config import ControllerSettings, DisturbanceSettings, SolverSettings, Vehicle, load_controller, load_solver, load_vehicle
@@ -406,9 +414,8 @@ class FaultTolerantController:
         values = float_list(position.position_m) + float_list(position.velocity_mps) + float_list(imu.rate_radps)
         q0, q1, q2, q3 = quaternion = float_list(attitude.quaternion)
         if not (all_finite(values) and all_finite(quaternion)):
-            for name, value in (("position", position.position_m), ("velocity", position.velocity_mps),
-                                ("IMU body rate", imu.rate_radps), ("attitude quaternion", attitude.quaternion)):
-                finite_floats(name, value)  # raises MeasurementError naming the first that is not finite
+            require_finite(("position", position.position_m), ("velocity", position.velocity_mps),
+                           ("IMU body rate", imu.rate_radps), ("attitude quaternion", attitude.quaternion))
         norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)  # summed in order, as numpy's dot of four: the same bits
         values += [q0 / norm, q1 / norm, q2 / norm, q3 / norm] if norm > 0.0 else [math.nan] * 4  # 0 / 0 as numpy divides it
         x = np.array(values)

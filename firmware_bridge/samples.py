@@ -23,7 +23,7 @@ from typing import NamedTuple
 import numpy as np
 
 __all__ = ["ImuSample", "AttitudeSample", "PositionSample", "MeasurementError", "all_finite", "check_finite", "clip", "finite_floats",
-           "float_list"]
+           "float_list", "require_finite"]
 
 
 class MeasurementError(ValueError):
@@ -64,6 +64,13 @@ def finite_floats(name: str, value) -> list[float]:
     if not all_finite(values):
         raise MeasurementError(f"{name} is not finite: {values}")
     return values
+
+
+def require_finite(*named) -> None:
+    """Raise MeasurementError naming the first of the ``(name, value)`` pairs whose value is not finite: the message
+    of a check that, for speed, looked at all of them at once (:func:`all_finite`) and failed."""
+    for name, value in named:
+        finite_floats(name, value)
 
 
 class ImuSample(NamedTuple):
