@@ -255,6 +255,47 @@ def test_the_descent_touches_down_at_the_equilibrium_speed(scenario_name, true_m
 
 
 @pytest.mark.slow
+def test_the_descents_nmpc_keeps_its_solution_by_refining_the_continuation():
+    """In the emergency descent no equilibrium holds and the thrusts ride their bounds: one continuation
+    step per period lost the solution (||F|| from ~10 to 1e4 in one update) and the update was rejected
+    47 times over 1.5-1.9 s, 18 of them unsolved. An update that ends above correction_residual is flown
+    again from the previous solution in refinement_steps x the steps: after the descent's first 0.05 s
+    (its onset, which the refinement does not change), none unsolved and at most 2 rejected (measured 1)."""
+    from companion.config import load_solver
+    from companion.ftc import FaultTolerantController
+    from sim.metrics import run_metrics
+    from sim.runner import run_scenario
+    from sim.scenario import load_scenario
+
+    scenario = load_scenario("descent_front_pair")
+
+    def failures(solver):
+        controller = FaultTolerantController.build("proposed", vehicle=scenario.vehicle, solver=solver, progress=False)
+        updates = []
+        update = controller.nmpc.update
+
+        def recorded(*args, **kwargs):
+            u = update(*args, **kwargs)
+            updates.append(controller.nmpc.last)
+            return u
+
+        controller.nmpc.update = recorded
+        run = run_scenario(scenario, controller)
+        after = run_metrics(run)["descent"]["start_time_s"] + 0.05
+        late = [i for i in updates if i.time_s >= after]
+        assert len(late) > 150  # the descent flown on the NMPC to the touchdown
+        return (sum(i.recovery in ("corrector", "re-initialised") for i in late), sum(i.unsolved for i in late),
+                sum(i.recovery == "refined" for i in late))
+
+    solver = load_solver()
+    assert solver.refinement_steps > 1
+    rejected, unsolved, refined = failures(solver)
+    assert unsolved == 0 and rejected <= 2 and refined > 10, (rejected, unsolved, refined)
+    rejected, unsolved, refined = failures(dataclasses.replace(solver, refinement_steps=1))
+    assert rejected > 20 and unsolved > 5 and refined == 0, (rejected, unsolved, refined)  # what it replaces
+
+
+@pytest.mark.slow
 @pytest.mark.truth("analytic", "motors cut: the touchdown is a free fall, sqrt(2 g h)")
 def test_where_nothing_balances_the_motors_are_cut():
     """Rotors 1 and 3 lost at once (no hover, no descent): u_min on every rotor once the table has said so

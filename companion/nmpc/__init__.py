@@ -276,6 +276,7 @@ class UpdateInfo(NamedTuple):
     status: str
     unsolved: bool  # True: no solution accepted; the last accepted plan (else the thrust reference) was sent
     recovery: str = ""  # "corrector" / "re-initialised": the continuation result was rejected (safeguard);
+    # "refined": accepted after the update was flown again in shorter steps (refinement_steps);
     # "corrected": accepted after Newton iterations from it (correction_residual)
     budget_spent: bool = False  # the cycle budget ended the solver's work early
 
@@ -322,6 +323,7 @@ class NmpcController:
         self.budget_count = 0  # updates the cycle budget cut short
         self.recovery_count = 0  # updates whose continuation result was replaced (corrector, re-initialisation)
         self.correction_count = 0  # updates whose continuation result was Newton-corrected (correction_residual)
+        self.refinement_count = 0  # updates flown again in refinement_steps x the steps, and accepted
         self._recovering = False
         self.last: UpdateInfo | None = None
 
@@ -437,6 +439,8 @@ class NmpcController:
                 self._unsolved_run = 0
             elif recovery == "corrected":  # accepted, its own result Newton-corrected: not a rejection
                 self.correction_count += 1
+            elif recovery == "refined":  # accepted, flown again in shorter steps: not a rejection
+                self.refinement_count += 1
             elif recovery:
                 self.recovery_count += 1
                 if not self._recovering:  # once per run of recovered updates: nothing that logs every cycle

@@ -1143,8 +1143,31 @@ static int recover(ftc_nmpc* s, double t, const double* x, const double* params,
     return rc;
 }
 
+/* The update's continuation from (t_prev, x_prev, P0) to (t_prev + elapsed, x, P1) in ``steps``
+ * steps (fewer if the cycle budget runs out), the state and parameters ramped linearly. */
+static void continue_over(ftc_nmpc* s, const double* x, double elapsed, int steps, int* total, int* done, double* rel) {
+    const int npa = (s->n + 1) * NP;
+    const double dt = elapsed / steps, h = s->s.fd_step;
+    double xs[NX], xsdot[NX];
+    for (int j = 0; j < NX; ++j) xsdot[j] = (x[j] - s->x_prev[j]) / elapsed;
+    for (int k = 0; k < steps; ++k) {
+        if (k > 0 && out_of_time(s, &s->step_s)) break;
+        const double start = started_s(s);
+        const double wa = (double)k / steps, wb = wa + h / elapsed;
+        for (int j = 0; j < NX; ++j) xs[j] = s->x_prev[j] + wa * (x[j] - s->x_prev[j]);
+        for (int i = 0; i < npa; ++i) {
+            const double d = s->P1[i] - s->P0[i];
+            s->Pa[i] = s->P0[i] + wa * d;
+            s->Pb[i] = s->P0[i] + wb * d;
+        }
+        *total += continuation_step(s, s->t_prev + k * dt, xs, xsdot, dt, rel);
+        learn_duration(s, &s->step_s, start);
+        ++*done;
+    }
+}
+
 int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params, double* u_out, double* info) {
-    const int n = s->n, npa = (n + 1) * NP;
+    const int n = s->n;
     memset(info, 0, sizeof(double) * FTC_INFO_SIZE);
     if (!s->initialised) return FTC_NONFINITE;
     const double elapsed = t - s->t_prev;
@@ -1174,24 +1197,29 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
     memcpy(s->Ub, s->U, sizeof(double) * (size_t)s->dim);
     memcpy(s->Xb, s->X, sizeof(double) * (size_t)n * NX);
     memcpy(s->Lb, s->L, sizeof(double) * (size_t)n * NX);
+    int finite = 1;
     if (elapsed > 0.0) {
-        const double dt = elapsed / steps, h = s->s.fd_step;
-        double xs[NX], xsdot[NX];
-        for (int j = 0; j < NX; ++j) xsdot[j] = (x[j] - s->x_prev[j]) / elapsed;
-        for (int k = 0; k < steps; ++k) {
-            if (k > 0 && out_of_time(s, &s->step_s)) break;
-            const double start = started_s(s);
-            const double wa = (double)k / steps, wb = wa + h / elapsed;
-            for (int j = 0; j < NX; ++j) xs[j] = s->x_prev[j] + wa * (x[j] - s->x_prev[j]);
-            for (int i = 0; i < npa; ++i) {
-                const double d = s->P1[i] - s->P0[i];
-                s->Pa[i] = s->P0[i] + wa * d;
-                s->Pb[i] = s->P0[i] + wb * d;
-            }
-            total += continuation_step(s, s->t_prev + k * dt, xs, xsdot, dt, &rel);
-            learn_duration(s, &s->step_s, start);
-            ++done;
+        continue_over(s, x, elapsed, steps, &total, &done, &rel);
+        finite = solution_finite(s);
+        if (finite) report(s, t, x, u_out, info);
+        if (s->s.refinement_steps > 1 && s->s.correction_residual > 0.0
+            && !(finite && info[FTC_INFO_RESIDUAL] <= s->s.correction_residual) && !out_of_time(s, &s->step_s)) {
+            /* The continuation lost the solution: a linearised step too long for how fast the optimum
+             * moves (an emergency descent, where no equilibrium holds and the thrusts ride their
+             * bounds, ||F|| jumped from ~10 to 1e4 in one update 29 times in 0.9 s). Repeated from the
+             * previous solution in shorter steps, before Newton is asked to find its way back. */
+            memcpy(s->U, s->Ub, sizeof(double) * (size_t)s->dim);
+            memcpy(s->X, s->Xb, sizeof(double) * (size_t)n * NX);
+            memcpy(s->L, s->Lb, sizeof(double) * (size_t)n * NX);
+            s->residual_valid = 0;
+            done = 0;
+            continue_over(s, x, elapsed, s->s.refinement_steps * steps, &total, &done, &rel);
+            finite = solution_finite(s);
+            if (finite) report(s, t, x, u_out, info);
+            info[FTC_INFO_RECOVERY] = FTC_RECOVERY_REFINED;
         }
+    } else if ((finite = solution_finite(s))) {
+        report(s, t, x, u_out, info);
     }
     s->t_prev = t;
     memcpy(s->x_prev, x, sizeof(double) * NX);
@@ -1199,8 +1227,7 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
     info[FTC_INFO_GMRES_ITERATIONS] = total;
     info[FTC_INFO_GMRES_RESIDUAL] = rel;
     info[FTC_INFO_STEPS] = done;
-    if (solution_finite(s)) {
-        report(s, t, x, u_out, info);
+    if (finite) {
         if (s->s.correction_residual > 0.0 && info[FTC_INFO_RESIDUAL] > s->s.correction_residual && isfinite(info[FTC_INFO_RESIDUAL])
             && !out_of_time(s, &s->newton_s)) {
             /* The continuation drifts from the solution when the parameters move faster than one

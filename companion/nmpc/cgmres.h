@@ -49,6 +49,7 @@ typedef struct {
     int correction_iterations;    /* how many */
     double horizon_regrowth_per_s; /* alpha after a re-initialisation in flight (a rejected update, a gap, a resumed reset) */
     double horizon_restart_factor; /* a re-initialisation in flight that ends above residual_bound on T0 is tried once more on this x T0 (<= 1: not) */
+    int refinement_steps;         /* an update whose continuation ends above correction_residual is repeated from the previous solution in this x the steps (<= 1: not) */
 } ftc_nmpc_settings;
 
 /* Figures of the last update, mirrored in solver.py. */
@@ -83,6 +84,7 @@ enum {
 #define FTC_RECOVERY_CORRECTOR 1 /* rejected; Newton-GMRES from the previous solution at (t, x) */
 #define FTC_RECOVERY_RESET 2     /* rejected, corrector failed too; re-initialised at (t, x), T restarts */
 #define FTC_RECOVERY_CORRECTED 3 /* accepted after the Newton correction of its own result (correction_residual) */
+#define FTC_RECOVERY_REFINED 4   /* repeated in refinement_steps x the steps (its result above correction_residual), then accepted */
 
 typedef struct ftc_nmpc ftc_nmpc;
 
@@ -99,8 +101,10 @@ int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* param
 
 /* One control update at (t, x) with new parameters; the parameters are ramped linearly
  * from the previous update's over the continuation steps, so dp/dt enters dF/dt. A result
- * whose ||F|| exceeds correction_residual first gets correction_iterations Newton-GMRES
- * iterations from itself (FTC_RECOVERY_CORRECTED when it is then accepted).
+ * whose ||F|| exceeds correction_residual (or is not finite) is first flown again from the
+ * previous solution in refinement_steps x the steps (FTC_RECOVERY_REFINED when that is
+ * accepted), and one still above it gets correction_iterations Newton-GMRES iterations from
+ * itself (FTC_RECOVERY_CORRECTED when it is then accepted).
  * Safeguard: if the continuation result is not finite or its ||F|| at (t, x) exceeds
  * residual_bound, it is discarded; a Newton-GMRES corrector from the previous solution
  * runs at (t, x), and if that also fails the bound the solver is re-initialised there

@@ -33,7 +33,7 @@ INFO_FIELDS = (
     "budget_spent",
 )
 #: FTC_INFO_RECOVERY codes (cgmres.h FTC_RECOVERY_*): what replaced a rejected continuation update
-RECOVERY_TEXT = {0: "", 1: "corrector", 2: "re-initialised", 3: "corrected"}
+RECOVERY_TEXT = {0: "", 1: "corrector", 2: "re-initialised", 3: "corrected", 4: "refined"}
 #: the status of an update after a long gap (cgmres.h FTC_GAP): re-initialised at (t, x), a solution
 STATUS_GAP = -4
 STATUS_TEXT = {
@@ -78,6 +78,7 @@ class _Settings(ctypes.Structure):
         ("correction_iterations", ctypes.c_int),
         ("horizon_regrowth_per_s", ctypes.c_double),
         ("horizon_restart_factor", ctypes.c_double),
+        ("refinement_steps", ctypes.c_int),
     ]
 
 
@@ -111,6 +112,7 @@ def solver_settings(solver: SolverSettings, vehicle: Vehicle, sampling_period_s:
         correction_iterations=solver.correction_iterations,
         horizon_regrowth_per_s=solver.regrowth_per_s,
         horizon_restart_factor=solver.horizon_restart_factor,
+        refinement_steps=solver.refinement_steps,
     )
 
 
