@@ -70,7 +70,10 @@ Safeguard: an update whose result is not finite or whose ||F|| at (t, x) exceeds
 ``residual_bound`` (100; accepted updates measured up to 36) is discarded in C; Newton-GMRES
 (``corrector_iterations``) from the previous solution replaces it, and if that misses the
 bound too the solver is re-initialised at (t, x). ``last.recovery`` says which. Before that, an
-update whose ||F|| exceeds ``correction_residual`` (25) gets ``correction_iterations`` (3)
+update whose ||F|| exceeds ``correction_residual`` (25) is flown again from the previous solution
+in ``refinement_steps`` (4) times the steps (``last.recovery`` "refined"): one linearised step per
+period loses the solution where the optimum moves fast (the emergency descent, thrusts on their
+bounds), and shorter steps keep it. One still above it gets ``correction_iterations`` (3)
 Newton-GMRES iterations from its own result: the continuation drifts from the solution when the
 parameters move faster than one linearised step follows (a severe fault's onset), and is
 brought back while it is still close (``last.recovery`` "corrected").
