@@ -255,6 +255,7 @@ def test_the_descent_touches_down_at_the_equilibrium_speed(scenario_name, true_m
 
 
 @pytest.mark.slow
+@pytest.mark.truth("regression", "the solver's own updates: none unsolved after the descent's onset; without the refinement, many")
 def test_the_descents_nmpc_keeps_its_solution_by_refining_the_continuation():
     """In the emergency descent no equilibrium holds and the thrusts ride their bounds: one continuation
     step per period lost the solution (||F|| from ~10 to 1e4 in one update) and the update was rejected
