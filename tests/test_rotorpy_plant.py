@@ -433,8 +433,9 @@ def test_the_command_line_flies_a_scenario_on_the_chosen_backend(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("aero_scale, max_error_m, rms_last_m, m_hat_off", [(1.0, 0.38, 0.1, 0.3), (2.0, 0.65, 0.25, 0.5)])
 @pytest.mark.truth("independent_plant", "a complete loss of rotor 1 in RotorPy's air: rotor drag, inflow, frame drag")
-def test_a_lost_rotor_1_in_rotorpys_air_is_flown_with_one_manoeuvre():
+def test_a_lost_rotor_1_in_rotorpys_air_is_flown_with_one_manoeuvre(aero_scale, max_error_m, rms_last_m, m_hat_off):
     """Truth: the independent plant with its aerodynamics on, which the controller's model lacks.
 
     rotorpy_rotor_loss_1 (rotor 1 lost at 3 s, the 2000 deg/s Clover, noise) with the plant's 30 ms lag
@@ -442,19 +443,30 @@ def test_a_lost_rotor_1_in_rotorpys_air_is_flown_with_one_manoeuvre():
     four-row fit as thrust, it ended and restarted the manoeuvre 12 times (0.84 m off, 0.36 m RMS over the
     last 2 s). Measured with the lost rotor held lost, the relaxed hover that spins as the vehicle does and
     the plan started at the plan time the vehicle is at: not diverged, one manoeuvre, m_hat of the other
-    three 0.84-1.20, 0.305 m max, 91 mm RMS over the last 2 s, on the 83 mm circle of the relaxed hover
-    at the 5.3 rad/s the air's yaw drag leaves (the paper's 5 cm RMS bar is below that circle).
+    three within 0.3 of 1 (0.5 in twice the air: measured 0.44). In the vehicle's air 0.347 m max and 87 mm RMS over the last 2 s, on the 83 mm
+    circle of the relaxed hover at the 5.3 rad/s the air's yaw drag leaves (the paper's 5 cm RMS bar is
+    below that circle). In twice that air (every aerodynamic coefficient doubled), where the tracker's
+    clipped commands lost the attitude at 4.0 s, its desaturated ones fly it: 0.567-0.579 m max over
+    seeds 11-13, 219 mm RMS over the last 2 s.
     """
     scenario = load_scenario("rotorpy_rotor_loss_1")
     lag = {"motor_time_constant_s": scenario.plant_vehicle.motor_time_constant_s}
     scenario = dataclasses.replace(scenario, vehicle=override_vehicle(scenario.vehicle, lag, "test"))
+    if aero_scale != 1.0:
+        a = scenario.plant_vehicle.aerodynamics
+        scaled = dataclasses.replace(
+            a, parasitic_drag_ns2pm2=tuple(aero_scale * v for v in a.parasitic_drag_ns2pm2),
+            rotor_drag_ns2pm=aero_scale * a.rotor_drag_ns2pm, induced_inflow_ns2pm=aero_scale * a.induced_inflow_ns2pm,
+            translational_lift_ns2pm2=aero_scale * a.translational_lift_ns2pm2, flapping_nms2pm=aero_scale * a.flapping_nms2pm)
+        scenario = dataclasses.replace(scenario, plant_vehicle=dataclasses.replace(scenario.plant_vehicle, aerodynamics=scaled))
+        assert scenario.plant_aerodynamics == scaled
     controller = FaultTolerantController.build("proposed", vehicle=scenario.vehicle, progress=False)
     run = run_scenario(scenario, controller)
     assert not run.diverged and run.time_s[-1] == pytest.approx(10.0, abs=0.01)
     assert controller.manoeuvres == 1 and controller.diagnosis.lost == 0
     after = run.time_s >= 4.0
     m_hat = run.effectiveness_hat[after]
-    assert np.all(m_hat[:, 0] == 0.0) and np.abs(m_hat[:, 1:] - 1.0).max() < 0.3
+    assert np.all(m_hat[:, 0] == 0.0) and np.abs(m_hat[:, 1:] - 1.0).max() < m_hat_off
     error = np.linalg.norm(run.state[:, model.POSITION] - run.target_position_m, axis=1)
-    assert error[run.time_s >= 3.0].max() < 0.33  # regression bound over the 0.305 m measured
-    assert math.sqrt(np.mean(error[run.time_s >= 8.0] ** 2)) < 0.1  # measured 0.091 m
+    assert error[run.time_s >= 3.0].max() < max_error_m  # regression bounds over the measured maxima
+    assert math.sqrt(np.mean(error[run.time_s >= 8.0] ** 2)) < rms_last_m

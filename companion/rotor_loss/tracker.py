@@ -23,7 +23,7 @@ from ..config import Vehicle
 from .plan import Transition, state_size, step
 from .relaxed_hover import RelaxedHover, RelaxedHoverFamily, free_rotor_lqr, relaxed_hovers, spin_rate_radps
 
-__all__ = ["FINAL_SPIN_RATE_SCALE_RADPS", "TransitionTracker"]
+__all__ = ["FINAL_SPIN_RATE_SCALE_RADPS", "TransitionTracker", "desaturated", "thrust_direction"]
 
 ERROR_SIZE = 12  # position, velocity (plan body frame), attitude, body rate
 
@@ -107,6 +107,33 @@ def _error_functions(vehicle: Vehicle, m):
 FINAL_SPIN_RATE_SCALE_RADPS = 30.0
 
 
+def thrust_direction(vehicle: Vehicle, lost: int) -> np.ndarray:
+    """The unit direction (4) in which the rotors other than ``lost`` (1..4) change the total thrust with
+    no roll or pitch torque: the null space of the roll and pitch rows of T (eq. 3) over them, oriented to
+    raise the thrust. On a quad X it moves the two rotors adjacent to the lost one equally and leaves its
+    diagonal partner alone."""
+    rows = np.asarray(vehicle.torque_map(), dtype=float)[:2]
+    live = [j for j in range(4) if j != lost - 1]
+    _, _, vt = np.linalg.svd(rows[:, live])
+    direction = np.zeros(4)
+    direction[live] = np.where(np.abs(vt[-1]) < 1e-9, 0.0, vt[-1])  # exact zeros: a rotor it does not move
+    return direction if direction.sum() > 0 else -direction
+
+
+def desaturated(u: np.ndarray, direction: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """The thrusts ``u`` (4, N) shifted along ``direction`` (:func:`thrust_direction`) by the least amount
+    that brings every rotor it moves within [``lo``, ``hi``], then clipped: a mixer's desaturation, which
+    gives up total thrust to keep the roll and pitch torques. Where no shift fits every rotor, the middle of
+    the shifts that fit each."""
+    low, high = -math.inf, math.inf
+    for uj, dj in zip(u.tolist(), direction.tolist()):
+        if dj != 0.0:
+            a, b = (lo - uj) / dj, (hi - uj) / dj
+            low, high = max(low, min(a, b)), min(high, max(a, b))
+    shift = min(max(0.0, low), high) if low <= high else 0.5 * (low + high)
+    return np.clip(u + shift * direction, lo, hi)
+
+
 class TransitionTracker:
     """The time-varying LQR along a :class:`Transition`, then the relaxed hover that spins as the vehicle does.
 
@@ -116,6 +143,12 @@ class TransitionTracker:
         position_m, velocity_mps, attitude_rad, attitude_yaw_rad, rate_radps, thrust_n: Bryson
             scales of the weights (the error of each that costs as much as the others); the
             attitude's yaw component weighs little (yaw is free once the rotor is lost).
+
+    Commands beyond the thrust range are desaturated (:func:`desaturated`), not clipped one by one:
+    a clipped rotor takes a roll or pitch torque away with its thrust, and in air with twice the
+    vehicle's aerodynamic coefficients that lost the attitude (tilt past 75 deg, RotorPy's rotor loss
+    down at 4.0 s); desaturated, with the body rates weighed at 1 rad/s instead of 2, it was flown
+    (``benchmarks/independent_plant.py --aero-scale 2``).
     """
 
     def __init__(
@@ -126,13 +159,14 @@ class TransitionTracker:
         velocity_mps: float = 0.3,
         attitude_rad: float = 0.2,
         attitude_yaw_rad: float = 3.0,
-        rate_radps: float = 2.0,
+        rate_radps: float = 1.0,
         thrust_n: float = 1.0,
     ):
         self.transition, self.vehicle = transition, vehicle
         m = np.ones(4)
         m[transition.rotor - 1] = 0.0
         self._error, jacobians = _error_functions(vehicle, m)
+        self._thrust_direction = thrust_direction(vehicle, transition.rotor)
         scales = [position_m] * 3 + [velocity_mps] * 3 + [attitude_rad] * 2 + [attitude_yaw_rad] + [rate_radps] * 3
         scales += [thrust_n] * (state_size(vehicle) - model.STATE_SIZE)  # the rotors' thrusts of a motor lag
         q = np.diag(np.array(scales) ** -2.0)
@@ -230,5 +264,4 @@ class TransitionTracker:
         x = np.asarray(x, dtype=float)
         x_ref, u_ref, gain = self.reference(t_s, x)
         (e,) = self._error(x, x_ref)
-        u = u_ref - gain @ e
-        return np.clip(u, self.vehicle.thrust_min_n, self.vehicle.thrust_max_n)
+        return desaturated(u_ref - gain @ e, self._thrust_direction, self.vehicle.thrust_min_n, self.vehicle.thrust_max_n)
