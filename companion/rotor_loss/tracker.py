@@ -125,8 +125,11 @@ def desaturated(u: np.ndarray, direction: np.ndarray, lo: float, hi: float) -> n
     that brings every rotor it moves within [``lo``, ``hi``], then clipped: a mixer's desaturation, which
     gives up total thrust to keep the roll and pitch torques. Where no shift fits every rotor, the middle of
     the shifts that fit each."""
+    values = u.tolist()  # plain floats on four numbers: this runs every cycle of the manoeuvre
+    if lo <= min(values) and max(values) <= hi:
+        return u
     low, high = -math.inf, math.inf
-    for uj, dj in zip(u.tolist(), direction.tolist()):
+    for uj, dj in zip(values, direction.tolist()):
         if dj != 0.0:
             a, b = (lo - uj) / dj, (hi - uj) / dj
             low, high = max(low, min(a, b)), min(high, max(a, b))
