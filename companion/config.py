@@ -396,7 +396,7 @@ class SolverSettings:
     preconditioner: str = "diagonal"  # of GMRES: "diagonal" (the stage's own curvature) or "riccati" (Gauss-Newton, eliminated dummies)
     correction_residual: float = 0.0  # a continuation update with ||F|| above this gets correction_iterations Newton iterations (0: never)
     correction_iterations: int = 3
-    refinement_steps: int = 1  # an update whose continuation ends above correction_residual is flown again from the previous solution in this x the steps (1: not)
+    descent_refinement_steps: int = 1  # in an emergency descent, an update whose continuation ends above correction_residual is flown again from the previous solution in this x the steps (1: not)
     horizon_regrowth_per_s: float = 0.0  # alpha after a re-initialisation in flight (0: horizon_growth_per_s)
     horizon_restart_factor: float = 1.0  # a restart in flight unsolved on horizon_initial_s tries this x it (1: not)
 
@@ -443,8 +443,8 @@ class SolverSettings:
             raise err("correction_residual", f"must be in [0, residual_bound) (0: never), got {self.correction_residual}")
         if self.correction_iterations < 1:
             raise err("correction_iterations", f"must be >= 1, got {self.correction_iterations}")
-        if self.refinement_steps < 1:
-            raise err("refinement_steps", f"must be >= 1 (1: not), got {self.refinement_steps}")
+        if self.descent_refinement_steps < 1:
+            raise err("descent_refinement_steps", f"must be >= 1 (1: not), got {self.descent_refinement_steps}")
         if self.hold_first_stage_above_periods != 0.0 and not self.hold_first_stage_above_periods >= 1.0:
             raise err("hold_first_stage_above_periods", f"must be 0 (never) or >= 1, got {self.hold_first_stage_above_periods}")
         if not 0.0 <= self.cycle_budget_fraction <= 1.0:

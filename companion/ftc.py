@@ -459,6 +459,7 @@ class FaultTolerantController:
             budget = self._budget_s * max(1.0, dt / self.settings.sampling_period_s)
             self.nmpc.set_cycle_budget(max(budget - (start - cycle_start), 1e-4))
         nmpc = self.nmpc
+        nmpc.refine(emergency.descent is not None)
         if self._needs_reset:
             u = nmpc.reset(t, x, params, reference_trajectory=trajectory, resumed=self._reset_resumes)
             self._needs_reset = False

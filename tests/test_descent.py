@@ -260,7 +260,7 @@ def test_the_descents_nmpc_keeps_its_solution_by_refining_the_continuation():
     """In the emergency descent no equilibrium holds and the thrusts ride their bounds: one continuation
     step per period lost the solution (||F|| from ~10 to 1e4 in one update) and the update was rejected
     47 times over 1.5-1.9 s, 18 of them unsolved. An update that ends above correction_residual is flown
-    again from the previous solution in refinement_steps x the steps: after the descent's first 0.05 s
+    again from the previous solution in descent_refinement_steps x the steps: after the descent's first 0.05 s
     (its onset, which the refinement does not change), none unsolved and at most 2 rejected (measured 1)."""
     from companion.config import load_solver
     from companion.ftc import FaultTolerantController
@@ -289,10 +289,10 @@ def test_the_descents_nmpc_keeps_its_solution_by_refining_the_continuation():
                 sum(i.recovery == "refined" for i in late))
 
     solver = load_solver()
-    assert solver.refinement_steps > 1
+    assert solver.descent_refinement_steps > 1
     rejected, unsolved, refined = failures(solver)
     assert unsolved == 0 and rejected <= 2 and refined > 10, (rejected, unsolved, refined)
-    rejected, unsolved, refined = failures(dataclasses.replace(solver, refinement_steps=1))
+    rejected, unsolved, refined = failures(dataclasses.replace(solver, descent_refinement_steps=1))
     assert rejected > 20 and unsolved > 5 and refined == 0, (rejected, unsolved, refined)  # what it replaces
 
 

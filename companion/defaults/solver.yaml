@@ -53,11 +53,12 @@ correction_iterations: 3        # result before the bound would reject it: at a 
                                 # continuation drifts (fig4_lag30's second fault: ||F|| up to 50, then 8 rejections
                                 # and re-initialisations at a short horizon; corrected, none). 25: above fig4's
                                 # accepted maximum (17), rarely reached in the noisy hover
-refinement_steps: 4             # before that, an update whose continuation ends above correction_residual (or not finite)
-                                # is flown again from the previous solution in 4 x the steps: in the emergency
-                                # descent (no equilibrium, thrusts on their bounds) one step per period lost the
-                                # solution (||F|| from ~10 to 1e4 in one update) 29 times in 0.9 s, each followed by
-                                # a re-initialisation on a short horizon
+descent_refinement_steps: 4     # in an emergency descent, before that, an update whose continuation ends above
+                                # correction_residual (or not finite) is flown again from the previous solution in
+                                # 4 x the steps: there (no equilibrium, thrusts on their bounds) one step per period
+                                # lost the solution (||F|| from ~10 to 1e4 in one update) 29 times in 0.9 s, each
+                                # followed by a re-initialisation on a short horizon. Not elsewhere: at fig4_lag30's
+                                # second fault, unfiltered, it left 7 unsolved updates where Newton alone left none
 cycle_budget_fraction: 0.6      # of sampling_period_s: the wall-clock time one update may take (0: unbounded). The solver
                                 # checks the clock before each continuation step and Newton iteration; when
                                 # the budget runs out the last accepted solution's plan is sent

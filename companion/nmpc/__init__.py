@@ -70,10 +70,11 @@ Safeguard: an update whose result is not finite or whose ||F|| at (t, x) exceeds
 ``residual_bound`` (100; accepted updates measured up to 36) is discarded in C; Newton-GMRES
 (``corrector_iterations``) from the previous solution replaces it, and if that misses the
 bound too the solver is re-initialised at (t, x). ``last.recovery`` says which. Before that, an
-update whose ||F|| exceeds ``correction_residual`` (25) is flown again from the previous solution
-in ``refinement_steps`` (4) times the steps (``last.recovery`` "refined"): one linearised step per
-period loses the solution where the optimum moves fast (the emergency descent, thrusts on their
-bounds), and shorter steps keep it. One still above it gets ``correction_iterations`` (3)
+update of the emergency descent (:meth:`NmpcController.refine`) whose ||F|| exceeds
+``correction_residual`` (25) is flown again from the previous solution in
+``descent_refinement_steps`` (4) times the steps (``last.recovery`` "refined"): one linearised step
+per period loses the solution there (no equilibrium, thrusts on their bounds), and shorter steps
+keep it. An update still above it gets ``correction_iterations`` (3)
 Newton-GMRES iterations from its own result: the continuation drifts from the solution when the
 parameters move faster than one linearised step follows (a severe fault's onset), and is
 brought back while it is still close (``last.recovery`` "corrected").
@@ -279,7 +280,7 @@ class UpdateInfo(NamedTuple):
     status: str
     unsolved: bool  # True: no solution accepted; the last accepted plan (else the thrust reference) was sent
     recovery: str = ""  # "corrector" / "re-initialised": the continuation result was rejected (safeguard);
-    # "refined": accepted after the update was flown again in shorter steps (refinement_steps);
+    # "refined": accepted after the update was flown again in shorter steps (descent_refinement_steps);
     # "corrected": accepted after Newton iterations from it (correction_residual)
     budget_spent: bool = False  # the cycle budget ended the solver's work early
 
@@ -326,7 +327,8 @@ class NmpcController:
         self.budget_count = 0  # updates the cycle budget cut short
         self.recovery_count = 0  # updates whose continuation result was replaced (corrector, re-initialisation)
         self.correction_count = 0  # updates whose continuation result was Newton-corrected (correction_residual)
-        self.refinement_count = 0  # updates flown again in refinement_steps x the steps, and accepted
+        self.refinement_count = 0  # updates flown again in descent_refinement_steps x the steps, and accepted
+        self._refining = False
         self._recovering = False
         self.last: UpdateInfo | None = None
 
@@ -397,6 +399,13 @@ class NmpcController:
         """Bound each following reset and update to ``seconds`` of wall-clock time (0: unbounded),
         e.g. what the caller's cycle has left of :attr:`cycle_budget_s` after its own work."""
         self._c.set_budget(seconds)
+
+    def refine(self, on: bool) -> None:
+        """Whether the following updates are flown again in ``descent_refinement_steps`` times the steps when
+        their continuation ends above ``correction_residual`` (the emergency descent: see the module docstring)."""
+        if on != self._refining:
+            self._refining = on
+            self._c.set_refinement(self.solver.descent_refinement_steps if on else 1)
 
     @property
     def state_size(self) -> int:

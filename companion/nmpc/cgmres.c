@@ -1207,7 +1207,10 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
             /* The continuation lost the solution: a linearised step too long for how fast the optimum
              * moves (an emergency descent, where no equilibrium holds and the thrusts ride their
              * bounds, ||F|| jumped from ~10 to 1e4 in one update 29 times in 0.9 s). Repeated from the
-             * previous solution in shorter steps, before Newton is asked to find its way back. */
+             * previous solution in shorter steps, before Newton is asked to find its way back. Off
+             * (refinement_steps 1) unless the caller turns it on: at a severe fault's onset with a motor
+             * lag in the model the shorter steps end just under correction_residual, uncorrected, and
+             * the drift they leave was lost later (fig4_lag30 unfiltered: 7 unsolved updates, none without). */
             memcpy(s->U, s->Ub, sizeof(double) * (size_t)s->dim);
             memcpy(s->X, s->Xb, sizeof(double) * (size_t)n * NX);
             memcpy(s->L, s->Lb, sizeof(double) * (size_t)n * NX);
@@ -1255,6 +1258,8 @@ int ftc_nmpc_update(ftc_nmpc* s, double t, const double* x, const double* params
 }
 
 void ftc_nmpc_set_budget(ftc_nmpc* s, double budget_s) { s->s.cycle_budget_s = budget_s > 0.0 ? budget_s : 0.0; }
+
+void ftc_nmpc_set_refinement(ftc_nmpc* s, int steps) { s->s.refinement_steps = steps > 1 ? steps : 1; }
 
 int ftc_nmpc_plan(const ftc_nmpc* s, double t, double* u_out) {
     if (!s->have_plan) return -1;

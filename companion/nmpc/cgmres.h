@@ -49,7 +49,7 @@ typedef struct {
     int correction_iterations;    /* how many */
     double horizon_regrowth_per_s; /* alpha after a re-initialisation in flight (a rejected update, a gap, a resumed reset) */
     double horizon_restart_factor; /* a re-initialisation in flight that ends above residual_bound on T0 is tried once more on this x T0 (<= 1: not) */
-    int refinement_steps;         /* an update whose continuation ends above correction_residual is repeated from the previous solution in this x the steps (<= 1: not) */
+    int refinement_steps;         /* an update whose continuation ends above correction_residual is repeated from the previous solution in this x the steps (<= 1: not; ftc_nmpc_set_refinement) */
 } ftc_nmpc_settings;
 
 /* Figures of the last update, mirrored in solver.py. */
@@ -123,6 +123,9 @@ int ftc_nmpc_plan(const ftc_nmpc* s, double t, double* u_out);
 
 /* Set cycle_budget_s for the following calls (e.g. what is left of the caller's cycle). */
 void ftc_nmpc_set_budget(ftc_nmpc* s, double budget_s);
+
+/* refinement_steps from the next update on (<= 1: no refinement). */
+void ftc_nmpc_set_refinement(ftc_nmpc* s, int steps);
 
 /* Newton-GMRES on the whole horizon at (t, x) with the current parameters (no continuation). */
 int ftc_nmpc_newton(ftc_nmpc* s, double t, const double* x, int iterations, double tolerance, double* info);

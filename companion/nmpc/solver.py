@@ -112,7 +112,7 @@ def solver_settings(solver: SolverSettings, vehicle: Vehicle, sampling_period_s:
         correction_iterations=solver.correction_iterations,
         horizon_regrowth_per_s=solver.regrowth_per_s,
         horizon_restart_factor=solver.horizon_restart_factor,
-        refinement_steps=solver.refinement_steps,
+        refinement_steps=1,  # turned on per mode (NmpcController.refine)
     )
 
 
@@ -129,6 +129,7 @@ _SIGNATURES = {
     "ftc_nmpc_newton": (_I, [_P, _D, _P, _I, _D, _P]),
     "ftc_nmpc_plan": (_I, [_P, _D, _P]),
     "ftc_nmpc_set_budget": (None, [_P, _D]),
+    "ftc_nmpc_set_refinement": (None, [_P, _I]),
     "ftc_nmpc_get_solution": (None, [_P, _P, _P, _P]),
     "ftc_nmpc_get_rate": (None, [_P, _P]),
     "ftc_nmpc_set_solution": (None, [_P, _P, _P, _P]),
@@ -226,6 +227,10 @@ class CgmresSolver:
     def set_budget(self, budget_s: float) -> None:
         """Wall-clock time (s) each following reset/update may take; 0: unbounded."""
         self._lib.ftc_nmpc_set_budget(self._handle, budget_s)
+
+    def set_refinement(self, steps: int) -> None:
+        """Refinement steps factor of the following updates (cgmres.h refinement_steps; 1: none)."""
+        self._lib.ftc_nmpc_set_refinement(self._handle, steps)
 
     @property
     def plan_n(self) -> np.ndarray:
