@@ -159,6 +159,12 @@ class Aerodynamics:
     translational_lift_ns2pm2: float = 0.0
     flapping_nms2pm: float = 0.0
 
+    def scaled(self, factor: float) -> Aerodynamics:
+        """Every coefficient times ``factor`` (the same rotor speed): thicker or thinner air of the same kind."""
+        return Aerodynamics(
+            self.rotor_speed_max_radps, tuple(factor * c for c in self.parasitic_drag_ns2pm2), factor * self.rotor_drag_ns2pm,
+            factor * self.induced_inflow_ns2pm, factor * self.translational_lift_ns2pm2, factor * self.flapping_nms2pm)
+
     def _check(self, err):
         _positive(err, "rotor_speed_max_radps", self.rotor_speed_max_radps)
         for i, c in enumerate(self.parasitic_drag_ns2pm2):

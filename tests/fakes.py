@@ -1,4 +1,4 @@
-"""Stand-ins that isolate the companion app in unit tests (no sockets)."""
+"""Stand-ins that isolate the companion app in unit tests (no sockets), and a recorder of the NMPC's updates."""
 
 from __future__ import annotations
 
@@ -63,3 +63,18 @@ class RecordingLink:
     def commands(self):
         """The SET_ACTUATOR_CONTROL_TARGET messages sent, in order."""
         return [m for m in self.sent if m.get_type() == "SET_ACTUATOR_CONTROL_TARGET"]
+
+
+def recorded_updates(controller) -> list:
+    """The :class:`companion.nmpc.UpdateInfo` of every NMPC update ``controller`` (a
+    :class:`companion.ftc.FaultTolerantController`) makes from now on, in a list that fills as it flies."""
+    updates = []
+    update = controller.nmpc.update
+
+    def recorded(*args, **kwargs):
+        u = update(*args, **kwargs)
+        updates.append(controller.nmpc.last)
+        return u
+
+    controller.nmpc.update = recorded
+    return updates

@@ -6,7 +6,7 @@ import re
 import pytest
 import yaml
 
-from companion.config import ConfigError, config_hash, default_path, load_controller, load_solver, load_vehicle
+from companion.config import Aerodynamics, ConfigError, config_hash, default_path, load_controller, load_solver, load_vehicle
 from sim.scenario import load_scenario, packaged_scenarios
 
 
@@ -194,3 +194,10 @@ def test_a_ground_must_be_below_the_start(tmp_path):
         load_scenario(path)
     path.write_text(text + "ground_z_m: 0.0\n")
     assert load_scenario(path).ground_z_m == 0.0
+
+
+def test_scaled_air_multiplies_every_coefficient_and_keeps_the_rotor_speed():
+    air = Aerodynamics(3000.0, (1e-3, 2e-3, 3e-3), 4e-5, 5e-5, 6e-5, 7e-5)
+    thick = air.scaled(2.0)
+    assert thick == Aerodynamics(3000.0, (2e-3, 4e-3, 6e-3), 8e-5, 1e-4, 1.2e-4, 1.4e-4)
+    assert air.scaled(0.0) == Aerodynamics(3000.0)  # every term off

@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from fakes import RecordingLink
+from fakes import RecordingLink, recorded_updates
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.app import AppSettings, CompanionApp, format_report
@@ -272,15 +272,7 @@ def test_the_descents_nmpc_keeps_its_solution_by_refining_the_continuation():
 
     def failures(solver):
         controller = FaultTolerantController.build("proposed", vehicle=scenario.vehicle, solver=solver, progress=False)
-        updates = []
-        update = controller.nmpc.update
-
-        def recorded(*args, **kwargs):
-            u = update(*args, **kwargs)
-            updates.append(controller.nmpc.last)
-            return u
-
-        controller.nmpc.update = recorded
+        updates = recorded_updates(controller)
         run = run_scenario(scenario, controller)
         after = run_metrics(run)["descent"]["start_time_s"] + 0.05
         late = [i for i in updates if i.time_s >= after]

@@ -249,20 +249,12 @@ def test_noise_alone_leaves_the_estimate_near_zero():
     assert np.all(np.abs(log[late, 4:7]).max(axis=0) < 0.02 * limit)
 
 
-def _rotorpy_wind(name, duration_s, mean_mps=(2.0, 0.0, 0.0), gust_sigma_mps=0.0, aero_scale=1.0):
-    """The packaged RotorPy scenario ``name`` in a wind, the controller told the plant's motor lag;
-    the aerodynamic coefficients scaled by ``aero_scale``."""
+def _rotorpy_wind(name, duration_s, mean_mps=(2.0, 0.0, 0.0), gust_sigma_mps=0.0):
+    """The packaged RotorPy scenario ``name`` in a wind, the controller told the plant's motor lag."""
     s = load_scenario(name)
     lag = {"motor_time_constant_s": s.plant_vehicle.motor_time_constant_s}
     s = dataclasses.replace(s, duration_s=duration_s, vehicle=override_vehicle(s.vehicle, lag, "test"),
                             wind=WindSettings(mean_mps=mean_mps, gust_sigma_mps=gust_sigma_mps, gust_time_constant_s=2.0))
-    if aero_scale != 1.0:
-        a = s.plant_vehicle.aerodynamics
-        scaled = dataclasses.replace(
-            a, parasitic_drag_ns2pm2=tuple(aero_scale * v for v in a.parasitic_drag_ns2pm2),
-            rotor_drag_ns2pm=aero_scale * a.rotor_drag_ns2pm, induced_inflow_ns2pm=aero_scale * a.induced_inflow_ns2pm,
-            translational_lift_ns2pm2=aero_scale * a.translational_lift_ns2pm2, flapping_nms2pm=aero_scale * a.flapping_nms2pm)
-        s = dataclasses.replace(s, plant_vehicle=dataclasses.replace(s.plant_vehicle, aerodynamics=scaled))
     return s
 
 

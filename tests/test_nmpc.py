@@ -8,6 +8,7 @@ import math
 import casadi as ca
 import numpy as np
 import pytest
+from fakes import recorded_updates
 
 from companion import model
 from companion.nmpc import CompilerNotFoundError, NmpcController, NmpcParameters
@@ -459,15 +460,7 @@ def test_the_riccati_preconditioned_solves_keep_every_update_of_a_noisy_hover():
     scenario = dataclasses.replace(load_scenario("hover_healthy_noisy"), duration_s=1.0)
     solver = dataclasses.replace(load_solver(), preconditioner="riccati")
     ctrl = FaultTolerantController.build("proposed", vehicle=scenario.vehicle, solver=solver, progress=False)
-    infos = []
-    update = ctrl.nmpc.update
-
-    def recorded(*args, **kwargs):
-        u = update(*args, **kwargs)
-        infos.append(ctrl.nmpc.last)
-        return u
-
-    ctrl.nmpc.update = recorded
+    infos = recorded_updates(ctrl)
     run = run_scenario(scenario, ctrl)
     assert not run.diverged and len(infos) == 200
     # no update rejected (a correction of an update above correction_residual is accepted, not a rejection:

@@ -453,11 +453,7 @@ def test_a_lost_rotor_1_in_rotorpys_air_is_flown_with_one_manoeuvre(aero_scale, 
     lag = {"motor_time_constant_s": scenario.plant_vehicle.motor_time_constant_s}
     scenario = dataclasses.replace(scenario, vehicle=override_vehicle(scenario.vehicle, lag, "test"))
     if aero_scale != 1.0:
-        a = scenario.plant_vehicle.aerodynamics
-        scaled = dataclasses.replace(
-            a, parasitic_drag_ns2pm2=tuple(aero_scale * v for v in a.parasitic_drag_ns2pm2),
-            rotor_drag_ns2pm=aero_scale * a.rotor_drag_ns2pm, induced_inflow_ns2pm=aero_scale * a.induced_inflow_ns2pm,
-            translational_lift_ns2pm2=aero_scale * a.translational_lift_ns2pm2, flapping_nms2pm=aero_scale * a.flapping_nms2pm)
+        scaled = scenario.plant_vehicle.aerodynamics.scaled(aero_scale)
         scenario = dataclasses.replace(scenario, plant_vehicle=dataclasses.replace(scenario.plant_vehicle, aerodynamics=scaled))
         assert scenario.plant_aerodynamics == scaled
     controller = FaultTolerantController.build("proposed", vehicle=scenario.vehicle, progress=False)
