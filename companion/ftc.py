@@ -243,9 +243,12 @@ class FaultTolerantController:
     ) -> FaultTolerantController:
         """Compile (or load) the NMPC and load (or build) the equilibrium table for the vehicle."""
         vehicle = vehicle or load_vehicle()
-        nmpc = NmpcController.build(vehicle, controller or load_controller(), solver or load_solver())
+        controller = controller or load_controller()
+        nmpc = NmpcController.build(vehicle, controller, solver or load_solver())
         table = load_table(vehicle, progress=progress) if variant == "proposed" else None
-        trackers = {r: TransitionTracker(p, vehicle) for r, p in load_transitions(vehicle).items()} if variant == "proposed" else {}
+        period = controller.sampling_period_s
+        trackers = ({r: TransitionTracker(p, vehicle, control_period_s=period) for r, p in load_transitions(vehicle).items()}
+                    if variant == "proposed" else {})
         return cls(nmpc, table, variant, trackers)
 
     # ------------------------------------------------------------------ the modes' state

@@ -79,7 +79,7 @@ def test_a_plan_ends_on_the_least_circle_relaxed_hover_about_the_hold_point(plan
 @pytest.mark.parametrize("start_s", [0.02, 0.03])
 def test_the_tracker_flies_the_plan_from_its_start_and_holds_the_circle(plans, wide, start_s):
     p = plans[1]
-    tracker = TransitionTracker(p, wide)
+    tracker = TransitionTracker(p, wide, control_period_s=0.005)
     plant = Plant(wide, rate_hz=1000.0, faults=(Fault(0.0, 1, 0.0),))
     hold = np.array([0.0, 0.0, 1.0])
     plant.reset(0.0, model.hover_state(hold))
@@ -108,7 +108,7 @@ def test_the_tracker_flies_the_plan_from_its_start_and_holds_the_circle(plans, w
 def test_the_tracker_starts_at_the_plan_time_the_vehicle_is_at_to_the_millisecond(plans, wide, plan_time_s):
     """A vehicle on the plan between its 20 ms nodes (the plan's state there, yawed and moved) is started at
     that plan time, not at the nearest node: half an interval off moved the flown peak by 40-60 mm."""
-    tracker = TransitionTracker(plans[1], wide)
+    tracker = TransitionTracker(plans[1], wide, control_period_s=0.005)
     x = tracker._continued(plan_time_s)
     x[model.POSITION] += (1.0, -2.0, 3.0)
     x[model.QUATERNION] = quaternion_multiply([math.cos(0.35), 0.0, 0.0, math.sin(0.35)], x[model.QUATERNION])  # yawed 0.7 rad
@@ -121,7 +121,7 @@ def test_the_tracker_starts_at_the_plan_time_the_vehicle_is_at_to_the_millisecon
 @pytest.mark.parametrize("rotor", [1, 4])  # spinning either way
 def test_the_held_relaxed_hovers_are_equilibria_of_their_yaw_drag_and_spin_slower_with_more(plans, wide, rotor):
     p = plans[rotor]
-    members = TransitionTracker(p, wide).final.members
+    members = TransitionTracker(p, wide, control_period_s=0.005).final.members
     # the model's own drag: the plan's end (which weighs its circle against the peak, so the least circle
     # lies 0.2 mm away on the one-parameter family of relaxed hovers with the partner at u_min)
     assert members[0].yaw_drag_nms == wide.drag_diag[2] and members[0].spin_radps == pytest.approx(p.spin_radps, rel=1e-4)
@@ -150,7 +150,7 @@ def test_a_vehicle_with_more_yaw_drag_than_the_model_holds_the_relaxed_hover_tha
     that drag; measured before: the error swung 0.04-0.31 m at a 2 s period on RotorPy)."""
     d3 = 1.4 * wide.drag_diag[2]
     plant_vehicle = dataclasses.replace(wide, rotational_drag_nms=dataclasses.replace(wide.rotational_drag_nms, z=d3))
-    tracker = TransitionTracker(plans[rotor], wide)
+    tracker = TransitionTracker(plans[rotor], wide, control_period_s=0.005)
     plant = Plant(plant_vehicle, rate_hz=1000.0, faults=(Fault(0.0, rotor, 0.0),))
     hold = np.array([0.0, 0.0, 1.0])
     plant.reset(0.0, model.hover_state(hold))

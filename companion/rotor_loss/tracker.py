@@ -52,7 +52,8 @@ def _turned(x: np.ndarray, angle_rad: float) -> np.ndarray:
 
 def _error_functions(vehicle: Vehicle, m):
     """Compiled: (x, x_ref) -> [error] (12, or 16 with the rotor thrusts of a motor lag); casadi:
-    (x_ref, u_ref, x_ref_next, dt) -> (A, B) of the error's one-step dynamics about the reference."""
+    (x_ref, u_ref, x_ref_next, dt) -> (A, B) of the error's one-step dynamics about the reference, the
+    references either one state each or K columns each (then A and B side by side, K blocks)."""
     nx = state_size(vehicle)
     ne = ERROR_SIZE + nx - model.STATE_SIZE
     x, xr, xn = ca.SX.sym("x", nx), ca.SX.sym("xr", nx), ca.SX.sym("xn", nx)
@@ -100,7 +101,12 @@ def _error_functions(vehicle: Vehicle, m):
     zero_d, zero_u = np.zeros(ne), np.zeros(4)
     # compiled (casadi's own call costs ~40 us, a third of the manoeuvre's cycle)
     err = load_compiled([ca.Function("transition_error", [x, xr], [error(x, xr)])], "rotor_loss", f"ftc_transition_error_{nx}")
-    return err["transition_error"], lambda *a: tuple(np.asarray(v) for v in jac(*a, zero_d, zero_u))
+
+    def jacobians(x_ref, u_ref, x_next, dt_s):
+        columns = np.shape(x_ref)[1] if np.ndim(x_ref) == 2 else 1
+        f = jac if columns == 1 else jac.map(columns)  # one call along a plan, not one per step
+        return tuple(np.asarray(v) for v in f(x_ref, u_ref, x_next, dt_s, zero_d, zero_u))
+    return err["transition_error"], jacobians
 
 
 #: the Bryson scale of the body z rate in the held relaxed hover's LQR (rad/s): free, like its yaw
@@ -143,6 +149,9 @@ class TransitionTracker:
     Args:
         transition: the plan.
         vehicle: the model.
+        control_period_s: the period (s) at which :meth:`command` is called: the LQR is designed for
+            that step along the plan (its states interpolated between the plan's nodes, its commands
+            held over each interval), not for the plan's coarser intervals.
         position_m, velocity_mps, attitude_rad, attitude_yaw_rad, rate_radps, thrust_n: Bryson
             scales of the weights (the error of each that costs as much as the others); the
             attitude's yaw component weighs little (yaw is free once the rotor is lost).
@@ -158,6 +167,8 @@ class TransitionTracker:
         self,
         transition: Transition,
         vehicle: Vehicle,
+        *,
+        control_period_s: float,
         position_m: float = 0.05,
         velocity_mps: float = 0.3,
         attitude_rad: float = 0.2,
@@ -174,7 +185,13 @@ class TransitionTracker:
         scales += [thrust_n] * (state_size(vehicle) - model.STATE_SIZE)  # the rotors' thrusts of a motor lag
         q = np.diag(np.array(scales) ** -2.0)
         r = np.eye(4) * thrust_n ** -2.0
-        tr, dt = transition, transition.dt_s
+        tr = transition
+        if not control_period_s > 0.0:
+            raise ValueError(f"control_period_s must be > 0, got {control_period_s}")
+        # the LQR's steps per plan interval (20 ms intervals, a 5 ms loop: 4); designed for the plan's
+        # intervals and run every 5 ms, it flew RotorPy's rotor losses 8 mm wider, in twice the air 50 mm
+        self._steps_per_interval = sub = max(1, int(round(tr.dt_s / control_period_s)))
+        dt = tr.dt_s / sub
         # held, the relaxed hover leaves its spin rate free as it leaves its yaw: a vehicle with more yaw
         # drag than the model's settles at a slower spin, which three rotors cannot change (their thrusts
         # are fixed by the thrust, roll and pitch balance); the hover held is the one that spins as the
@@ -190,9 +207,12 @@ class TransitionTracker:
         # the plan's Riccati recursion starts from the cost of its own final equilibrium
         a_f, b_f = jacobians(tr.states[-1], tr.thrust_n[-1], self._continued(tr.duration_s + dt), dt)
         p = solve_discrete_are(a_f, b_f, q, r)
-        gains = np.zeros((len(tr.thrust_n), 4, len(scales)))
-        for k in range(len(tr.thrust_n) - 1, -1, -1):
-            a, b = jacobians(tr.states[k], tr.thrust_n[k], tr.states[k + 1], dt)
+        steps, ne = len(tr.thrust_n) * sub, len(scales)
+        x_ref = np.column_stack([self._continued(k * dt) for k in range(steps + 1)])
+        a_all, b_all = jacobians(x_ref[:, :-1], np.repeat(tr.thrust_n.T, sub, axis=1), x_ref[:, 1:], dt)
+        gains = np.zeros((steps, 4, ne))
+        for k in range(steps - 1, -1, -1):
+            a, b = a_all[:, k * ne:(k + 1) * ne], b_all[:, k * 4:(k + 1) * 4]
             gains[k] = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
             p = q + a.T @ p @ (a - b @ gains[k])
             p = 0.5 * (p + p.T)
@@ -254,7 +274,8 @@ class TransitionTracker:
         else:
             x_ref = self._continued(tau)
             u = tr.thrust_n[min(max(k, 0), len(tr.thrust_n) - 1)]
-            gain = self.gains[k] if 0 <= k < len(self.gains) else self.final.members[0].gain
+            step = int(tau / tr.dt_s * self._steps_per_interval)
+            gain = self.gains[step] if 0 <= step < len(self.gains) else self.final.members[0].gain
         x_ref = _turned(x_ref, yaw)
         x_ref[model.POSITION] += hold
         return x_ref, u, gain
