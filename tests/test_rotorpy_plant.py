@@ -433,7 +433,7 @@ def test_the_command_line_flies_a_scenario_on_the_chosen_backend(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("aero_scale, max_error_m, rms_last_m, m_hat_off", [(1.0, 0.38, 0.1, 0.3), (2.0, 0.65, 0.25, 0.5)])
+@pytest.mark.parametrize("aero_scale, max_error_m, rms_last_m, m_hat_off", [(1.0, 0.36, 0.1, 0.3), (2.0, 0.56, 0.25, 0.5)])
 @pytest.mark.truth("independent_plant", "a complete loss of rotor 1 in RotorPy's air: rotor drag, inflow, frame drag")
 def test_a_lost_rotor_1_in_rotorpys_air_is_flown_with_one_manoeuvre(aero_scale, max_error_m, rms_last_m, m_hat_off):
     """Truth: the independent plant with its aerodynamics on, which the controller's model lacks.
@@ -443,11 +443,12 @@ def test_a_lost_rotor_1_in_rotorpys_air_is_flown_with_one_manoeuvre(aero_scale, 
     four-row fit as thrust, it ended and restarted the manoeuvre 12 times (0.84 m off, 0.36 m RMS over the
     last 2 s). Measured with the lost rotor held lost, the relaxed hover that spins as the vehicle does and
     the plan started at the plan time the vehicle is at: not diverged, one manoeuvre, m_hat of the other
-    three within 0.3 of 1 (0.5 in twice the air: measured 0.44). In the vehicle's air 0.347 m max and 87 mm RMS over the last 2 s, on the 83 mm
+    three within 0.3 of 1 (0.5 in twice the air: measured 0.44). In the vehicle's air 0.339 m max and 86 mm RMS over the last 2 s, on the 85 mm
     circle of the relaxed hover at the 5.3 rad/s the air's yaw drag leaves (the paper's 5 cm RMS bar is
     below that circle). In twice that air (every aerodynamic coefficient doubled), where the tracker's
-    clipped commands lost the attitude at 4.0 s, its desaturated ones fly it: 0.567-0.579 m max over
-    seeds 11-13, 219 mm RMS over the last 2 s.
+    clipped commands lost the attitude at 4.0 s, its desaturated ones fly it: 0.521 m max, 207 mm RMS over
+    the last 2 s (0.567-0.579 m over seeds 11-13 with the LQR designed for the plan's 20 ms intervals
+    instead of the 5 ms loop).
     """
     scenario = load_scenario("rotorpy_rotor_loss_1")
     lag = {"motor_time_constant_s": scenario.plant_vehicle.motor_time_constant_s}
