@@ -45,7 +45,9 @@ How :class:`companion.config.Vehicle` (e.g. ``companion/defaults/clover42.yaml``
 - Rotor faults (:class:`sim.plant.Fault`, effectiveness m_i): the rotor spins at sqrt(m_i) times the speed
   its command asks for, a motor that cannot reach its speed; it then produces m_i times its thrust and
   reaction torque, as the paper's m_i u_i. A lost rotor (m_i = 0) stands still: no thrust, no torque and,
-  with aerodynamics on, no rotor drag, inflow, lift or flapping (all scale with Omega). Realised as the
+  with aerodynamics on, no rotor drag, inflow or flapping (they scale with Omega); RotorPy's translational
+  lift k_h (b_x^2 + b_y^2) does not, so a stopped rotor keeps it (0.04 N at 2.5 m/s of airspeed at its hub,
+  compared with RotorPy's own wrench at the same state). Realised as the
   rotor's RotorPy speed limits sqrt(m_i) [rotor_speed_min, rotor_speed_max] (RotorPy clips per rotor)
   and, at the sub-step a fault starts, the rotor's speed scaled by sqrt(m_new / m_old) at once: the
   paper's fault, too, acts on the thrust at once. (A rotor brought back from m = 0 spins up from
