@@ -88,8 +88,9 @@ def flight_scenario(name: str, seed: int | None, backend: str, controller_lag: s
     if controller_lag == "plant":  # the controller is told the plant's motor lag
         lag = {"motor_time_constant_s": scenario.plant_vehicle.motor_time_constant_s}
         scenario = dataclasses.replace(scenario, vehicle=override_vehicle(scenario.vehicle, lag, "--controller-lag plant"))
-    if backend == "paper":
+    if backend == "paper":  # the controller's own world: no air in the plant, none in the vehicle it is told of
         scenario = with_backend(scenario, "paper", None, wind=None)
+        scenario = dataclasses.replace(scenario, vehicle=dataclasses.replace(scenario.vehicle, aerodynamics=None))
     return scenario
 
 

@@ -129,12 +129,14 @@ class EquilibriumObjective:
 class Aerodynamics:
     """The vehicle's air: the aerodynamic terms of RotorPy's multirotor (``sim.rotorpy_plant``).
 
-    Optional (the ``aerodynamics:`` section of a vehicle file). The controller never reads it: the
-    paper's model (eq. 10), which the NMPC, the diagnosis and the equilibrium analysis share, has no
-    translational drag. It describes the air the controller does not model, for the simulated
-    plants: the ``rotorpy`` backend with ``plant.aerodynamics: vehicle``, and the frame drag of a
-    scenario's wind on the ``paper`` backend. It is not part of :func:`config_hash`, so the
-    controller's cached artefacts do not depend on it.
+    Optional (the ``aerodynamics:`` section of a vehicle file). The paper's model (eq. 10), which the
+    NMPC, the diagnosis and the equilibrium analysis share, has no translational drag and never reads
+    it. The rotor-loss manoeuvre does: its plan, tracker and relaxed hovers fly the vehicle's still air
+    (:func:`companion.model.aerodynamic_wrench`), which the spin-up after a lost rotor excites (hub
+    speeds of ~1 m/s, body rates of ~10 rad/s). The simulated plants fly it too: the ``rotorpy`` backend
+    with ``plant.aerodynamics: vehicle``, and the frame drag of a scenario's wind on the ``paper``
+    backend. It is not part of :func:`config_hash` (the NMPC code and the equilibrium tables do not
+    depend on it); the rotor-loss plans' keys add it.
 
     Body frame (x forward, y left, z up). v is the airspeed, the vehicle's velocity relative to the
     air (m/s): at the centre of mass for the frame drag, at each rotor hub for the rotor terms.
@@ -179,8 +181,8 @@ class Aerodynamics:
 class Vehicle:
     """Physical parameters of a quadcopter (SI units, paper frames).
 
-    ``aerodynamics`` (:class:`Aerodynamics`, optional): the air the controller does not model, for
-    the simulated plants only; None: not given.
+    ``aerodynamics`` (:class:`Aerodynamics`, optional): the vehicle's air, for the simulated plants and
+    the rotor-loss manoeuvre (not eq. 10); None: not given.
     """
 
     name: str
@@ -197,7 +199,7 @@ class Vehicle:
     rotors: tuple[Rotor, ...]
     motor_time_constant_s: float = 0.0  # first-order lag of rotor thrust behind its command; 0: none
     equilibrium: EquilibriumObjective = EquilibriumObjective()  # the equilibrium chosen under a fault
-    aerodynamics: Aerodynamics | None = None  # the plants' air (never the controller's); None: not given
+    aerodynamics: Aerodynamics | None = None  # the vehicle's air (the plants', and the rotor-loss manoeuvre's); None: not given
 
     def _check(self, err):
         if not 0.0 <= self.motor_time_constant_s <= 0.5:

@@ -52,9 +52,9 @@ How :class:`companion.config.Vehicle` (e.g. ``companion/defaults/clover42.yaml``
   and, at the sub-step a fault starts, the rotor's speed scaled by sqrt(m_new / m_old) at once: the
   paper's fault, too, acts on the thrust at once. (A rotor brought back from m = 0 spins up from
   standstill through the motor lag, where the paper's thrust would jump.)
-- ``motor_time_constant_s`` tau -> ``tau_m``. RotorPy lags the rotor speed, dOmega/dt = (Omega_cmd - Omega) / tau;
-  the paper's model lags the thrust, df/dt = (u - f) / tau. Comparable, not equal: after a +1 N step from
-  hover the thrust has risen by 60.9 % of the step after one tau instead of 63.2 %. tau = 0 (the
+- ``motor_time_constant_s`` tau -> ``tau_m``. RotorPy lags the rotor speed, dOmega/dt = (Omega_cmd - Omega) / tau,
+  as :mod:`companion.model` does (thrust k Omega^2: after a +1 N step from hover it has risen by 60.9 % of
+  the step after one tau). tau = 0 (the
   paper's model): the rotor speeds are set to their commands at each sub-step, so RotorPy's
   (Omega_cmd - Omega) / tau_m is zero (``tau_m`` = 1 s, a placeholder that never acts) and the thrust is
   the command at once, exactly; a tiny tau_m would be stiff and still lag.

@@ -287,12 +287,13 @@ def test_fig4_lag30_row():
     m = fly_in_process("fig4_lag30")
     assert not m["diverged"] and m["false_alarms"] == []
     # the second fault's update is re-initialised, and the horizon grows back at horizon_regrowth_per_s
-    # (at the paper's alpha: 3.82 / 1.74 / 0.68 mm and 25.5 mm)
-    for axis, value in zip("xyz", (2.04, 1.65, 0.64)):
+    # (at the paper's alpha: 3.82 / 1.74 / 0.68 mm and 25.5 mm). The plant's rotors lag in speed, the NMPC
+    # predicts with the lag's linearisation; with a thrust lag in both: 2.04 / 1.65 / 0.64 mm, 1.41 and 16.2 mm
+    for axis, value in zip("xyz", (1.66, 1.29, 0.81)):
         assert m["rmse_m"][axis] == pytest.approx(value * MM, rel=0.15), (axis, m["rmse_m"])
     first, second = m["faults"]
-    assert first["max_position_error_m"] == pytest.approx(1.41 * MM, rel=0.2)
-    assert second["max_position_error_m"] == pytest.approx(16.2 * MM, rel=0.2)
+    assert first["max_position_error_m"] == pytest.approx(1.50 * MM, rel=0.2)
+    assert second["max_position_error_m"] == pytest.approx(12.8 * MM, rel=0.2)
     assert second["steady_yaw_rate_radps"] == pytest.approx(-3.526, abs=0.01)
 
 

@@ -31,10 +31,11 @@ sensors: {{enabled: true}}
 """
 
 
-def test_lagged_thrust_is_the_exact_solution_and_its_interval_mean():
+def test_lagged_thrust_is_the_exact_solution_of_the_rotor_speed_lag_and_its_interval_mean():
     tau, dt = 0.03, 0.005
     f0, u = np.array([1.0, 2.0, 3.0, 4.0]), np.array([4.0, 1.0, 3.0, 0.5])
-    sol = solve_ivp(lambda t, f: (u - f) / tau, (0.0, dt), f0, rtol=1e-12, atol=1e-12, dense_output=True)
+    # the rotor's speed lags (dOmega/dt = (Omega_cmd - Omega) / tau) and its thrust is k Omega^2
+    sol = solve_ivp(lambda t, f: 2.0 * (np.sqrt(f * u) - f) / tau, (0.0, dt), f0, rtol=1e-12, atol=1e-12, dense_output=True)
     np.testing.assert_allclose(model.lagged_thrust(f0, u, dt, tau), sol.y[:, -1], atol=1e-9)
     ts = np.linspace(0.0, dt, 2001)
     mean = np.trapezoid(sol.sol(ts), ts, axis=1) / dt
@@ -47,7 +48,7 @@ def test_a_command_that_arrives_late_is_averaged_from_its_arrival():
     f0, before, u = np.array([1.0, 2.0, 3.0, 4.0]), np.array([2.0, 2.0, 2.0, 2.0]), np.array([4.0, 1.0, 3.0, 0.5])
 
     def rhs(t, f):
-        return ((before if t < delay else u) - f) / tau
+        return 2.0 * (np.sqrt(f * (before if t < delay else u)) - f) / tau
 
     sol = solve_ivp(rhs, (0.0, dt), f0, rtol=1e-12, atol=1e-12, dense_output=True, max_step=1e-5)
     ts = np.linspace(0.0, dt, 5001)
@@ -79,7 +80,9 @@ def test_actuated_model_drives_the_body_by_the_rotor_thrusts_not_the_command():
     command = np.array([9.0, 9.0, 0.5, 0.5])
     xdot = model.actuated_state_derivative(x, command, np.ones(4), vehicle)
     np.testing.assert_allclose(xdot[: model.STATE_SIZE], 0.0, atol=1e-12)  # still hovering on f
-    np.testing.assert_allclose(xdot[model.THRUST], (command - vehicle.hover_thrust_n) / 0.04)
+    # the rotor's speed lags its command: df/dt = 2 (sqrt(f u) - f) / tau, thrust f = k Omega^2
+    f = vehicle.hover_thrust_n
+    np.testing.assert_allclose(xdot[model.THRUST], 2.0 * (np.sqrt(f * command) - f) / 0.04)
     with pytest.raises(ValueError, match="motor_time_constant_s"):
         model.actuated_state_derivative(x, command, np.ones(4), load_vehicle())
 

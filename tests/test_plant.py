@@ -51,12 +51,14 @@ def test_commands_are_clipped_to_what_motors_can_do():
         plant.step([np.nan, 1, 1, 1], 0.005)
 
 
-def test_first_order_motor_lag_reaches_63_percent_after_one_time_constant():
+def test_the_rotor_speed_reaches_63_percent_of_its_step_after_one_time_constant():
+    """The motors lag in speed: Omega = sqrt(f / k) covers 1 - 1/e of its step in one tau (the thrust, k Omega^2, 60.9 %)."""
     plant = Plant(VEHICLE, rate_hz=10000.0, motor_time_constant_s=0.02)
     plant.reset(0.0, model.hover_state())
     start = VEHICLE.hover_thrust_n
     plant.step(np.full(4, start + 1.0), 0.02)
-    assert plant.thrust_n[0] - start == pytest.approx(1 - np.exp(-1), rel=1e-9)
+    speed = (np.sqrt(plant.thrust_n[0]) - np.sqrt(start)) / (np.sqrt(start + 1.0) - np.sqrt(start))
+    assert speed == pytest.approx(1 - np.exp(-1), rel=1e-9)
 
 
 def test_noise_free_sensors_report_truth_and_rest_specific_force_is_plus_g():

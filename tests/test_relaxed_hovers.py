@@ -29,18 +29,26 @@ def _solver(spins):
     return solve
 
 
-@pytest.mark.parametrize("spins, members", [
-    ([6.9, 6.0, 5.3, 11.6, 4.2, 3.9, 3.5, 3.2], 3),  # a faster spin with more drag is another branch: the family ends
-    ([6.9, 6.0, None, 4.8, 4.2, 3.9, 3.5, 3.2], 2),  # no solution that slow
-    ([6.9, 6.0, 5.3, 4.8, 4.2, 3.9, 3.5, 3.2], len(YAW_DRAG_FACTORS)),
+UP = [f for f in YAW_DRAG_FACTORS if f >= 1.0]
+DOWN = [f for f in YAW_DRAG_FACTORS if f < 1.0][::-1]
+
+
+@pytest.mark.parametrize("up, down, n_up, n_down", [
+    # a faster spin with more drag is another branch: the family ends (and a slower one with less)
+    ([6.9, 6.0, 5.3, 11.6, 4.2, 3.9, 3.5, 3.2], [7.8, 8.9, 10.2, 12.0], 3, 4),
+    ([6.9, 6.0, None, None, 4.2, 3.9, 3.5, 3.2], [7.8, 6.5, 10.2, 12.0], 2, 1),  # no solution that slow, twice
+    ([6.9, 6.0, 5.3, 4.8, 4.2, 3.9, 3.5, 3.2], [7.8, 8.9, None, None], len(UP), 2),  # none that fast, twice
 ])
-def test_the_family_ends_where_the_continuation_leaves_its_branch(spins, members, monkeypatch, tmp_path):
+def test_the_family_ends_where_the_continuation_leaves_its_branch(up, down, n_up, n_down, monkeypatch, tmp_path):
+    """Continued from the plan's end to more yaw drag, then from it to less; ordered by yaw drag."""
     monkeypatch.setenv("FTC_CACHE_DIR", str(tmp_path))
-    monkeypatch.setattr(relaxed_hover, "_solve", _solver(spins))
+    consumed = n_up + (2 if None in up else 1)  # the stub's calls going up: to the branch's end, or two failures
+    monkeypatch.setattr(relaxed_hover, "_solve", _solver(up[:consumed] + down))
     vehicle = load_vehicle()
     family = relaxed_hovers(vehicle, 1, _spinning(6.9), np.full(4, vehicle.hover_thrust_n))
-    assert [round(float(x[model.RATE][2]), 1) for _, x, _ in family] == spins[:members]
-    assert [d for d, _, _ in family] == pytest.approx([f * vehicle.drag_diag[2] for f in YAW_DRAG_FACTORS[:members]])
+    assert [round(float(x[model.RATE][2]), 1) for _, x, _ in family] == down[:n_down][::-1] + up[:n_up]
+    factors = DOWN[:n_down][::-1] + UP[:n_up]
+    assert [d for d, _, _ in family] == pytest.approx([f * vehicle.drag_diag[2] for f in factors])
 
 
 def test_without_the_first_relaxed_hover_there_is_no_family(monkeypatch, tmp_path):
@@ -49,3 +57,16 @@ def test_without_the_first_relaxed_hover_there_is_no_family(monkeypatch, tmp_pat
     vehicle = load_vehicle()
     with pytest.raises(RuntimeError, match="Infeasible"):
         relaxed_hovers(vehicle, 1, _spinning(6.9), np.full(4, vehicle.hover_thrust_n))
+
+
+def test_one_failed_solve_skips_its_yaw_drag_and_the_family_goes_on(monkeypatch, tmp_path):
+    """IPOPT can fail from the last member where the next drag's solve succeeds (rotor 1: 1.15 x d_3 failed, 1.3 solved)."""
+    monkeypatch.setenv("FTC_CACHE_DIR", str(tmp_path))
+    up = [6.9, 6.0, None, 4.8, 4.2, 3.9, 3.5, 3.2]
+    monkeypatch.setattr(relaxed_hover, "_solve", _solver(up + [7.8, 8.9, 10.2, 12.0]))
+    vehicle = load_vehicle()
+    family = relaxed_hovers(vehicle, 1, _spinning(6.9), np.full(4, vehicle.hover_thrust_n))
+    spins = [round(float(x[model.RATE][2]), 1) for _, x, _ in family]
+    assert spins == [12.0, 10.2, 8.9, 7.8, 6.9, 6.0, 4.8, 4.2, 3.9, 3.5, 3.2]
+    factors = [f for f in YAW_DRAG_FACTORS if f != UP[2]]
+    assert [d for d, _, _ in family] == pytest.approx([f * vehicle.drag_diag[2] for f in factors])

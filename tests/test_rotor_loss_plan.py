@@ -121,12 +121,13 @@ def test_the_tracker_starts_at_the_plan_time_the_vehicle_is_at_to_the_millisecon
 @pytest.mark.parametrize("rotor", [1, 4])  # spinning either way
 def test_the_held_relaxed_hovers_are_equilibria_of_their_yaw_drag_and_spin_slower_with_more(plans, wide, rotor):
     p = plans[rotor]
-    members = TransitionTracker(p, wide, control_period_s=0.005).final.members
+    family = TransitionTracker(p, wide, control_period_s=0.005).final
+    members, start = family.members, family.start
     # the model's own drag: the plan's end (which weighs its circle against the peak, so the least circle
     # lies 0.2 mm away on the one-parameter family of relaxed hovers with the partner at u_min)
-    assert members[0].yaw_drag_nms == wide.drag_diag[2] and members[0].spin_radps == pytest.approx(p.spin_radps, rel=1e-4)
-    assert np.hypot(*members[0].state[:2]) <= np.hypot(*p.states[-1, :2]) + 1e-9
-    assert np.allclose(members[0].state, p.states[-1], atol=1e-2)  # measured: 5.4e-3 rad/s on the x rate
+    assert start.yaw_drag_nms == wide.drag_diag[2] and start.spin_radps == pytest.approx(p.spin_radps, rel=1e-4)
+    assert np.hypot(*start.state[:2]) <= np.hypot(*p.states[-1, :2]) + 1e-9
+    assert np.allclose(start.state, p.states[-1], atol=1e-2)  # measured: 5.4e-3 rad/s on the x rate
     for h in members:
         v = dataclasses.replace(wide, rotational_drag_nms=dataclasses.replace(wide.rotational_drag_nms, z=h.yaw_drag_nms))
         xdot = np.asarray(model.state_derivative(h.state, h.thrust_n, dead(rotor), v)).ravel()

@@ -265,24 +265,40 @@ def test_commands_are_limited_as_the_paper_backend_limits_them():
         plant.step([np.nan, 1, 1, 1], PERIOD_S)
 
 
-def test_motor_lag_lags_the_rotor_speed_comparably_to_the_papers_thrust_lag():
+def test_motor_lag_lags_the_rotor_speed_as_the_papers_backend_does():
     tau = 0.02
     u = np.full(4, HOVER_N + 1.0)
     _, rotorpy = fly(RotorpyPlant, u, tau, motor_time_constant_s=tau)
     _, paper = fly(Plant, u, tau, motor_time_constant_s=tau)
-    # RotorPy: dOmega/dt = (Omega_cmd - Omega) / tau, thrust k_eta Omega^2; the paper: df/dt = (u - f) / tau
+    # both: dOmega/dt = (Omega_cmd - Omega) / tau, thrust k_eta Omega^2 (RotorPy's own, companion.model's lag)
     k_eta = rotorpy.params["k_eta"]
     w0, w1 = math.sqrt(HOVER_N / k_eta), math.sqrt((HOVER_N + 1.0) / k_eta)
     w = w1 + (w0 - w1) * math.exp(-1.0)
     np.testing.assert_allclose(rotorpy.rotor_speeds_radps, w, rtol=1e-8)
     assert rotorpy.thrust_n[0] - HOVER_N == pytest.approx(k_eta * w**2 - HOVER_N, rel=1e-7)  # 60.9 % of the step
-    assert paper.thrust_n[0] - HOVER_N == pytest.approx(1 - math.exp(-1), rel=1e-9)  # 63.2 %
-    assert abs(rotorpy.thrust_n[0] - paper.thrust_n[0]) < 0.03  # comparable: 2.3 % of the step
-    # the climb of a +4 N step over 0.3 s: 220.3 mm without lag; the paper's thrust lag costs 26.7 mm of it,
-    # RotorPy's speed lag (slower to rise, the same steady state) 28.7 mm
-    paper, rotorpy, _, _ = both(u, 0.3, motor_time_constant_s=tau)
-    assert paper[-1, 2] - 1.0 == pytest.approx(0.1936, abs=0.5 * MM)
-    assert 1.5 * MM < paper[-1, 2] - rotorpy[-1, 2] < 2.5 * MM
+    assert paper.thrust_n[0] == pytest.approx(rotorpy.thrust_n[0], rel=1e-9)
+
+
+def test_the_backends_fly_a_rotor_loss_manoeuvres_large_thrust_steps_alike_through_the_lag():
+    """Rotor 1 lost and the commands of a planned rotor-loss manoeuvre (thrusts from u_min to u_max and back
+    within 50 ms) held open loop for 0.4 s, 30 ms of lag: with a thrust lag (u - f) / tau on the paper backend
+    they ended 101 mm and 1.1 rad/s apart (RotorPy's rotors lag in speed); with the rotor-speed lag, 2.7 mm
+    and 0.03 rad/s."""
+    tau, lost = 0.03, (Fault(0.0, 1, 0.0),)
+    x0 = model.hover_state((0.0, 0.0, 1.0))
+    steps = ([0.141, 0.141, 8.38, 0.70], [0.141, 0.141, 1.93, 7.08], [0.141, 0.141, 0.33, 9.49], [0.141, 0.141, 3.87, 9.98],
+             [0.141, 0.141, 8.67, 5.58], [0.141, 0.141, 9.82, 5.14], [0.141, 0.141, 10.05, 5.68], [0.141, 0.141, 2.43, 1.01])
+    ends = []
+    for plant_class in (Plant, RotorpyPlant):
+        plant = plant_class(VEHICLE, motor_time_constant_s=tau, faults=lost)
+        plant.reset(0.0, x0)
+        for u in steps:
+            for _ in range(10):
+                plant.step(u, PERIOD_S)
+        ends.append(plant.state)
+    paper, rotorpy = ends
+    assert np.linalg.norm(paper[model.POSITION] - rotorpy[model.POSITION]) < 5 * MM
+    assert np.abs(paper[model.RATE] - rotorpy[model.RATE]).max() < 0.1
 
 
 def test_a_ground_records_the_same_touchdown_on_both_backends():

@@ -76,12 +76,14 @@ def test_the_coefficients_are_not_part_of_the_controller_s_hash():
     assert config_hash(dataclasses.replace(CLOVER, mass_kg=0.9)) != config_hash(CLOVER)
 
 
-def test_the_controller_never_reads_them():
-    """No module of the companion but its configuration reads them (``.aerodynamics`` or ``Aerodynamics``)."""
+def test_only_the_rotor_loss_manoeuvre_of_the_controller_reads_them():
+    """Of the companion's modules only its configuration, the model's aerodynamic wrench and the rotor-loss
+    manoeuvre's plan, plan cache and relaxed hovers read them (``.aerodynamics`` or ``Aerodynamics``): the
+    NMPC, the diagnosis, the disturbance observer and the equilibrium analysis fly eq. (10)."""
     folder = Path(default_path("vehicle")).parents[1]
     reads = re.compile(r"\.aerodynamics\b|\bAerodynamics\b")
-    readers = [p.relative_to(folder).as_posix() for p in folder.rglob("*.py") if reads.search(p.read_text())]
-    assert readers == ["config.py"]
+    readers = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*.py") if reads.search(p.read_text()))
+    assert readers == ["config.py", "model.py", "rotor_loss/cache.py", "rotor_loss/plan.py", "rotor_loss/relaxed_hover.py"]
 
 
 def test_the_section_is_optional_and_round_trips(tmp_path):

@@ -29,10 +29,11 @@ motor_time_constant_s: 0.0      # first-order lag of rotor thrust behind its com
 # a 1 cm circle costs as much as 1 rad/s of spin at 0) picks the nearly level spin that holds its
 # position (Fig. 4's second fault: 0.2 mm instead of 58 mm at -3.498 instead of -3.479 rad/s).
 equilibrium: {circle_radius_weight: 0.0}
-# The air, for the simulated plants only (companion.config.Aerodynamics): RotorPy's aerodynamic terms
-# (sim/rotorpy_plant.py, scenario plant: {aerodynamics: vehicle}) and a scenario wind's frame drag on
-# the paper backend. The controller never reads them (the paper's model has no translational drag),
-# and they are not part of the vehicle's config hash. None is measured on a Clover: each is scaled
+# The air (companion.config.Aerodynamics): RotorPy's aerodynamic terms (sim/rotorpy_plant.py, scenario
+# plant: {aerodynamics: vehicle}), a scenario wind's frame drag on the paper backend, and the rotor-loss
+# manoeuvre's plan and tracker (companion.model.aerodynamic_wrench). The NMPC, the diagnosis and the
+# equilibrium tables never read them (the paper's model has no translational drag); they are not part of
+# the vehicle's config hash (the rotor-loss plans' keys add them). None is measured on a Clover: each is scaled
 # from a measured vehicle by the similarity the physics gives, the arithmetic beside it.
 # Clover 4.2 geometry used: 5-inch (127 mm) propellers, R = 0.0635 m, disc area A = pi R^2 =
 # 0.01267 m^2 (COEX's kit, not in the paper: an assumption); hubs 0.117 m from the centre (rotors below).

@@ -3,8 +3,8 @@
 Prediction model: eq. (10), i.e. :func:`companion.model.state_derivative` with the
 estimated rotor effectiveness m_hat and mass as runtime parameters. For a vehicle with a
 motor time constant tau > 0 the state carries the four rotor thrusts too
-(:func:`companion.model.actuated_state_derivative`, 17 states): the command u reaches the
-rotors through the lag, as it does on a real vehicle; tau = 0 is the paper's 13-state model. Costs: terminal eq. (12) and
+(:func:`companion.model.actuated_state_derivative`, 17 states, with the rotor-speed lag's linearisation
+(u - f) / tau): the command u reaches the rotors through the lag, as it does on a real vehicle; tau = 0 is the paper's 13-state model. Costs: terminal eq. (12) and
 stage eq. (13) with the Table II weights (compile-time constants), the angular-rate
 penalty eq. (11) and the dummy-input form of the thrust bounds.
 
@@ -182,7 +182,9 @@ def build_problem(vehicle: Vehicle, controller: ControllerSettings) -> Problem:
     if nx == model.STATE_SIZE:
         xdot = model.state_derivative(x, u, m_hat, vehicle, mass, force, torque)
     else:
-        xdot = model.actuated_state_derivative(x, u, m_hat, vehicle, mass, force, torque)
+        # the lag's linearisation (u - f) / tau: through sqrt(f u) the continuation lost Fig. 4's second fault under
+        # a 50 ms lag (0.98 m off, 53 mm with the linearisation), its derivative growing as a rotor nears u_min
+        xdot = model.actuated_state_derivative(x, u, m_hat, vehicle, mass, force, torque, linearised_lag=True)
     phi = _tracking_cost(x, p, controller, vehicle)
     stage = _tracking_cost(x, p, controller, vehicle)
     for i in range(4):

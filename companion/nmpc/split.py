@@ -26,7 +26,8 @@ _UNARY = {ca.OP_SQ: lambda a: a * a, ca.OP_TWICE: lambda a: 2 * a, ca.OP_NEG: la
           ca.OP_SQRT: ca.sqrt, ca.OP_SIN: ca.sin, ca.OP_COS: ca.cos, ca.OP_EXP: ca.exp, ca.OP_FABS: ca.fabs,
           ca.OP_INV: lambda a: 1 / a}
 _BINARY = {ca.OP_ADD: lambda a, b: a + b, ca.OP_SUB: lambda a, b: a - b, ca.OP_MUL: lambda a, b: a * b,
-           ca.OP_DIV: lambda a, b: a / b}
+           ca.OP_DIV: lambda a, b: a / b, ca.OP_FMAX: ca.fmax, ca.OP_FMIN: ca.fmin, ca.OP_LE: lambda a, b: a <= b,
+           ca.OP_LT: lambda a, b: a < b, ca.OP_IF_ELSE_ZERO: lambda c, a: ca.if_else(c, a, 0)}  # fmax and its derivative (the motor lag)
 _OPERATION_NAMES = {getattr(ca, name): name[3:].lower() for name in dir(ca) if name.startswith("OP_")}
 
 

@@ -1,7 +1,7 @@
 """Which rotor losses are planned, and the plans' cache (:func:`load_transitions`).
 
 A plan's key (:func:`_plan_key`) is what shapes it: the source of :mod:`.plan` and of the project
-modules it builds on (the model, the rotations), the vehicle's physics and :data:`PLAN_SETTINGS`.
+modules it builds on (the model, the rotations), the vehicle's physics (its air included) and :data:`PLAN_SETTINGS`.
 The tracker (:mod:`.tracker`) is designed from the plan at start-up and is not cached.
 """
 
@@ -35,7 +35,8 @@ def _plan_key(vehicle: Vehicle, rotor: int) -> str:
     # the plan depends on the physics alone, not on the name or the table's equilibrium objective
     physics = dataclasses.replace(vehicle, name="", source="", equilibrium=EquilibriumObjective())
     sources = [Path(m.__file__).read_bytes() for m in (plan_module, model, rotations)]
-    return content_hash("rotor-loss-plan", config_hash(physics), rotor, PLAN_SETTINGS, *sources)
+    air = dataclasses.asdict(vehicle.aerodynamics) if vehicle.aerodynamics is not None else None  # not in config_hash
+    return content_hash("rotor-loss-plan", config_hash(physics), air, rotor, PLAN_SETTINGS, *sources)
 
 
 def _plan_rotor(args) -> Transition | str:

@@ -110,7 +110,7 @@ def plan_transition(
     opti.set_initial(xs, xg)
     opti.set_initial(us, ug)
     opti.set_initial(s2, 0.1)
-    opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "max_iter": max_iter, "tol": 1e-8, "acceptable_tol": 1e-6, "sb": "yes"})
+    opti.solver("ipopt", {"print_time": False, "expand": True}, {"print_level": 0, "max_iter": max_iter, "tol": 1e-8, "acceptable_tol": 1e-6, "sb": "yes"})
     try:
         sol = opti.solve()
     except RuntimeError as exc:
@@ -131,7 +131,7 @@ def relaxed_hover_constraints(opti: ca.Opti, x, u, m, vehicle: Vehicle, partner:
     if vehicle.motor_time_constant_s > 0.0:
         opti.subject_to(x[model.THRUST] == u)
     opti.subject_to(u[partner - 1] == vehicle.thrust_min_n)
-    xdot = model.state_derivative(x[: model.STATE_SIZE], u, m, vehicle)
+    xdot = model.state_derivative(x[: model.STATE_SIZE], u, m, vehicle, aerodynamics=vehicle.aerodynamics)
     spin = rotate(x[model.QUATERNION], x[model.RATE])
     acc, psi = xdot[model.VELOCITY], spin[2]
     opti.subject_to(xdot[model.RATE] == 0)
@@ -182,7 +182,8 @@ def _hover(vehicle: Vehicle) -> np.ndarray:
 
 
 def step(x, u, m, dt, vehicle: Vehicle):
-    """One RK4 step of the state (13) or, with a motor lag, of the actuated state (17); u the commands."""
+    """One RK4 step of the state (13) or, with a motor lag, of the actuated state (17); u the commands. In
+    the vehicle's still air (its ``aerodynamics``, :func:`companion.model.aerodynamic_wrench`; none: eq. 10)."""
     if vehicle.motor_time_constant_s > 0.0:
-        return model.actuated_rk4_step(x, u, m, dt, vehicle)
-    return model.rk4_step(x, u, m, dt, vehicle)
+        return model.actuated_rk4_step(x, u, m, dt, vehicle, aerodynamics=vehicle.aerodynamics)
+    return model.rk4_step(x, u, m, dt, vehicle, aerodynamics=vehicle.aerodynamics)

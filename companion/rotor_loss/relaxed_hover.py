@@ -47,8 +47,10 @@ from .plan import diagonal_partner, relaxed_hover_constraints
 
 __all__ = ["YAW_DRAG_FACTORS", "RelaxedHover", "RelaxedHoverFamily", "free_rotor_lqr", "relaxed_hovers", "spin_rate_radps"]
 
-#: the yaw drags solved for, as multiples of the vehicle's d_3 (rotor drag adds, never removes)
-YAW_DRAG_FACTORS = (1.0, 1.15, 1.3, 1.45, 1.6, 1.8, 2.0, 2.3)
+#: the yaw drags solved for, as multiples of the vehicle's d_3, ascending, 1 the plan's own: rotor drag the model
+#: lacks adds yaw drag; air thinner than the vehicle's aerodynamics (whose rotor drag the plan models) takes some
+#: away (flown on a plant without aerodynamics, the vehicle spun past the family's fastest member and was lost)
+YAW_DRAG_FACTORS = (0.4, 0.55, 0.7, 0.85, 1.0, 1.15, 1.3, 1.45, 1.6, 1.8, 2.0, 2.3)
 #: time constant of the measured spin rate's low-pass that selects the member (s)
 SPIN_FILTER_S = 0.3
 #: the bound margin under which a rotor counts as resting on u_min or u_max (N)
@@ -88,6 +90,29 @@ def _solve(vehicle: Vehicle, m, rotor: int, partner: int, state_guess, thrust_gu
     return np.asarray(sol.value(x), dtype=float).ravel(), np.asarray(sol.value(u), dtype=float).ravel()
 
 
+def _continued(vehicle: Vehicle, m, rotor: int, partner: int, start, factors, slower: bool) -> list:
+    """The relaxed hovers for the yaw drags ``factors`` x d_3 in turn, each from the last (the first from
+    ``start`` = [(d_3, state, thrust)]), while each spins slower (``slower``) or faster than the last."""
+    out, (_, x, u), failed = [], start[0], 0
+    for factor in factors:
+        v = _with_yaw_drag(vehicle, factor * vehicle.drag_diag[2])
+        try:
+            x_next, u_next = _solve(v, m, rotor, partner, x, u)
+        except RuntimeError:  # IPOPT found none from the last one: the next drag is tried from it (its step
+            failed += 1       # can fail where a longer one succeeds: rotor 1 at 1.15 x d_3, 1.3 solved), two ends it
+            if failed == 2:
+                break
+            continue
+        failed = 0
+        # more drag, slower spin: the other way is another branch of solutions, not this one's (a Clover with
+        # twice its d_1, d_2 and 1.45 times its d_3: at 2.3 times that d_3 the continuation jumped from 3.0 to 11.6 rad/s)
+        if (abs(spin_rate_radps(x_next)) >= abs(spin_rate_radps(x))) == slower:
+            break
+        x, u = x_next, u_next
+        out.append((v.drag_diag[2], x, u))
+    return out
+
+
 def spin_rate_radps(x) -> float:
     """The inertial yaw rate (rad/s) of state ``x``: the vertical component of Q(q) omega."""
     return float((rotation_matrix(x[model.QUATERNION]) @ x[model.RATE])[2])
@@ -95,15 +120,16 @@ def spin_rate_radps(x) -> float:
 
 def _members_key(vehicle: Vehicle, rotor: int, final_state, final_thrust_n) -> str:
     sources = [Path(m.__file__).read_bytes() for m in (sys.modules[__name__], plan_module, model, rotations)]
-    return content_hash("relaxed-hovers", config_hash(vehicle), rotor, np.asarray(final_state).tolist(),
+    air = dataclasses.asdict(vehicle.aerodynamics) if vehicle.aerodynamics is not None else None  # not in config_hash
+    return content_hash("relaxed-hovers", config_hash(vehicle), air, rotor, np.asarray(final_state).tolist(),
                         np.asarray(final_thrust_n).tolist(), YAW_DRAG_FACTORS, *sources)
 
 
 def relaxed_hovers(vehicle: Vehicle, rotor: int, final_state, final_thrust_n) -> list[tuple[float, np.ndarray, np.ndarray]]:
     """(yaw drag d_3 N m s, state, thrust (4, N)) of the relaxed hovers of ``rotor`` lost for the yaw drags
-    of :data:`YAW_DRAG_FACTORS`, each continued from the last, the first from the plan's end
-    (``final_state``, ``final_thrust_n``), as far as the continuation stays on that branch (each slower
-    than the last). Cached (IPOPT, about 0.1 s each)."""
+    of :data:`YAW_DRAG_FACTORS`, ascending: from the plan's end (``final_state``, ``final_thrust_n``, factor 1)
+    each continued from the last, up and down, as far as the continuation stays on that branch (each slower
+    than the last going up, faster going down). Cached (IPOPT, about 0.1 s each)."""
     path = cache_dir("rotor_loss") / f"relaxed-{_members_key(vehicle, rotor, final_state, final_thrust_n)[:20]}.npz"
     if path.exists():
         with np.load(path, allow_pickle=False) as data:
@@ -111,21 +137,11 @@ def relaxed_hovers(vehicle: Vehicle, rotor: int, final_state, final_thrust_n) ->
     m = np.ones(4)
     m[rotor - 1] = 0.0
     partner = diagonal_partner(vehicle, rotor)
-    out, x, u = [], np.asarray(final_state, dtype=float), np.asarray(final_thrust_n, dtype=float)
-    for factor in YAW_DRAG_FACTORS:
-        v = _with_yaw_drag(vehicle, factor * vehicle.drag_diag[2])
-        try:
-            x_next, u_next = _solve(v, m, rotor, partner, x, u)
-        except RuntimeError:  # IPOPT found no relaxed hover this slow: the family ends at the last one
-            if not out:
-                raise
-            break
-        # more drag, slower spin: a faster one is another branch of solutions, not this one's (a Clover with
-        # twice its d_1, d_2 and 1.45 times its d_3: at 2.3 times that d_3 the continuation jumped from 3.0 to 11.6 rad/s)
-        if out and abs(spin_rate_radps(x_next)) >= abs(spin_rate_radps(x)):
-            break
-        x, u = x_next, u_next
-        out.append((v.drag_diag[2], x, u))
+    x, u = _solve(vehicle, m, rotor, partner, np.asarray(final_state, dtype=float), np.asarray(final_thrust_n, dtype=float))
+    start = [(vehicle.drag_diag[2], x, u)]  # the plan's own yaw drag (factor 1)
+    up = _continued(vehicle, m, rotor, partner, start, [f for f in YAW_DRAG_FACTORS if f > 1.0], slower=True)
+    down = _continued(vehicle, m, rotor, partner, start, [f for f in YAW_DRAG_FACTORS if f < 1.0][::-1], slower=False)
+    out = down[::-1] + start + up
     tmp = path.with_name(path.name + f".{os.getpid()}.tmp.npz")
     np.savez(tmp, yaw_drag_nms=np.array([d for d, _, _ in out]), states=np.array([x for _, x, _ in out]),
              thrust_n=np.array([u for _, _, u in out]))
@@ -148,11 +164,12 @@ def free_rotor_lqr(a, b, q, thrust_n, lost: int, vehicle: Vehicle) -> np.ndarray
 class RelaxedHoverFamily:
     """Relaxed hovers ordered by yaw drag (so by falling spin speed, whichever way they turn), each with its
     gain; :meth:`at` gives the one that spins at the vehicle's measured spin rate, low-passed over
-    :data:`SPIN_FILTER_S` from the first member's (the plan's end), linear between members and clamped
-    at the ends."""
+    :data:`SPIN_FILTER_S` from :attr:`start`'s (the plan's end, the member of yaw drag ``start_drag_nms``),
+    linear between members and clamped at the ends."""
 
-    def __init__(self, members: list[RelaxedHover]):
+    def __init__(self, members: list[RelaxedHover], start_drag_nms: float):
         self.members = members
+        self.start = min(members, key=lambda h: abs(h.yaw_drag_nms - start_drag_nms))
         self._sense = float(np.sign(members[0].spin_radps))
         self._speeds = np.array([h.spin_radps for h in members])[::-1] * self._sense  # rising
         if np.any(np.diff(self._speeds) <= 0.0):
@@ -167,7 +184,7 @@ class RelaxedHoverFamily:
         """(state, thrust (4, N), gain) of the member for ``measured_spin_radps`` (inertial yaw rate) at ``t_s``."""
         speed = float(measured_spin_radps) * self._sense
         if self._filtered is None:
-            self._filtered = float(self._speeds[-1])  # from the plan's own end, so the reference does not jump
+            self._filtered = self.start.spin_radps * self._sense  # from the plan's own end, so the reference does not jump
         else:
             alpha = min(1.0, max(0.0, t_s - self._t) / SPIN_FILTER_S)
             self._filtered += alpha * (speed - self._filtered)

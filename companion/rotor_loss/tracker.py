@@ -203,7 +203,7 @@ class TransitionTracker:
             spin = spin_rate_radps(x_h)
             a_h, b_h = jacobians(x_h, u_h, _turned(x_h.copy(), spin * dt), dt)
             hovers.append(RelaxedHover(d3, spin, x_h, u_h, free_rotor_lqr(a_h, b_h, q_f, u_h, tr.rotor, vehicle)))
-        self.final = RelaxedHoverFamily(hovers)
+        self.final = RelaxedHoverFamily(hovers, vehicle.drag_diag[2])
         # the plan's Riccati recursion starts from the cost of its own final equilibrium
         a_f, b_f = jacobians(tr.states[-1], tr.thrust_n[-1], self._continued(tr.duration_s + dt), dt)
         p = solve_discrete_are(a_f, b_f, q, r)
@@ -259,23 +259,27 @@ class TransitionTracker:
         return t_s - t0 + offset
 
     def reference(self, t_s: float, x=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The reference state (as the plan's, inertial, hold point and yaw applied), the commands (4, N)
-        and the LQR gain at ``t_s``. Past the plan's end, given the measured state ``x``, the relaxed hover
-        that spins as the vehicle does, turned to its measured yaw: yaw and spin are free in the relaxed
-        hover, and a vehicle that spins slower than planned (more yaw drag than the model's, rotor drag
-        say) would otherwise fall behind its reference by an angle that grows without bound."""
+        """The reference state (inertial, the hold point applied), the commands (4, N) and the LQR gain at
+        ``t_s``: the plan's, and past its end, given the measured state ``x``, the relaxed hover that spins
+        as the vehicle does. Given ``x``, the reference is turned to its measured yaw: yaw and spin are free
+        with a rotor lost, and a vehicle that spins slower or faster than planned (more or less yaw drag
+        than the model's) would otherwise fall behind or run ahead of its reference by an angle that grows
+        without bound (turned only past the plan's end, a plan that modelled more air than the plant had was
+        lost at 5.4 s, its yaw error past 90 deg). Without ``x``, the plan turned to the yaw at the start."""
         _, _, yaw, hold = self._start
         tau = self.plan_time_s(t_s)
         tr = self.transition
         k = int(tau / tr.dt_s)
         if x is not None and tau > tr.duration_s:
             final, u, gain = self.final.at(t_s, spin_rate_radps(x))
-            x_ref = _turned(final.copy(), _yaw_rad(x[model.QUATERNION]) - yaw - _yaw_rad(final[model.QUATERNION]))
+            x_ref = final.copy()
         else:
             x_ref = self._continued(tau)
             u = tr.thrust_n[min(max(k, 0), len(tr.thrust_n) - 1)]
             step = int(tau / tr.dt_s * self._steps_per_interval)
-            gain = self.gains[step] if 0 <= step < len(self.gains) else self.final.members[0].gain
+            gain = self.gains[step] if 0 <= step < len(self.gains) else self.final.start.gain
+        if x is not None:
+            x_ref = _turned(x_ref, _yaw_rad(x[model.QUATERNION]) - yaw - _yaw_rad(x_ref[model.QUATERNION]))
         x_ref = _turned(x_ref, yaw)
         x_ref[model.POSITION] += hold
         return x_ref, u, gain

@@ -7,7 +7,8 @@ description: "2000 deg/s Clover with a 30 ms motor lag (known to the controller)
 duration_s: 8.0
 seed: 11
 vehicle: ../../companion/defaults/clover42_2000dps.yaml
-vehicle_overrides: {motor_time_constant_s: 0.03, equilibrium: {circle_radius_weight: 1.0e+4}}  # plant and controller
+vehicle_overrides: {motor_time_constant_s: 0.03, equilibrium: {circle_radius_weight: 1.0e+4}, aerodynamics: null}  # plant and controller
+# aerodynamics: null: the paper backend flies no air (a wind aside), and the rotor-loss plan models the vehicle's
 control_period_s: 0.005
 plant: {rate_hz: 1000.0}
 initial: {position_m: [0.0, 0.0, 1.0]}

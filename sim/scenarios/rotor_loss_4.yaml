@@ -7,7 +7,8 @@ description: "2000 deg/s Clover, noisy hover; rotor 4 -> 0 at 1 s; 8 s"
 duration_s: 8.0
 seed: 11
 vehicle: ../../companion/defaults/clover42_2000dps.yaml
-vehicle_overrides: {equilibrium: {circle_radius_weight: 1.0e+4}}  # the position-aware equilibrium
+vehicle_overrides: {equilibrium: {circle_radius_weight: 1.0e+4}, aerodynamics: null}  # the position-aware equilibrium
+# aerodynamics: null: the paper backend flies no air (a wind aside), and the rotor-loss plan models the vehicle's
 control_period_s: 0.005
 plant: {rate_hz: 1000.0}
 initial: {position_m: [0.0, 0.0, 1.0]}
