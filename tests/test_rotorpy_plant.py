@@ -449,7 +449,7 @@ def test_the_command_line_flies_a_scenario_on_the_chosen_backend(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("aero_scale, max_error_m, rms_last_m, m_hat_off", [(1.0, 0.36, 0.1, 0.3), (2.0, 0.56, 0.25, 0.5)])
+@pytest.mark.parametrize("aero_scale, max_error_m, rms_last_m, m_hat_off", [(1.0, 0.30, 0.1, 0.3), (2.0, 0.46, 0.22, 0.5)])
 @pytest.mark.truth("independent_plant", "a complete loss of rotor 1 in RotorPy's air: rotor drag, inflow, frame drag")
 def test_a_lost_rotor_1_in_rotorpys_air_is_flown_with_one_manoeuvre(aero_scale, max_error_m, rms_last_m, m_hat_off):
     """Truth: the independent plant with its aerodynamics on, which the controller's model lacks.
@@ -459,12 +459,12 @@ def test_a_lost_rotor_1_in_rotorpys_air_is_flown_with_one_manoeuvre(aero_scale, 
     four-row fit as thrust, it ended and restarted the manoeuvre 12 times (0.84 m off, 0.36 m RMS over the
     last 2 s). Measured with the lost rotor held lost, the relaxed hover that spins as the vehicle does and
     the plan started at the plan time the vehicle is at: not diverged, one manoeuvre, m_hat of the other
-    three within 0.3 of 1 (0.5 in twice the air: measured 0.44). In the vehicle's air 0.339 m max and 86 mm RMS over the last 2 s, on the 85 mm
-    circle of the relaxed hover at the 5.3 rad/s the air's yaw drag leaves (the paper's 5 cm RMS bar is
-    below that circle). In twice that air (every aerodynamic coefficient doubled), where the tracker's
-    clipped commands lost the attitude at 4.0 s, its desaturated ones fly it: 0.521 m max, 207 mm RMS over
-    the last 2 s (0.567-0.579 m over seeds 11-13 with the LQR designed for the plan's 20 ms intervals
-    instead of the 5 ms loop).
+    three within 0.3 of 1 (0.5 in twice the air: measured 0.44). In the vehicle's air 0.265 m max and 85 mm RMS
+    over the last 2 s, on the 85 mm circle of the relaxed hover at the 5.3 rad/s the air's yaw drag leaves (the
+    paper's 5 cm RMS bar is below that circle); 0.339 m while the plan and tracker knew neither the rotors'
+    speed lag nor the vehicle's air. In twice that air (every aerodynamic coefficient doubled), where clipped
+    commands lost the attitude at 4.0 s, desaturated ones fly it: 0.399 m max, 189 mm RMS over the last 2 s
+    (0.521 m without the lag and the air in the plan).
     """
     scenario = load_scenario("rotorpy_rotor_loss_1")
     lag = {"motor_time_constant_s": scenario.plant_vehicle.motor_time_constant_s}
@@ -483,3 +483,30 @@ def test_a_lost_rotor_1_in_rotorpys_air_is_flown_with_one_manoeuvre(aero_scale, 
     error = np.linalg.norm(run.state[:, model.POSITION] - run.target_position_m, axis=1)
     assert error[run.time_s >= 3.0].max() < max_error_m  # regression bounds over the measured maxima
     assert math.sqrt(np.mean(error[run.time_s >= 8.0] ** 2)) < rms_last_m
+
+
+def test_the_models_aerodynamic_wrench_is_rotorpys():
+    """companion.model.aerodynamic_wrench (what the rotor-loss plan flies) against RotorPy's own compute_body_wrench
+    with the vehicle's coefficients, its thrust and reaction torque taken out, at random states; a lost rotor
+    stands still in both (RotorPy still gives it translational lift, which the model does not: left out here)."""
+    from rotorpy.vehicles.multirotor import Multirotor
+
+    air = dataclasses.replace(VEHICLE.aerodynamics, translational_lift_ns2pm2=0.0)
+    on, off = (Multirotor(rotorpy_params(VEHICLE, air), aero=aero) for aero in (True, False))
+    k_eta = on.k_eta
+    rng = np.random.default_rng(5)
+    for trial in range(8):
+        x = model.hover_state()
+        x[model.VELOCITY], x[model.RATE] = rng.normal(0.0, 1.5, 3), rng.normal(0.0, 8.0, 3)
+        q = rng.normal(size=4)
+        x[model.QUATERNION] = q / np.linalg.norm(q)
+        u, m = rng.uniform(0.5, 8.0, 4), np.ones(4)
+        if trial % 2:
+            m[trial % 4] = 0.0  # a lost rotor
+        airspeed = rotation_matrix(x[model.QUATERNION]).T @ x[model.VELOCITY]
+        speeds = np.sqrt(m * u / k_eta)
+        (f_on, t_on), (f_off, t_off) = (r.compute_body_wrench(x[model.RATE], speeds, airspeed) for r in (on, off))
+        force, torque = model.aerodynamic_wrench(x, u, m, VEHICLE, air)
+        np.testing.assert_allclose(force, f_on - f_off, atol=1e-8)  # the model rounds |v| below 1 mm/s
+        np.testing.assert_allclose(torque, t_on - t_off, atol=1e-12)
+        assert np.abs(f_on - f_off).max() > 0.05  # the air is there to compare
