@@ -197,7 +197,7 @@ class Vehicle:
     thrust_model_factor: float
     gyro_limit_radps: float
     rotors: tuple[Rotor, ...]
-    motor_time_constant_s: float = 0.0  # first-order lag of rotor thrust behind its command; 0: none
+    motor_time_constant_s: float = 0.0  # first-order lag of rotor speed behind its command (thrust k Omega^2); 0: none
     equilibrium: EquilibriumObjective = EquilibriumObjective()  # the equilibrium chosen under a fault
     aerodynamics: Aerodynamics | None = None  # the vehicle's air (the plants', and the rotor-loss manoeuvre's); None: not given
 

@@ -13,7 +13,7 @@ thrust_min_n: 0.141             # u_min
 thrust_max_n: 10.1              # u_max
 thrust_model_factor: 0.0        # PX4 THR_MDL_FAC (MAVLink contract; PX4 default 0 = linear)
 gyro_limit_radps: 4.36          # omega_max, gyro measurement range used by the paper
-motor_time_constant_s: 0.0      # first-order lag of rotor thrust behind its command (ESC + motor +
+motor_time_constant_s: 0.0      # first-order lag of rotor speed behind its command (ESC + motor +
                                 # propeller). 0: the paper's model (Table I has none), so the
                                 # reproduction stays exact. A real vehicle of this size has 15-50 ms
                                 # (Mueller & D'Andrea model 15 ms on a smaller vehicle; larger
