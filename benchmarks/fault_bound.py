@@ -3,7 +3,7 @@
     python benchmarks/fault_bound.py [--window 1.0] [--lag 0.03] [--delays 0,0.005,0.01,0.02]
 
 The bound: an optimal-control problem on the fault-aware model (``companion.model``, the motor lag
-``--lag`` s as the actuated state's first-order thrust response), solved by IPOPT in casadi. From the
+``--lag`` s as the actuated state's rotor-speed lag), solved by IPOPT in casadi. From the
 equilibrium flown before the second fault (rotor 1 at 0.6: the static hover, level, at rest), rotor 3
 drops to 0.1 at t = 0 and the commands u(t) (held over 5 ms, within the thrust range) minimise the
 peak of |position - the held position| over ``--window`` s, the body rates within the gyro's range.
@@ -18,7 +18,8 @@ on the paper backend (``fig4``, noise-free, with the lag in plant and controller
 same window after the second fault, as the acceptance figures measure it. The ratio is the controller's excursion
 over the bound. The last line is one JSON object of the figures.
 
-Measured (30 ms lag, 1 s window): 2.60 mm at the fault's onset, 5.85 / 11.3 / 30.8 mm with the commands
+Measured with the earlier thrust lag (u - f) / tau (the current run: docs/results.md, ``fault-bound``; the controller
+12.3 mm under the rotor-speed lag) (30 ms lag, 1 s window): 2.60 mm at the fault's onset, 5.85 / 11.3 / 30.8 mm with the commands
 held 5 / 10 / 20 ms (one 200 Hz sample is the least a sampled controller needs to see the fault),
 181 mm held 50 ms; the controller 16.8 mm, what a reaction of about 13 ms allows (25.7 mm, about
 17 ms, while its horizon grew back at the paper's alpha after the fault's re-initialisation). So Fig. 4's
