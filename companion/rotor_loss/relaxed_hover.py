@@ -37,7 +37,7 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from firmware_bridge import rotations
-from firmware_bridge.rotations import rotation_matrix
+from firmware_bridge.rotations import rotate
 
 from .. import model
 from ..cache import cache_dir, content_hash
@@ -115,7 +115,7 @@ def _continued(vehicle: Vehicle, m, rotor: int, partner: int, start, factors, sl
 
 def spin_rate_radps(x) -> float:
     """The inertial yaw rate (rad/s) of state ``x``: the vertical component of Q(q) omega."""
-    return float((rotation_matrix(x[model.QUATERNION]) @ x[model.RATE])[2])
+    return rotate(x[model.QUATERNION].tolist(), x[model.RATE].tolist())[2]  # on floats: run every cycle
 
 
 def _members_key(vehicle: Vehicle, rotor: int, final_state, final_thrust_n) -> str:

@@ -15,7 +15,7 @@ import casadi as ca
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from firmware_bridge.rotations import quaternion_multiply, rotate, rotation_matrix
+from firmware_bridge.rotations import rotate
 
 from .. import model
 from ..compiled import load_compiled
@@ -28,10 +28,6 @@ __all__ = ["FINAL_SPIN_RATE_SCALE_RADPS", "TransitionTracker", "desaturated", "t
 ERROR_SIZE = 12  # position, velocity (plan body frame), attitude, body rate
 
 
-def _quaternion_about_z(angle_rad: float) -> np.ndarray:
-    return np.array([math.cos(angle_rad / 2), 0.0, 0.0, math.sin(angle_rad / 2)])
-
-
 def _yaw_rad(q) -> float:
     """The yaw (rad) of the quaternion ``q`` (w, x, y, z), as :func:`firmware_bridge.rotations.euler_from_quaternion`
     gives it (math on the four numbers: numpy's calls on scalars cost ~10 us a cycle here)."""
@@ -39,14 +35,21 @@ def _yaw_rad(q) -> float:
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
+_P, _V, _Q = model.POSITION.start, model.VELOCITY.start, model.QUATERNION.start
+
+
 def _turned(x: np.ndarray, angle_rad: float) -> np.ndarray:
     """The state ``x`` turned by ``angle_rad`` about the inertial vertical through the origin (position,
-    velocity and attitude; body rates and the rest unchanged), in place; returns it."""
-    turn = _quaternion_about_z(angle_rad)
-    rz = rotation_matrix(turn)
-    x[model.POSITION] = rz @ x[model.POSITION]
-    x[model.VELOCITY] = rz @ x[model.VELOCITY]
-    x[model.QUATERNION] = quaternion_multiply(turn, x[model.QUATERNION])
+    velocity and attitude; body rates and the rest unchanged), in place; returns it. On plain floats: run
+    every cycle, numpy's rotation matrix and quaternion product cost a third of the manoeuvre's LQR."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    ch, sh = math.cos(angle_rad / 2), math.sin(angle_rad / 2)
+    px, py = x[_P:_P + 2].tolist()
+    vx, vy = x[_V:_V + 2].tolist()
+    qw, qx, qy, qz = x[_Q:_Q + 4].tolist()
+    x[_P:_P + 2] = (c * px - s * py, s * px + c * py)
+    x[_V:_V + 2] = (c * vx - s * vy, s * vx + c * vy)
+    x[_Q:_Q + 4] = (ch * qw - sh * qz, ch * qx - sh * qy, ch * qy + sh * qx, ch * qz + sh * qw)  # (ch, 0, 0, sh) * q
     return x
 
 
@@ -278,9 +281,9 @@ class TransitionTracker:
             u = tr.thrust_n[min(max(k, 0), len(tr.thrust_n) - 1)]
             step = int(tau / tr.dt_s * self._steps_per_interval)
             gain = self.gains[step] if 0 <= step < len(self.gains) else self.final.start.gain
-        if x is not None:
-            x_ref = _turned(x_ref, _yaw_rad(x[model.QUATERNION]) - yaw - _yaw_rad(x_ref[model.QUATERNION]))
-        x_ref = _turned(x_ref, yaw)
+        # to the measured yaw, or the yaw at the start (one turn: both are about the vertical)
+        turn = yaw if x is None else _yaw_rad(x[model.QUATERNION]) - _yaw_rad(x_ref[model.QUATERNION])
+        x_ref = _turned(x_ref, turn)
         x_ref[model.POSITION] += hold
         return x_ref, u, gain
 
