@@ -455,14 +455,17 @@ static void apply_op(ftc_nmpc* s, const op_ctx* c, const double* v, double* out)
 
 static void precondition(ftc_nmpc* s, double T, const double* in, double* out); /* the right preconditioner, below */
 
-/* Solve A x = b (b in s->b) from the initial guess in x; returns iterations, sets *rel_res. */
-/* atol: absolute residual that also ends the solve (in the units of b). */
+/* Solve A x = b (b in s->b) into x, from x = 0; returns iterations, sets *rel_res.
+ * atol: absolute residual that also ends the solve (in the units of b). Not from the last update's
+ * rate: its residual b - A x costs a rollout, about a tenth of a hover's update, and the iterations
+ * it saves do not pay for it (hover 965 k -> 873 k instructions per update, Fig. 4 after its first
+ * fault 501 k -> 445 k: benchmarks/cycle_cost.py); the stopping test is the same either way. */
 static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double atol, double* rel_res) {
     const int dim = s->gdim, kmax = s->s.gmres_max_iterations;
     double* V = s->V;
     double* H = s->Hm; /* (kmax+1) x kmax, column k at H + k*(kmax+1) */
-    apply_op(s, c, x, s->r);
-    for (int i = 0; i < dim; ++i) s->r[i] = s->b[i] - s->r[i];
+    memset(x, 0, sizeof(double) * (size_t)dim);
+    memcpy(s->r, s->b, sizeof(double) * (size_t)dim);
     double bnorm = norm(s->b, dim);
     double beta = norm(s->r, dim);
     *rel_res = bnorm > 0.0 ? beta / bnorm : 0.0;
@@ -847,10 +850,7 @@ static double horizon_newton(ftc_nmpc* s, double T, const double* x0, int iterat
         if (out_of_time(s, &s->newton_s)) break;
         const double start = started_s(s);
         gather(s, s->Fu1, s->Fu1g);
-        for (int i = 0; i < s->gdim; ++i) {
-            s->b[i] = -s->Fu1g[i];
-            s->Udot[i] = 0.0;
-        }
+        for (int i = 0; i < s->gdim; ++i) s->b[i] = -s->Fu1g[i];
         /* Newton from a solution that was rejected or is new: the diagonal. Riccati-preconditioned
          * Newton corrections lost a weak adjacent pair (tests/test_rotor_loss.py) that the
          * diagonal's corrections fly; the next continuation step factorises afresh. */

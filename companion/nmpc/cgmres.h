@@ -132,7 +132,7 @@ int ftc_nmpc_newton(ftc_nmpc* s, double t, const double* x, int iterations, doub
 
 /* Copies of the current solution, and the KKT residual of it at (t, x) with parameters P. */
 void ftc_nmpc_get_solution(const ftc_nmpc* s, double* U, double* X, double* L);
-/* The last solution rate dU/dt in the GMRES space (N*4 thrusts, or N*12), the warm start. */
+/* The last solution rate dU/dt in the GMRES space (N*4 thrusts, or N*12). */
 void ftc_nmpc_get_rate(const ftc_nmpc* s, double* Udot);
 void ftc_nmpc_set_solution(ftc_nmpc* s, const double* U, const double* X, const double* L);
 void ftc_nmpc_residual(ftc_nmpc* s, double t, const double* x, const double* params, double* Fu, double* Fx, double* Fl);

@@ -274,7 +274,7 @@ class CgmresSolver:
 
     def solution_rate(self) -> np.ndarray:
         """Copy of the last solution rate dU/dt (GMRES space: N x 4 thrusts when (u', mu) are
-        eliminated, else N x 12), the warm start of the next GMRES solve."""
+        eliminated, else N x 12)."""
         width = 4 if self._settings.eliminate_dummy else STAGE_SIZE
         out = np.zeros((self.grid_points, width))
         self._lib.ftc_nmpc_get_rate(self._handle, out.ctypes.data)
