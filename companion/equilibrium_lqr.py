@@ -14,8 +14,8 @@ state is time-invariant in the body frame:
   (2 coordinates; zero when n is vertical): d g / dt = -omega x g;
 * altitude z (m) and vertical speed (m/s): d^2 z / dt^2 = sum(m u) g_z / mass - gravity.
 
-A continuous-time LQR on the linearisation at (omega_de, n, u_de) gives the gain
-(``scipy.linalg.solve_continuous_are``). Horizontal position has a slow outer loop: the
+A continuous-time LQR on the linearisation at (omega_de, n, u_de) gives the gain (the Riccati
+equation by the Schur method on its Hamiltonian, :func:`_stabilising_care`). Horizontal position has a slow outer loop: the
 wanted acceleration k_p e_p + k_d e_v (bounded) tilts the target of g, since the mean thrust
 over a turn follows n. Yaw is free. The gains are for robustness rather than precision
 (bandwidths of a few rad/s), so that they tolerate motor lag and slow telemetry.
@@ -27,7 +27,7 @@ import math
 
 import casadi as ca
 import numpy as np
-from scipy.linalg import solve_continuous_are
+from scipy.linalg import schur, solve_continuous_are
 
 from firmware_bridge.rotations import rotation_matrix
 
@@ -41,21 +41,44 @@ _POSITION_GAIN_PER_S2 = 1.0
 _VELOCITY_GAIN_PER_S = 1.5
 _MAX_HORIZONTAL_ACCEL_MPS2 = 2.0
 _EQUILIBRIUM_TOLERANCE = 0.5  # rad/s^2 and m/s^2: what the design point's derivative may leave
+_CARE_RESIDUAL = 1e-8  # of the Schur method's Riccati solution, relative to |Q|: above it, scipy's solver
 
 
 def _linearisation(vehicle: Vehicle) -> ca.Function:
-    """casadi (r, u, m, n, e1, e2, mass) -> (dr/dt, A, B) of the regulated state r (7):
-    body rates, the up axis g = normalise(n + r3 e1 + r4 e2) in the basis (e1, e2), altitude, climb rate."""
+    """casadi (r, u, m, n, e1, e2, mass, gravity) -> (dr/dt, A, B) of the regulated state r (7):
+    body rates, the up axis g = normalise(n + r3 e1 + r4 e2) in the basis (e1, e2), altitude, climb rate.
+    The gravity (m/s^2) is an input: a descent at a is an equilibrium at g - a, and building the function
+    again for it took longer (2.7 ms) than the design."""
     r, u, m = ca.SX.sym("r", 7), ca.SX.sym("u", 4), ca.SX.sym("m", 4)
     n, e1, e2, mass = ca.SX.sym("n", 3), ca.SX.sym("e1", 3), ca.SX.sym("e2", 3), ca.SX.sym("mass")
+    gravity = ca.SX.sym("gravity")
     w = r[0:3]
     g = n + r[3] * e1 + r[4] * e2
     g = g / ca.norm_2(g)
     wdot = model.angular_acceleration(w, u, m, vehicle)
     gdot = -ca.cross(w, g)
-    zddot = ca.dot(m, u) * g[2] / mass - vehicle.gravity_mps2
+    zddot = ca.dot(m, u) * g[2] / mass - gravity
     f = ca.vertcat(wdot, ca.dot(e1, gdot), ca.dot(e2, gdot), r[6], zddot)
-    return ca.Function("lqr_linearisation", [r, u, m, n, e1, e2, mass], [f, ca.jacobian(f, r), ca.jacobian(f, u)])
+    return ca.Function("lqr_linearisation", [r, u, m, n, e1, e2, mass, gravity], [f, ca.jacobian(f, r), ca.jacobian(f, u)])
+
+
+def _stabilising_care(a, b, q, r) -> np.ndarray:
+    """The stabilising solution P of the continuous algebraic Riccati equation
+    a^T P + P a - P b r^-1 b^T P + q = 0, by Laub's Schur method: the real Schur form of the Hamiltonian
+    [[a, -b r^-1 b^T], [-q, -a^T]] with its stable eigenvalues first (``scipy.linalg.schur``), P = U21 U11^-1.
+    About a fifth of ``scipy.linalg.solve_continuous_are``'s time here (0.19 ms against 0.93 ms; the two
+    agree to 6e-14), whose balanced QZ method is used instead when the residual is above
+    _CARE_RESIDUAL |q| (an ill-conditioned U11). Raises numpy's LinAlgError or ValueError without a solution."""
+    k = a.shape[0]
+    g = b @ np.linalg.solve(r, b.T)
+    _, u, stable = schur(np.block([[a, -g], [-q, -a.T]]), sort="lhp")
+    if stable == k:
+        p = np.linalg.solve(u[:k, :k].T, u[k:, :k].T)  # (U21 U11^-1)^T; symmetric up to rounding
+        p = 0.5 * (p + p.T)
+        residual = a.T @ p + p @ a - p @ g @ p + q
+        if np.all(np.isfinite(p)) and np.max(np.abs(residual)) <= _CARE_RESIDUAL * np.max(np.abs(q)):
+            return p
+    return solve_continuous_are(a, b, q, r)
 
 
 class EquilibriumLqr:
@@ -81,12 +104,14 @@ class EquilibriumLqr:
         self._r = np.eye(4) * thrust_scale_n ** -2
         self.gain = None  # (4, 7) once designed
         self.design_point = None  # (m_hat, omega_de, u_de, mass) of the last design, successful or not
+        self.gravity_mps2 = vehicle.gravity_mps2  # the gravity the design balances
         self._linearised = _linearisation(vehicle)
 
-
-    def forget(self) -> None:
-        """Drop the design (a new flight)."""
+    def forget(self, gravity_mps2: float | None = None) -> None:
+        """Drop the design (a new flight, a descent begun or ended); the next design balances
+        ``gravity_mps2`` (m/s^2; a descent at a is an equilibrium at g - a), None: the vehicle's g."""
         self.gain = self.design_point = None
+        self.gravity_mps2 = self.vehicle.gravity_mps2 if gravity_mps2 is None else float(gravity_mps2)
 
     def design(self, effectiveness, rate_ref_radps, thrust_ref_n, mass_kg: float) -> bool:
         """Linearise at the equilibrium and solve the Riccati equation (~1 ms); False if the point is
@@ -103,12 +128,12 @@ class EquilibriumLqr:
         e2 = np.cross(n, e1)
         r0 = np.concatenate([w0, [0.0, 0.0, 0.0, 0.0]])
         self.design_point = (m.copy(), w0, u0, float(mass_kg))
-        f, a, b = (np.asarray(v) for v in self._linearised(r0, u0, m, n, e1, e2, float(mass_kg)))
+        f, a, b = (np.asarray(v) for v in self._linearised(r0, u0, m, n, e1, e2, float(mass_kg), self.gravity_mps2))
         self.gain = None
         if not np.all(np.isfinite(f)) or np.max(np.abs(f)) > _EQUILIBRIUM_TOLERANCE:
             return False  # not an equilibrium (e.g. class d's placeholder): nothing to linearise about
         try:
-            p = solve_continuous_are(a, b, self._q, self._r)
+            p = _stabilising_care(a, b, self._q, self._r)
         except (np.linalg.LinAlgError, ValueError):
             return False
         k = np.linalg.solve(self._r, b.T @ p)
@@ -130,7 +155,7 @@ class EquilibriumLqr:
         norm = math.hypot(a_h[0], a_h[1])
         if norm > _MAX_HORIZONTAL_ACCEL_MPS2:
             a_h *= _MAX_HORIZONTAL_ACCEL_MPS2 / norm
-        wanted_up = np.array([a_h[0], a_h[1], self.vehicle.gravity_mps2])
+        wanted_up = np.array([a_h[0], a_h[1], self.gravity_mps2])
         target = rotation_matrix(q).T @ (wanted_up / np.linalg.norm(wanted_up))  # in the body frame
         # the wanted up axis in the body frame is n at the equilibrium (for d = e_z it is g itself)
         axis_error = self._basis @ (target - self._n)

@@ -489,8 +489,9 @@ class FaultTolerantController:
     def after_command(self) -> None:
         """What can wait until the cycle's command has left (:class:`companion.controller.Controller`):
         the degraded mode's LQR kept designed for the current equilibrium. Its design (a Riccati
-        equation, 0.5-4 ms here) falls on a fault's first samples, the cycles whose NMPC update needs
-        its whole budget: designed before the update, it spent that budget at the second fault of the
+        equation: 0.5-1.6 ms here, up to 4 ms with scipy's solver when this was measured) falls on a
+        fault's first samples, the cycles whose NMPC update needs its whole budget: designed before
+        the update, it spent that budget at the second fault of the
         real-time 100 Hz Fig. 4 (3.5-3.9 ms before the NMPC instead of 0.5), the update was cut, and the
         LQR about the healthy equilibrium flew the fault's onset (17-60 mm off instead of 5 mm)."""
         self._prepare_degraded_mode()

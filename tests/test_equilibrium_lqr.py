@@ -7,11 +7,12 @@ each from a start off the equilibrium in body rates and position.
 
 import numpy as np
 import pytest
+from scipy.linalg import solve_continuous_are
 
 from companion import model
 from companion.config import load_vehicle
 from companion.equilibrium import load_table
-from companion.equilibrium_lqr import EquilibriumLqr
+from companion.equilibrium_lqr import EquilibriumLqr, _stabilising_care
 from sim.plant import Fault, Plant
 
 VEHICLE = load_vehicle()
@@ -53,3 +54,35 @@ def test_design_refuses_an_equilibrium_it_cannot_stabilise():
     assert not lqr.design((0.0, 1.0, 0.0, 1.0), (0.0, 0.0, 0.0), (0.0, 4.0, 0.0, 4.0), VEHICLE.mass_kg)
     with pytest.raises(RuntimeError, match="design"):
         lqr.command(model.hover_state(), (0, 0, 0), (0, 0, 0))
+
+
+@pytest.mark.truth("analytic", "the Riccati solution against scipy's QZ solver and the equation itself")
+@pytest.mark.parametrize("m", [(1.0, 1.0, 1.0, 1.0), (0.6, 1.0, 0.1, 1.0)])
+def test_the_schur_riccati_solution_is_scipys_and_solves_the_equation(table, m):
+    ref = table.query(np.array(m))
+    lqr = EquilibriumLqr(VEHICLE)
+    spin = np.linalg.norm(ref.rate_radps)
+    n = np.asarray(ref.rate_radps) / spin if spin > 0.5 else np.array([0.0, 0.0, 1.0])
+    n = -n if n[2] < 0 else n
+    e1 = np.cross(n, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    _, a, b = (np.asarray(v) for v in lqr._linearised(np.r_[ref.rate_radps, 0, 0, 0, 0], ref.thrust_n, m, n, e1,
+                                                      np.cross(n, e1), VEHICLE.mass_kg, VEHICLE.gravity_mps2))
+    q, r = lqr._q, lqr._r
+    p = _stabilising_care(a, b, q, r)
+    np.testing.assert_allclose(p, solve_continuous_are(a, b, q, r), rtol=1e-9, atol=1e-9 * np.abs(p).max())
+    residual = a.T @ p + p @ a - p @ b @ np.linalg.solve(r, b.T @ p) + q
+    assert np.abs(residual).max() < 1e-8 * np.abs(q).max()
+    assert np.max(np.linalg.eigvals(a - b @ np.linalg.solve(r, b.T @ p)).real) < 0.0  # the stabilising one
+
+
+@pytest.mark.truth("analytic", "a descent at a is an equilibrium at g - a: its design balances that gravity")
+def test_a_design_for_a_descent_balances_the_lighter_gravity():
+    lqr = EquilibriumLqr(VEHICLE)
+    a = 2.0
+    lighter = VEHICLE.mass_kg * (VEHICLE.gravity_mps2 - a) / 4
+    assert not lqr.design((1.0,) * 4, (0.0, 0.0, 0.0), (lighter,) * 4, VEHICLE.mass_kg)  # not a hover at g
+    lqr.forget(VEHICLE.gravity_mps2 - a)
+    assert lqr.design((1.0,) * 4, (0.0, 0.0, 0.0), (lighter,) * 4, VEHICLE.mass_kg)
+    lqr.forget()
+    assert lqr.gravity_mps2 == VEHICLE.gravity_mps2 and lqr.gain is None

@@ -8,7 +8,6 @@ where the descent is an equilibrium (:meth:`DegradedMode.follow_descent`).
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 
@@ -24,7 +23,7 @@ log = logging.getLogger(__name__)
 
 # the gain is designed again at most this often while a fault develops (s)
 _LQR_FOLLOW_S = 0.05
-# a new LQR of a descent (~2 ms) when the table's a moves this far (m/s^2) from its own
+# the LQR designed again for a descent when the table's a moves this far (m/s^2) from the one it balances
 _DESCENT_LQR_STEP_MPS2 = 0.25
 
 
@@ -39,8 +38,7 @@ class DegradedMode:
 
     def __init__(self, vehicle: Vehicle):
         self.vehicle = vehicle
-        self._hover_lqr = EquilibriumLqr(vehicle)  # the LQR outside a descent
-        self.lqr = self._hover_lqr
+        self.lqr = EquilibriumLqr(vehicle)
         self._descent_mps2 = 0.0  # the descent the current LQR is linearised for (0: none)
         self._designed_at_s = -math.inf
         self._point: tuple | None = None  # the LQR's design point, and its m_hat and omega_de as floats (read each cycle)
@@ -52,8 +50,8 @@ class DegradedMode:
 
     def reset(self) -> None:
         """On engagement: the hover's LQR, designed afresh (a flight does not depend on the previous one)."""
-        self._hover_lqr.forget()
-        self.lqr, self._descent_mps2 = self._hover_lqr, 0.0
+        self.lqr.forget()
+        self._descent_mps2 = 0.0
         self._designed_at_s = -math.inf
         self.active = False
 
@@ -68,17 +66,12 @@ class DegradedMode:
         self._use(0.0)
 
     def _use(self, descent_mps2: float) -> None:
-        if descent_mps2 > 0.0:
-            lighter = dataclasses.replace(self.vehicle, gravity_mps2=self.vehicle.gravity_mps2 - descent_mps2)
-            self.lqr = EquilibriumLqr(lighter)
-        else:
-            self.lqr = self._hover_lqr
-            self.lqr.forget()
+        self.lqr.forget(self.vehicle.gravity_mps2 - descent_mps2 if descent_mps2 > 0.0 else None)
         self._descent_mps2 = descent_mps2
         self._designed_at_s = -math.inf
 
     def prepare(self, t_s: float, params: NmpcParameters) -> None:
-        """Keep the LQR designed for the current equilibrium, before it is needed: a design (~1 ms)
+        """Keep the LQR designed for the current equilibrium, before it is needed: a design (~0.6 ms)
         when m_hat has moved by 0.2 or omega_de by 0.5 rad/s from its point (a fault, not m_hat's
         noise: the gain tolerates that), at most every _LQR_FOLLOW_S, inside the cycle's budget
         (the NMPC gets what is left)."""
