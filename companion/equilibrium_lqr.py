@@ -15,9 +15,9 @@ state is time-invariant in the body frame:
 * altitude z (m) and vertical speed (m/s): d^2 z / dt^2 = sum(m u) g_z / mass - gravity.
 
 A continuous-time LQR on the linearisation at (omega_de, n, u_de) gives the gain (the Riccati
-equation by the Schur method on its Hamiltonian, :func:`_stabilising_care`). Horizontal position has a slow outer loop: the
-wanted acceleration k_p e_p + k_d e_v (bounded) tilts the target of g, since the mean thrust
-over a turn follows n. Yaw is free. The gains are for robustness rather than precision
+equation by the Schur method on its Hamiltonian, :func:`_stabilising_care`). Horizontal position
+has a slow outer loop: the wanted acceleration k_p e_p + k_d e_v (bounded) tilts the target of g,
+since the mean thrust over a turn follows n. Yaw is free. The gains are for robustness rather than precision
 (bandwidths of a few rad/s), so that they tolerate motor lag and slow telemetry.
 """
 
@@ -114,7 +114,7 @@ class EquilibriumLqr:
         self.gravity_mps2 = self.vehicle.gravity_mps2 if gravity_mps2 is None else float(gravity_mps2)
 
     def design(self, effectiveness, rate_ref_radps, thrust_ref_n, mass_kg: float) -> bool:
-        """Linearise at the equilibrium and solve the Riccati equation (~1 ms); False if the point is
+        """Linearise at the equilibrium and solve the Riccati equation (~0.6 ms); False if the point is
         not an equilibrium or has no stabilising gain."""
         m = np.asarray(effectiveness, dtype=float)
         w0 = np.asarray(rate_ref_radps, dtype=float)
