@@ -17,8 +17,8 @@ state is time-invariant in the body frame:
 A continuous-time LQR on the linearisation at (omega_de, n, u_de) gives the gain (the Riccati
 equation by the Schur method on its Hamiltonian, :func:`_stabilising_care`). Horizontal position
 has a slow outer loop: the wanted acceleration k_p e_p + k_d e_v (bounded) tilts the target of g,
-since the mean thrust over a turn follows n. Yaw is free. The gains are for robustness rather than precision
-(bandwidths of a few rad/s), so that they tolerate motor lag and slow telemetry.
+since the mean thrust over a turn follows n. Yaw is free. The gains are for robustness rather
+than precision (bandwidths of a few rad/s), so that they tolerate motor lag and slow telemetry.
 """
 
 from __future__ import annotations
