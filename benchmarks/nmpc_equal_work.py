@@ -70,19 +70,22 @@ def baseline_sources(vehicle, controller) -> dict[str, str]:
     dims = files["ftc_nmpc_dims.h"].splitlines(keepends=True)
     files["ftc_nmpc_dims.h"] = "".join(line for line in dims if not line.startswith(("#define FTC_FX_", "#define FTC_FU_")))
     unity = files[codegen.UNITY_NAME].replace(codegen.TANH_FAST_PATH, "").replace("#undef tanh\n", "")
-    files[codegen.UNITY_NAME] = unity.replace('#include "cgmres.c"\n', BASELINE_RESET_SHIM)
+    files[codegen.UNITY_NAME] = unity.replace('#include "cgmres.c"\n', BASELINE_SHIM)
     return files
 
 
-#: The baseline's reset has no ``resumed`` argument (its horizon always grew back at alpha): today's wrapper
-#: calls it through this shim, which the benchmark's flights (engagements only, ``resumed`` 0) leave exact.
-BASELINE_RESET_SHIM = """#define ftc_nmpc_reset ftc_nmpc_reset_baseline
+#: What today's wrapper calls and the baseline lacks, added around it: its reset has no ``resumed`` argument
+#: (its horizon always grew back at alpha), and it has no refinement (``ftc_nmpc_set_refinement``: steps
+#: repeated in an emergency descent, 1 elsewhere). The benchmark's flights (engagements only, ``resumed`` 0;
+#: no descent, refinement 1) leave both exact.
+BASELINE_SHIM = """#define ftc_nmpc_reset ftc_nmpc_reset_baseline
 #include "cgmres.c"
 #undef ftc_nmpc_reset
 int ftc_nmpc_reset(ftc_nmpc* s, double t0, const double* x0, const double* params, int resumed, double* u_out, double* info) {
     (void)resumed;
     return ftc_nmpc_reset_baseline(s, t0, x0, params, u_out, info);
 }
+void ftc_nmpc_set_refinement(ftc_nmpc* s, int steps) { (void)s; (void)steps; }
 """
 
 

@@ -4,6 +4,7 @@ its own closed loop, the same one it flies alone, and the order of their updates
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from nmpc import VEHICLE, fly, fly_together  # benchmarks/nmpc.py
 
 from companion import model
@@ -52,3 +53,19 @@ def test_flights_in_lockstep_are_the_flights_alone_and_take_turns():
         assert np.all(together[name]["us"] > 0.0)
     assert len(calls) == 2 * len(alone["u"]) == 120
     assert calls[:6] == ["a", "b", "b", "a", "a", "b"]
+
+
+@pytest.mark.slow
+@pytest.mark.truth("regression", "benchmarks/nmpc_equal_work.py's baseline still builds and flies through today's wrapper")
+def test_the_equal_work_baseline_builds_and_flies_the_benchmarks_flight(tmp_path):
+    import dataclasses
+
+    from nmpc_equal_work import baseline_sources, flights  # benchmarks/nmpc_equal_work.py
+
+    from companion.nmpc import codegen
+
+    controller = load_controller()
+    baseline = codegen.build_sources(baseline_sources(VEHICLE, controller), VEHICLE, controller, cache_root=tmp_path)
+    solver = dataclasses.replace(load_solver(), preconditioner="diagonal")
+    out = flights({"baseline": baseline}, solver, rounds=1)["baseline"]
+    assert np.all(np.isfinite(out["u"])) and len(out["us"][0]) == len(out["gmres"][0]) > 0

@@ -455,17 +455,20 @@ static void apply_op(ftc_nmpc* s, const op_ctx* c, const double* v, double* out)
 
 static void precondition(ftc_nmpc* s, double T, const double* in, double* out); /* the right preconditioner, below */
 
-/* Solve A x = b (b in s->b) into x, from x = 0; returns iterations, sets *rel_res.
- * atol: absolute residual that also ends the solve (in the units of b). Not from the last update's
- * rate: its residual b - A x costs a rollout, about a tenth of a hover's update, and the iterations
- * it saves do not pay for it (hover 965 k -> 873 k instructions per update, Fig. 4 after its first
- * fault 501 k -> 445 k: benchmarks/cycle_cost.py); the stopping test is the same either way. */
-static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, double atol, double* rel_res) {
+/* Solve A x = b (b in s->b) into x; returns iterations, sets *rel_res. From the initial guess in x
+ * if ``warm``, else from x = 0. atol: absolute residual that also ends the solve (in the units of b);
+ * the stopping test is the same either way. */
+static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, int warm, double atol, double* rel_res) {
     const int dim = s->gdim, kmax = s->s.gmres_max_iterations;
     double* V = s->V;
     double* H = s->Hm; /* (kmax+1) x kmax, column k at H + k*(kmax+1) */
-    memset(x, 0, sizeof(double) * (size_t)dim);
-    memcpy(s->r, s->b, sizeof(double) * (size_t)dim);
+    if (warm) {
+        apply_op(s, c, x, s->r);
+        for (int i = 0; i < dim; ++i) s->r[i] = s->b[i] - s->r[i];
+    } else {
+        memset(x, 0, sizeof(double) * (size_t)dim);
+        memcpy(s->r, s->b, sizeof(double) * (size_t)dim);
+    }
     double bnorm = norm(s->b, dim);
     double beta = norm(s->r, dim);
     *rel_res = bnorm > 0.0 ? beta / bnorm : 0.0;
@@ -767,7 +770,12 @@ static int continuation_step(ftc_nmpc* s, double tau, const double* xs, const do
     for (int i = 0; i < s->gdim; ++i) s->b[i] = ((1.0 - h * zeta) * s->Fg[i] - s->Fu1g[i]) / h;
 
     update_preconditioner(s, Th, x1, s->Pb, s->Xr); /* about the rollout of Fu1, whose operator GMRES inverts */
-    int it = gmres(s, &c, s->Udot, s->s.gmres_absolute_tolerance, rel_res);
+    /* From the last step's rate only under the diagonal: its residual costs a rollout, which the
+     * iterations it saves pay for there (benchmarks/nmpc_equal_work.py's diagonal flight: 9 iterations
+     * instead of 12) and not under the Riccati factorisation, which needs few from anywhere (the noisy
+     * hover: 965 k -> 873 k instructions per update from zero, Fig. 4 after its first fault 501 k ->
+     * 445 k: benchmarks/cycle_cost.py). */
+    int it = gmres(s, &c, s->Udot, !s->riccati_ready, s->s.gmres_absolute_tolerance, rel_res);
     s->riccati_iterations = it;
 
     if (s->s.multiple_shooting) {
@@ -857,7 +865,7 @@ static double horizon_newton(ftc_nmpc* s, double T, const double* x0, int iterat
         update_diagonal(s);
         s->riccati_ready = 0;
         /* b = -F here: stop at a tenth of the Newton tolerance, not at the dF/dt floor */
-        *total_it += gmres(s, &c, s->Udot, 0.1 * tol, &rel);
+        *total_it += gmres(s, &c, s->Udot, 0, 0.1 * tol, &rel);
         /* backtracking on ||F_u|| */
         double alpha = 1.0, fn_t = fn;
         for (int ls = 0; ls < 20; ++ls, alpha *= 0.5) {
