@@ -24,9 +24,12 @@ planned to start after a delay; the controller flies the NMPC until then.
 
 :class:`.tracker.TransitionTracker` regulates the error to the plan with a discrete time-varying LQR (the
 Riccati recursion along the plan's linearisation at the control period, from the infinite-horizon solution
-of the final equilibrium), its commands desaturated along the live rotors' thrust-only direction, and then holds a relaxed hover for as long as the manoeuvre lasts: the one that spins at
-the vehicle's measured spin rate (:mod:`.relaxed_hover`, solved for more and less yaw drag than the model's),
-turned to its measured yaw, with the LQR of the rotors not resting on a bound.
+of the final equilibrium), its commands desaturated along the live rotors' thrust-only direction, and
+then holds a relaxed hover for as long as the manoeuvre lasts: the one that spins at the vehicle's
+measured spin rate (:mod:`.relaxed_hover`, solved for more and less yaw drag than the model's), turned to
+its measured yaw, with the LQR of the rotors not resting on a bound. Throughout, the height error is
+integrated (bounded) into the error the LQR sees: the disturbance observer is held while the manoeuvre
+is flown, and a vertical force the model lacks would otherwise leave the vehicle below its plan.
 Errors are taken in the plan's body frame (position, velocity, attitude as 2 vec(q_ref* q), body
 rates, and the rotors' thrusts of a motor lag), where the final equilibrium is time-invariant.
 

@@ -51,8 +51,13 @@ __all__ = ["YAW_DRAG_FACTORS", "RelaxedHover", "RelaxedHoverFamily", "free_rotor
 #: lacks adds yaw drag; air thinner than the vehicle's aerodynamics (whose rotor drag the plan models) takes some
 #: away (flown on a plant without aerodynamics, the vehicle spun past the family's fastest member and was lost)
 YAW_DRAG_FACTORS = (0.4, 0.55, 0.7, 0.85, 1.0, 1.15, 1.3, 1.45, 1.6, 1.8, 2.0, 2.3)
-#: time constant of the measured spin rate's low-pass that selects the member (s)
-SPIN_FILTER_S = 0.3
+#: time constant of the measured spin rate's low-pass that selects the member (s): about the yaw drag's own
+#: I_zz / d_3 (0.69 s on the Clover), the fastest the spin of a relaxed hover can change. The members' circles
+#: change fast with the spin (rotor 1 of the Clover: 85 mm at 5.3 rad/s, 214 mm at 4.3), and the measured spin
+#: swings by +/- 0.5 rad/s while the manoeuvre settles, which a 0.3 s low-pass passed on to the reference: in
+#: twice the vehicle's air on RotorPy the vehicle then swung out to 0.35 m from the hold point after the plan's
+#: end (rotor 1), at 0.7 s to 0.30 m; slower still settles later (1 s: 0.20 m off until 9.5 s, 0.7 s: 9 s)
+SPIN_FILTER_S = 0.7
 #: the bound margin under which a rotor counts as resting on u_min or u_max (N)
 BOUND_MARGIN_N = 1e-3
 

@@ -114,6 +114,19 @@ def _error_functions(vehicle: Vehicle, m):
 
 #: the Bryson scale of the body z rate in the held relaxed hover's LQR (rad/s): free, like its yaw
 FINAL_SPIN_RATE_SCALE_RADPS = 30.0
+#: the Bryson scale of the position in the held relaxed hover's LQR (m): tighter than the manoeuvre's. The
+#: relaxed hover starts from what the manoeuvre could not track (in twice the vehicle's air on RotorPy, rotor 1:
+#: 0.18 m off its reference at the plan's end), and its slowest position mode is lightly damped (-1.3 +/- 3j 1/s
+#: at 0.05 m): the vehicle swung out to 0.32 m from the hold point after the plan's end at 0.05 m, 0.29 m at 0.02 m
+#: (with a 1 s spin low-pass)
+FINAL_POSITION_SCALE_M = 0.02
+#: the integral time (s) of the height error: the disturbance observer is held while the manoeuvre is
+#: flown, so a vertical force the model lacks (air it has too little of) is otherwise left to the
+#: proportional LQR, which sagged 0.07-0.12 m below the plan for 1.5 s in twice the vehicle's air on RotorPy
+#: (rotor 1: 0.40 m from the hold point at 4.9 s, the plan itself 0.25 m off there; integrated, 0.31 m)
+HEIGHT_INTEGRAL_S = 0.5
+#: the bound (m) of the height error's integral over HEIGHT_INTEGRAL_S
+HEIGHT_INTEGRAL_LIMIT_M = 0.1
 
 
 def thrust_direction(vehicle: Vehicle, lost: int) -> np.ndarray:
@@ -199,13 +212,14 @@ class TransitionTracker:
         # drag than the model's settles at a slower spin, which three rotors cannot change (their thrusts
         # are fixed by the thrust, roll and pitch balance); the hover held is the one that spins as the
         # vehicle does (relaxed_hover), each linearised here (time-invariant in its body frame)
-        q_f = q.copy()
-        q_f[11, 11] = FINAL_SPIN_RATE_SCALE_RADPS ** -2.0  # the error's body z rate
+        q_h = q.copy()
+        q_h[11, 11] = FINAL_SPIN_RATE_SCALE_RADPS ** -2.0  # the error's body z rate
+        q_h[0:3, 0:3] = np.eye(3) * FINAL_POSITION_SCALE_M ** -2.0  # its position
         hovers = []
         for d3, x_h, u_h in relaxed_hovers(vehicle, tr.rotor, tr.states[-1], tr.thrust_n[-1]):
             spin = spin_rate_radps(x_h)
             a_h, b_h = jacobians(x_h, u_h, _turned(x_h.copy(), spin * dt), dt)
-            hovers.append(RelaxedHover(d3, spin, x_h, u_h, free_rotor_lqr(a_h, b_h, q_f, u_h, tr.rotor, vehicle)))
+            hovers.append(RelaxedHover(d3, spin, x_h, u_h, free_rotor_lqr(a_h, b_h, q_h, u_h, tr.rotor, vehicle)))
         self.final = RelaxedHoverFamily(hovers, vehicle.drag_diag[2])
         # the plan's Riccati recursion starts from the cost of its own final equilibrium
         a_f, b_f = jacobians(tr.states[-1], tr.thrust_n[-1], self._continued(tr.duration_s + dt), dt)
@@ -221,6 +235,7 @@ class TransitionTracker:
             p = 0.5 * (p + p.T)
         self.gains = gains
         self._start = None  # (t0_s, plan time then s, yaw offset rad, hold point m)
+        self._height_integral: tuple[float, float] | None = None  # (time s, integral m) of the height error
 
     def _continued(self, tau_s: float) -> np.ndarray:
         """The plan's reference state at ``tau_s`` (plan time; beyond the end, the final equilibrium
@@ -251,6 +266,7 @@ class TransitionTracker:
         yaw = _yaw_rad(x[model.QUATERNION]) - _yaw_rad(self._continued(tau)[model.QUATERNION])
         self._start = (float(t_s), tau, float(yaw), np.asarray(hold_position_m, dtype=float))
         self.final.reset()
+        self._height_integral = None
         return tau
 
     @property
@@ -295,4 +311,15 @@ class TransitionTracker:
         x = np.asarray(x, dtype=float)
         x_ref, u_ref, gain = self.reference(t_s, x)
         (e,) = self._error(x, x_ref)
+        # the height error (the reference's body z) integrated: an offset estimate of the vertical force the
+        # model lacks (plain floats: every cycle)
+        ez = float(e[2])
+        if self._height_integral is None:
+            integral = 0.0
+        else:
+            t_prev, integral = self._height_integral
+            integral += max(0.0, t_s - t_prev) / HEIGHT_INTEGRAL_S * ez
+            integral = min(max(integral, -HEIGHT_INTEGRAL_LIMIT_M), HEIGHT_INTEGRAL_LIMIT_M)
+        self._height_integral = (t_s, integral)
+        e[2] = ez + integral
         return desaturated(u_ref - gain @ e, self._thrust_direction, self.vehicle.thrust_min_n, self.vehicle.thrust_max_n)
