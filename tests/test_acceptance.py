@@ -58,7 +58,7 @@ def assert_readme_fig4_figures(m, rmse_mm):
         assert m["rmse_m"][axis] == pytest.approx(value * MM, abs=0.03 * MM), (axis, m["rmse_m"])
     first, second = m["faults"]
     assert first["max_position_error_m"] == pytest.approx(0.29 * MM, abs=0.03 * MM)
-    assert second["max_position_error_m"] == pytest.approx(1.86 * MM, abs=0.1 * MM)
+    assert second["max_position_error_m"] == pytest.approx(1.88 * MM, abs=0.1 * MM)
     assert max(m["max_abs_rate_radps"]) == pytest.approx(3.529, abs=0.01)
     assert m["time_above_rate_limit_s"] == 0.0
     assert first["equilibrium_class"] == "a" and abs(first["steady_yaw_rate_radps"]) < 0.005
@@ -109,7 +109,7 @@ def test_fig4_without_des_and_penalty_exceeds_the_rate_limit_for_8_8_s(fig4):
 @pytest.mark.truth("regression", "the MAVLink path reproduces the in-process flight")
 def test_main_job_over_mavlink_gives_the_in_process_figures(main_job, fig4):
     out, m = main_job
-    assert_readme_fig4_figures(m, rmse_mm=(0.689, 0.688, 0.212))
+    assert_readme_fig4_figures(m, rmse_mm=(0.689, 0.687, 0.213))
     a = m["sitl"]["autopilot"]
     assert a["cycles"] == 4000 and a["commands"] >= 4000
     assert a["lockstep_timeouts"] == 0 and a["commands_rejected"] == 0 and a["failsafe_at_s"] is None

@@ -379,7 +379,7 @@ def test_fig4_on_rotorpy_holds_position_within_a_centimetre_after_each_fault():
 
     The paper's Fig. 4 (rotor 1 at 60 % from 3 s, rotor 3 at 10 % from 10 s): the max position error
     after each fault under 1 cm, as the paper reports. Measured 0.29 mm and 1.90 mm, as on the paper
-    backend (0.29 / 1.86 mm, tests/test_acceptance.py); 24 s against 2 s there.
+    backend (0.29 / 1.88 mm, tests/test_acceptance.py); 24 s against 2 s there.
     """
     _, run, _ = fly_scenario("fig4")
     m = run_metrics(run)

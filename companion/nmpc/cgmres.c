@@ -456,8 +456,8 @@ static void apply_op(ftc_nmpc* s, const op_ctx* c, const double* v, double* out)
 static void precondition(ftc_nmpc* s, double T, const double* in, double* out); /* the right preconditioner, below */
 
 /* Solve A x = b (b in s->b) into x; returns iterations, sets *rel_res. From the initial guess in x
- * if ``warm``, else from x = 0. atol: absolute residual that also ends the solve (in the units of b);
- * the stopping test is the same either way. */
+ * if ``warm``, else from x = 0 without the product A x (a rollout). atol: absolute residual that also
+ * ends the solve (in the units of b). */
 static int gmres(ftc_nmpc* s, const op_ctx* c, double* x, int warm, double atol, double* rel_res) {
     const int dim = s->gdim, kmax = s->s.gmres_max_iterations;
     double* V = s->V;
@@ -770,12 +770,13 @@ static int continuation_step(ftc_nmpc* s, double tau, const double* xs, const do
     for (int i = 0; i < s->gdim; ++i) s->b[i] = ((1.0 - h * zeta) * s->Fg[i] - s->Fu1g[i]) / h;
 
     update_preconditioner(s, Th, x1, s->Pb, s->Xr); /* about the rollout of Fu1, whose operator GMRES inverts */
-    /* From the last step's rate only under the diagonal: its residual costs a rollout, which the
-     * iterations it saves pay for there (benchmarks/nmpc_equal_work.py's diagonal flight: 9 iterations
-     * instead of 12) and not under the Riccati factorisation, which needs few from anywhere (the noisy
-     * hover: 965 k -> 873 k instructions per update from zero, Fig. 4 after its first fault 501 k ->
-     * 445 k: benchmarks/cycle_cost.py). */
-    int it = gmres(s, &c, s->Udot, !s->riccati_ready, s->s.gmres_absolute_tolerance, rel_res);
+    /* From the last step's rate, whose residual costs a rollout. From zero the noisy hover took
+     * fewer instructions (965 k -> 873 k per update, benchmarks/cycle_cost.py), but where the
+     * solution moves steadily the rate is a good start: from zero, Fig. 4's second fault under a
+     * twelfth of the cycle budget (benchmarks/pi_budget.py) lost 13 updates and flew 45.9 mm off
+     * in one flight of each of two runs, where from the rate no flight of either lost one (1.9 mm);
+     * and the diagonal preconditioner took 12 iterations instead of 9 (benchmarks/nmpc_equal_work.py). */
+    int it = gmres(s, &c, s->Udot, 1, s->s.gmres_absolute_tolerance, rel_res);
     s->riccati_iterations = it;
 
     if (s->s.multiple_shooting) {
