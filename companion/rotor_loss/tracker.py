@@ -290,8 +290,7 @@ class TransitionTracker:
         tr = self.transition
         k = int(tau / tr.dt_s)
         if x is not None and tau > tr.duration_s:
-            final, u, gain = self.final.at(t_s, spin_rate_radps(x))
-            x_ref = final.copy()
+            x_ref, u, gain = self.final.at(t_s, spin_rate_radps(x))  # a new array: turned in place below
         else:
             x_ref = self._continued(tau)
             u = tr.thrust_n[min(max(k, 0), len(tr.thrust_n) - 1)]
